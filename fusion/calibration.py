@@ -1,0 +1,228 @@
+"""In-memory calibration sets and results (the file format's content, version 1).
+
+These immutable records hold exactly what ``shared/docs/calibration-set-format.md``
+defines, in SI units, as plain tuples of floats, so that reading and writing a
+file is lossless and two sets compare equal field by field. Poses are kept as
+:class:`PoseRecord` (position + unit quaternion ``[w, x, y, z]``) and turned into
+the library's pose type with :meth:`PoseRecord.pose3`. :mod:`fusion.io` reads and
+writes them; :mod:`fusion.sensors` builds measurement models from them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gtsam
+
+from fusion.data import models_dir
+from fusion.errors import ModelError
+from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_wxyz
+
+Vector = tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """A pose as stored in files: position [m] and unit quaternion ``[w, x, y, z]``."""
+
+    position: Vector
+    orientation_wxyz: Vector = (1.0, 0.0, 0.0, 0.0)
+
+    def pose3(self) -> gtsam.Pose3:
+        """The pose as the library's pose type."""
+        return pose(self.position, rot_from_quaternion_wxyz(self.orientation_wxyz))
+
+    @classmethod
+    def from_pose3(cls, T: gtsam.Pose3) -> PoseRecord:
+        return cls(
+            tuple(float(c) for c in T.translation()),
+            tuple(float(c) for c in quaternion_wxyz_from_rot(T.rotation())),
+        )
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """``robot``: the URDF (as written in the file), its tip frame and the joint order."""
+
+    urdf: str
+    tip_frame: str
+    joint_names: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """A calibration point known in the planned frame.
+
+    ``orientation_wxyz`` is the tool orientation with which the point is touched
+    (``R_planned_tip``), or None. ``sigma`` is the survey 1-sigma of the position [m].
+    """
+
+    id: str
+    position: Vector
+    orientation_wxyz: Vector | None = None
+    sigma: float = 0.0
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """Joint encoders; ``sigma`` [rad] is one number for all joints or one per joint."""
+
+    sigma: float | Vector
+    type: str = field(default="encoders", init=False)
+
+    def sigmas(self, dof: int) -> Vector:
+        """The 1-sigma of each joint [rad], in ``robot.joint_names`` order."""
+        if isinstance(self.sigma, tuple):
+            return self.sigma
+        return (float(self.sigma),) * dof
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A pinhole camera on the actual base, seeing a target on the tool tip.
+
+    Intrinsics in pixels; ``distortion`` is OpenCV's ``(k1, k2, p1, p2, k3)``;
+    ``image_size`` is ``(width, height)`` [px]. The target shows ``area_ref`` [px^2] at
+    depth ``depth_ref`` [m] (paper eq. 17). Sigmas are 1-sigma in px and px^2.
+    """
+
+    T_actual_camera: PoseRecord
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    image_size: tuple[int, int]
+    area_ref: float
+    depth_ref: float
+    sigma_pixel: float
+    sigma_area: float
+    distortion: Vector = (0.0, 0.0, 0.0, 0.0, 0.0)
+    type: str = field(default="camera", init=False)
+
+
+@dataclass(frozen=True)
+class LaserSpec:
+    """A laser tracker fixed in the world; ``sigma`` [m] is 1-sigma per axis."""
+
+    T_planned_laser: PoseRecord
+    sigma: float
+    type: str = field(default="laser", init=False)
+
+
+SensorSpec = EncoderSpec | CameraSpec | LaserSpec
+
+
+@dataclass(frozen=True)
+class EncoderReading:
+    """Encoder readings ``joints`` [rad] while the tip touches grid point ``point``."""
+
+    sensor: str
+    point: str
+    joints: Vector
+
+
+@dataclass(frozen=True)
+class CameraReading:
+    """The target seen at grid point ``point``: ``pixel`` + ``area``, or an ``image`` path.
+
+    ``image`` is kept as written in the file (relative to the set's folder).
+    """
+
+    sensor: str
+    point: str
+    pixel: tuple[float, float] | None = None
+    area: float | None = None
+    image: str | None = None
+
+
+@dataclass(frozen=True)
+class LaserReading:
+    """A reflector at ``reflector`` (actual frame) measured at ``position`` (laser frame) [m]."""
+
+    sensor: str
+    reflector: Vector
+    position: Vector
+
+
+Reading = EncoderReading | CameraReading | LaserReading
+
+
+@dataclass(frozen=True)
+class CalibrationSet:
+    """A calibration set (format version 1).
+
+    ``base_dir`` is the folder relative paths (URDF, images) resolve against: the set
+    file's folder, or the current one for a set built in memory. ``source`` is the file
+    it was read from, if any; neither takes part in equality.
+    """
+
+    name: str
+    robot: RobotSpec
+    grid: tuple[GridPoint, ...]
+    sensors: Mapping[str, SensorSpec]
+    measurements: tuple[Reading, ...]
+    description: str = ""
+    truth: PoseRecord | None = None
+    base_dir: Path = field(default=Path("."), compare=False)
+    source: Path | None = field(default=None, compare=False)
+
+    def grid_point(self, point_id: str) -> GridPoint:
+        """The grid point with this id (KeyError if none)."""
+        for point in self.grid:
+            if point.id == point_id:
+                return point
+        raise KeyError(point_id)
+
+    def urdf_path(self) -> Path:
+        """``robot.urdf`` resolved: first next to the set, then in the package's models/."""
+        local = self.base_dir / self.robot.urdf
+        if local.is_file():
+            return local
+        shipped = models_dir() / self.robot.urdf
+        return shipped if shipped.is_file() else local
+
+    def image_path(self, reading: CameraReading) -> Path:
+        """A camera reading's image file, resolved against the set's folder."""
+        if reading.image is None:
+            raise ModelError("camera reading has no image", value=reading)
+        return self.base_dir / reading.image
+
+    def sensors_of_type(self, sensor_type: str) -> list[str]:
+        """Names of the sensor instances of one type, in file order."""
+        return [name for name, spec in self.sensors.items() if spec.type == sensor_type]
+
+
+@dataclass(frozen=True)
+class SensorResiduals:
+    """Residual statistics of one sensor instance, in the sensor's own unit (m or px)."""
+
+    n: int
+    rms: float
+
+
+@dataclass(frozen=True)
+class HistoryEntry:
+    """One iterate: position [m] and ZYX Euler angles [rad] (paper Fig. 4)."""
+
+    position: Vector
+    rpy_zyx: Vector
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """A calibration result (format version 1); ``covariance`` is 6x6 over ``[omega, v]``."""
+
+    set: str
+    estimator: str
+    sensors: tuple[str, ...]
+    T_planned_actual: PoseRecord
+    covariance: tuple[Vector, ...]
+    converged: bool
+    iterations: int
+    history: tuple[HistoryEntry, ...]
+    residuals: Mapping[str, SensorResiduals]
+    outliers: tuple[int, ...]
+    elapsed_s: float
+    error_vs_truth: tuple[float, float] | None = None

@@ -1,0 +1,209 @@
+"""The ``fusion`` command.
+
+This module is the single place where a :class:`~fusion.errors.FusionError`
+becomes one line on stderr and exit code 2. Any other exception is a bug in the
+library and is allowed to show its traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from fusion.calibration import PoseRecord
+from fusion.errors import FusionError, OutputError, UsageError
+from fusion.geometry import pose_from_rpy_zyx
+
+PRESET_NAMES = ("paper-experiment", "paper-experiment-images", "paper-simulation")
+
+app = typer.Typer(
+    name="fusion",
+    help="Remote calibration and trajectory replanning of robot manipulators.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+EXIT_BAD_INPUT = 2
+
+
+@app.command()
+def validate(
+    sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON) to check.")],
+) -> None:
+    """Check calibration sets against the file format and print a summary of each."""
+    from fusion.io import read_calibration_set
+    from fusion.summary import describe_set
+
+    for path in sets:
+        typer.echo(describe_set(read_calibration_set(path)))
+
+
+def _csv_floats(text: str | None, n: int, option: str) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(np.isfinite(values)):
+        raise UsageError(
+            "bad option value", path=option, value=text, expected=f"{n} comma-separated numbers"
+        )
+    return values
+
+
+@app.command()
+def simulate(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set file to write.")],
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Start from a paper preset: " + ", ".join(PRESET_NAMES) + "."),
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the noise and misplacement.")] = None,
+    urdf: Annotated[
+        str | None, typer.Option(help="Robot URDF (next to -o, or in models/).")
+    ] = None,
+    tip_frame: Annotated[str | None, typer.Option(help="Tip frame of the URDF.")] = None,
+    rows: Annotated[int | None, typer.Option(min=1, help="Grid rows (along x).")] = None,
+    cols: Annotated[int | None, typer.Option(min=1, help="Grid columns (along y).")] = None,
+    spacing: Annotated[float | None, typer.Option(min=0.0, help="Grid spacing [m].")] = None,
+    centre: Annotated[str | None, typer.Option(help="Grid centre 'x,y,z' [m].")] = None,
+    levels: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated level heights [m]; two for a two-level grid."),
+    ] = None,
+    grid_in_actual: Annotated[
+        bool, typer.Option(help="Lay the grid out in the actual frame (where the base reaches).")
+    ] = False,
+    orientations: Annotated[
+        bool | None, typer.Option(help="Give grid points a touch orientation.")
+    ] = None,
+    misplacement: Annotated[
+        str | None,
+        typer.Option(
+            help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
+        ),
+    ] = None,
+    max_angle: Annotated[
+        float | None, typer.Option(help="Random misplacement: max angle [rad].")
+    ] = None,
+    max_translation: Annotated[
+        float | None, typer.Option(help="Random misplacement: max translation per axis [m].")
+    ] = None,
+    sensors: Annotated[
+        str | None, typer.Option(help="Comma-separated sensors: encoders,camera,laser.")
+    ] = None,
+    images: Annotated[bool | None, typer.Option(help="Camera readings as rendered images.")] = None,
+    survey_sigma: Annotated[
+        float | None, typer.Option(min=0.0, help="Grid survey sigma [m].")
+    ] = None,
+    outliers: Annotated[
+        float | None, typer.Option(min=0.0, max=1.0, help="Fraction of gross outliers.")
+    ] = None,
+    noise_scale: Annotated[
+        float | None, typer.Option(min=0.0, help="Multiplies every noise draw (0: noise-free).")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+) -> None:
+    """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
+    from fusion import simulate as sim
+
+    config = sim.preset(preset) if preset else sim.SimulationConfig(q_home=sim.ZEBRA_ZERO_HOME)
+    grid = config.grid
+    grid = replace(
+        grid,
+        rows=rows or grid.rows,
+        cols=cols or grid.cols,
+        spacing=(spacing, spacing) if spacing is not None else grid.spacing,
+        centre=_csv_floats(centre, 3, "--centre") or grid.centre,
+        levels=tuple(float(v) for v in levels.split(",")) if levels else grid.levels,
+        relative_to="actual" if grid_in_actual else grid.relative_to,
+        orientations=grid.orientations if orientations is None else orientations,
+    )
+    changes = {
+        "grid": grid,
+        "seed": seed,
+        "urdf": urdf,
+        "tip_frame": tip_frame,
+        "max_angle": max_angle,
+        "max_translation": max_translation,
+        "camera_images": images,
+        "survey_sigma": survey_sigma,
+        "noise_scale": noise_scale,
+        "outliers": sim.Outliers(outliers) if outliers is not None else None,
+    }
+    if urdf is not None and urdf != config.urdf:
+        changes["q_home"] = None  # the Zebra ZERO's home pose means nothing to another arm
+        changes["joint_names"] = None
+    pose_values = _csv_floats(misplacement, 6, "--misplacement")
+    if pose_values is not None:
+        changes["T_planned_actual"] = PoseRecord.from_pose3(
+            pose_from_rpy_zyx(pose_values[:3], pose_values[3:])
+        )
+    elif preset is None:
+        changes["T_planned_actual"] = None
+    config = replace(config, **{k: v for k, v in changes.items() if v is not None})
+    config = _with_sensors(config, sensors)
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    simulated = sim.simulate(config, base_dir=output.parent)
+    sim.write_simulated_set(simulated, output)
+    cs = simulated.calibration_set
+    typer.echo(f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings")
+
+
+def _with_sensors(config, sensors: str | None):
+    if sensors is None:
+        return config
+    wanted = {s.strip() for s in sensors.split(",") if s.strip()}
+    unknown = wanted - {"encoders", "camera", "laser"}
+    if unknown or not wanted:
+        raise UsageError(
+            "unknown sensor",
+            path="--sensors",
+            value=sensors,
+            expected="some of encoders,camera,laser",
+        )
+    from fusion import simulate as sim
+
+    return replace(
+        config,
+        encoder_sigma=(config.encoder_sigma or 5e-4) if "encoders" in wanted else None,
+        camera=(config.camera or sim.default_camera_spec()) if "camera" in wanted else None,
+        laser=(config.laser or sim.LaserSetup()) if "laser" in wanted else None,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (2 for bad input, one line on stderr)."""
+    try:
+        app(args=argv, prog_name="fusion", standalone_mode=False)
+    except FusionError as exc:
+        print(f"fusion: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except typer.Exit as exc:
+        return exc.exit_code
+    except (typer.Abort, KeyboardInterrupt):
+        print("fusion: aborted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # click's usage errors arrive here in non-standalone mode
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            return exc.exit_code
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

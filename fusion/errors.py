@@ -1,0 +1,81 @@
+"""Errors the library raises for bad input.
+
+Every error a user can cause is a :class:`FusionError`. Its message names the
+file, the field (a JSON path such as ``measurements[12].joints``), the value
+found and what was expected, so one line is enough to fix the input. The CLI
+(:mod:`fusion.cli`) is the single place that turns these into exit code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+_MAX_VALUE_CHARS = 80
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    if len(text) > _MAX_VALUE_CHARS:
+        text = text[: _MAX_VALUE_CHARS - 3] + "..."
+    return text
+
+
+class FusionError(Exception):
+    """Base class of every error caused by the user's input.
+
+    Attributes are kept structured (``file``, ``path``, ``value``, ``expected``)
+    so callers can act on them without parsing the message.
+    """
+
+    def __init__(
+        self,
+        problem: str,
+        *,
+        file: str | Path | None = None,
+        path: str | None = None,
+        value: Any = None,
+        expected: str | None = None,
+        show_value: bool = True,
+    ) -> None:
+        self.problem = problem
+        self.file = str(file) if file is not None else None
+        self.path = path
+        self.value = value
+        self.expected = expected
+        parts = [p for p in (self.file, path) if p]
+        where = ": ".join(parts)
+        text = f"{where}: {problem}" if where else problem
+        if show_value:
+            text += f"; got {_short(value)}"
+        if expected:
+            text += f"; expected {expected}"
+        super().__init__(text)
+
+
+class SetFormatError(FusionError):
+    """A calibration set or result does not follow the file format (version 1)."""
+
+
+class ModelError(FusionError):
+    """A robot model (URDF, tip frame, joint names) cannot be used as given."""
+
+
+class ImageError(FusionError):
+    """A camera image cannot be read, or holds no usable target."""
+
+
+class CheiralityError(FusionError):
+    """A point that a camera should see lies behind it (depth <= 0)."""
+
+
+class OutputError(FusionError):
+    """An output cannot be written where asked (e.g. it would overwrite the input)."""
+
+
+class DegenerateGrid(FusionError):
+    """The calibration points cannot determine the base error (too few, or collinear)."""
+
+
+class UsageError(FusionError):
+    """A command was called with options that do not fit together."""

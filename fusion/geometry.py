@@ -1,0 +1,105 @@
+"""Pose conventions and the only place where pose representations are converted.
+
+The library's pose type is :class:`gtsam.Pose3`. ``T_A_B`` maps coordinates in
+frame B into frame A (``p_A = T_A_B * p_B``). The tangent of a pose is
+``xi = [omega (rad), v (m)]`` with a right (body-frame) perturbation
+``T * Exp(xi)``, GTSAM's convention.
+
+Orientations at the edges (files, the paper) are ZYX Euler angles
+``rpy_zyx = [phi, theta, psi]`` with ``R = Rz(phi) Ry(theta) Rx(psi)`` (the paper's
+eq. (2), Phi_bb1) or unit quaternions in ``[w, x, y, z]`` order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+import pinocchio as pin
+
+Pose3 = gtsam.Pose3
+Rot3 = gtsam.Rot3
+
+
+def rot_from_rpy_zyx(rpy_zyx: Sequence[float]) -> gtsam.Rot3:
+    """Rotation ``Rz(phi) Ry(theta) Rx(psi)`` from ``[phi, theta, psi]`` [rad] (paper eq. 2)."""
+    phi, theta, psi = (float(a) for a in rpy_zyx)
+    return gtsam.Rot3.Ypr(phi, theta, psi)
+
+
+def rpy_zyx_from_rot(R: gtsam.Rot3) -> np.ndarray:
+    """ZYX Euler angles ``[phi, theta, psi]`` [rad] of a rotation (inverse of rot_from_rpy_zyx)."""
+    return np.asarray(R.ypr(), dtype=float)
+
+
+def rot_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> gtsam.Rot3:
+    """Rotation from a quaternion ``[w, x, y, z]``; the caller has checked it is unit."""
+    w, x, y, z = (float(c) for c in q_wxyz)
+    return gtsam.Rot3.Quaternion(w, x, y, z)
+
+
+def quaternion_wxyz_from_rot(R: gtsam.Rot3) -> np.ndarray:
+    """Unit quaternion ``[w, x, y, z]`` of a rotation, with ``w >= 0`` (one sign, always)."""
+    q = R.toQuaternion()
+    wxyz = np.array([q.w(), q.x(), q.y(), q.z()], dtype=float)
+    return -wxyz if wxyz[0] < 0 else wxyz
+
+
+def pose(position: Sequence[float], R: gtsam.Rot3 | None = None) -> gtsam.Pose3:
+    """Pose from a position [m] and a rotation (identity when omitted)."""
+    return gtsam.Pose3(R if R is not None else gtsam.Rot3(), np.asarray(position, dtype=float))
+
+
+def pose_from_rpy_zyx(position: Sequence[float], rpy_zyx: Sequence[float]) -> gtsam.Pose3:
+    """Pose from a position [m] and ZYX Euler angles [rad]."""
+    return pose(position, rot_from_rpy_zyx(rpy_zyx))
+
+
+def pose_to_pin(T: gtsam.Pose3) -> pin.SE3:
+    """The same transform as a Pinocchio SE3."""
+    return pin.SE3(T.rotation().matrix(), T.translation())
+
+
+def pose_from_pin(M: pin.SE3) -> gtsam.Pose3:
+    """The same transform as a gtsam Pose3."""
+    return gtsam.Pose3(gtsam.Rot3(M.rotation), np.asarray(M.translation, dtype=float))
+
+
+def pose_from_matrix(H: np.ndarray) -> gtsam.Pose3:
+    """Pose from a 4x4 homogeneous matrix (paper eq. 1)."""
+    return gtsam.Pose3(np.asarray(H, dtype=float))
+
+
+def skew(a: Sequence[float]) -> np.ndarray:
+    """The cross-product matrix ``[a]x`` with ``[a]x b = a x b``."""
+    return gtsam.Rot3.Hat(np.asarray(a, dtype=float))
+
+
+def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:
+    """``T * Exp(xi)``, xi = [omega, v] (right perturbation)."""
+    return T.compose(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))
+
+
+def local(T_a: gtsam.Pose3, T_b: gtsam.Pose3) -> np.ndarray:
+    """``Log(T_a^-1 T_b)``: the tangent xi with ``T_b = T_a * Exp(xi)``."""
+    return gtsam.Pose3.Logmap(T_a.between(T_b))
+
+
+def rotation_angle(R_a: gtsam.Rot3, R_b: gtsam.Rot3) -> float:
+    """Angle [rad] of ``R_a^T R_b``."""
+    return float(np.linalg.norm(gtsam.Rot3.Logmap(R_a.between(R_b))))
+
+
+def adjoint_v_omega(T: gtsam.Pose3) -> np.ndarray:
+    """Adjoint of T acting on twists ordered ``[v, omega]`` (paper eq. 38, 43; Murray et al.).
+
+    ``[[R, [p]x R], [0, R]]``. GTSAM's ``AdjointMap`` uses ``[omega, v]``; the paper and
+    Pinocchio's Jacobians use ``[v, omega]``.
+    """
+    R = T.rotation().matrix()
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = skew(T.translation()) @ R
+    A[3:, 3:] = R
+    return A

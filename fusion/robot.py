@@ -1,0 +1,255 @@
+"""Serial-chain robot kinematics through Pinocchio.
+
+A :class:`Robot` wraps a URDF with a named tip frame. Joint vectors at this API
+are in the order of ``joint_names`` (the calibration set's ``robot.joint_names``)
+and are mapped by name onto Pinocchio's order, so a set may list the joints in
+any order. All quantities are in the *actual* base frame (the URDF's root), SI
+units: metres and radians.
+
+Jacobians map joint rates to the tip's twist ordered ``[v, omega]`` (the
+paper's eq. (19), (24), (39) and Pinocchio's order), not the ``[omega, v]`` of a
+pose tangent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pinocchio as pin
+
+from fusion.errors import FusionError, ModelError
+from fusion.geometry import pose_from_pin, pose_to_pin
+
+
+class UnreachableError(FusionError):
+    """No joint configuration within the limits reaches the asked tip pose."""
+
+
+class Robot:
+    """A serial chain loaded from a URDF, with a tip frame and a joint order.
+
+    Args:
+        urdf_path: the URDF file.
+        tip_frame: name of the frame whose pose is the tool tip (e.g. ``tool_tip``).
+        joint_names: the joint order used at this API; Pinocchio's order when omitted.
+            Must name exactly the URDF's moving joints.
+        source: where the request came from (a set file), for error messages.
+    """
+
+    def __init__(
+        self,
+        urdf_path: str | Path,
+        tip_frame: str,
+        joint_names: Sequence[str] | None = None,
+        *,
+        source: str | Path | None = None,
+    ) -> None:
+        self.urdf_path = Path(urdf_path)
+        self.model = _load_model(self.urdf_path, source)
+        self.data = self.model.createData()
+        self.tip_frame = tip_frame
+        self._tip_id = _tip_frame_id(self.model, tip_frame, source)
+        pin_names = [self.model.names[j] for j in range(1, self.model.njoints)]
+        self.joint_names: tuple[str, ...] = tuple(joint_names) if joint_names else tuple(pin_names)
+        self._to_pin = _joint_permutation(self.joint_names, pin_names, source)
+        self.lower = self._from_pin(self.model.lowerPositionLimit)
+        self.upper = self._from_pin(self.model.upperPositionLimit)
+        self.velocity_limit = self._from_pin(self.model.velocityLimit)
+        # Joints with a full turn of range: IK wraps them instead of clipping at +-pi.
+        self._full_turn = (self.upper - self.lower) >= 2 * np.pi - 1e-9
+
+    @property
+    def dof(self) -> int:
+        """Number of joints."""
+        return len(self.joint_names)
+
+    # -- joint order ---------------------------------------------------------------
+
+    def _pin_q(self, q: Sequence[float]) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.dof,):
+            raise ValueError(f"joint vector must have shape ({self.dof},), got {q.shape}")
+        q_pin = np.empty(self.dof)
+        q_pin[self._to_pin] = q
+        return q_pin
+
+    def _from_pin(self, values_pin: np.ndarray) -> np.ndarray:
+        return np.asarray(values_pin, dtype=float)[self._to_pin].copy()
+
+    # -- kinematics ----------------------------------------------------------------
+
+    def T_actual_tip(self, q: Sequence[float]) -> gtsam.Pose3:
+        """Forward kinematics: the tip pose in the actual base frame (paper eq. 18)."""
+        return pose_from_pin(self._fk(q))
+
+    def p_actual_tip(self, q: Sequence[float]) -> np.ndarray:
+        """Tip position [m] in the actual base frame."""
+        return np.array(self._fk(q).translation)
+
+    def jacobian_actual(self, q: Sequence[float]) -> np.ndarray:
+        """6 x n Jacobian of the tip twist ``[v, omega]`` expressed in the actual frame.
+
+        ``v`` is the velocity of the tip point, ``omega`` the angular velocity, both in
+        actual-frame coordinates (Pinocchio's LOCAL_WORLD_ALIGNED). Rows 0-2 are the
+        paper's position Jacobian J_p (eq. 19). Columns in ``joint_names`` order.
+        """
+        return self._jacobian(q, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+
+    def jacobian_tip(self, q: Sequence[float]) -> np.ndarray:
+        """6 x n Jacobian of the tip twist ``[v, omega]`` in the tip's own (body) frame."""
+        return self._jacobian(q, pin.ReferenceFrame.LOCAL)
+
+    def position_jacobian(self, q: Sequence[float]) -> np.ndarray:
+        """3 x n position Jacobian J_p of the tip in the actual frame (paper eq. 19)."""
+        return self.jacobian_actual(q)[:3]
+
+    def within_limits(self, q: Sequence[float], tol: float = 0.0) -> bool:
+        """True when every joint is within its URDF limits (+- tol) [rad]."""
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+    def _fk(self, q: Sequence[float]) -> pin.SE3:
+        pin.framesForwardKinematics(self.model, self.data, self._pin_q(q))
+        return self.data.oMf[self._tip_id]
+
+    def _jacobian(self, q: Sequence[float], reference: pin.ReferenceFrame) -> np.ndarray:
+        J_pin = pin.computeFrameJacobian(
+            self.model, self.data, self._pin_q(q), self._tip_id, reference
+        )
+        return np.asarray(J_pin)[:, self._to_pin]
+
+    # -- inverse kinematics --------------------------------------------------------
+
+    def ik(
+        self,
+        T_actual_target: gtsam.Pose3 | np.ndarray,
+        q_start: Sequence[float] | None = None,
+        *,
+        tol: float = 1e-12,
+        max_iterations: int = 200,
+        restarts: int = 20,
+        seed: int = 0,
+    ) -> np.ndarray:
+        """Joint vector whose tip reaches a pose (Pose3) or a position (3-vector) [m].
+
+        Damped least squares on the tip error (``log6`` in the tip frame for a pose,
+        the position error for a point), kept inside the joint limits; restarts from
+        seeded random configurations when a start does not converge.
+
+        Raises:
+            UnreachableError: no start converged to ``tol``.
+        """
+        rng = np.random.default_rng(seed)
+        starts = [np.asarray(q_start, float)] if q_start is not None else []
+        starts += [self._random_q(rng) for _ in range(restarts)]
+        best_err = np.inf
+        for q0 in starts:
+            q, err = self._ik_from(T_actual_target, q0, tol, max_iterations)
+            best_err = min(best_err, err)
+            if err <= tol:
+                return q
+        raise UnreachableError(
+            "no joint configuration within the limits reaches the target",
+            value=_describe_target(T_actual_target),
+            expected=f"a tip target within reach (best residual {best_err:.3g})",
+        )
+
+    def _random_q(self, rng: np.random.Generator) -> np.ndarray:
+        lower = np.maximum(self.lower, -np.pi)
+        upper = np.minimum(self.upper, np.pi)
+        return rng.uniform(lower, upper)
+
+    def _into_limits(self, q: np.ndarray) -> np.ndarray:
+        wrapped = self.lower + np.mod(q - self.lower, 2 * np.pi)
+        return np.clip(np.where(self._full_turn, wrapped, q), self.lower, self.upper)
+
+    def _ik_from(self, target, q0, tol, max_iterations):
+        q = self._into_limits(np.asarray(q0, float))
+        position_only = not isinstance(target, gtsam.Pose3)
+        M_target = None if position_only else pose_to_pin(target)
+        err_norm = np.inf
+        for _ in range(max_iterations):
+            M = self._fk(q)
+            if position_only:
+                err = np.asarray(target, float) - M.translation
+                J = self.position_jacobian(q)
+            else:
+                err = pin.log6(M.actInv(M_target)).vector
+                J = self.jacobian_tip(q)
+            err_norm = float(np.linalg.norm(err))
+            if err_norm <= tol:
+                break
+            damping = 1e-6 + 1e-3 * min(err_norm, 1.0)
+            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), err)
+            q = self._into_limits(q + dq)
+        return q, err_norm
+
+
+def _describe_target(target) -> list[float]:
+    if isinstance(target, gtsam.Pose3):
+        return [round(float(c), 6) for c in target.translation()]
+    return [round(float(c), 6) for c in np.asarray(target, float)]
+
+
+def _load_model(urdf_path: Path, source) -> pin.Model:
+    if not urdf_path.is_file():
+        raise ModelError(
+            "URDF file not found",
+            file=source,
+            path="robot.urdf",
+            value=str(urdf_path),
+            expected="a URDF file next to the set or in the package's models/ folder",
+        )
+    try:
+        model = pin.buildModelFromUrdf(str(urdf_path))
+    except (RuntimeError, ValueError) as exc:
+        raise ModelError(
+            f"URDF cannot be parsed ({exc})",
+            file=source,
+            path="robot.urdf",
+            value=str(urdf_path),
+            expected="a valid URDF",
+        ) from exc
+    _check_serial_chain(model, urdf_path, source)
+    return model
+
+
+def _check_serial_chain(model: pin.Model, urdf_path: Path, source) -> None:
+    for j in range(1, model.njoints):
+        if model.parents[j] != j - 1 or model.joints[j].nq != 1 or model.joints[j].nv != 1:
+            raise ModelError(
+                "the URDF is not a serial chain of one-axis joints",
+                file=source,
+                path="robot.urdf",
+                value=f"{urdf_path}: joint {model.names[j]!r}",
+                expected="each moving joint revolute or prismatic, each the child of the previous",
+            )
+
+
+def _tip_frame_id(model: pin.Model, tip_frame: str, source) -> int:
+    names = [f.name for f in model.frames]
+    if tip_frame not in names or tip_frame == "universe":
+        raise ModelError(
+            "tip frame not in the URDF",
+            file=source,
+            path="robot.tip_frame",
+            value=tip_frame,
+            expected=f"one of {names[1:]}",
+        )
+    return model.getFrameId(tip_frame)
+
+
+def _joint_permutation(names: Sequence[str], pin_names: list[str], source) -> np.ndarray:
+    """Index into Pinocchio's order for each name of ``names``."""
+    if sorted(names) != sorted(pin_names) or len(set(names)) != len(names):
+        raise ModelError(
+            "joint names differ from the URDF's moving joints",
+            file=source,
+            path="robot.joint_names",
+            value=list(names),
+            expected=f"a permutation of the URDF's joints {pin_names}",
+        )
+    return np.array([pin_names.index(n) for n in names], dtype=int)

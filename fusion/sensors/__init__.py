@@ -1,0 +1,131 @@
+"""One measurement model per sensor type, shared by every estimator.
+
+:func:`build_models` turns a calibration set's readings into models: encoders +
+forward kinematics (paper §3.1), a camera with area-derived depth (§3.2), a laser
+tracker. Camera images are reduced to pixel + area by the target detector.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from fusion.calibration import (
+    CalibrationSet,
+    CameraReading,
+    EncoderReading,
+    LaserReading,
+    Reading,
+)
+from fusion.errors import UsageError
+from fusion.geometry import rot_from_quaternion_wxyz
+from fusion.robot import Robot
+from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.camera import Camera, CameraMeasurement
+from fusion.sensors.encoders import EncoderMeasurement
+from fusion.sensors.laser import LaserMeasurement
+
+__all__ = [
+    "Camera",
+    "CameraMeasurement",
+    "EncoderMeasurement",
+    "LaserMeasurement",
+    "MeasurementModel",
+    "PointPair",
+    "build_models",
+    "load_robot",
+]
+
+
+def load_robot(cs: CalibrationSet) -> Robot:
+    """The set's robot: ``robot.urdf`` with its tip frame and joint order."""
+    return Robot(cs.urdf_path(), cs.robot.tip_frame, cs.robot.joint_names, source=cs.source)
+
+
+def build_models(
+    cs: CalibrationSet,
+    *,
+    robot: Robot | None = None,
+    sensors: Iterable[str] | None = None,
+) -> list[MeasurementModel]:
+    """Measurement models for the set's readings, in recording order.
+
+    Args:
+        cs: the calibration set.
+        robot: the set's robot, if already loaded.
+        sensors: sensor instance names or types to keep (all when None).
+    """
+    keep = _sensor_filter(cs, sensors)
+    robot = robot if robot is not None else load_robot(cs)
+    cameras = {
+        name: Camera.from_spec(spec) for name, spec in cs.sensors.items() if spec.type == "camera"
+    }
+    models = []
+    for index, reading in enumerate(cs.measurements):
+        if reading.sensor in keep:
+            models.append(_model(cs, robot, cameras, index, reading))
+    return models
+
+
+def _sensor_filter(cs: CalibrationSet, sensors: Iterable[str] | None) -> set[str]:
+    if sensors is None:
+        return set(cs.sensors)
+    keep: set[str] = set()
+    for wanted in sensors:
+        names = [n for n, spec in cs.sensors.items() if wanted in (n, spec.type)]
+        if not names:
+            choices = sorted(set(cs.sensors) | {s.type for s in cs.sensors.values()})
+            raise UsageError(
+                "no such sensor in the set",
+                file=cs.source,
+                path="sensors",
+                value=wanted,
+                expected=f"one of {choices}",
+            )
+        keep.update(names)
+    return keep
+
+
+def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel:
+    spec = cs.sensors[reading.sensor]
+    if isinstance(reading, EncoderReading):
+        point = cs.grid_point(reading.point)
+        R_grid = (
+            rot_from_quaternion_wxyz(point.orientation_wxyz) if point.orientation_wxyz else None
+        )
+        return EncoderMeasurement(
+            robot,
+            reading.joints,
+            spec.sigmas(robot.dof),
+            point.position,
+            R_grid,
+            point.sigma,
+            sensor=reading.sensor,
+            index=index,
+        )
+    if isinstance(reading, CameraReading):
+        point = cs.grid_point(reading.point)
+        camera = cameras[reading.sensor]
+        pixel, area = _camera_observation(cs, camera, index, reading)
+        return CameraMeasurement(
+            camera, pixel, area, point.position, point.sigma, sensor=reading.sensor, index=index
+        )
+    if isinstance(reading, LaserReading):
+        return LaserMeasurement(
+            spec.T_planned_laser.pose3(),
+            reading.reflector,
+            reading.position,
+            spec.sigma,
+            sensor=reading.sensor,
+            index=index,
+        )
+    raise TypeError(f"unknown reading type {type(reading).__name__}")
+
+
+def _camera_observation(cs, camera: Camera, index: int, reading: CameraReading):
+    if reading.image is None:
+        return reading.pixel, reading.area
+    from fusion.sensors.images import measure_target, read_target_image
+
+    path = cs.image_path(reading)
+    detection = measure_target(read_target_image(path), camera, source=path)
+    return detection.pixel, detection.area

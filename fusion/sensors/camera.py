@@ -1,0 +1,295 @@
+"""A pinhole camera on the actual base with depth from the target's area (paper §3.2).
+
+The camera is mounted on the robot base (``T_actual_camera``) and sees a target
+on the tool tip while the tip touches a grid point. It measures the target's
+pixel position and its projected area. The projection is OpenCV's pinhole model
+with distortion (the paper's eq. 7-11 are its special case, see
+:meth:`Camera.from_paper`); depth comes from the area (paper eq. 16-17):
+
+    z = depth_ref * sqrt(area_ref / area)                                 (paper eq. 17)
+
+The residual is ``[u, v, z]`` predicted minus measured, in [px, px, m], with
+covariance ``diag(sigma_pixel^2, sigma_pixel^2, sigma_z^2)`` where
+``sigma_z = z / (2 area) * sigma_area`` (eq. 16 linearised: dz = -z/(2A) dA).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import gtsam
+import numpy as np
+
+from fusion.calibration import CameraSpec, PoseRecord
+from fusion.errors import CheiralityError
+from fusion.geometry import pose, skew
+from fusion.sensors.base import MeasurementModel, PointPair
+
+_BACK_PROJECTION_NEWTON_STEPS = 5
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics, distortion, mount and target of one camera, in SI units and pixels.
+
+    ``K`` is the 3x3 intrinsic matrix [px]; ``distortion`` OpenCV's ``(k1, k2, p1, p2, k3)``;
+    ``T_actual_camera`` maps the camera's optical frame (x right, y down, z forward)
+    into the actual base frame. The target shows ``area_ref`` [px^2] at ``depth_ref`` [m].
+    """
+
+    K: np.ndarray
+    distortion: np.ndarray
+    T_actual_camera: gtsam.Pose3
+    image_size: tuple[int, int]
+    area_ref: float
+    depth_ref: float
+    sigma_pixel: float
+    sigma_area: float
+
+    @classmethod
+    def from_spec(cls, spec: CameraSpec) -> Camera:
+        """The camera a calibration set's ``sensors.<name>`` describes."""
+        K = np.array([[spec.fx, 0.0, spec.cx], [0.0, spec.fy, spec.cy], [0.0, 0.0, 1.0]])
+        return cls(
+            K=K,
+            distortion=np.asarray(spec.distortion, dtype=float),
+            T_actual_camera=spec.T_actual_camera.pose3(),
+            image_size=tuple(spec.image_size),
+            area_ref=spec.area_ref,
+            depth_ref=spec.depth_ref,
+            sigma_pixel=spec.sigma_pixel,
+            sigma_area=spec.sigma_area,
+        )
+
+    def to_spec(self) -> CameraSpec:
+        """The same camera as a set's sensor record."""
+        return CameraSpec(
+            T_actual_camera=PoseRecord.from_pose3(self.T_actual_camera),
+            fx=float(self.K[0, 0]),
+            fy=float(self.K[1, 1]),
+            cx=float(self.K[0, 2]),
+            cy=float(self.K[1, 2]),
+            image_size=(int(self.image_size[0]), int(self.image_size[1])),
+            area_ref=float(self.area_ref),
+            depth_ref=float(self.depth_ref),
+            sigma_pixel=float(self.sigma_pixel),
+            sigma_area=float(self.sigma_area),
+            distortion=tuple(float(c) for c in self.distortion),
+        )
+
+    @classmethod
+    def from_paper(
+        cls,
+        f_c: float,
+        alpha1: float,
+        alpha2: float,
+        phi_c: float,
+        z0: float,
+        *,
+        z_planned_plane: float,
+        image_size: tuple[int, int] = (640, 480),
+        principal_point: tuple[float, float] | None = None,
+        area_ref: float = 1200.0,
+        sigma_pixel: float = 0.5,
+        sigma_area: float = 4.0,
+    ) -> Camera:
+        """The paper's camera (eq. 9-13) as a general pinhole camera.
+
+        Args:
+            f_c: focal length [m] (the paper gives mm).
+            alpha1, alpha2: scale factors [px/m] (the paper gives px/mm).
+            phi_c: misalignment angle [rad] between camera and base about z.
+            z0: depth [m] of the grid plane from the image plane; the optical centre is
+                ``f_c + z0`` from the plane (eq. 12).
+            z_planned_plane: base-frame height [m] of the grid plane.
+            principal_point: ``(cx, cy)`` [px]; the paper measures pixels from the image
+                centre, the default.
+
+        Assumptions (A1) and (A2): the optical axis is the base z axis, perpendicular to
+        the grid plane, and the camera's origin is above the base origin (p_bc = 0 in xy,
+        eq. 13). Eq. (9) maps camera (x_c, y_c) to image ``(-alpha1 y_c, alpha2 x_c) f/z``,
+        so OpenCV's image axes are ``x_cv = -y_c``, ``y_cv = x_c`` and ``z_cv = z_c``;
+        eq. (11) gives ``[x_c, y_c] = Rot(phi_c) [x_b, y_b]``, i.e. ``R_b_c = Rz(-phi_c)``.
+        """
+        width, height = image_size
+        cx, cy = principal_point if principal_point else ((width - 1) / 2, (height - 1) / 2)
+        fx, fy = f_c * alpha1, f_c * alpha2
+        R_paper_opencv = gtsam.Rot3(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+        R_actual_camera = gtsam.Rot3.Rz(-phi_c).compose(R_paper_opencv)
+        depth = f_c + z0  # eq. (12): z_c is constant over the grid plane
+        T_actual_camera = pose([0.0, 0.0, z_planned_plane - depth], R_actual_camera)
+        return cls(
+            K=np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+            distortion=np.zeros(5),
+            T_actual_camera=T_actual_camera,
+            image_size=(int(width), int(height)),
+            area_ref=area_ref,
+            depth_ref=depth,
+            sigma_pixel=sigma_pixel,
+            sigma_area=sigma_area,
+        )
+
+    # -- projection ------------------------------------------------------------------
+
+    def project(self, p_camera: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel ``[u, v]`` of a point in the optical frame, and d pixel / d p_camera (2x3).
+
+        Raises:
+            CheiralityError: the point is not in front of the camera (z <= 0).
+        """
+        p_camera = np.asarray(p_camera, dtype=float)
+        if not p_camera[2] > 0:
+            raise CheiralityError(
+                "point behind the camera",
+                value=[float(c) for c in p_camera],
+                expected="a point with positive depth z in the camera frame",
+            )
+        # A point at the origin moved by tvec = p_camera: OpenCV's tvec Jacobian is then
+        # exactly d pixel / d p_camera, distortion included.
+        image, J = cv2.projectPoints(
+            np.zeros((1, 3)), np.zeros(3), p_camera, self.K, self.distortion
+        )
+        return image.reshape(2), J[:, 3:6]
+
+    def depth_from_area(self, area: float) -> float:
+        """Depth z [m] of the target from its projected area [px^2] (paper eq. 17)."""
+        return self.depth_ref * float(np.sqrt(self.area_ref / area))
+
+    def area_at_depth(self, depth: float) -> float:
+        """Projected area [px^2] of the target at depth z [m] (eq. 17 inverted)."""
+        return self.area_ref * (self.depth_ref / depth) ** 2
+
+    def depth_sigma(self, area: float) -> float:
+        """1-sigma [m] of the area-derived depth (eq. 16: dz = -z/(2A) dA)."""
+        return self.depth_from_area(area) / (2.0 * area) * self.sigma_area
+
+    def back_project(self, pixel: Sequence[float], depth: float) -> np.ndarray:
+        """The point [m] in the optical frame seen at ``pixel`` with depth z (paper eq. 15).
+
+        Starts from OpenCV's undistortion and polishes it with Newton steps on the
+        forward projection, so strong distortion is inverted to machine precision.
+        """
+        pixel = np.asarray(pixel, dtype=float)
+        normalised = cv2.undistortPoints(pixel.reshape(1, 1, 2), self.K, self.distortion)
+        p_camera = depth * np.array([*normalised.reshape(2), 1.0])
+        for _ in range(_BACK_PROJECTION_NEWTON_STEPS):
+            predicted, J = self.project(p_camera)
+            # Move in x, y at fixed depth: J[:, :2] is d pixel / d (x, y).
+            p_camera[:2] -= np.linalg.solve(J[:, :2], predicted - pixel)
+        return p_camera
+
+    # -- the paper's own parameterisation ----------------------------------------------
+
+    def paper_eq13_pixels(
+        self, f_c: float, alpha1: float, alpha2: float, phi_c: float, z0: float, p_xy_base
+    ) -> np.ndarray:
+        """Pixels of eq. (13), ``K_v p_bar`` with K_v of eq. (11), relative to (cx, cy)."""
+        K_v = (
+            f_c
+            / (f_c + z0)
+            * np.array([[0.0, -alpha1], [alpha2, 0.0]])
+            @ np.array([[np.cos(phi_c), -np.sin(phi_c)], [np.sin(phi_c), np.cos(phi_c)]])
+        )
+        return (K_v @ np.asarray(p_xy_base, float).T).T + self.K[:2, 2]
+
+
+class CameraMeasurement(MeasurementModel):
+    """The target seen at a grid point: ``pixel`` [px] and ``area`` [px^2].
+
+    The predicted measurement is the projection of the grid point,
+    ``p_camera = T_actual_camera^-1 T_planned_actual^-1 p_planned_grid`` (paper eq. 7), and
+    its depth; the measured depth comes from the area (eq. 17).
+    """
+
+    unit = "px"
+
+    def __init__(
+        self,
+        camera: Camera,
+        pixel: Sequence[float],
+        area: float,
+        p_planned_grid: Sequence[float],
+        survey_sigma: float = 0.0,
+        *,
+        sensor: str = "camera",
+        index: int = -1,
+    ) -> None:
+        self.sensor = sensor
+        self.index = index
+        self.camera = camera
+        self.pixel = np.asarray(pixel, dtype=float)
+        self.area = float(area)
+        self.depth = camera.depth_from_area(area)
+        self.p_planned_grid = np.asarray(p_planned_grid, dtype=float)
+        self.survey_sigma = float(survey_sigma)
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    @property
+    def measured(self) -> np.ndarray:
+        """``[u, v, z]`` as measured [px, px, m]."""
+        return np.array([*self.pixel, self.depth])
+
+    def _p_actual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return T_planned_actual.transformTo(self.p_planned_grid)
+
+    def _p_camera(self, p_actual: np.ndarray) -> np.ndarray:
+        return self.camera.T_actual_camera.transformTo(p_actual)
+
+    def predict(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """``[u, v, z]`` the camera would measure if the base error were T_planned_actual."""
+        p_camera = self._p_camera(self._p_actual(T_planned_actual))
+        pixel, _ = self.camera.project(p_camera)
+        return np.array([*pixel, p_camera[2]])
+
+    def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.predict(T_planned_actual) - self.measured
+
+    def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        p_actual = self._p_actual(T_planned_actual)
+        p_camera = self._p_camera(p_actual)
+        # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
+        d_p_actual = np.hstack([skew(p_actual), -np.eye(3)])
+        d_p_camera = self.camera.T_actual_camera.rotation().matrix().T @ d_p_actual
+        _, d_pixel = self.camera.project(p_camera)
+        return np.vstack([d_pixel @ d_p_camera, d_p_camera[2:3]])
+
+    def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        sigma_z = self.camera.depth_sigma(self.area)
+        Sigma = np.diag([self.camera.sigma_pixel**2] * 2 + [sigma_z**2])
+        if self.survey_sigma > 0:
+            # The grid point's survey error moves the prediction: J_point Sigma J_point^T.
+            J_point = self._d_measurement_d_p_planned(T_planned_actual)
+            Sigma += self.survey_sigma**2 * J_point @ J_point.T
+        return Sigma
+
+    def _d_measurement_d_p_planned(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        p_camera = self._p_camera(self._p_actual(T_planned_actual))
+        R_camera_planned = (
+            self.camera.T_actual_camera.rotation()
+            .inverse()
+            .compose(T_planned_actual.rotation().inverse())
+        ).matrix()
+        _, d_pixel = self.camera.project(p_camera)
+        return np.vstack([d_pixel, np.eye(3)[2:3]]) @ R_camera_planned
+
+    def point_pair(self) -> PointPair:
+        """The grid point and its back-projection into the actual frame (eq. 15, 17)."""
+        p_camera = self.camera.back_project(self.pixel, self.depth)
+        _, d_pixel = self.camera.project(p_camera)
+        # Covariance of p_camera: invert the map p_camera -> (u, v, z) to first order.
+        forward = np.vstack([d_pixel, [0.0, 0.0, 1.0]])
+        inverse = np.linalg.inv(forward)
+        sigma_z = self.camera.depth_sigma(self.area)
+        Sigma_camera = (
+            inverse @ np.diag([self.camera.sigma_pixel**2] * 2 + [sigma_z**2]) @ inverse.T
+        )
+        R = self.camera.T_actual_camera.rotation().matrix()
+        cov = R @ Sigma_camera @ R.T + self.survey_sigma**2 * np.eye(3)
+        return PointPair(
+            self.p_planned_grid, self.camera.T_actual_camera.transformFrom(p_camera), cov
+        )

@@ -1,0 +1,119 @@
+"""Joint encoders through forward kinematics (paper §3.1, eq. 3-4).
+
+The tip touches a grid point known in the planned frame; the encoders give the
+tip in the actual frame through forward kinematics. The residual is
+
+    r_p = T_planned_actual * FK(q) - p_planned_grid                     (paper eq. 4)
+
+(the paper's f with the opposite sign, the error of GTSAM's ``GPSFactorArm``).
+When the grid point has an orientation ``R_planned_grid`` (the tool orientation
+it is touched with; the paper's future work, "consider the orientation problem"),
+
+    r_o = Log(R_planned_grid^T R_planned_actual R_actual_tip(q))      (paper eq. 3, rotation part)
+
+joins it. The covariance comes from the encoder sigmas through the FK Jacobian,
+plus the grid point's survey sigma.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+from fusion.geometry import skew
+from fusion.robot import Robot
+from fusion.sensors.base import MeasurementModel, PointPair
+
+
+class EncoderMeasurement(MeasurementModel):
+    """Encoder readings ``q`` [rad] taken while the tip touches one grid point.
+
+    Args:
+        robot: the arm (FK in the actual frame).
+        joints: the encoder readings [rad], in ``robot.joint_names`` order.
+        joint_sigmas: 1-sigma of each encoder [rad].
+        p_planned_grid: the grid point [m] in the planned frame.
+        R_planned_grid: the tool orientation at the point, or None (position only).
+        survey_sigma: 1-sigma [m] of the grid point's surveyed position.
+    """
+
+    unit = "m"
+
+    def __init__(
+        self,
+        robot: Robot,
+        joints: Sequence[float],
+        joint_sigmas: Sequence[float],
+        p_planned_grid: Sequence[float],
+        R_planned_grid: gtsam.Rot3 | None = None,
+        survey_sigma: float = 0.0,
+        *,
+        sensor: str = "encoders",
+        index: int = -1,
+    ) -> None:
+        self.sensor = sensor
+        self.index = index
+        self.joints = np.asarray(joints, dtype=float)
+        T_actual_tip = robot.T_actual_tip(self.joints)
+        self.p_actual_tip = np.asarray(T_actual_tip.translation())
+        self.R_actual_tip = T_actual_tip.rotation()
+        self.p_planned_grid = np.asarray(p_planned_grid, dtype=float)
+        self.R_planned_grid = R_planned_grid
+        self.survey_sigma = float(survey_sigma)
+        self._Sigma_q = np.diag(np.square(np.asarray(joint_sigmas, dtype=float)))
+        self._J_position_actual = robot.position_jacobian(self.joints)
+        self._J_omega_tip = robot.jacobian_tip(self.joints)[3:]
+
+    @property
+    def dim(self) -> int:
+        return 3 if self.R_planned_grid is None else 6
+
+    @property
+    def has_orientation(self) -> bool:
+        """True when the grid point's orientation is constrained too."""
+        return self.R_planned_grid is not None
+
+    def _orientation_error(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        R_planned_tip = T_planned_actual.rotation().compose(self.R_actual_tip)
+        return gtsam.Rot3.Logmap(self.R_planned_grid.between(R_planned_tip))
+
+    def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        r_position = T_planned_actual.transformFrom(self.p_actual_tip) - self.p_planned_grid
+        if not self.has_orientation:
+            return r_position
+        return np.concatenate([r_position, self._orientation_error(T_planned_actual)])
+
+    def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        # T Exp(xi) p = T p + R (omega x p + v): d/domega = -R [p]x, d/dv = R.
+        R = T_planned_actual.rotation().matrix()
+        J = np.zeros((self.dim, 6))
+        J[:3, :3] = -R @ skew(self.p_actual_tip)
+        J[:3, 3:] = R
+        if self.has_orientation:
+            # R Exp(w) R_at = R R_at Exp(R_at^T w); Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d.
+            r_o = self._orientation_error(T_planned_actual)
+            J[3:, :3] = gtsam.Rot3.LogmapDerivative(r_o) @ self.R_actual_tip.matrix().T
+        return J
+
+    def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        G = self._joint_sensitivity(T_planned_actual)
+        Sigma = G @ self._Sigma_q @ G.T
+        Sigma[:3, :3] += self.survey_sigma**2 * np.eye(3)
+        return Sigma
+
+    def _joint_sensitivity(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """d residual / d q: how encoder noise enters the residual."""
+        R = T_planned_actual.rotation().matrix()
+        rows = [R @ self._J_position_actual]
+        if self.has_orientation:
+            r_o = self._orientation_error(T_planned_actual)
+            # R_at(q + dq) = R_at Exp(J_omega_tip dq): the tip-frame angular Jacobian.
+            rows.append(gtsam.Rot3.LogmapDerivative(r_o) @ self._J_omega_tip)
+        return np.vstack(rows)
+
+    def point_pair(self) -> PointPair:
+        J = self._J_position_actual
+        cov = J @ self._Sigma_q @ J.T + self.survey_sigma**2 * np.eye(3)
+        return PointPair(self.p_planned_grid, self.p_actual_tip, cov)

@@ -1,0 +1,75 @@
+"""A laser tracker fixed in the world, measuring reflectors fixed on the robot base.
+
+The tracker stands at ``T_planned_laser``; a reflector sits at ``reflector`` in the
+actual (base) frame and is measured at ``position`` in the laser's own frame:
+
+    r = T_planned_laser^-1 T_planned_actual reflector - position      [m]
+
+(the "laser trackers" of the paper's multi-sensor fusion, end of §3.2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+from fusion.geometry import skew
+from fusion.sensors.base import MeasurementModel, PointPair
+
+
+class LaserMeasurement(MeasurementModel):
+    """One reflector measured by the laser tracker.
+
+    Args:
+        T_planned_laser: the tracker's pose in the planned (world) frame.
+        reflector_actual: the reflector [m] in the actual base frame.
+        position_laser: where the tracker measured it [m], in the laser frame.
+        sigma: 1-sigma per axis [m].
+    """
+
+    unit = "m"
+
+    def __init__(
+        self,
+        T_planned_laser: gtsam.Pose3,
+        reflector_actual: Sequence[float],
+        position_laser: Sequence[float],
+        sigma: float,
+        *,
+        sensor: str = "laser",
+        index: int = -1,
+    ) -> None:
+        self.sensor = sensor
+        self.index = index
+        self.T_planned_laser = T_planned_laser
+        self.reflector_actual = np.asarray(reflector_actual, dtype=float)
+        self.position_laser = np.asarray(position_laser, dtype=float)
+        self.sigma = float(sigma)
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    def predict(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """Where the tracker would see the reflector [m, laser frame]."""
+        p_planned = T_planned_actual.transformFrom(self.reflector_actual)
+        return self.T_planned_laser.transformTo(p_planned)
+
+    def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.predict(T_planned_actual) - self.position_laser
+
+    def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        # T Exp(xi) p = T p + R (omega x p + v), then rotated into the laser frame.
+        R_laser_actual = (
+            self.T_planned_laser.rotation().inverse().compose(T_planned_actual.rotation()).matrix()
+        )
+        return R_laser_actual @ np.hstack([-skew(self.reflector_actual), np.eye(3)])
+
+    def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.sigma**2 * np.eye(3)
+
+    def point_pair(self) -> PointPair:
+        p_planned = self.T_planned_laser.transformFrom(self.position_laser)
+        return PointPair(p_planned, self.reflector_actual, self.sigma**2 * np.eye(3))

@@ -1,0 +1,415 @@
+"""Synthetic calibration sets for any serial-chain URDF, and the paper's two presets.
+
+The simulator places a calibration grid, misplaces the base by a known
+``T_planned_actual``, solves the inverse kinematics that touches each grid point
+from the actual base, and records what each sensor would read, with noise drawn
+from the sensors' own sigmas. Everything is drawn from one seeded generator in a
+fixed order, so a seed gives the same set on every run.
+
+Presets (paper §6):
+- ``paper-experiment``: the N = 50 experimental grid; the truth is the paper's
+  estimate p = [-11.8, -57.7, 2.6] mm, Phi = [0.38, 0, 0] rad; encoders + camera + laser.
+- ``paper-experiment-images``: the same with the camera readings as rendered images.
+- ``paper-simulation``: the N = 18 virtual grid of §6.2 (two levels of 3 x 3), same
+  truth, grid orientations included (§5.2 needs poses), noise-free as in the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from fusion.calibration import (
+    CalibrationSet,
+    CameraReading,
+    CameraSpec,
+    EncoderReading,
+    EncoderSpec,
+    GridPoint,
+    LaserReading,
+    LaserSpec,
+    PoseRecord,
+    Reading,
+    RobotSpec,
+)
+from fusion.data import models_dir
+from fusion.errors import UsageError
+from fusion.geometry import pose, pose_from_rpy_zyx, quaternion_wxyz_from_rot
+from fusion.robot import Robot
+from fusion.sensors.camera import Camera
+
+#: The paper's estimated base error (§6.1), the truth of both presets.
+PAPER_T_PLANNED_ACTUAL = PoseRecord.from_pose3(
+    pose_from_rpy_zyx([-0.0118, -0.0577, 0.0026], [0.38, 0.0, 0.0])
+)
+
+#: Tool pointing down (approach axis -z), its x axis toward the base, as in the Zebra
+#: ZERO's home pose: the orientation grid points are touched with.
+R_TOOL_DOWN = gtsam.Rot3.Ry(np.pi)
+
+
+@dataclass(frozen=True)
+class GridLayout:
+    """Where the calibration points are: a rectangular grid on one or more levels.
+
+    ``centre`` [m] and ``spacing`` [m] in the layout frame (``relative_to``: ``planned``,
+    or ``actual`` to place the grid where the misplaced base reaches it); ``levels`` are
+    heights [m] added to ``centre[2]``. With ``orientations``, each point carries the
+    tool orientation it is touched with: tool down, turned about the vertical by
+    ``yaw_spread`` [rad] across the grid, tilted by ``tilt`` [rad] alternately.
+    """
+
+    rows: int = 5
+    cols: int = 10
+    spacing: tuple[float, float] = (0.02, 0.02)
+    centre: tuple[float, float, float] = (0.39, 0.0, 0.05)
+    levels: tuple[float, ...] = (0.0,)
+    relative_to: str = "planned"
+    orientations: bool = False
+    yaw_spread: float = 0.6
+    tilt: float = 0.15
+
+    def points_layout(self) -> list[np.ndarray]:
+        """Point positions [m] in the layout frame, row-major, level by level."""
+        xs = (np.arange(self.rows) - (self.rows - 1) / 2) * self.spacing[0]
+        ys = (np.arange(self.cols) - (self.cols - 1) / 2) * self.spacing[1]
+        centre = np.asarray(self.centre, dtype=float)
+        return [centre + np.array([x, y, level]) for level in self.levels for x in xs for y in ys]
+
+    def orientations_layout(self) -> list[gtsam.Rot3]:
+        """Tool orientations (layout frame) of each point, same order as the points."""
+        n = len(self.points_layout())
+        yaws = np.linspace(-self.yaw_spread / 2, self.yaw_spread / 2, n)
+        tilts = [self.tilt * (1 if i % 2 else -1) for i in range(n)]
+        return [
+            gtsam.Rot3.Rz(yaw).compose(gtsam.Rot3.Ry(tilt)).compose(R_TOOL_DOWN)
+            for yaw, tilt in zip(yaws, tilts, strict=True)
+        ]
+
+
+@dataclass(frozen=True)
+class LaserSetup:
+    """A laser tracker at ``T_planned_laser`` seeing ``reflectors`` (actual frame, [m])."""
+
+    T_planned_laser: PoseRecord = field(default_factory=lambda: PoseRecord((1.5, 0.0, 0.2)))
+    sigma: float = 5e-5
+    reflectors: tuple[tuple[float, float, float], ...] = (
+        (0.12, 0.12, 0.02),
+        (0.12, -0.12, 0.02),
+        (-0.12, 0.12, 0.06),
+        (-0.12, -0.12, 0.10),
+    )
+    repeats: int = 3
+
+
+def default_camera_spec() -> CameraSpec:
+    """A 640 x 480 camera on a mast of the base, 0.9 m above the grid, looking down."""
+    return CameraSpec(
+        T_actual_camera=PoseRecord.from_pose3(
+            pose([0.39, 0.0, 0.9], gtsam.Rot3.Rz(np.pi / 2).compose(gtsam.Rot3.Rx(np.pi)))
+        ),
+        fx=800.0,
+        fy=800.0,
+        cx=319.5,
+        cy=239.5,
+        image_size=(640, 480),
+        area_ref=1200.0,
+        depth_ref=0.85,
+        sigma_pixel=0.5,
+        sigma_area=4.0,
+    )
+
+
+@dataclass(frozen=True)
+class Outliers:
+    """Gross errors: a ``fraction`` of encoder readings has one joint off by 0.05..0.15 rad,
+    and the same fraction of camera readings a pixel off by 30..60 px."""
+
+    fraction: float = 0.0
+    joint_offset: tuple[float, float] = (0.05, 0.15)
+    pixel_offset: tuple[float, float] = (30.0, 60.0)
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything a synthetic calibration set is made from.
+
+    ``T_planned_actual`` is the true base error; when None a random one is drawn, with a
+    rotation of uniform axis and angle up to ``max_angle`` [rad] and a translation
+    uniform in the cube of half-width ``max_translation`` [m]. ``noise_scale`` multiplies
+    every noise draw (0 gives a noise-free set whose sigmas still say what the sensors are).
+    """
+
+    name: str = "simulated"
+    description: str = ""
+    urdf: str = "zebra_zero.urdf"
+    tip_frame: str = "tool_tip"
+    joint_names: tuple[str, ...] | None = None
+    q_home: tuple[float, ...] | None = None
+    grid: GridLayout = field(default_factory=GridLayout)
+    T_planned_actual: PoseRecord | None = None
+    max_angle: float = np.pi
+    max_translation: float = 0.5
+    encoder_sigma: float | None = 5e-4
+    camera: CameraSpec | None = field(default_factory=default_camera_spec)
+    camera_images: bool = False
+    image_noise: float = 150.0
+    image_blur: float = 0.8
+    laser: LaserSetup | None = field(default_factory=LaserSetup)
+    survey_sigma: float = 0.0
+    outliers: Outliers = field(default_factory=Outliers)
+    noise_scale: float = 1.0
+    seed: int = 0
+
+
+#: A home configuration of the Zebra ZERO with the tool pointing down over the grid.
+ZEBRA_ZERO_HOME = (0.0, 0.6, 1.3, 0.0, 0.8707963267948966, 0.0)
+
+
+def preset(name: str) -> SimulationConfig:
+    """The simulation config of a named preset (see the module docstring)."""
+    base = SimulationConfig(T_planned_actual=PAPER_T_PLANNED_ACTUAL, q_home=ZEBRA_ZERO_HOME)
+    presets = {
+        "paper-experiment": replace(
+            base,
+            name="paper-experiment-n50",
+            description="Paper §6.1: N = 50 grid, truth = the paper's estimate; "
+            "encoders + camera (pixel + area) + laser.",
+            seed=2024,
+        ),
+        "paper-experiment-images": replace(
+            base,
+            name="paper-experiment-n50-images",
+            description="Paper §6.1 grid with the camera readings as rendered target images.",
+            camera_images=True,
+            seed=2024,
+        ),
+        "paper-simulation": replace(
+            base,
+            name="paper-simulation-n18",
+            description="Paper §6.2: N = 18 virtual grid (two levels of 3 x 3) with grid "
+            "orientations, noise-free.",
+            grid=GridLayout(
+                rows=3, cols=3, spacing=(0.05, 0.06), levels=(0.0, 0.08), orientations=True
+            ),
+            noise_scale=0.0,
+            seed=18,
+        ),
+    }
+    if name not in presets:
+        raise UsageError(
+            "unknown preset", path="--preset", value=name, expected=f"one of {sorted(presets)}"
+        )
+    return presets[name]
+
+
+PRESETS = ("paper-experiment", "paper-experiment-images", "paper-simulation")
+
+
+@dataclass(frozen=True)
+class SimulatedSet:
+    """A synthetic set, its camera images (relative path -> uint16 array) and the truth."""
+
+    calibration_set: CalibrationSet
+    images: dict[str, np.ndarray]
+    joints_true: dict[str, np.ndarray]
+
+
+def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> SimulatedSet:
+    """Draw a calibration set from a config; deterministic for ``config.seed``."""
+    rng = np.random.default_rng(config.seed)
+    urdf_path = _resolve_urdf(config.urdf, base_dir)
+    robot = Robot(urdf_path, config.tip_frame, config.joint_names)
+    T_planned_actual = _true_pose(config, rng)
+    grid, T_planned_targets = _grid(config, T_planned_actual, rng)
+    readings, images, joints_true = _readings(
+        config, robot, T_planned_actual, grid, T_planned_targets, rng
+    )
+    sensors = _sensor_specs(config)
+    cs = CalibrationSet(
+        name=config.name,
+        description=config.description,
+        robot=RobotSpec(config.urdf, config.tip_frame, robot.joint_names),
+        grid=tuple(grid),
+        sensors=sensors,
+        measurements=tuple(readings),
+        truth=PoseRecord.from_pose3(T_planned_actual),
+        base_dir=base_dir,
+    )
+    return SimulatedSet(cs, images, joints_true)
+
+
+def _resolve_urdf(urdf: str, base_dir: Path) -> Path:
+    local = base_dir / urdf
+    return local if local.is_file() else models_dir() / urdf
+
+
+def _true_pose(config: SimulationConfig, rng: np.random.Generator) -> gtsam.Pose3:
+    if config.T_planned_actual is not None:
+        return config.T_planned_actual.pose3()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, config.max_angle)
+    translation = rng.uniform(-config.max_translation, config.max_translation, size=3)
+    return gtsam.Pose3(gtsam.Rot3.AxisAngle(axis, angle), translation)
+
+
+def _grid(config: SimulationConfig, T_planned_actual: gtsam.Pose3, rng: np.random.Generator):
+    """Grid points as recorded (survey noise) and the true touch poses, planned frame."""
+    layout = config.grid
+    T_planned_layout = T_planned_actual if layout.relative_to == "actual" else gtsam.Pose3()
+    orientations = layout.orientations_layout()
+    grid, targets = [], []
+    for i, p_layout in enumerate(layout.points_layout()):
+        R_planned_tip = T_planned_layout.rotation().compose(orientations[i])
+        p_planned = T_planned_layout.transformFrom(p_layout)
+        targets.append(gtsam.Pose3(R_planned_tip, p_planned))
+        survey_error = config.noise_scale * config.survey_sigma * rng.normal(size=3)
+        grid.append(
+            GridPoint(
+                id=f"g{i:02d}",
+                position=tuple(float(c) for c in p_planned + survey_error),
+                orientation_wxyz=(
+                    tuple(float(c) for c in quaternion_wxyz_from_rot(R_planned_tip))
+                    if layout.orientations
+                    else None
+                ),
+                sigma=config.survey_sigma,
+            )
+        )
+    return grid, targets
+
+
+def _sensor_specs(config: SimulationConfig) -> dict:
+    sensors = {}
+    if config.encoder_sigma is not None:
+        sensors["encoders"] = EncoderSpec(config.encoder_sigma)
+    if config.camera is not None:
+        sensors["camera"] = config.camera
+    if config.laser is not None:
+        sensors["laser"] = LaserSpec(config.laser.T_planned_laser, config.laser.sigma)
+    return sensors
+
+
+def _readings(config, robot, T_planned_actual, grid, targets, rng):
+    camera = Camera.from_spec(config.camera) if config.camera is not None else None
+    readings: list[Reading] = []
+    images: dict[str, np.ndarray] = {}
+    joints_true: dict[str, np.ndarray] = {}
+    q_start = np.asarray(config.q_home, float) if config.q_home is not None else None
+    for point, T_planned_target in zip(grid, targets, strict=True):
+        T_actual_target = T_planned_actual.between(T_planned_target)
+        q_true = robot.ik(T_actual_target, _toward(q_start, T_actual_target, robot))
+        q_start = q_true
+        joints_true[point.id] = q_true
+        if config.encoder_sigma is not None:
+            readings.append(_encoder_reading(config, robot, point.id, q_true, rng))
+        if camera is not None:
+            p_camera = camera.T_actual_camera.transformTo(T_actual_target.translation())
+            readings.append(_camera_reading(config, camera, point.id, p_camera, rng, images))
+    if config.laser is not None:
+        readings.extend(_laser_readings(config, T_planned_actual, rng))
+    return readings, images, joints_true
+
+
+def _toward(q_start, T_actual_target: gtsam.Pose3, robot: Robot):
+    """An IK start: the previous solution, with the waist turned toward the target."""
+    if q_start is None:
+        return None
+    q = np.array(q_start, float)
+    if robot.joint_names and robot.joint_names[0] == "waist":
+        x, y, _ = T_actual_target.translation()
+        q[0] = np.arctan2(y, x)
+    return q
+
+
+def _encoder_reading(config, robot, point_id, q_true, rng) -> EncoderReading:
+    sigma = np.broadcast_to(config.encoder_sigma, (robot.dof,))
+    q = q_true + config.noise_scale * sigma * rng.normal(size=robot.dof)
+    if rng.uniform() < config.outliers.fraction:
+        joint = rng.integers(robot.dof)
+        q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*config.outliers.joint_offset)
+    return EncoderReading("encoders", point_id, tuple(float(c) for c in q))
+
+
+def _camera_reading(config, camera: Camera, point_id, p_camera, rng, images) -> CameraReading:
+    if config.camera_images:
+        from fusion.sensors.images import render_target_image
+
+        image = render_target_image(
+            config.camera,
+            p_camera,
+            noise_sigma=config.noise_scale * config.image_noise,
+            blur_sigma=config.image_blur,
+            rng=rng,
+        )
+        relative = f"images/{point_id}.png"
+        images[relative] = image
+        return CameraReading("camera", point_id, image=relative)
+    pixel, _ = camera.project(p_camera)
+    pixel = pixel + config.noise_scale * camera.sigma_pixel * rng.normal(size=2)
+    area = camera.area_at_depth(p_camera[2]) + config.noise_scale * camera.sigma_area * rng.normal()
+    if rng.uniform() < config.outliers.fraction:
+        direction = rng.uniform(0, 2 * np.pi)
+        pixel = pixel + rng.uniform(*config.outliers.pixel_offset) * np.array(
+            [np.cos(direction), np.sin(direction)]
+        )
+    return CameraReading(
+        "camera", point_id, pixel=(float(pixel[0]), float(pixel[1])), area=float(area)
+    )
+
+
+def _laser_readings(config, T_planned_actual, rng) -> list[LaserReading]:
+    setup = config.laser
+    T_planned_laser = setup.T_planned_laser.pose3()
+    readings = []
+    for _ in range(setup.repeats):
+        for reflector in setup.reflectors:
+            p_laser = T_planned_laser.transformTo(
+                T_planned_actual.transformFrom(np.asarray(reflector))
+            )
+            p_laser = p_laser + config.noise_scale * setup.sigma * rng.normal(size=3)
+            readings.append(
+                LaserReading("laser", tuple(reflector), tuple(float(c) for c in p_laser))
+            )
+    return readings
+
+
+def write_simulated_set(simulated: SimulatedSet, path: str | Path) -> Path:
+    """Write the set (JSON) and its images (PNG, next to it) atomically; returns the path."""
+    from fusion.io import write_bytes_atomic, write_calibration_set
+    from fusion.sensors.images import encode_png
+
+    path = Path(path)
+    for relative, image in simulated.images.items():
+        write_bytes_atomic(encode_png(image), path.parent / relative)
+    cs = replace(simulated.calibration_set, base_dir=path.parent)
+    write_calibration_set(cs, path)
+    return path
+
+
+def random_misplacements(
+    n: int, seed: int, max_angle: float = np.pi, max_translation: float = 0.5
+) -> list[gtsam.Pose3]:
+    """n random base errors (uniform axis, angle up to max_angle, cube translation)."""
+    rng = np.random.default_rng(seed)
+    cfg = SimulationConfig(max_angle=max_angle, max_translation=max_translation)
+    return [_true_pose(cfg, rng) for _ in range(n)]
+
+
+def describe_config(config: SimulationConfig) -> str:
+    """One line saying what a config simulates."""
+    sensors = [
+        s
+        for s, on in (
+            ("encoders", config.encoder_sigma),
+            ("camera", config.camera),
+            ("laser", config.laser),
+        )
+        if on is not None
+    ]
+    n = len(config.grid.points_layout())
+    return f"{config.name}: {n} grid points, sensors {', '.join(sensors)}, seed {config.seed}"

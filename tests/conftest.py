@@ -1,0 +1,56 @@
+"""Shared fixtures and hypothesis strategies for poses (near-identity, generic, > 170 deg)."""
+
+from __future__ import annotations
+
+import os
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
+
+from fusion.data import models_dir
+from fusion.robot import Robot
+
+settings.register_profile(
+    "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("dev", max_examples=25, deadline=None)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+ZEBRA_URDF = models_dir() / "zebra_zero.urdf"
+
+
+@pytest.fixture(scope="session")
+def zebra() -> Robot:
+    return Robot(ZEBRA_URDF, "tool_tip")
+
+
+def unit_vectors():
+    return (
+        st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 3)
+        .map(np.array)
+        .filter(lambda v: np.linalg.norm(v) > 0.1)
+        .map(lambda v: v / np.linalg.norm(v))
+    )
+
+
+def rotation_angles():
+    """Near-identity, generic, and beyond 170 degrees (all three branches of Exp/Log)."""
+    return st.one_of(
+        st.floats(1e-9, 1e-4),
+        st.floats(1e-4, 3.0),
+        st.floats(np.deg2rad(170.5), np.pi - 1e-6),
+    )
+
+
+def rotations():
+    return st.builds(
+        lambda axis, angle: gtsam.Rot3.AxisAngle(axis, angle), unit_vectors(), rotation_angles()
+    )
+
+
+def poses(max_translation: float = 1.0):
+    translations = st.tuples(*[st.floats(-max_translation, max_translation)] * 3).map(np.array)
+    return st.builds(lambda R, t: gtsam.Pose3(R, t), rotations(), translations)

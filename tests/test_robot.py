@@ -1,0 +1,156 @@
+"""Robot kinematics: FK against an independent chain, Jacobians, joint-name mapping, IK."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from fusion.errors import ModelError
+from fusion.robot import Robot, UnreachableError
+from tests.conftest import ZEBRA_URDF
+from tests.jacobians import assert_jacobian_close, numerical_jacobian
+
+JOINTS = ["waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll"]
+
+
+def _rot_axis(axis, angle):
+    """Rodrigues' formula, written out (no library)."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _rpy(r, p, y):
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(y) Ry(p) Rx(r)."""
+    return _rot_axis([0, 0, 1], y) @ _rot_axis([0, 1, 0], p) @ _rot_axis([1, 0, 0], r)
+
+
+def independent_fk(urdf_path, tip_link, q_by_name):
+    """Walk the URDF's joints from the tip link to the root with plain numpy."""
+    root = ET.parse(urdf_path).getroot()
+    joint_of_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+    chain, link = [], tip_link
+    while link in joint_of_child:
+        joint = joint_of_child[link]
+        chain.append(joint)
+        link = joint.find("parent").get("link")
+    H = np.eye(4)
+    for joint in reversed(chain):
+        origin = joint.find("origin")
+        xyz = [float(v) for v in origin.get("xyz").split()]
+        rpy = [float(v) for v in origin.get("rpy").split()]
+        step = np.eye(4)
+        step[:3, :3] = _rpy(*rpy)
+        step[:3, 3] = xyz
+        if joint.get("type") == "revolute":
+            motion = np.eye(4)
+            axis = [float(v) for v in joint.find("axis").get("xyz").split()]
+            motion[:3, :3] = _rot_axis(axis, q_by_name[joint.get("name")])
+            step = step @ motion
+        H = H @ step
+    return H
+
+
+@given(q=st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6))
+def test_fk_agrees_with_an_independent_chain_from_the_urdf_numbers(zebra, q):
+    expected = independent_fk(ZEBRA_URDF, "tool_tip", dict(zip(JOINTS, q, strict=True)))
+    np.testing.assert_allclose(zebra.T_actual_tip(q).matrix(), expected, atol=1e-12)
+
+
+def test_zero_configuration_matches_the_documented_geometry(zebra):
+    T = zebra.T_actual_tip(np.zeros(6))
+    # shoulder 0.24 m up; l1 + l2 + flange + probe along x (models/README.md)
+    np.testing.assert_allclose(
+        T.translation(), [0.2794 + 0.2286 + 0.045 + 0.04, 0, 0.24], atol=1e-15
+    )
+    np.testing.assert_allclose(T.rotation().matrix()[:, 2], [1, 0, 0], atol=1e-15)  # approach axis
+
+
+def test_limits_are_the_documented_ones(zebra):
+    deg = np.rad2deg
+    np.testing.assert_allclose(deg(zebra.lower), [-180, -30, -30, -180, -180, -180])
+    np.testing.assert_allclose(deg(zebra.upper), [180, 200, 100, 180, 180, 180])
+
+
+@given(q=st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6).map(np.array))
+def test_jacobians_match_finite_differences_of_fk(zebra, q):
+    J = zebra.jacobian_actual(q)
+    assert_jacobian_close(J[:3], numerical_jacobian(zebra.p_actual_tip, q))
+    R0 = zebra.T_actual_tip(q).rotation()
+
+    def omega_world(x):  # rotation change expressed in the actual frame
+        return gtsam.Rot3.Logmap(zebra.T_actual_tip(x).rotation().compose(R0.inverse()))
+
+    assert_jacobian_close(J[3:], numerical_jacobian(omega_world, q))
+
+    def omega_tip(x):  # rotation change in the tip frame
+        return gtsam.Rot3.Logmap(R0.between(zebra.T_actual_tip(x).rotation()))
+
+    assert_jacobian_close(zebra.jacobian_tip(q)[3:], numerical_jacobian(omega_tip, q))
+
+
+def test_joint_names_are_mapped_by_name_not_position(zebra):
+    order = ["tool_roll", "elbow", "waist", "wrist_pitch", "shoulder", "wrist_roll"]
+    shuffled = Robot(ZEBRA_URDF, "tool_tip", order)
+    q = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    by_name = dict(zip(JOINTS, q, strict=True))
+    q_shuffled = np.array([by_name[n] for n in order])
+    assert shuffled.T_actual_tip(q_shuffled).equals(zebra.T_actual_tip(q), 1e-15)
+    J = zebra.jacobian_actual(q)
+    np.testing.assert_allclose(
+        shuffled.jacobian_actual(q_shuffled), J[:, [JOINTS.index(n) for n in order]]
+    )
+    assert shuffled.lower[order.index("shoulder")] == pytest.approx(np.deg2rad(-30))
+
+
+def test_joint_names_that_differ_from_the_urdf_list_both():
+    with pytest.raises(ModelError) as info:
+        Robot(
+            ZEBRA_URDF,
+            "tool_tip",
+            ["waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "roll"],
+        )
+    message = str(info.value)
+    assert "robot.joint_names" in message and "'roll'" in message and "'tool_roll'" in message
+
+
+def test_unknown_tip_frame_lists_the_frames():
+    with pytest.raises(ModelError, match=r"robot.tip_frame.*'gripper'.*'tool_tip'"):
+        Robot(ZEBRA_URDF, "gripper")
+
+
+def test_missing_urdf_names_the_file(tmp_path):
+    with pytest.raises(ModelError, match="robot.urdf.*nope.urdf"):
+        Robot(tmp_path / "nope.urdf", "tool_tip")
+
+
+def test_non_serial_urdf_is_rejected(tmp_path):
+    text = ZEBRA_URDF.read_text().replace(
+        '<parent link="upper_arm"/>\n    <child link="forearm"/>',
+        '<parent link="waist_link"/>\n    <child link="forearm"/>',
+    )
+    path = tmp_path / "branched.urdf"
+    path.write_text(text)
+    with pytest.raises(ModelError, match="serial chain"):
+        Robot(path, "tool_tip")
+
+
+@given(q=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array))
+def test_ik_recovers_a_reachable_pose_and_position(zebra, q):
+    q_true = np.clip(q + np.array([0, 0.6, 0.9, 0, 0.5, 0]), zebra.lower, zebra.upper)
+    T = zebra.T_actual_tip(q_true)
+    q_pose = zebra.ik(T, q_true + 0.05)
+    assert zebra.T_actual_tip(q_pose).equals(T, 1e-10)
+    assert zebra.within_limits(q_pose)
+    q_position = zebra.ik(T.translation(), q_true + 0.05)
+    np.testing.assert_allclose(zebra.p_actual_tip(q_position), T.translation(), atol=1e-11)
+
+
+def test_ik_out_of_reach_is_a_clear_error(zebra):
+    with pytest.raises(UnreachableError, match="reach"):
+        zebra.ik(np.array([1.5, 0.0, 0.2]), restarts=3)

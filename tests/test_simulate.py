@@ -1,0 +1,163 @@
+"""The simulator: determinism, noise statistics, outliers, layouts, any URDF, shipped datasets."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from fusion.calibration import PoseRecord
+from fusion.data import datasets_dir
+from fusion.geometry import pose_from_rpy_zyx, rotation_angle
+from fusion.sensors import build_models
+from fusion.simulate import (
+    PRESETS,
+    GridLayout,
+    Outliers,
+    SimulationConfig,
+    preset,
+    simulate,
+)
+
+DATA = Path(__file__).parent / "data"
+
+
+def whitened_chi2(cs):
+    T = cs.truth.pose3()
+    return [(m, float(np.sum(m.whitened(T)[0] ** 2))) for m in build_models(cs)]
+
+
+def test_a_seed_gives_the_same_set_and_another_seed_another():
+    config = preset("paper-experiment")
+    a = simulate(config).calibration_set
+    assert simulate(config).calibration_set == a
+    assert simulate(replace(config, seed=config.seed + 1)).calibration_set != a
+
+
+def test_paper_experiment_preset_matches_the_paper():
+    cs = simulate(preset("paper-experiment")).calibration_set
+    assert len(cs.grid) == 50
+    assert set(cs.sensors) == {"encoders", "camera", "laser"}
+    T = cs.truth.pose3()
+    np.testing.assert_allclose(T.translation(), [-0.0118, -0.0577, 0.0026], atol=1e-15)
+    np.testing.assert_allclose(T.rotation().ypr(), [0.38, 0, 0], atol=1e-15)
+
+
+def test_paper_simulation_preset_is_the_n18_grid_with_orientations_and_no_noise():
+    cs = simulate(preset("paper-simulation")).calibration_set
+    assert len(cs.grid) == 18
+    assert all(p.orientation_wxyz is not None for p in cs.grid)
+    assert len({p.position[2] for p in cs.grid}) == 2  # two levels
+    assert max(chi2 for _, chi2 in whitened_chi2(cs)) < 1e-12
+
+
+def test_noise_is_drawn_from_the_sensor_sigmas():
+    """Whitened residuals at the truth are chi-square with dim degrees of freedom."""
+    per_dof = []
+    for seed in range(4):
+        cs = simulate(
+            replace(preset("paper-experiment"), seed=seed, survey_sigma=2e-4)
+        ).calibration_set
+        per_dof += [chi2 / m.dim for m, chi2 in whitened_chi2(cs)]
+    # 4 x 112 readings: the mean of chi2/dim is 1 within a few standard errors
+    assert np.mean(per_dof) == pytest.approx(1.0, abs=0.12)
+
+
+def test_outliers_are_injected_at_the_asked_fraction_and_size():
+    config = replace(preset("paper-experiment"), outliers=Outliers(0.2), seed=5)
+    chi2 = whitened_chi2(simulate(config).calibration_set)
+    gross = [m for m, c in chi2 if m.sensor in ("encoders", "camera") and c > 100]
+    n = sum(1 for m, _ in chi2 if m.sensor in ("encoders", "camera"))
+    assert 0.08 * n <= len(gross) <= 0.32 * n
+    clean = replace(config, outliers=Outliers(0.0))
+    assert max(c for _, c in whitened_chi2(simulate(clean).calibration_set)) < 60
+
+
+def test_random_misplacement_with_the_grid_where_the_actual_base_reaches():
+    config = SimulationConfig(
+        T_planned_actual=None,
+        q_home=(0.0, 0.6, 1.3, 0.0, 0.87, 0.0),
+        max_angle=np.pi,
+        max_translation=0.5,
+        grid=GridLayout(rows=3, cols=4, relative_to="actual"),
+        noise_scale=0.0,
+        seed=11,
+    )
+    cs = simulate(config).calibration_set
+    T = cs.truth.pose3()
+    assert np.all(np.abs(T.translation()) <= 0.5)
+    assert max(chi2 for _, chi2 in whitened_chi2(cs)) < 1e-12
+
+
+def test_survey_noise_moves_the_recorded_grid_points():
+    true = simulate(replace(preset("paper-experiment"), noise_scale=0.0)).calibration_set
+    noisy = simulate(replace(preset("paper-experiment"), survey_sigma=1e-3)).calibration_set
+    offsets = np.array(
+        [np.subtract(a.position, b.position) for a, b in zip(noisy.grid, true.grid, strict=True)]
+    )
+    assert np.std(offsets) == pytest.approx(1e-3, rel=0.25)
+    assert all(p.sigma == 1e-3 for p in noisy.grid)
+
+
+def test_any_serial_urdf_with_joints_listed_in_another_order():
+    order = ("lift", "base_yaw", "flange_roll", "arm_yaw", "wrist_b", "wrist_a")
+    config = SimulationConfig(
+        urdf="scara6.urdf",
+        tip_frame="probe_tip",
+        joint_names=order,
+        grid=GridLayout(
+            rows=4, cols=5, centre=(0.4, 0, 0.1), spacing=(0.03, 0.03), orientations=True
+        ),
+        T_planned_actual=PoseRecord.from_pose3(
+            pose_from_rpy_zyx([0.02, -0.03, 0.01], [0.2, 0.05, -0.03])
+        ),
+        noise_scale=0.0,
+        seed=3,
+    )
+    cs = simulate(config, base_dir=DATA).calibration_set
+    assert cs.robot.joint_names == order
+    models = build_models(cs)
+    assert max(np.abs(m.residual(cs.truth.pose3())).max() for m in models) <= 1e-12
+    T_off = cs.truth.pose3().compose(gtsam.Pose3.Expmap(np.full(6, 1e-4)))
+    assert all(np.abs(m.residual(T_off)).max() > 1e-6 for m in models)
+
+
+def test_grid_orientations_are_tool_down_within_the_asked_spread():
+    layout = GridLayout(rows=3, cols=3, orientations=True, yaw_spread=0.6, tilt=0.15)
+    down = gtsam.Rot3.Ry(np.pi)
+    for R in layout.orientations_layout():
+        assert rotation_angle(down, R) <= np.hypot(0.3, 0.15) + 1e-9
+        assert R.matrix()[2, 2] < -0.9  # approach axis points down
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_shipped_datasets_regenerate_from_their_seeds(name, tmp_path):
+    from fusion.io import read_calibration_set
+    from fusion.simulate import write_simulated_set
+
+    shipped = read_calibration_set(datasets_dir() / f"{name}.json")
+    regenerated_path = write_simulated_set(
+        simulate(preset(name), base_dir=tmp_path), tmp_path / f"{name}.json"
+    )
+    regenerated = read_calibration_set(regenerated_path)
+    assert regenerated.name == shipped.name
+    assert regenerated.grid == shipped.grid
+    assert regenerated.sensors == shipped.sensors
+    assert len(regenerated.measurements) == len(shipped.measurements)
+    for a, b in zip(regenerated.measurements, shipped.measurements, strict=True):
+        assert type(a) is type(b) and a.sensor == b.sensor
+        for field in ("joints", "pixel", "area", "reflector", "position"):
+            if getattr(a, field, None) is not None:
+                np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=0, atol=1e-12)
+    if name.endswith("images"):
+        from fusion.sensors.images import read_target_image
+
+        for a in regenerated.measurements:
+            if getattr(a, "image", None):
+                diff = read_target_image(regenerated.image_path(a)).astype(int) - read_target_image(
+                    shipped.image_path(a)
+                ).astype(int)
+                assert np.abs(diff).max() <= 1
