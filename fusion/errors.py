@@ -17,7 +17,9 @@ _MAX_VALUE_CHARS = 80
 def _short(value: Any) -> str:
     text = repr(value)
     if len(text) > _MAX_VALUE_CHARS:
-        text = text[: _MAX_VALUE_CHARS - 3] + "..."
+        # Cut the middle: the end of a long path (the file name) is what the user needs.
+        half = (_MAX_VALUE_CHARS - 3) // 2
+        text = text[:half] + "..." + text[-half:]
     return text
 
 

@@ -156,7 +156,7 @@ class SimulationConfig:
     encoder_sigma: float | None = 5e-4
     camera: CameraSpec | None = field(default_factory=default_camera_spec)
     camera_images: bool = False
-    image_noise: float = 150.0
+    image_noise: float = 0.0
     image_blur: float = 0.8
     laser: LaserSetup | None = field(default_factory=LaserSetup)
     survey_sigma: float = 0.0
@@ -336,19 +336,6 @@ def _encoder_reading(config, robot, point_id, q_true, rng) -> EncoderReading:
 
 
 def _camera_reading(config, camera: Camera, point_id, p_camera, rng, images) -> CameraReading:
-    if config.camera_images:
-        from fusion.sensors.images import render_target_image
-
-        image = render_target_image(
-            config.camera,
-            p_camera,
-            noise_sigma=config.noise_scale * config.image_noise,
-            blur_sigma=config.image_blur,
-            rng=rng,
-        )
-        relative = f"images/{point_id}.png"
-        images[relative] = image
-        return CameraReading("camera", point_id, image=relative)
     pixel, _ = camera.project(p_camera)
     pixel = pixel + config.noise_scale * camera.sigma_pixel * rng.normal(size=2)
     area = camera.area_at_depth(p_camera[2]) + config.noise_scale * camera.sigma_area * rng.normal()
@@ -357,9 +344,33 @@ def _camera_reading(config, camera: Camera, point_id, p_camera, rng, images) -> 
         pixel = pixel + rng.uniform(*config.outliers.pixel_offset) * np.array(
             [np.cos(direction), np.sin(direction)]
         )
-    return CameraReading(
-        "camera", point_id, pixel=(float(pixel[0]), float(pixel[1])), area=float(area)
+    if not config.camera_images:
+        return CameraReading(
+            "camera", point_id, pixel=(float(pixel[0]), float(pixel[1])), area=float(area)
+        )
+    return _image_reading(config, camera, point_id, pixel, area, rng, images)
+
+
+def _image_reading(config, camera: Camera, point_id, pixel, area, rng, images) -> CameraReading:
+    """Render the target where the noisy reading says it is.
+
+    The sensor noise (and any outlier) is put into the target's position and size, so the
+    detected pixel and area carry the set's sigma_pixel and sigma_area; ``image_noise``
+    adds sensor read noise on top (grey levels), which costs PNG size.
+    """
+    from fusion.sensors.images import render_target_image
+
+    p_camera_seen = camera.back_project(pixel, camera.depth_from_area(area))
+    image = render_target_image(
+        config.camera,
+        p_camera_seen,
+        noise_sigma=config.noise_scale * config.image_noise,
+        blur_sigma=config.image_blur,
+        rng=rng,
     )
+    relative = f"images/{point_id}.png"
+    images[relative] = image
+    return CameraReading("camera", point_id, image=relative)
 
 
 def _laser_readings(config, T_planned_actual, rng) -> list[LaserReading]:

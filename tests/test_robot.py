@@ -125,7 +125,7 @@ def test_unknown_tip_frame_lists_the_frames():
 
 
 def test_missing_urdf_names_the_file(tmp_path):
-    with pytest.raises(ModelError, match="robot.urdf.*nope.urdf"):
+    with pytest.raises(ModelError, match=r"robot\.urdf.*nope\.urdf"):
         Robot(tmp_path / "nope.urdf", "tool_tip")
 
 

@@ -1,0 +1,99 @@
+"""Pose conversions: ZYX Euler angles, quaternions, gtsam and Pinocchio agree."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from fusion.geometry import (
+    adjoint_v_omega,
+    local,
+    pose_from_pin,
+    pose_from_rpy_zyx,
+    pose_to_pin,
+    quaternion_wxyz_from_rot,
+    retract,
+    rot_from_quaternion_wxyz,
+    rot_from_rpy_zyx,
+    rpy_zyx_from_rot,
+)
+from tests.conftest import poses, rotations
+
+
+def _rz(a):
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+
+def _ry(a):
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _rx(a):
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+
+angles = st.tuples(
+    st.floats(-np.pi + 1e-6, np.pi - 1e-6),
+    st.floats(-np.pi / 2 + 1e-3, np.pi / 2 - 1e-3),
+    st.floats(-np.pi + 1e-6, np.pi - 1e-6),
+)
+
+
+@given(rpy=angles)
+def test_rpy_zyx_is_rz_ry_rx_and_round_trips(rpy):
+    R = rot_from_rpy_zyx(rpy)
+    np.testing.assert_allclose(R.matrix(), _rz(rpy[0]) @ _ry(rpy[1]) @ _rx(rpy[2]), atol=1e-15)
+    np.testing.assert_allclose(rpy_zyx_from_rot(R), rpy, atol=1e-9)
+
+
+@given(R=rotations())
+def test_quaternion_round_trip_has_one_sign(R):
+    q = quaternion_wxyz_from_rot(R)
+    assert q[0] >= 0 and np.linalg.norm(q) == pytest.approx(1.0, abs=1e-15)
+    assert rot_from_quaternion_wxyz(q).equals(R, 1e-12)
+    w, x, y, z = q  # the rotation matrix of a unit quaternion, written out
+    M = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    np.testing.assert_allclose(M, R.matrix(), atol=1e-12)
+
+
+@given(T=poses())
+def test_gtsam_and_pinocchio_poses_are_the_same_transform(T):
+    M = pose_to_pin(T)
+    p = np.array([0.3, -0.2, 0.1])
+    np.testing.assert_allclose(M.act(p), T.transformFrom(p), atol=1e-14)
+    assert pose_from_pin(M).equals(T, 1e-14)
+
+
+@given(T=poses(), xi=st.tuples(*[st.floats(-0.5, 0.5)] * 6).map(np.array))
+def test_retract_and_local_are_inverse_right_perturbations(T, xi):
+    T2 = retract(T, xi)
+    np.testing.assert_allclose(local(T, T2), xi, atol=1e-9)
+    # right perturbation: the rotation part acts in the body frame
+    np.testing.assert_allclose(
+        T2.rotation().matrix(),
+        T.rotation().matrix() @ gtsam.Rot3.Expmap(xi[:3]).matrix(),
+        atol=1e-12,
+    )
+
+
+@given(T=poses())
+def test_adjoint_maps_body_twists_to_spatial_twists(T):
+    """Ad_T [v; w] = [R v + p x R w; R w] (paper eq. 38, 43), compared with gtsam's [w; v] one."""
+    twist = np.array([0.1, -0.2, 0.3, 0.4, 0.5, -0.6])  # [v, omega]
+    mine = adjoint_v_omega(T) @ twist
+    theirs = T.AdjointMap() @ np.concatenate([twist[3:], twist[:3]])  # [omega, v]
+    np.testing.assert_allclose(mine, np.concatenate([theirs[3:], theirs[:3]]), atol=1e-12)
+
+
+def test_paper_example_pose():
+    T = pose_from_rpy_zyx([-0.0118, -0.0577, 0.0026], [0.38, 0, 0])
+    np.testing.assert_allclose(T.rotation().matrix(), _rz(0.38), atol=1e-15)
