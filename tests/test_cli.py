@@ -1,0 +1,130 @@
+"""The fusion command: simulate, validate, help, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.io import read_calibration_set
+from fusion.sensors import build_models
+
+DATA = Path(__file__).parent / "data"
+
+
+def run(argv, capsys):
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_help_lists_the_subcommands(capsys):
+    code, out, _ = run(["--help"], capsys)
+    assert code == 0
+    assert "simulate" in out and "validate" in out
+
+
+def test_simulate_with_options_then_validate(tmp_path, capsys):
+    out_path = tmp_path / "random.json"
+    code, out, err = run(
+        [
+            "simulate", "-o", str(out_path), "--seed", "7", "--rows", "3", "--cols", "3",
+            "--levels", "0,0.06", "--orientations", "--outliers", "0.2", "--survey-sigma", "1e-4",
+            "--misplacement", "0.01,-0.02,0.003,0.2,0.01,-0.02", "--sensors", "encoders,laser",
+        ],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, err
+    cs = read_calibration_set(out_path)
+    assert len(cs.grid) == 18 and set(cs.sensors) == {"encoders", "laser"}
+    assert all(p.orientation_wxyz is not None and p.sigma == 1e-4 for p in cs.grid)
+    np.testing.assert_allclose(cs.truth.pose3().translation(), [0.01, -0.02, 0.003], atol=1e-15)
+    code, out, _ = run(["validate", str(out_path)], capsys)
+    assert code == 0
+    assert "18 points, 18 with orientation" in out and "encoders (encoders): 18 readings" in out
+
+
+def test_simulate_images_writes_detectable_pngs(tmp_path, capsys):
+    out_path = tmp_path / "sets" / "img.json"
+    code, _, err = run(
+        [
+            "simulate",
+            "--preset",
+            "paper-experiment-images",
+            "-o",
+            str(out_path),
+            "--rows",
+            "2",
+            "--cols",
+            "2",
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    assert sorted(p.name for p in (out_path.parent / "images").iterdir()) == [
+        f"g0{i}.png" for i in range(4)
+    ]
+    cameras = build_models(read_calibration_set(out_path), sensors=["camera"])
+    assert len(cameras) == 4 and all(m.area > 500 for m in cameras)
+
+
+def test_simulate_another_urdf_next_to_the_output(tmp_path, capsys):
+    shutil.copy(DATA / "scara6.urdf", tmp_path / "scara6.urdf")
+    out_path = tmp_path / "scara.json"
+    code, _, err = run(
+        [
+            "simulate", "-o", str(out_path), "--urdf", "scara6.urdf", "--tip-frame", "probe_tip",
+            "--centre", "0.4,0,0.1", "--rows", "2", "--cols", "3", "--spacing", "0.03",
+            "--misplacement", "0.02,0.01,0,0.1,0,0", "--noise-scale", "0",
+        ],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, err
+    cs = read_calibration_set(out_path)
+    assert cs.robot.urdf == "scara6.urdf" and "lift" in cs.robot.joint_names
+    T = cs.truth.pose3()
+    assert max(np.abs(m.residual(T)).max() for m in build_models(cs)) <= 1e-12
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (
+            ["simulate", "--preset", "nope", "-o", "{tmp}/x.json"],
+            "--preset: unknown preset; got 'nope'",
+        ),
+        (["simulate", "--misplacement", "1,2", "-o", "{tmp}/x.json"], "--misplacement"),
+        (["simulate", "--sensors", "sonar", "-o", "{tmp}/x.json"], "--sensors"),
+        (["simulate", "--urdf", "missing.urdf", "-o", "{tmp}/x.json"], "missing.urdf"),
+        (["validate", "{tmp}/absent.json"], "absent.json"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv, fragment, tmp_path, capsys):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    code, _, err = run(argv, capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and fragment in err and "Traceback" not in err
+
+
+def test_simulate_refuses_to_overwrite_without_force(tmp_path, capsys):
+    target = tmp_path / "set.json"
+    target.write_text("precious")
+    code, _, err = run(["simulate", "--preset", "paper-simulation", "-o", str(target)], capsys)
+    assert code == 2 and "--force" in err
+    assert target.read_text() == "precious"
+
+
+def test_console_script_exits_2_with_one_line(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "calibration-set", "version": 2}))
+    exe = shutil.which("fusion") or sys.executable
+    args = [exe] if exe.endswith("fusion") else [exe, "-m", "fusion.cli"]
+    result = subprocess.run([*args, "validate", str(bad)], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and "version" in result.stderr
