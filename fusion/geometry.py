@@ -76,6 +76,16 @@ def skew(a: Sequence[float]) -> np.ndarray:
     return gtsam.Rot3.Hat(np.asarray(a, dtype=float))
 
 
+def skew_rows(p: np.ndarray) -> np.ndarray:
+    """``[p_i]x`` for each row of an (n, 3) array, shape (n, 3, 3)."""
+    p = np.asarray(p, dtype=float)
+    S = np.zeros((len(p), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
+    return S
+
+
 def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:
     """``T * Exp(xi)``, xi = [omega, v] (right perturbation)."""
     return T.compose(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))

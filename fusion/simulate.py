@@ -216,6 +216,7 @@ class SimulatedSet:
     calibration_set: CalibrationSet
     images: dict[str, np.ndarray]
     joints_true: dict[str, np.ndarray]
+    outliers: tuple[int, ...] = ()
 
 
 def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> SimulatedSet:
@@ -225,7 +226,7 @@ def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> Simulat
     robot = Robot(urdf_path, config.tip_frame, config.joint_names)
     T_planned_actual = _true_pose(config, rng)
     grid, T_planned_targets = _grid(config, T_planned_actual, rng)
-    readings, images, joints_true = _readings(
+    readings, images, joints_true, outliers = _readings(
         config, robot, T_planned_actual, grid, T_planned_targets, rng
     )
     sensors = _sensor_specs(config)
@@ -239,7 +240,7 @@ def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> Simulat
         truth=PoseRecord.from_pose3(T_planned_actual),
         base_dir=base_dir,
     )
-    return SimulatedSet(cs, images, joints_true)
+    return SimulatedSet(cs, images, joints_true, tuple(outliers))
 
 
 def _resolve_urdf(urdf: str, base_dir: Path) -> Path:
@@ -299,6 +300,7 @@ def _readings(config, robot, T_planned_actual, grid, targets, rng):
     readings: list[Reading] = []
     images: dict[str, np.ndarray] = {}
     joints_true: dict[str, np.ndarray] = {}
+    outliers: list[int] = []
     q_start = np.asarray(config.q_home, float) if config.q_home is not None else None
     for point, T_planned_target in zip(grid, targets, strict=True):
         T_actual_target = T_planned_actual.between(T_planned_target)
@@ -306,13 +308,17 @@ def _readings(config, robot, T_planned_actual, grid, targets, rng):
         q_start = q_true
         joints_true[point.id] = q_true
         if config.encoder_sigma is not None:
-            readings.append(_encoder_reading(config, robot, point.id, q_true, rng))
+            reading, gross = _encoder_reading(config, robot, point.id, q_true, rng)
+            outliers += [len(readings)] if gross else []
+            readings.append(reading)
         if camera is not None:
             p_camera = camera.T_actual_camera.transformTo(T_actual_target.translation())
-            readings.append(_camera_reading(config, camera, point.id, p_camera, rng, images))
+            reading, gross = _camera_reading(config, camera, point.id, p_camera, rng, images)
+            outliers += [len(readings)] if gross else []
+            readings.append(reading)
     if config.laser is not None:
         readings.extend(_laser_readings(config, T_planned_actual, rng))
-    return readings, images, joints_true
+    return readings, images, joints_true, outliers
 
 
 def _toward(q_start, T_actual_target: gtsam.Pose3, robot: Robot):
@@ -326,29 +332,39 @@ def _toward(q_start, T_actual_target: gtsam.Pose3, robot: Robot):
     return q
 
 
-def _encoder_reading(config, robot, point_id, q_true, rng) -> EncoderReading:
+#: An outlier goes on a joint that moves the tip at least this much [m/rad]: one on a joint
+#: whose axis passes through the tip (the tool roll) changes nothing a grid point shows.
+OUTLIER_MIN_LEVER = 0.02
+
+
+def _encoder_reading(config, robot, point_id, q_true, rng) -> tuple[EncoderReading, bool]:
     sigma = np.broadcast_to(config.encoder_sigma, (robot.dof,))
     q = q_true + config.noise_scale * sigma * rng.normal(size=robot.dof)
-    if rng.uniform() < config.outliers.fraction:
-        joint = rng.integers(robot.dof)
+    gross = bool(rng.uniform() < config.outliers.fraction)
+    if gross:
+        levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
+        candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
+        joint = candidates[rng.integers(len(candidates))]
         q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*config.outliers.joint_offset)
-    return EncoderReading("encoders", point_id, tuple(float(c) for c in q))
+    return EncoderReading("encoders", point_id, tuple(float(c) for c in q)), gross
 
 
-def _camera_reading(config, camera: Camera, point_id, p_camera, rng, images) -> CameraReading:
+def _camera_reading(
+    config, camera: Camera, point_id, p_camera, rng, images
+) -> tuple[CameraReading, bool]:
     pixel, _ = camera.project(p_camera)
     pixel = pixel + config.noise_scale * camera.sigma_pixel * rng.normal(size=2)
     area = camera.area_at_depth(p_camera[2]) + config.noise_scale * camera.sigma_area * rng.normal()
-    if rng.uniform() < config.outliers.fraction:
+    gross = bool(rng.uniform() < config.outliers.fraction)
+    if gross:
         direction = rng.uniform(0, 2 * np.pi)
         pixel = pixel + rng.uniform(*config.outliers.pixel_offset) * np.array(
             [np.cos(direction), np.sin(direction)]
         )
     if not config.camera_images:
-        return CameraReading(
-            "camera", point_id, pixel=(float(pixel[0]), float(pixel[1])), area=float(area)
-        )
-    return _image_reading(config, camera, point_id, pixel, area, rng, images)
+        pixel_xy = (float(pixel[0]), float(pixel[1]))
+        return CameraReading("camera", point_id, pixel=pixel_xy, area=float(area)), gross
+    return _image_reading(config, camera, point_id, pixel, area, rng, images), gross
 
 
 def _image_reading(config, camera: Camera, point_id, pixel, area, rng, images) -> CameraReading:

@@ -101,13 +101,21 @@ def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel
             point.sigma,
             sensor=reading.sensor,
             index=index,
+            point_id=point.id,
         )
     if isinstance(reading, CameraReading):
         point = cs.grid_point(reading.point)
         camera = cameras[reading.sensor]
         pixel, area = _camera_observation(cs, camera, index, reading)
         return CameraMeasurement(
-            camera, pixel, area, point.position, point.sigma, sensor=reading.sensor, index=index
+            camera,
+            pixel,
+            area,
+            point.position,
+            point.sigma,
+            sensor=reading.sensor,
+            index=index,
+            point_id=point.id,
         )
     if isinstance(reading, LaserReading):
         return LaserMeasurement(

@@ -59,8 +59,24 @@ class MeasurementModel(ABC):
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Covariance of the residual at the truth, shape (dim, dim)."""
 
+    def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """The residual components in the sensor's own unit (``unit``), for statistics."""
+        return self.residual(T_planned_actual)
+
+    def label(self) -> str:
+        """What this reading is about, for messages (a grid id, a reflector)."""
+        return f"measurements[{self.index}]"
+
     def point_pair(self) -> PointPair | None:
-        """The reading as a point known in both frames, or None if it is not one."""
+        """The reading as a point known in both frames, or None if it is not one.
+
+        Computed once: a reading does not change, and point-based estimators ask often.
+        """
+        if not hasattr(self, "_point_pair_cache"):
+            self._point_pair_cache = self._compute_point_pair()
+        return self._point_pair_cache
+
+    def _compute_point_pair(self) -> PointPair | None:
         return None
 
     def whitening(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:

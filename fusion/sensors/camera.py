@@ -24,7 +24,7 @@ import numpy as np
 
 from fusion.calibration import CameraSpec, PoseRecord
 from fusion.errors import CheiralityError
-from fusion.geometry import pose, skew
+from fusion.geometry import pose, skew_rows
 from fusion.sensors.base import MeasurementModel, PointPair
 
 _BACK_PROJECTION_NEWTON_STEPS = 5
@@ -215,9 +215,11 @@ class CameraMeasurement(MeasurementModel):
         *,
         sensor: str = "camera",
         index: int = -1,
+        point_id: str = "",
     ) -> None:
         self.sensor = sensor
         self.index = index
+        self.point_id = point_id
         self.camera = camera
         self.pixel = np.asarray(pixel, dtype=float)
         self.area = float(area)
@@ -234,50 +236,33 @@ class CameraMeasurement(MeasurementModel):
         """``[u, v, z]`` as measured [px, px, m]."""
         return np.array([*self.pixel, self.depth])
 
-    def _p_actual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        return T_planned_actual.transformTo(self.p_planned_grid)
-
-    def _p_camera(self, p_actual: np.ndarray) -> np.ndarray:
-        return self.camera.T_actual_camera.transformTo(p_actual)
+    @property
+    def _batch(self) -> CameraBatch:
+        if not hasattr(self, "_batch_of_one"):
+            self._batch_of_one = CameraBatch([self])
+        return self._batch_of_one
 
     def predict(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """``[u, v, z]`` the camera would measure if the base error were T_planned_actual."""
-        p_camera = self._p_camera(self._p_actual(T_planned_actual))
-        pixel, _ = self.camera.project(p_camera)
-        return np.array([*pixel, p_camera[2]])
+        return self.residual(T_planned_actual) + self.measured
 
     def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        return self.predict(T_planned_actual) - self.measured
+        return self._batch.residuals(T_planned_actual)[0]
 
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        p_actual = self._p_actual(T_planned_actual)
-        p_camera = self._p_camera(p_actual)
-        # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
-        d_p_actual = np.hstack([skew(p_actual), -np.eye(3)])
-        d_p_camera = self.camera.T_actual_camera.rotation().matrix().T @ d_p_actual
-        _, d_pixel = self.camera.project(p_camera)
-        return np.vstack([d_pixel @ d_p_camera, d_p_camera[2:3]])
+        return self._batch.residuals_and_jacobians(T_planned_actual)[1][0]
 
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        sigma_z = self.camera.depth_sigma(self.area)
-        Sigma = np.diag([self.camera.sigma_pixel**2] * 2 + [sigma_z**2])
-        if self.survey_sigma > 0:
-            # The grid point's survey error moves the prediction: J_point Sigma J_point^T.
-            J_point = self._d_measurement_d_p_planned(T_planned_actual)
-            Sigma += self.survey_sigma**2 * J_point @ J_point.T
-        return Sigma
+        return self._batch.covariances(T_planned_actual)[0]
 
-    def _d_measurement_d_p_planned(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        p_camera = self._p_camera(self._p_actual(T_planned_actual))
-        R_camera_planned = (
-            self.camera.T_actual_camera.rotation()
-            .inverse()
-            .compose(T_planned_actual.rotation().inverse())
-        ).matrix()
-        _, d_pixel = self.camera.project(p_camera)
-        return np.vstack([d_pixel, np.eye(3)[2:3]]) @ R_camera_planned
+    def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """The pixel residual [px] (the depth part is in m)."""
+        return self.residual(T_planned_actual)[:2]
 
-    def point_pair(self) -> PointPair:
+    def label(self) -> str:
+        return self.point_id or super().label()
+
+    def _compute_point_pair(self) -> PointPair:
         """The grid point and its back-projection into the actual frame (eq. 15, 17)."""
         p_camera = self.camera.back_project(self.pixel, self.depth)
         _, d_pixel = self.camera.project(p_camera)
@@ -293,3 +278,90 @@ class CameraMeasurement(MeasurementModel):
         return PointPair(
             self.p_planned_grid, self.camera.T_actual_camera.transformFrom(p_camera), cov
         )
+
+
+class CameraBatch:
+    """The readings of one camera evaluated together: the camera physics, vectorised.
+
+    :class:`CameraMeasurement` is a batch of one, so the model is written once; estimators
+    that evaluate many readings at a time (the factor graph, least-squares baselines) use
+    a batch directly. Shapes: n readings, residual ``[u, v, z]`` per reading.
+    """
+
+    def __init__(self, models: Sequence[CameraMeasurement]) -> None:
+        cameras = {id(m.camera) for m in models}
+        if len(cameras) != 1:
+            raise ValueError("a CameraBatch holds the readings of one camera")
+        self.models = list(models)
+        self.camera = models[0].camera
+        self.p_planned_grid = np.array([m.p_planned_grid for m in models])
+        self.measured = np.array([m.measured for m in models])
+        self.survey_sigma = np.array([m.survey_sigma for m in models])
+        areas = np.array([m.area for m in models])
+        sigma_z = self.measured[:, 2] / (2.0 * areas) * self.camera.sigma_area  # eq. (16)
+        self._base_covariance = np.zeros((len(models), 3, 3))
+        self._base_covariance[:, 0, 0] = self._base_covariance[:, 1, 1] = self.camera.sigma_pixel**2
+        self._base_covariance[:, 2, 2] = sigma_z**2
+        self._R_camera_actual = self.camera.T_actual_camera.rotation().matrix().T
+        self._t_actual_camera = np.asarray(self.camera.T_actual_camera.translation())
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def _points(self, T_planned_actual: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        """Grid points in the actual frame and in the camera frame (paper eq. 7), (n, 3)."""
+        R = T_planned_actual.rotation().matrix()
+        p_actual = (self.p_planned_grid - T_planned_actual.translation()) @ R
+        p_camera = (p_actual - self._t_actual_camera) @ self._R_camera_actual.T
+        bad = np.flatnonzero(p_camera[:, 2] <= 0)
+        if bad.size:
+            model = self.models[bad[0]]
+            raise CheiralityError(
+                f"grid point {model.label()} is behind camera '{model.sensor}' "
+                f"(measurements[{model.index}])",
+                value=[float(c) for c in p_camera[bad[0]]],
+                expected="a point with positive depth z in the camera frame",
+            )
+        return p_actual, p_camera
+
+    def _project(self, p_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (n, 2) and d pixel / d p_camera (n, 2, 3), distortion included."""
+        # rvec = tvec = 0: the tvec Jacobian of each point is d pixel / d p_camera.
+        image, J = cv2.projectPoints(
+            p_camera, np.zeros(3), np.zeros(3), self.camera.K, self.camera.distortion
+        )
+        return image.reshape(-1, 2), J[:, 3:6].reshape(-1, 2, 3)
+
+    def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """Predicted minus measured ``[u, v, z]``, shape (n, 3)."""
+        _, p_camera = self._points(T_planned_actual)
+        pixels, _ = self._project(p_camera)
+        return np.column_stack([pixels, p_camera[:, 2]]) - self.measured
+
+    def residuals_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (n, 3) and their Jacobians (n, 3, 6) over ``[omega, v]``."""
+        p_actual, p_camera = self._points(T_planned_actual)
+        pixels, d_pixel = self._project(p_camera)
+        residuals = np.column_stack([pixels, p_camera[:, 2]]) - self.measured
+        # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
+        d_p_actual = np.zeros((len(self), 3, 6))
+        d_p_actual[:, :, :3] = skew_rows(p_actual)
+        d_p_actual[:, :, 3:] = -np.eye(3)
+        d_p_camera = self._R_camera_actual @ d_p_actual
+        jacobians = np.concatenate([d_pixel @ d_p_camera, d_p_camera[:, 2:3]], axis=1)
+        return residuals, jacobians
+
+    def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """Residual covariances (n, 3, 3): pixel and eq. (16) depth noise, plus survey."""
+        if not np.any(self.survey_sigma > 0):
+            return self._base_covariance.copy()
+        _, p_camera = self._points(T_planned_actual)
+        _, d_pixel = self._project(p_camera)
+        # The grid point's survey error moves the prediction: J_point Sigma J_point^T.
+        R_camera_planned = self._R_camera_actual @ T_planned_actual.rotation().matrix().T
+        depth_row = np.broadcast_to(np.eye(3)[2:3], (len(self), 1, 3))
+        J_point = np.concatenate([d_pixel, depth_row], axis=1) @ R_camera_planned
+        survey = self.survey_sigma[:, None, None] ** 2 * (J_point @ J_point.transpose(0, 2, 1))
+        return self._base_covariance + survey

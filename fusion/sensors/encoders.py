@@ -52,9 +52,11 @@ class EncoderMeasurement(MeasurementModel):
         *,
         sensor: str = "encoders",
         index: int = -1,
+        point_id: str = "",
     ) -> None:
         self.sensor = sensor
         self.index = index
+        self.point_id = point_id
         self.joints = np.asarray(joints, dtype=float)
         T_actual_tip = robot.T_actual_tip(self.joints)
         self.p_actual_tip = np.asarray(T_actual_tip.translation())
@@ -98,6 +100,10 @@ class EncoderMeasurement(MeasurementModel):
         return J
 
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        if not self.has_orientation:
+            # The actual-frame point covariance, turned into the planned frame.
+            R = T_planned_actual.rotation().matrix()
+            return R @ self.point_pair().covariance_actual @ R.T
         G = self._joint_sensitivity(T_planned_actual)
         Sigma = G @ self._Sigma_q @ G.T
         Sigma[:3, :3] += self.survey_sigma**2 * np.eye(3)
@@ -113,7 +119,14 @@ class EncoderMeasurement(MeasurementModel):
             rows.append(gtsam.Rot3.LogmapDerivative(r_o) @ self._J_omega_tip)
         return np.vstack(rows)
 
-    def point_pair(self) -> PointPair:
+    def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """The position residual [m] (the orientation part is in rad)."""
+        return self.residual(T_planned_actual)[:3]
+
+    def label(self) -> str:
+        return self.point_id or super().label()
+
+    def _compute_point_pair(self) -> PointPair:
         J = self._J_position_actual
         cov = J @ self._Sigma_q @ J.T + self.survey_sigma**2 * np.eye(3)
         return PointPair(self.p_planned_grid, self.p_actual_tip, cov)

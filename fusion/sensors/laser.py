@@ -70,6 +70,9 @@ class LaserMeasurement(MeasurementModel):
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.sigma**2 * np.eye(3)
 
-    def point_pair(self) -> PointPair:
+    def label(self) -> str:
+        return f"reflector {[round(float(c), 4) for c in self.reflector_actual]}"
+
+    def _compute_point_pair(self) -> PointPair:
         p_planned = self.T_planned_laser.transformFrom(self.position_laser)
         return PointPair(p_planned, self.reflector_actual, self.sigma**2 * np.eye(3))

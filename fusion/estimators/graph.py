@@ -1,0 +1,334 @@
+"""The factor-graph estimator (GTSAM): one Pose3 variable, one factor per reading.
+
+The base error ``T_planned_actual`` is the graph's only variable. Factors, all built
+from the shared sensor models:
+
+- encoders + FK (paper eq. 4): ``GPSFactorArm`` — its error ``T * p_actual_tip - p_planned``
+  is exactly the encoder model's residual, computed in C++. Readings whose grid point has
+  an orientation use a ``CustomFactor`` over the model's 6-D residual.
+- laser: the reading in the planned frame, ``T_planned_laser * position``, against the
+  reflector: again ``GPSFactorArm``; the model's residual is that error rotated into the
+  laser frame, and its isotropic noise makes the two identical in likelihood.
+- camera (paper eq. 7-17): pixel projection plus area-derived depth, ``CustomFactor``s over
+  the camera model — one per reading under a robust loss (each needs its own weight),
+  or one per camera evaluated vectorised (:class:`~fusion.sensors.camera.CameraBatch`)
+  otherwise, for speed.
+
+Noise comes from the models' covariances, evaluated at the linearisation pose; the
+graph is solved with Levenberg-Marquardt from the closed-form estimate (so it needs no
+initial guess), and re-solved once if the covariances moved with the estimate. Robust
+options: Huber, Cauchy, and GNC with a truncated-least-squares loss for gross outliers.
+Readings whose final weight is below 10 % are reported as outliers. The covariance is
+GTSAM's ``Marginals``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fusion.errors import UsageError
+from fusion.estimators.base import (
+    Estimate,
+    check_observable,
+    residual_statistics,
+    sensors_of,
+)
+from fusion.estimators.closed_form import closed_form_pose
+from fusion.geometry import rotation_angle
+from fusion.sensors.base import MeasurementModel
+from fusion.sensors.camera import CameraBatch, CameraMeasurement
+from fusion.sensors.encoders import EncoderMeasurement
+from fusion.sensors.laser import LaserMeasurement
+
+KEY = gtsam.symbol("x", 0)
+ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
+#: Readings down-weighted below this fraction are outliers (the result format's rule).
+OUTLIER_WEIGHT = 0.1
+#: Huber and Cauchy thresholds on the whitened error (95 % efficiency under Gaussian noise).
+HUBER_K = 1.345
+CAUCHY_K = 2.3849
+#: GNC: a reading is an inlier while its whitened squared error is within this chi-square
+#: probability for its dimension.
+GNC_INLIER_PROBABILITY = 0.999
+GNC_MAX_STEPS = 100
+GNC_MU_STEP = 1.4
+GNC_WEIGHT_TOL = 1e-4
+#: Re-solve when the estimate's rotation moved this far [rad] from where the noise was
+#: evaluated (encoder covariances turn with the base; a smaller move changes them by less
+#: than 0.1 %, far below what changes the estimate).
+NOISE_REEVALUATION_ANGLE = 1e-3
+
+
+@dataclass(frozen=True)
+class _Block:
+    """Factors of the graph and the reading indices behind each (several for a batch)."""
+
+    factor: gtsam.NonlinearFactor
+    indices: tuple[int, ...]
+    dim: int
+
+
+def graph(
+    models: Sequence[MeasurementModel],
+    *,
+    robust: str = "none",
+    initial: gtsam.Pose3 | None = None,
+    max_iterations: int = 100,
+    relative_tolerance: float = 1e-10,
+) -> Estimate:
+    """Maximum-likelihood base error from all readings (GTSAM factor graph).
+
+    Args:
+        models: the readings' measurement models.
+        robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (truncated least squares).
+        initial: the starting pose; the closed-form estimate when None.
+        max_iterations: Levenberg-Marquardt iterations per solve.
+        relative_tolerance: LM's relative error decrease at which it stops.
+    """
+    if robust not in ROBUST_LOSSES:
+        raise UsageError(
+            "unknown robust loss", path="--robust", value=robust, expected=f"one of {ROBUST_LOSSES}"
+        )
+    start = time.perf_counter()
+    T = initial if initial is not None else closed_form_pose(models)
+    history = [T]
+    converged, iterations, weights = False, 0, None
+    for _ in range(3):
+        T_noise = T
+        if robust == "gnc":
+            T, steps, converged, weights = _gnc(models, T, max_iterations, relative_tolerance)
+            blocks = _blocks(models, T, robust)
+            factor_graph = _graph_of(_blocks(models, T, robust, weights))
+        else:
+            blocks = _blocks(models, T_noise, robust)
+            factor_graph = _graph_of(blocks)
+            T, steps, converged = _levenberg_marquardt(
+                factor_graph, T, max_iterations, relative_tolerance
+            )
+            weights = _robust_weights(factor_graph, T, robust) if robust != "none" else None
+        history += steps
+        iterations += len(steps)
+        if rotation_angle(T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
+            break
+    values = gtsam.Values()
+    values.insert(KEY, T)
+    covariance = _covariance(factor_graph, values, models)
+    outliers = _outliers(blocks, weights)
+    return Estimate(
+        estimator="graph",
+        T_planned_actual=T,
+        covariance=covariance,
+        converged=converged,
+        iterations=iterations,
+        history=tuple(history),
+        residuals=residual_statistics(models, T, exclude=outliers),
+        outliers=outliers,
+        elapsed_s=time.perf_counter() - start,
+        sensors=sensors_of(models),
+        diagnostics={"robust": robust, "weights": _reading_weights(blocks, weights)},
+    )
+
+
+# -- building the graph -------------------------------------------------------------------
+
+
+def _blocks(
+    models: Sequence[MeasurementModel], T: gtsam.Pose3, robust: str, weights=None
+) -> list[_Block]:
+    """One factor per reading (cameras batched when no robust loss); noise at T.
+
+    ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
+    """
+    per_reading = robust != "none"
+    blocks, cameras = [], {}
+    for i, model in enumerate(models):
+        weight = 1.0 if weights is None else float(weights[i])
+        if weight <= 0:
+            continue
+        if isinstance(model, EncoderMeasurement) and not model.has_orientation:
+            noise = _noise(model.covariance(T) / weight, robust)
+            factor = gtsam.GPSFactorArm(KEY, model.p_planned_grid, model.p_actual_tip, noise)
+        elif isinstance(model, LaserMeasurement):
+            pair = model.point_pair()
+            noise = _noise(model.covariance(T) / weight, robust)
+            factor = gtsam.GPSFactorArm(KEY, pair.p_planned, pair.p_actual, noise)
+        elif isinstance(model, CameraMeasurement) and not per_reading:
+            cameras.setdefault(id(model.camera), []).append(model)
+            continue
+        else:
+            factor = _custom_factor(model, _noise(model.covariance(T) / weight, robust))
+        blocks.append(_Block(factor, (model.index,), model.dim))
+    blocks += [_camera_batch_factor(CameraBatch(group), T) for group in cameras.values()]
+    return blocks
+
+
+def _noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
+    return _robust(gtsam.noiseModel.Gaussian.Covariance(covariance), robust)
+
+
+def _robust(noise: gtsam.noiseModel.Base, robust: str) -> gtsam.noiseModel.Base:
+    if robust == "huber":
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), noise
+        )
+    if robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K), noise
+        )
+    return noise  # none, or GNC (which weighs Gaussian factors itself)
+
+
+def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(KEY)
+        if jacobians is not None:
+            jacobians[0] = model.jacobian(pose)
+        return model.residual(pose)
+
+    return gtsam.CustomFactor(noise, [KEY], error)
+
+
+def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3) -> _Block:
+    """All readings of one camera as one whitened factor (noise fixed at T)."""
+    whitening = np.linalg.inv(np.linalg.cholesky(batch.covariances(T)))
+    n = len(batch)
+
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(KEY)
+        if jacobians is None:
+            return (whitening @ batch.residuals(pose)[:, :, None]).reshape(3 * n)
+        residuals, J = batch.residuals_and_jacobians(pose)
+        jacobians[0] = (whitening @ J).reshape(3 * n, 6)
+        return (whitening @ residuals[:, :, None]).reshape(3 * n)
+
+    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * n), [KEY], error)
+    return _Block(factor, tuple(m.index for m in batch.models), 3)
+
+
+# -- solving ------------------------------------------------------------------------------
+
+
+def _graph_of(blocks: list[_Block]) -> gtsam.NonlinearFactorGraph:
+    factor_graph = gtsam.NonlinearFactorGraph()
+    for block in blocks:
+        factor_graph.add(block.factor)
+    return factor_graph
+
+
+def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
+    """LM from T; returns the pose, the iterates and whether it converged."""
+    values = gtsam.Values()
+    values.insert(KEY, T)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_tolerance)
+    params.setAbsoluteErrorTol(0.0)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factor_graph, values, params)
+    steps, error, converged = [], optimizer.error(), False
+    for _ in range(max_iterations):
+        optimizer.iterate()
+        steps.append(optimizer.values().atPose3(KEY))
+        new_error = optimizer.error()
+        if new_error == 0 or gtsam.checkConvergence(relative_tolerance, 0.0, 0.0, error, new_error):
+            converged = True
+            break
+        error = new_error
+    return optimizer.values().atPose3(KEY), steps, converged
+
+
+def _gnc(models, T, max_iterations, relative_tolerance):
+    """Graduated non-convexity with a truncated-least-squares loss (Yang et al. 2020).
+
+    The algorithm of GTSAM's ``GncOptimizer`` (its mu initialisation, TLS weight update
+    and mu step 1.4), run here because that class cannot clone Python ``CustomFactor``s,
+    which the camera and orientation factors are. Each outer step is a weighted GTSAM LM.
+    """
+    from scipy.stats import chi2
+
+    unweighted = _blocks(models, T, "gnc")
+    thresholds = np.array([chi2.ppf(GNC_INLIER_PROBABILITY, b.dim) / 2 for b in unweighted])
+    weights = np.ones(len(models))
+    T, steps, converged = _levenberg_marquardt(
+        _graph_of(unweighted), T, max_iterations, relative_tolerance
+    )
+    costs = _factor_costs(unweighted, T)
+    if np.all(costs <= thresholds):
+        return T, steps, converged, weights
+    mu = thresholds.max() / (2 * costs.max() - thresholds.max())
+    for _ in range(GNC_MAX_STEPS):
+        weights = _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
+        T, inner, converged = _levenberg_marquardt(
+            _graph_of(_blocks(models, T, "gnc", weights)), T, max_iterations, relative_tolerance
+        )
+        steps += inner
+        if np.all((weights < GNC_WEIGHT_TOL) | (weights > 1 - GNC_WEIGHT_TOL)):
+            break
+        mu *= GNC_MU_STEP
+    return T, steps, converged, _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
+
+
+def _factor_costs(blocks: list[_Block], T: gtsam.Pose3) -> np.ndarray:
+    """Each factor's cost ``0.5 |whitened error|^2`` at T."""
+    values = gtsam.Values()
+    values.insert(KEY, T)
+    return np.array([b.factor.error(values) for b in blocks])
+
+
+def _tls_weights(costs: np.ndarray, thresholds: np.ndarray, mu: float) -> np.ndarray:
+    """GNC-TLS weights (Yang et al. 2020, eq. 14), as GTSAM computes them."""
+    upper = (mu + 1) / mu * thresholds
+    lower = mu / (mu + 1) * thresholds
+    with np.errstate(divide="ignore"):
+        weights = np.sqrt(thresholds * mu * (mu + 1) / costs) - mu
+    weights = np.where(costs >= upper, 0.0, weights)
+    weights = np.where(costs <= lower, 1.0, weights)
+    return np.clip(weights, 0.0, 1.0)
+
+
+def _robust_weights(factor_graph, T: gtsam.Pose3, robust: str) -> np.ndarray:
+    """The M-estimator weight of each factor at T."""
+    kernel = (
+        gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
+        if robust == "huber"
+        else gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K)
+    )
+    values = gtsam.Values()
+    values.insert(KEY, T)
+    weights = []
+    for i in range(factor_graph.size()):
+        factor = factor_graph.at(i)
+        whitened = factor.noiseModel().noise().whiten(factor.unwhitenedError(values))
+        weights.append(kernel.weight(float(np.linalg.norm(whitened))))
+    return np.array(weights)
+
+
+def _covariance(factor_graph, values, models) -> np.ndarray:
+    linear = factor_graph.linearize(values)
+    information, _ = linear.hessian()
+    check_observable(information, models, what="the readings")
+    covariance = gtsam.Marginals(factor_graph, values).marginalCovariance(KEY)
+    return 0.5 * (covariance + covariance.T)
+
+
+def _outliers(blocks: list[_Block], weights) -> tuple[int, ...]:
+    if weights is None:
+        return ()
+    return tuple(
+        sorted(
+            i
+            for block, w in zip(blocks, weights, strict=True)
+            if w < OUTLIER_WEIGHT
+            for i in block.indices
+        )
+    )
+
+
+def _reading_weights(blocks: list[_Block], weights) -> dict[int, float]:
+    if weights is None:
+        return {}
+    return {i: float(w) for block, w in zip(blocks, weights, strict=True) for i in block.indices}
