@@ -45,6 +45,78 @@ def validate(
         typer.echo(describe_set(read_calibration_set(path)))
 
 
+EXIT_NOT_CONVERGED = 3
+
+
+@app.command()
+def calibrate(
+    sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
+    estimator: Annotated[str, typer.Option(help="newton | closed-form | graph | ekf.")] = "graph",
+    sensors: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated sensor names or types to use (default: all in the set)."
+        ),
+    ] = None,
+    robust: Annotated[
+        str, typer.Option(help="Robust loss of the graph: none | huber | cauchy | gnc.")
+    ] = "none",
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "-o",
+            "--output",
+            help="Result file for one set; a folder for several (<set stem>.result.json each). "
+            "Without it, only the summary is printed.",
+        ),
+    ] = None,
+) -> None:
+    """Estimate each set's base error T_planned_actual and write calibration results.
+
+    Exit code 3 when an estimator did not converge (its result is still written, with
+    converged: false); 2 on bad input.
+    """
+    from fusion.calibrate import estimate_set, summary
+    from fusion.io import read_calibration_set, write_calibration_result
+
+    chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
+    targets = _result_paths(sets, output)
+    all_converged = True
+    for path, target in zip(sets, targets, strict=True):
+        cs = read_calibration_set(path)
+        estimate = estimate_set(cs, estimator=estimator, sensors=chosen, robust=robust)
+        typer.echo(summary(estimate, cs))
+        if target is not None:
+            write_calibration_result(estimate.to_result(cs), target, input_sets=sets)
+            typer.echo(f"  wrote     {target}")
+        all_converged &= estimate.converged
+    if not all_converged:
+        raise typer.Exit(EXIT_NOT_CONVERGED)
+
+
+def _result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
+    if output is None:
+        return [None] * len(sets)
+    if len(sets) == 1 and not output.is_dir():
+        return [output]
+    if output.exists() and not output.is_dir():
+        raise UsageError(
+            "-o must be a folder when several sets are calibrated",
+            path="-o",
+            value=str(output),
+            expected="a folder (created if missing)",
+        )
+    stems = [p.stem for p in sets]
+    if len(set(stems)) != len(stems):
+        raise UsageError(
+            "two sets would write the same result file",
+            path="SET",
+            value=[str(p) for p in sets],
+            expected="sets with distinct file names",
+        )
+    return [output / f"{stem}.result.json" for stem in stems]
+
+
 def _csv_floats(text: str | None, n: int, option: str) -> tuple[float, ...] | None:
     if text is None:
         return None

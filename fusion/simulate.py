@@ -440,3 +440,43 @@ def describe_config(config: SimulationConfig) -> str:
     ]
     n = len(config.grid.points_layout())
     return f"{config.name}: {n} grid points, sensors {', '.join(sensors)}, seed {config.seed}"
+
+
+def relocate(cs: CalibrationSet, T_planned_actual: gtsam.Pose3) -> CalibrationSet:
+    """The same site seen from another base error: a set re-expressed under a new truth.
+
+    For a set whose grid was laid out in the actual frame (``GridLayout.relative_to =
+    "actual"``), moving the base moves the grid with it: encoder and camera readings stay
+    as they are, the grid's planned coordinates become ``T_new T_old^-1`` of the old ones
+    and the laser (fixed in the world) sees the reflectors where the new base puts them,
+    with the same measurement noise. Equivalent to simulating again with the new truth and
+    the same noise, at none of the inverse-kinematics cost.
+    """
+    T_old = cs.truth.pose3()
+    T_move = T_planned_actual.compose(T_old.inverse())
+    grid = tuple(_moved_point(point, T_move) for point in cs.grid)
+    readings = tuple(_moved_reading(cs, r, T_old, T_planned_actual) for r in cs.measurements)
+    return replace(
+        cs, grid=grid, measurements=readings, truth=PoseRecord.from_pose3(T_planned_actual)
+    )
+
+
+def _moved_point(point: GridPoint, T_move: gtsam.Pose3) -> GridPoint:
+    orientation = point.orientation_wxyz
+    if orientation is not None:
+        R = T_move.rotation().compose(PoseRecord((0, 0, 0), orientation).pose3().rotation())
+        orientation = tuple(float(c) for c in quaternion_wxyz_from_rot(R))
+    position = tuple(float(c) for c in T_move.transformFrom(np.asarray(point.position)))
+    return replace(point, position=position, orientation_wxyz=orientation)
+
+
+def _moved_reading(cs, reading: Reading, T_old, T_new) -> Reading:
+    if not isinstance(reading, LaserReading):
+        return reading
+    T_planned_laser = cs.sensors[reading.sensor].T_planned_laser.pose3()
+    reflector = np.asarray(reading.reflector)
+    noise = np.asarray(reading.position) - T_planned_laser.transformTo(
+        T_old.transformFrom(reflector)
+    )
+    moved = T_planned_laser.transformTo(T_new.transformFrom(reflector)) + noise
+    return replace(reading, position=tuple(float(c) for c in moved))

@@ -1,0 +1,103 @@
+"""Calibrating a set: pick the readings, run an estimator, summarise the estimate.
+
+The tool layer between the estimators and the ``fusion calibrate`` command.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from fusion.calibration import CalibrationSet
+from fusion.errors import UsageError
+from fusion.estimators.base import Estimate
+from fusion.geometry import rpy_zyx_from_rot
+from fusion.sensors import build_models, load_robot
+
+ESTIMATORS = ("newton", "closed-form", "graph", "ekf")
+
+
+def estimate_set(
+    cs: CalibrationSet,
+    *,
+    estimator: str = "graph",
+    sensors: Sequence[str] | None = None,
+    robust: str = "none",
+) -> Estimate:
+    """Estimate ``T_planned_actual`` of a set with one estimator.
+
+    Args:
+        cs: the calibration set.
+        estimator: ``newton``, ``closed-form``, ``graph`` (default) or ``ekf``.
+        sensors: sensor instance names or types to use; all in the set when None.
+        robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
+    """
+    if estimator not in ESTIMATORS:
+        raise UsageError(
+            "unknown estimator",
+            path="--estimator",
+            value=estimator,
+            expected=f"one of {ESTIMATORS}",
+        )
+    if robust != "none" and estimator != "graph":
+        raise UsageError(
+            "robust losses are options of the graph estimator",
+            path="--robust",
+            value=robust,
+            expected="none, or --estimator graph",
+        )
+    models = build_models(cs, robot=load_robot(cs), sensors=sensors)
+    if estimator == "graph":
+        from fusion.estimators.graph import graph
+
+        return graph(models, robust=robust)
+    if estimator == "closed-form":
+        from fusion.estimators.closed_form import closed_form
+
+        return closed_form(models)
+    if estimator == "newton":
+        from fusion.estimators.newton import newton
+
+        return newton(models)
+    from fusion.estimators.ekf import ekf
+
+    return ekf(models)
+
+
+def summary(estimate: Estimate, cs: CalibrationSet) -> str:
+    """A short human summary: mm, degrees, 3-sigma bounds, residual RMS, outliers."""
+    T = estimate.T_planned_actual
+    R = T.rotation().matrix()
+    sigma_position = np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))
+    sigma_rotation = np.sqrt(np.diag(estimate.covariance[:3, :3]))
+    status = "converged" if estimate.converged else "NOT CONVERGED"
+    lines = [
+        f"{cs.name}: {estimate.estimator} ({', '.join(estimate.sensors)}), {status} after "
+        f"{estimate.iterations} iterations, {estimate.elapsed_s * 1e3:.1f} ms",
+        f"  position  {_vector(np.asarray(T.translation()) * 1e3, 3)} mm"
+        f"   3-sigma {_vector(3e3 * sigma_position, 3)} mm",
+        f"  rpy_zyx   {_vector(np.rad2deg(rpy_zyx_from_rot(T.rotation())), 4)} deg"
+        f"   3-sigma (body axes) {_vector(np.rad2deg(3 * sigma_rotation), 4)} deg",
+        "  residuals "
+        + ", ".join(
+            f"{name} {_rms(name, cs, stats.rms)} ({stats.n})"
+            for name, stats in estimate.residuals.items()
+        ),
+        f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
+    ]
+    if cs.truth is not None:
+        result = estimate.to_result(cs)
+        position_error, rotation_error = result.error_vs_truth
+        lines.append(f"  vs truth  {position_error * 1e3:.4f} mm, {rotation_error * 1e3:.4f} mrad")
+    return "\n".join(lines)
+
+
+def _vector(values: np.ndarray, decimals: int) -> str:
+    return "[" + ", ".join(f"{v:.{decimals}f}" for v in values) + "]"
+
+
+def _rms(sensor: str, cs: CalibrationSet, rms: float) -> str:
+    if cs.sensors[sensor].type == "camera":
+        return f"{rms:.3f} px"
+    return f"{rms * 1e3:.4f} mm"
