@@ -129,7 +129,12 @@ def residual_statistics(
 def _squared_unit_residuals(group: list[MeasurementModel], T: gtsam.Pose3) -> np.ndarray:
     """Squared residual components of one sensor's readings, vectorised where possible."""
     if all(isinstance(m, CameraMeasurement) for m in group):
-        return np.square(CameraBatch(group).residuals(T)[:, :2])
+        by_camera: dict[int, list[CameraMeasurement]] = defaultdict(list)
+        for m in group:
+            by_camera[id(m.camera)].append(m)
+        return np.concatenate(
+            [np.square(CameraBatch(ms).residuals(T)[:, :2]).ravel() for ms in by_camera.values()]
+        )
     if all(isinstance(m, LaserMeasurement | EncoderMeasurement) for m in group):
         # Their unit residual is the point-pair residual T p_actual - p_planned, or that
         # rotated into the laser frame: the same components' squares sum per reading.

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -64,13 +64,19 @@ GNC_WEIGHT_TOL = 1e-4
 NOISE_REEVALUATION_ANGLE = 1e-3
 
 
-@dataclass(frozen=True)
-class _Block:
-    """Factors of the graph and the reading indices behind each (several for a batch)."""
+@dataclass
+class _Factors:
+    """The graph, and for each factor the reading indices behind it (several for a batch)
+    and its dimension (kept as plain lists: building 10^4 factors must stay cheap)."""
 
-    factor: gtsam.NonlinearFactor
-    indices: tuple[int, ...]
-    dim: int
+    graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    indices: list[tuple[int, ...]] = field(default_factory=list)
+    dims: list[int] = field(default_factory=list)
+
+    def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...], dim: int) -> None:
+        self.graph.add(factor)
+        self.indices.append(indices)
+        self.dims.append(dim)
 
 
 def graph(
@@ -102,11 +108,11 @@ def graph(
         T_noise = T
         if robust == "gnc":
             T, steps, converged, weights = _gnc(models, T, max_iterations, relative_tolerance)
-            blocks = _blocks(models, T, robust)
-            factor_graph = _graph_of(_blocks(models, T, robust, weights))
+            factors = _factors(models, T, robust)
+            factor_graph = _factors(models, T, robust, weights).graph
         else:
-            blocks = _blocks(models, T_noise, robust)
-            factor_graph = _graph_of(blocks)
+            factors = _factors(models, T_noise, robust)
+            factor_graph = factors.graph
             T, steps, converged = _levenberg_marquardt(
                 factor_graph, T, max_iterations, relative_tolerance
             )
@@ -118,7 +124,7 @@ def graph(
     values = gtsam.Values()
     values.insert(KEY, T)
     covariance = _covariance(factor_graph, values, models)
-    outliers = _outliers(blocks, weights)
+    outliers = _outliers(factors, weights)
     return Estimate(
         estimator="graph",
         T_planned_actual=T,
@@ -130,41 +136,67 @@ def graph(
         outliers=outliers,
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
-        diagnostics={"robust": robust, "weights": _reading_weights(blocks, weights)},
+        diagnostics={"robust": robust, "weights": _reading_weights(factors, weights)},
     )
 
 
 # -- building the graph -------------------------------------------------------------------
 
 
-def _blocks(
+def _factors(
     models: Sequence[MeasurementModel], T: gtsam.Pose3, robust: str, weights=None
-) -> list[_Block]:
-    """One factor per reading (cameras batched when no robust loss); noise at T.
+) -> _Factors:
+    """One factor per reading, in the readings' order (cameras batched when no robust
+    loss); noise evaluated at T.
 
     ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
     """
-    per_reading = robust != "none"
-    blocks, cameras = [], {}
+    weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
+    points = [i for i, m in enumerate(models) if _is_point_factor(m) and weights[i] > 0]
+    sqrt_information = dict(
+        zip(points, _point_sqrt_information(models, points, T, weights), strict=True)
+    )
+    factors, cameras = _Factors(), {}
     for i, model in enumerate(models):
-        weight = 1.0 if weights is None else float(weights[i])
-        if weight <= 0:
+        if weights[i] <= 0:
             continue
-        if isinstance(model, EncoderMeasurement) and not model.has_orientation:
-            noise = _noise(model.covariance(T) / weight, robust)
-            factor = gtsam.GPSFactorArm(KEY, model.p_planned_grid, model.p_actual_tip, noise)
-        elif isinstance(model, LaserMeasurement):
+        if i in sqrt_information:
+            noise = _robust(gtsam.noiseModel.Gaussian.SqrtInformation(sqrt_information[i]), robust)
             pair = model.point_pair()
-            noise = _noise(model.covariance(T) / weight, robust)
             factor = gtsam.GPSFactorArm(KEY, pair.p_planned, pair.p_actual, noise)
-        elif isinstance(model, CameraMeasurement) and not per_reading:
+        elif isinstance(model, CameraMeasurement) and robust == "none":
             cameras.setdefault(id(model.camera), []).append(model)
             continue
         else:
-            factor = _custom_factor(model, _noise(model.covariance(T) / weight, robust))
-        blocks.append(_Block(factor, (model.index,), model.dim))
-    blocks += [_camera_batch_factor(CameraBatch(group), T) for group in cameras.values()]
-    return blocks
+            factor = _custom_factor(model, _noise(model.covariance(T) / weights[i], robust))
+        factors.add(factor, (model.index,), model.dim)
+    for group in cameras.values():
+        factors.add(*_camera_batch_factor(CameraBatch(group), T))
+    return factors
+
+
+def _is_point_factor(model: MeasurementModel) -> bool:
+    """Readings whose residual is ``GPSFactorArm``'s error ``T p_actual - p_planned``."""
+    if isinstance(model, EncoderMeasurement):
+        return not model.has_orientation
+    return isinstance(model, LaserMeasurement)
+
+
+def _point_sqrt_information(models, points: list[int], T: gtsam.Pose3, weights) -> np.ndarray:
+    """Upper-triangular square-root information (n, 3, 3) of the point factors, vectorised.
+
+    The planned-frame covariance of ``T p_actual - p_planned`` is ``R Sigma_actual R^T``:
+    the encoder model's covariance (:meth:`EncoderMeasurement.covariance`), and the laser's
+    isotropic one, which rotation leaves as it is.
+    """
+    if not points:
+        return np.zeros((0, 3, 3))
+    R = T.rotation().matrix()
+    Sigma_actual = np.array([models[i].point_pair().covariance_actual for i in points])
+    Sigma_planned = R @ Sigma_actual @ R.T / weights[points][:, None, None]
+    information = np.linalg.inv(Sigma_planned)
+    # chol(information) = L with L L^T = information; R_sqrt = L^T has R^T R = information.
+    return np.linalg.cholesky(information).transpose(0, 2, 1)
 
 
 def _noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
@@ -193,7 +225,7 @@ def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gts
     return gtsam.CustomFactor(noise, [KEY], error)
 
 
-def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3) -> _Block:
+def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3):
     """All readings of one camera as one whitened factor (noise fixed at T)."""
     whitening = np.linalg.inv(np.linalg.cholesky(batch.covariances(T)))
     n = len(batch)
@@ -207,17 +239,10 @@ def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3) -> _Block:
         return (whitening @ residuals[:, :, None]).reshape(3 * n)
 
     factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * n), [KEY], error)
-    return _Block(factor, tuple(m.index for m in batch.models), 3)
+    return factor, tuple(m.index for m in batch.models), 3 * n
 
 
 # -- solving ------------------------------------------------------------------------------
-
-
-def _graph_of(blocks: list[_Block]) -> gtsam.NonlinearFactorGraph:
-    factor_graph = gtsam.NonlinearFactorGraph()
-    for block in blocks:
-        factor_graph.add(block.factor)
-    return factor_graph
 
 
 def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
@@ -250,11 +275,11 @@ def _gnc(models, T, max_iterations, relative_tolerance):
     """
     from scipy.stats import chi2
 
-    unweighted = _blocks(models, T, "gnc")
-    thresholds = np.array([chi2.ppf(GNC_INLIER_PROBABILITY, b.dim) / 2 for b in unweighted])
+    unweighted = _factors(models, T, "gnc")
+    thresholds = chi2.ppf(GNC_INLIER_PROBABILITY, np.array(unweighted.dims)) / 2
     weights = np.ones(len(models))
     T, steps, converged = _levenberg_marquardt(
-        _graph_of(unweighted), T, max_iterations, relative_tolerance
+        unweighted.graph, T, max_iterations, relative_tolerance
     )
     costs = _factor_costs(unweighted, T)
     if np.all(costs <= thresholds):
@@ -263,7 +288,7 @@ def _gnc(models, T, max_iterations, relative_tolerance):
     for _ in range(GNC_MAX_STEPS):
         weights = _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
         T, inner, converged = _levenberg_marquardt(
-            _graph_of(_blocks(models, T, "gnc", weights)), T, max_iterations, relative_tolerance
+            _factors(models, T, "gnc", weights).graph, T, max_iterations, relative_tolerance
         )
         steps += inner
         if np.all((weights < GNC_WEIGHT_TOL) | (weights > 1 - GNC_WEIGHT_TOL)):
@@ -272,11 +297,11 @@ def _gnc(models, T, max_iterations, relative_tolerance):
     return T, steps, converged, _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
 
 
-def _factor_costs(blocks: list[_Block], T: gtsam.Pose3) -> np.ndarray:
+def _factor_costs(factors: _Factors, T: gtsam.Pose3) -> np.ndarray:
     """Each factor's cost ``0.5 |whitened error|^2`` at T."""
     values = gtsam.Values()
     values.insert(KEY, T)
-    return np.array([b.factor.error(values) for b in blocks])
+    return np.array([factors.graph.at(i).error(values) for i in range(factors.graph.size())])
 
 
 def _tls_weights(costs: np.ndarray, thresholds: np.ndarray, mu: float) -> np.ndarray:
@@ -315,20 +340,22 @@ def _covariance(factor_graph, values, models) -> np.ndarray:
     return 0.5 * (covariance + covariance.T)
 
 
-def _outliers(blocks: list[_Block], weights) -> tuple[int, ...]:
+def _outliers(factors: _Factors, weights) -> tuple[int, ...]:
     if weights is None:
         return ()
     return tuple(
         sorted(
             i
-            for block, w in zip(blocks, weights, strict=True)
+            for indices, w in zip(factors.indices, weights, strict=True)
             if w < OUTLIER_WEIGHT
-            for i in block.indices
+            for i in indices
         )
     )
 
 
-def _reading_weights(blocks: list[_Block], weights) -> dict[int, float]:
+def _reading_weights(factors: _Factors, weights) -> dict[int, float]:
     if weights is None:
         return {}
-    return {i: float(w) for block, w in zip(blocks, weights, strict=True) for i in block.indices}
+    return {
+        i: float(w) for indices, w in zip(factors.indices, weights, strict=True) for i in indices
+    }
