@@ -17,8 +17,8 @@ from scipy.stats import chi2
 
 from fusion.calibration import PoseRecord
 from fusion.errors import DegenerateGrid, UsageError
-from fusion.estimators import closed_form
 from fusion.estimators.base import fisher_information
+from fusion.estimators.closed_form import closed_form
 from fusion.estimators.ekf import PoseErrorStateEKF, ekf, gtsam_ekf, initial_state
 from fusion.geometry import local, retract
 from fusion.sensors import build_models

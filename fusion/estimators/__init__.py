@@ -1,0 +1,16 @@
+"""Estimators of the base error ``T_planned_actual``; all consume the same sensor models
+and return an :class:`Estimate`.
+
+- :func:`fusion.estimators.newton.newton` — the paper's Newton baseline (§3.1, eq. 4-6).
+- :func:`fusion.estimators.closed_form.closed_form` — weighted Horn/Umeyama on point pairs,
+  the global initializer of the others.
+- :func:`fusion.estimators.graph.graph` — the GTSAM factor graph (maximum likelihood,
+  robust losses, covariance from ``Marginals``).
+- :func:`fusion.estimators.ekf.ekf` — the EKF front-end (filterpy), one update per reading.
+
+The functions are not re-exported here: each shares its module's name.
+"""
+
+from fusion.estimators.base import Estimate
+
+__all__ = ["Estimate"]
