@@ -10,6 +10,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -127,10 +128,114 @@ def rows():
         )
 
 
+def scipy_least_squares(models, T0):
+    """Baseline: scipy's least_squares on the same whitened residuals and analytic Jacobians.
+
+    Parameterised as T = T0 Exp(x); the Jacobian is the models' (vectorised where the graph
+    vectorises: one CameraBatch per camera) times Exp's right Jacobian.
+    """
+    from scipy.optimize import least_squares
+
+    from fusion.sensors.camera import CameraBatch, CameraMeasurement
+
+    cameras = [m for m in models if isinstance(m, CameraMeasurement)]
+    others = [m for m in models if not isinstance(m, CameraMeasurement)]
+    batch = CameraBatch(cameras) if cameras else None
+    W_batch = np.linalg.inv(np.linalg.cholesky(batch.covariances(T0))) if batch else None
+    W_others = [m.whitening(T0) for m in others]
+
+    def pose(x):
+        return T0.compose(gtsam.Pose3.Expmap(x))
+
+    def fun(x):
+        T = pose(x)
+        parts = [W @ m.residual(T) for W, m in zip(W_others, others, strict=True)]
+        if batch:
+            parts.append((W_batch @ batch.residuals(T)[:, :, None]).ravel())
+        return np.concatenate(parts)
+
+    def jac(x):
+        T = pose(x)
+        parts = [W @ m.jacobian(T) for W, m in zip(W_others, others, strict=True)]
+        if batch:
+            parts.append((W_batch @ batch.residuals_and_jacobians(T)[1]).reshape(-1, 6))
+        return np.vstack(parts) @ gtsam.Pose3.ExpmapDerivative(x)
+
+    result = least_squares(fun, np.zeros(6), jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    return pose(result.x)
+
+
+def estimator_rows():
+    from fusion.estimators.closed_form import closed_form, horn, point_pairs, stack_pairs
+    from fusion.estimators.ekf import ekf
+    from fusion.estimators.graph import graph
+    from fusion.estimators.newton import newton
+    from fusion.simulate import GridLayout
+
+    cs = simulate(preset("paper-experiment")).calibration_set
+    models = build_models(cs)
+    T0 = closed_form(models).T_planned_actual
+    yield (
+        "graph, N=50 fused (112 readings)",
+        median_seconds(lambda: graph(models)),
+        (
+            "scipy least_squares (lm)",
+            median_seconds(lambda: scipy_least_squares(models, T0)),
+        ),
+    )
+    _, pairs = point_pairs(models)
+    a, b, c = stack_pairs(pairs)
+    w = 3.0 / np.trace(c, axis1=1, axis2=2)
+    yield "closed form pose, N=50 (Horn/Umeyama)", median_seconds(lambda: horn(a, b, w)), None
+    yield (
+        "closed form Estimate (+ covariance, stats)",
+        median_seconds(lambda: closed_form(models)),
+        None,
+    )
+    yield "newton, N=50 (paper, beta=0.75)", median_seconds(lambda: newton(models)), None
+    updates = max(len(models) - 3, 1)
+    yield "ekf, per update (N=50 fused)", median_seconds(lambda: ekf(models)) / updates, None
+    for n_side in (45, 100):
+        config = replace(
+            preset("paper-experiment"),
+            grid=GridLayout(rows=n_side, cols=n_side, spacing=(0.1 / n_side, 0.2 / n_side)),
+            camera=None,
+        )
+        big = build_models(simulate(config).calibration_set)
+        T0 = closed_form(big).T_planned_actual
+        n_points = n_side * n_side
+        yield (
+            f"graph, N={n_points} (encoders + laser)",
+            median_seconds(lambda big=big: graph(big), repeat=3),
+            (
+                "scipy least_squares (lm)",
+                median_seconds(lambda big=big, T0=T0: scipy_least_squares(big, T0), repeat=3),
+            ),
+        )
+    yield "fusion calibrate, cold process, N=50", _cold_calibrate(), None
+
+
+def _cold_calibrate() -> float:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = datasets_dir() / "paper-experiment.json"
+    script = Path(sys.executable).with_name("fusion")
+    samples = []
+    for _ in range(3):
+        start = time.perf_counter()
+        subprocess.run([str(script), "calibrate", str(path)], check=True, capture_output=True)
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
 def main() -> None:
     print(f"{'operation':42s} {'median':>12s}   {'baseline':28s} {'median':>12s} {'ratio':>7s}")
     print("-" * 107)
-    for name, ours, baseline in rows():
+    from itertools import chain
+
+    for name, ours, baseline in chain(rows(), estimator_rows()):
         line = f"{name:42s} {_fmt(ours):>12s}"
         if baseline:
             label, theirs = baseline

@@ -258,7 +258,8 @@ def _with_sensors(config, sensors: str | None):
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (2 for bad input, one line on stderr)."""
     try:
-        app(args=argv, prog_name="fusion", standalone_mode=False)
+        # Non-standalone click returns a command's typer.Exit code instead of raising it.
+        code = app(args=argv, prog_name="fusion", standalone_mode=False)
     except FusionError as exc:
         print(f"fusion: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -274,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             exc.show()
             return exc.exit_code
         raise
-    return 0
+    return code if isinstance(code, int) else 0
 
 
 if __name__ == "__main__":

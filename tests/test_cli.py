@@ -128,3 +128,87 @@ def test_console_script_exits_2_with_one_line(tmp_path):
     result = subprocess.run([*args, "validate", str(bad)], capture_output=True, text=True)
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "version" in result.stderr
+
+
+# -- fusion calibrate ------------------------------------------------------------------
+
+DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-experiment.json"
+
+
+@pytest.mark.parametrize("estimator", ["graph", "closed-form", "newton", "ekf"])
+def test_calibrate_writes_a_result_that_follows_the_format(estimator, tmp_path, capsys):
+    out = tmp_path / "result.json"
+    code, stdout, err = run(
+        ["calibrate", str(DATASET), "--estimator", estimator, "-o", str(out)], capsys
+    )
+    assert code == 0, err
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "calibration-result" and doc["estimator"] == estimator
+    assert doc["sensors"] == ["encoders", "camera", "laser"]
+    np.testing.assert_allclose(
+        doc["T_planned_actual"]["position"], [-0.0118, -0.0577, 0.0026], atol=5e-4
+    )
+    assert np.linalg.eigvalsh(np.array(doc["covariance"])).min() > 0
+    assert doc["error_vs_truth"]["position"] < 1e-3
+    assert "mm" in stdout and "3-sigma" in stdout and "vs truth" in stdout
+
+
+def test_calibrate_several_sets_into_a_folder(tmp_path, capsys):
+    other = tmp_path / "copy" / "second.json"
+    other.parent.mkdir()
+    shutil.copy(DATASET, other)
+    code, _, err = run(
+        ["calibrate", str(DATASET), str(other), "-o", str(tmp_path / "results")], capsys
+    )
+    assert code == 0, err
+    names = sorted(p.name for p in (tmp_path / "results").iterdir())
+    assert names == ["paper-experiment.result.json", "second.result.json"]
+
+
+def test_calibrate_with_a_sensor_subset(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    code, stdout, _ = run(
+        ["calibrate", str(DATASET), "--sensors", "laser,encoders", "-o", str(out)], capsys
+    )
+    assert code == 0
+    assert json.loads(out.read_text())["sensors"] == ["encoders", "laser"]
+    assert "camera" not in stdout
+
+
+def test_calibrate_exit_3_when_not_converged_and_still_writes(tmp_path, capsys, monkeypatch):
+    from dataclasses import replace
+
+    import fusion.calibrate as calibrate_module
+
+    real = calibrate_module.estimate_set
+    monkeypatch.setattr(
+        calibrate_module, "estimate_set", lambda *a, **k: replace(real(*a, **k), converged=False)
+    )
+    out = tmp_path / "r.json"
+    code, stdout, _ = run(["calibrate", str(DATASET), "-o", str(out)], capsys)
+    assert code == 3
+    assert json.loads(out.read_text())["converged"] is False
+    assert "NOT CONVERGED" in stdout
+
+
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [
+        (["--estimator", "kalman"], "--estimator"),
+        (["--robust", "tukey"], "--robust"),
+        (["--estimator", "ekf", "--robust", "huber"], "graph"),
+        (["--sensors", "sonar"], "sonar"),
+    ],
+)
+def test_calibrate_bad_options_are_one_line_exit_2(extra, fragment, capsys):
+    code, _, err = run(["calibrate", str(DATASET), *extra], capsys)
+    assert code == 2 and err.count("\n") == 1 and fragment in err
+
+
+def test_calibrate_refuses_to_overwrite_its_input(tmp_path, capsys):
+    target = tmp_path / "set.json"
+    shutil.copy(DATASET, target)
+    before = target.read_bytes()
+    code, _, err = run(["calibrate", str(target), "-o", str(target)], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert target.read_bytes() == before

@@ -313,8 +313,8 @@ class CameraBatch:
         R = T_planned_actual.rotation().matrix()
         p_actual = (self.p_planned_grid - T_planned_actual.translation()) @ R
         p_camera = (p_actual - self._t_actual_camera) @ self._R_camera_actual.T
-        bad = np.flatnonzero(p_camera[:, 2] <= 0)
-        if bad.size:
+        if not (p_camera[:, 2] > 0).all():
+            bad = np.flatnonzero(~(p_camera[:, 2] > 0))
             model = self.models[bad[0]]
             raise CheiralityError(
                 f"grid point {model.label()} is behind camera '{model.sensor}' "
@@ -335,8 +335,13 @@ class CameraBatch:
     def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Predicted minus measured ``[u, v, z]``, shape (n, 3)."""
         _, p_camera = self._points(T_planned_actual)
-        pixels, _ = self._project(p_camera)
-        return np.column_stack([pixels, p_camera[:, 2]]) - self.measured
+        return self._residuals(p_camera, self._project(p_camera)[0])
+
+    def _residuals(self, p_camera: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+        residuals = np.empty((len(p_camera), 3))
+        residuals[:, :2] = pixels
+        residuals[:, 2] = p_camera[:, 2]
+        return residuals - self.measured
 
     def residuals_and_jacobians(
         self, T_planned_actual: gtsam.Pose3
@@ -344,13 +349,15 @@ class CameraBatch:
         """Residuals (n, 3) and their Jacobians (n, 3, 6) over ``[omega, v]``."""
         p_actual, p_camera = self._points(T_planned_actual)
         pixels, d_pixel = self._project(p_camera)
-        residuals = np.column_stack([pixels, p_camera[:, 2]]) - self.measured
+        residuals = self._residuals(p_camera, pixels)
         # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
         d_p_actual = np.zeros((len(self), 3, 6))
         d_p_actual[:, :, :3] = skew_rows(p_actual)
         d_p_actual[:, :, 3:] = -np.eye(3)
         d_p_camera = self._R_camera_actual @ d_p_actual
-        jacobians = np.concatenate([d_pixel @ d_p_camera, d_p_camera[:, 2:3]], axis=1)
+        jacobians = np.empty((len(self), 3, 6))
+        jacobians[:, :2] = d_pixel @ d_p_camera
+        jacobians[:, 2] = d_p_camera[:, 2]
         return residuals, jacobians
 
     def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:

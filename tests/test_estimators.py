@@ -1,0 +1,245 @@
+"""Estimators against simulated truth: agreement, efficiency, consistency, robustness."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from fusion.calibration import PoseRecord
+from fusion.errors import DegenerateGrid
+from fusion.estimators.base import fisher_information
+from fusion.estimators.closed_form import closed_form
+from fusion.estimators.ekf import ekf
+from fusion.estimators.graph import graph
+from fusion.estimators.newton import newton
+from fusion.geometry import pose_from_rpy_zyx
+from fusion.sensors import build_models
+from fusion.simulate import (
+    ZEBRA_ZERO_HOME,
+    GridLayout,
+    LaserSetup,
+    Outliers,
+    SimulationConfig,
+    preset,
+    random_misplacements,
+    relocate,
+    simulate,
+)
+
+DATA = Path(__file__).parent / "data"
+ESTIMATORS = {
+    # the paper's beta = 0.75 contracts the error by 4x per step: ask for a tight stop
+    "newton": lambda models: newton(models, tol=1e-12),
+    "closed-form": closed_form,
+    "graph": graph,
+    "ekf": ekf,
+}
+
+
+def scara_config(**changes) -> SimulationConfig:
+    return replace(
+        SimulationConfig(
+            urdf="scara6.urdf",
+            tip_frame="probe_tip",
+            joint_names=("lift", "base_yaw", "flange_roll", "arm_yaw", "wrist_b", "wrist_a"),
+            grid=GridLayout(rows=4, cols=5, centre=(0.4, 0, 0.1), spacing=(0.03, 0.03)),
+            T_planned_actual=PoseRecord.from_pose3(
+                pose_from_rpy_zyx([0.03, -0.05, 0.01], [-0.4, 0.05, -0.03])
+            ),
+            seed=3,
+        ),
+        **changes,
+    )
+
+
+NOISE_FREE = {
+    "zebra-experiment": lambda: simulate(replace(preset("paper-experiment"), noise_scale=0.0)),
+    "zebra-simulation-orientations": lambda: simulate(preset("paper-simulation")),
+    "scara6": lambda: simulate(scara_config(noise_scale=0.0), base_dir=DATA),
+    "scara6-orientations": lambda: simulate(
+        scara_config(noise_scale=0.0, grid=replace(scara_config().grid, orientations=True)),
+        base_dir=DATA,
+    ),
+}
+
+
+def tangent_error(T_est: gtsam.Pose3, T_true: gtsam.Pose3) -> np.ndarray:
+    return gtsam.Pose3.Logmap(T_est.between(T_true))
+
+
+@pytest.mark.parametrize("scenario", NOISE_FREE)
+def test_every_estimator_recovers_noise_free_truth_and_they_agree(scenario):
+    cs = NOISE_FREE[scenario]().calibration_set
+    models = build_models(cs)
+    T_true = cs.truth.pose3()
+    estimates = {name: fn(models) for name, fn in ESTIMATORS.items()}
+    for name, estimate in estimates.items():
+        assert estimate.converged, name
+        assert np.abs(tangent_error(estimate.T_planned_actual, T_true)).max() <= 1e-9, name
+    reference = estimates["graph"].T_planned_actual
+    for name, estimate in estimates.items():
+        assert np.abs(tangent_error(estimate.T_planned_actual, reference)).max() <= 1e-9, name
+
+
+def monte_carlo(n_seeds: int, sensors=None, estimator=graph):
+    errors, nees, crlb = [], [], None
+    for seed in range(n_seeds):
+        cs = simulate(replace(preset("paper-experiment"), seed=1000 + seed)).calibration_set
+        models = build_models(cs, sensors=sensors)
+        T_true = cs.truth.pose3()
+        if crlb is None:  # the geometry is the same for every seed; noise differs
+            crlb = np.linalg.inv(fisher_information(models, T_true))
+        estimate = estimator(models)
+        errors.append(estimate.error_to(T_true))
+        nees.append(estimate.nees(T_true))
+    return np.array(errors), np.array(nees), crlb
+
+
+@pytest.fixture(scope="module")
+def fused_monte_carlo():
+    return monte_carlo(200)
+
+
+def test_graph_is_efficient_per_axis(fused_monte_carlo):
+    errors, _, crlb = fused_monte_carlo
+    rmse = np.sqrt(np.mean(errors**2, axis=0))
+    bound = np.sqrt(np.diag(crlb))
+    assert np.all(rmse <= 1.1 * bound), rmse / bound
+    assert np.all(rmse >= 0.8 * bound), rmse / bound  # and the bound is a real bound
+
+
+def test_graph_covariance_is_consistent(fused_monte_carlo):
+    _, nees, _ = fused_monte_carlo
+    assert 5.4 <= np.mean(nees) <= 6.6
+
+
+def test_fusion_beats_every_single_sensor():
+    fused, _, _ = monte_carlo(40)
+    fused_mse = np.mean(np.sum(fused**2, axis=1))
+    for sensor in ("encoders", "camera", "laser"):
+        single, _, _ = monte_carlo(40, sensors=[sensor])
+        assert fused_mse < np.mean(np.sum(single**2, axis=1)), sensor
+
+
+def test_graph_converges_from_any_misplacement():
+    """1000 misplacements, rotations up to 180 deg, translations up to 0.5 m."""
+    config = replace(
+        preset("paper-experiment"),
+        T_planned_actual=PoseRecord((0.0, 0.0, 0.0)),
+        grid=replace(preset("paper-experiment").grid, relative_to="actual"),
+        seed=77,
+    )
+    cs = simulate(config).calibration_set
+    worst = 0.0
+    for T_true in random_misplacements(1000, seed=5, max_angle=np.pi, max_translation=0.5):
+        moved = relocate(cs, T_true)
+        estimate = graph(build_models(moved))
+        assert estimate.converged
+        worst = max(worst, estimate.nees(T_true))
+    assert worst < 40  # chi-square(6) beyond 40 has probability 3e-7: no false minimum
+
+
+def test_relocate_is_the_same_as_simulating_again():
+    base = replace(
+        preset("paper-experiment"),
+        T_planned_actual=PoseRecord((0.0, 0.0, 0.0)),
+        grid=GridLayout(rows=2, cols=3, relative_to="actual"),
+        noise_scale=0.0,
+    )
+    T_new = pose_from_rpy_zyx([0.2, -0.3, 0.1], [2.0, -0.5, 1.0])
+    moved = relocate(simulate(base).calibration_set, T_new)
+    direct = simulate(replace(base, T_planned_actual=PoseRecord.from_pose3(T_new))).calibration_set
+    for a, b in zip(moved.grid, direct.grid, strict=True):
+        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
+    for a, b in zip(moved.measurements, direct.measurements, strict=True):
+        for name in ("joints", "pixel", "position"):
+            if getattr(a, name, None) is not None:
+                np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-9)
+
+
+def test_gnc_rejects_gross_outliers():
+    flagged = injected = false_flags = clean_readings = 0
+    gnc_sq, clean_sq = [], []
+    for seed in range(12):
+        config = replace(preset("paper-experiment"), seed=seed)
+        dirty = simulate(replace(config, outliers=Outliers(0.2)))
+        models = build_models(dirty.calibration_set)
+        T_true = dirty.calibration_set.truth.pose3()
+        estimate = graph(models, robust="gnc")
+        truth_outliers = set(dirty.outliers)
+        found = set(estimate.outliers)
+        injected += len(truth_outliers)
+        flagged += len(found & truth_outliers)
+        false_flags += len(found - truth_outliers)
+        clean_readings += len(models) - len(truth_outliers)
+        gnc_sq.append(np.sum(estimate.error_to(T_true) ** 2))
+        clean = graph(build_models(simulate(config).calibration_set))
+        clean_sq.append(np.sum(clean.error_to(T_true) ** 2))
+    assert flagged >= 0.95 * injected
+    assert false_flags <= 0.02 * clean_readings
+    assert np.sqrt(np.mean(gnc_sq)) <= 1.5 * np.sqrt(np.mean(clean_sq))
+
+
+def test_without_a_robust_loss_outliers_ruin_the_estimate():
+    """The outlier test above would be meaningless if outliers did no harm."""
+    dirty = simulate(replace(preset("paper-experiment"), outliers=Outliers(0.2), seed=1))
+    estimate = graph(build_models(dirty.calibration_set))
+    assert estimate.nees(dirty.calibration_set.truth.pose3()) > 100
+
+
+@pytest.mark.parametrize("name", ["closed-form", "graph", "newton", "ekf"])
+def test_a_collinear_grid_is_a_named_error(name):
+    config = replace(
+        preset("paper-experiment"), grid=GridLayout(rows=1, cols=6), camera=None, laser=None
+    )
+    models = build_models(simulate(config).calibration_set)
+    with pytest.raises(DegenerateGrid, match=r"collinear|cannot determine"):
+        ESTIMATORS[name](models)
+
+
+@pytest.mark.parametrize("name", ["closed-form", "graph", "newton", "ekf"])
+def test_laser_with_one_reflector_cannot_determine_the_pose(name):
+    config = replace(
+        preset("paper-experiment"),
+        encoder_sigma=None,
+        camera=None,
+        laser=LaserSetup(reflectors=((0.1, 0.1, 0.02),), repeats=5),
+    )
+    models = build_models(simulate(config).calibration_set)
+    with pytest.raises(DegenerateGrid):
+        ESTIMATORS[name](models)
+
+
+def test_too_few_points_is_a_named_error():
+    config = replace(
+        preset("paper-experiment"), grid=GridLayout(rows=1, cols=2), camera=None, laser=None
+    )
+    with pytest.raises(DegenerateGrid, match="at least 3"):
+        closed_form(build_models(simulate(config).calibration_set))
+
+
+def test_graph_history_starts_at_the_closed_form_and_ends_at_the_estimate():
+    models = build_models(simulate(preset("paper-experiment")).calibration_set)
+    estimate = graph(models)
+    assert estimate.history[0].equals(closed_form(models).T_planned_actual, 1e-12)
+    assert estimate.history[-1].equals(estimate.T_planned_actual, 1e-15)
+
+
+def test_reported_residuals_match_the_models():
+    cs = simulate(preset("paper-experiment")).calibration_set
+    models = build_models(cs)
+    estimate = graph(models)
+    T = estimate.T_planned_actual
+    for sensor, stats in estimate.residuals.items():
+        chosen = [m for m in models if m.sensor == sensor]
+        expected = np.sqrt(np.mean(np.concatenate([m.unit_residual(T) ** 2 for m in chosen])))
+        assert stats.n == len(chosen)
+        assert stats.rms == pytest.approx(expected, rel=1e-9)
+
+
+def test_zebra_home_is_used_by_the_presets():
+    assert preset("paper-experiment").q_home == ZEBRA_ZERO_HOME
