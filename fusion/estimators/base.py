@@ -110,20 +110,36 @@ def _history_entry(T: gtsam.Pose3) -> HistoryEntry:
 
 
 def residual_statistics(
-    models: Sequence[MeasurementModel], T: gtsam.Pose3, exclude: Sequence[int] = ()
+    models: Sequence[MeasurementModel],
+    T: gtsam.Pose3,
+    exclude: Sequence[int] = (),
+    batches: Sequence[CameraBatch] = (),
 ) -> dict[str, SensorResiduals]:
-    """Per sensor instance: readings used and RMS of their residuals in the sensor's unit."""
+    """Per sensor instance: readings used and RMS of their residuals in the sensor's unit.
+
+    ``batches`` are camera batches the caller already holds (reused, not rebuilt); each
+    covers all readings of its camera, none of them excluded.
+    """
     skip = set(exclude)
+    in_batches = {id(m) for batch in batches for m in batch.models}
     groups: dict[str, list[MeasurementModel]] = defaultdict(list)
     for model in models:
-        if model.index not in skip:
+        if model.index not in skip and id(model) not in in_batches:
             groups[model.sensor].append(model)
-    return {
+    statistics = {}
+    for batch in batches:
+        squares = np.square(batch.residuals(T)[:, :2])
+        statistics[batch.models[0].sensor] = SensorResiduals(
+            len(batch), float(np.sqrt(np.mean(squares)))
+        )
+    statistics |= {
         sensor: SensorResiduals(
             len(group), float(np.sqrt(np.mean(_squared_unit_residuals(group, T))))
         )
         for sensor, group in groups.items()
     }
+    order = {sensor: i for i, sensor in enumerate(dict.fromkeys(m.sensor for m in models))}
+    return dict(sorted(statistics.items(), key=lambda item: order[item[0]]))
 
 
 def _squared_unit_residuals(group: list[MeasurementModel], T: gtsam.Pose3) -> np.ndarray:

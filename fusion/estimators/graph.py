@@ -72,6 +72,7 @@ class _Factors:
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
     indices: list[tuple[int, ...]] = field(default_factory=list)
     dims: list[int] = field(default_factory=list)
+    batches: list[CameraBatch] = field(default_factory=list)
 
     def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...], dim: int) -> None:
         self.graph.add(factor)
@@ -132,7 +133,7 @@ def graph(
         converged=converged,
         iterations=iterations,
         history=tuple(history),
-        residuals=residual_statistics(models, T, exclude=outliers),
+        residuals=residual_statistics(models, T, exclude=outliers, batches=factors.batches),
         outliers=outliers,
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
@@ -170,8 +171,9 @@ def _factors(
         else:
             factor = _custom_factor(model, _noise(model.covariance(T) / weights[i], robust))
         factors.add(factor, (model.index,), model.dim)
-    for group in cameras.values():
-        factors.add(*_camera_batch_factor(CameraBatch(group), T))
+    factors.batches = [CameraBatch(group) for group in cameras.values()]
+    for batch in factors.batches:
+        factors.add(*_camera_batch_factor(batch, T))
     return factors
 
 
@@ -333,11 +335,17 @@ def _robust_weights(factor_graph, T: gtsam.Pose3, robust: str) -> np.ndarray:
 
 
 def _covariance(factor_graph, values, models) -> np.ndarray:
-    linear = factor_graph.linearize(values)
-    information, _ = linear.hessian()
-    check_observable(information, models, what="the readings")
-    covariance = gtsam.Marginals(factor_graph, values).marginalCovariance(KEY)
-    return 0.5 * (covariance + covariance.T)
+    """GTSAM's marginal covariance, or DegenerateGrid when the readings leave a direction
+    open (Marginals then fails, or returns a covariance whose inverse is singular)."""
+    try:
+        covariance = gtsam.Marginals(factor_graph, values).marginalCovariance(KEY)
+    except RuntimeError:
+        information, _ = factor_graph.linearize(values).hessian()
+        check_observable(information, models, what="the readings")
+        raise
+    covariance = 0.5 * (covariance + covariance.T)
+    check_observable(np.linalg.inv(covariance), models, what="the readings")
+    return covariance
 
 
 def _outliers(factors: _Factors, weights) -> tuple[int, ...]:

@@ -224,6 +224,7 @@ class CameraMeasurement(MeasurementModel):
         self.pixel = np.asarray(pixel, dtype=float)
         self.area = float(area)
         self.depth = camera.depth_from_area(area)
+        self._measured = np.array([*self.pixel, self.depth])
         self.p_planned_grid = np.asarray(p_planned_grid, dtype=float)
         self.survey_sigma = float(survey_sigma)
 
@@ -234,7 +235,7 @@ class CameraMeasurement(MeasurementModel):
     @property
     def measured(self) -> np.ndarray:
         """``[u, v, z]`` as measured [px, px, m]."""
-        return np.array([*self.pixel, self.depth])
+        return self._measured
 
     @property
     def _batch(self) -> CameraBatch:
