@@ -169,7 +169,7 @@ def estimator_rows():
     from fusion.estimators.closed_form import closed_form, horn, point_pairs, stack_pairs
     from fusion.estimators.ekf import ekf
     from fusion.estimators.graph import graph
-    from fusion.estimators.newton import newton
+    from fusion.estimators.newton import iterate, newton
     from fusion.simulate import GridLayout
 
     cs = simulate(preset("paper-experiment")).calibration_set
@@ -193,8 +193,21 @@ def estimator_rows():
         None,
     )
     yield "newton, N=50 (paper, beta=0.75)", median_seconds(lambda: newton(models)), None
-    updates = max(len(models) - 3, 1)
-    yield "ekf, per update (N=50 fused)", median_seconds(lambda: ekf(models)) / updates, None
+    yield "newton core iterations (eq. 6 on stacked pairs)", median_seconds(
+        lambda: iterate(a, b, np.zeros(6))
+    ), None
+    from fusion.estimators.ekf import PoseErrorStateEKF
+
+    for sensor in ("encoders", "camera", "laser"):
+        model = next(m for m in models if m.sensor == sensor)
+        filt = PoseErrorStateEKF(T0, 1e-4 * np.eye(6), process_sigma=np.full(6, 1e-6))
+
+        def step(filt=filt, model=model):
+            filt.predict()
+            filt.update(model)
+
+        yield f"ekf predict + update ({sensor})", median_seconds(step), None
+    yield "ekf, whole N=50 run (incl. initialisation)", median_seconds(lambda: ekf(models)), None
     for n_side in (45, 100):
         config = replace(
             preset("paper-experiment"),
