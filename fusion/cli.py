@@ -94,6 +94,48 @@ def calibrate(
         raise typer.Exit(EXIT_NOT_CONVERGED)
 
 
+@app.command()
+def stream(
+    set_path: Annotated[
+        Path, typer.Option("--set", help="The calibration set describing the site.")
+    ],
+    state: Annotated[
+        Path | None,
+        typer.Option(
+            help="Filter state file: restored at start if it exists, saved after every line "
+            "(atomically), so a killed run resumes at line lines_done + 1 of the stream."
+        ),
+    ] = None,
+    gate: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Chi-square gate probability per update.")
+    ] = 0.999,
+    output: Annotated[
+        Path | None,
+        typer.Option("-o", "--output", help="Calibration result written at end of input."),
+    ] = None,
+) -> None:
+    """Online EKF: read measurement JSON lines from stdin, write one estimate line each.
+
+    Each input line is a measurement object of the calibration-set format, optionally
+    with a time stamp "t" [s]. Each output line (flushed at once) has the line number,
+    status (buffered, initialised, fused, rejected), NIS, and the estimate: position [m],
+    rpy_zyx [rad] and the covariance diagonal over [omega, v]. A bad line gives one error
+    line on stderr and changes nothing. At end of input the result is written to -o.
+    """
+    from fusion.io import read_calibration_set, write_calibration_result
+    from fusion.online import OnlineCalibrator
+    from fusion.streaming import run_stream
+
+    cs = read_calibration_set(set_path)
+    if state is not None and state.exists():
+        calibrator = OnlineCalibrator.load(state, cs)
+    else:
+        calibrator = OnlineCalibrator(cs, gate_probability=gate)
+    estimate = run_stream(calibrator, sys.stdin, sys.stdout, sys.stderr, state=state)
+    if output is not None:
+        write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
+
+
 def _result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
     if output is None:
         return [None] * len(sets)

@@ -170,6 +170,23 @@ def _object_from_pairs(pairs: list[tuple[str, Any]]) -> _JSONObject:
     return obj
 
 
+def parse_json(text: str, *, file: str | Path | None = None) -> Any:
+    """A JSON document from text, remembering duplicate keys for validation.
+
+    Raises:
+        SetFormatError: the text is not JSON.
+    """
+    try:
+        return json.loads(text, object_pairs_hook=_object_from_pairs)
+    except json.JSONDecodeError as exc:
+        problem = f"malformed JSON at column {exc.colno}: {exc.msg}"
+        raise SetFormatError(problem, file=file, show_value=False, expected="valid JSON") from None
+    except (ValueError, RecursionError) as exc:
+        raise SetFormatError(
+            f"malformed JSON ({exc})", file=file, show_value=False, expected="valid JSON"
+        ) from None
+
+
 def _load_json(path: Path) -> Any:
     """The JSON document in ``path``; the file is only read, never modified."""
     try:
@@ -619,6 +636,35 @@ def _readings(
         spec = sensors[obj["sensor"]]
         readings.append(_READING_BUILDERS[spec.type](obj, ("measurements", i), spec, ctx))
     return tuple(readings)
+
+
+def reading_from_dict(
+    obj: Any, cs: CalibrationSet, *, file: str | Path | None = None, index: int = 0
+) -> Reading:
+    """One measurement object of the set format, validated against a set's sensors and grid.
+
+    For measurements that arrive one at a time (``fusion stream``): the same checks as a
+    set's ``measurements[index]``, with errors naming ``file`` and that path.
+
+    Raises:
+        SetFormatError: the object is not a valid measurement of this set.
+    """
+    parts: Parts = ("measurements", index)
+    if not isinstance(obj, dict):
+        raise _error("a measurement must be an object", file, parts, obj, "a JSON object")
+    _check_values(obj, file)
+    sensors = {name: {"type": spec.type} for name, spec in cs.sensors.items()}
+    if "sensor" not in obj:
+        raise _error("missing field", file, (*parts, "sensor"), None, "the sensor's name")
+    _check_reading_keys(obj, parts, sensors, file)
+    ctx = _Context(file, cs.base_dir, cs.robot.joint_names, frozenset(p.id for p in cs.grid))
+    spec = cs.sensors[obj["sensor"]]
+    return _READING_BUILDERS[spec.type](obj, parts, spec, ctx)
+
+
+def reading_to_dict(reading: Reading) -> dict[str, Any]:
+    """A reading as the set format's measurement object (paths as they are)."""
+    return _reading_to_dict(reading, None, None)
 
 
 def _check_cheirality(cs: CalibrationSet, file: str | Path | None) -> None:

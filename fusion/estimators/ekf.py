@@ -403,8 +403,12 @@ def initial_state(
     prior: tuple[gtsam.Pose3, np.ndarray] | None = None,
     init_points: InitPoints = "auto",
     gate_probability: float | None = 0.999,
-) -> InitialState:
+    complete: bool = True,
+) -> InitialState | None:
     """The filter's start: the prior, or the closed form on a prefix of point pairs.
+
+    ``complete=False`` says more readings may follow (a stream): the last reading is then
+    not the end of the set, and None means "not yet" instead of an error.
 
     Point-pair readings are taken in recording order until their information fixes
     every rotation direction to :data:`INIT_MAX_ROTATION_SIGMA` (``"auto"``) or until
@@ -439,7 +443,7 @@ def initial_state(
         information += _pair_information(candidate[1])
         if fixed is not None and count < fixed:
             continue
-        last = fixed is not None or count == len(candidates)
+        last = fixed is not None or (complete and count == len(candidates))
         while len(active) >= 3 and (last or _rotation_fixed(information)):
             try:
                 fit = _fit(active)
@@ -461,6 +465,8 @@ def initial_state(
             information -= _pair_information(rejected[-1][1])
         if fixed is not None:
             break
+    if not complete:
+        return None
     raise DegenerateGrid(
         "the point-pair readings cannot initialise the filter",
         value=[m.label() for _, m in active[:6]],

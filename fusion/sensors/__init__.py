@@ -32,7 +32,9 @@ __all__ = [
     "MeasurementModel",
     "PointPair",
     "build_models",
+    "cameras_of",
     "load_robot",
+    "model_of",
 ]
 
 
@@ -56,14 +58,31 @@ def build_models(
     """
     keep = _sensor_filter(cs, sensors)
     robot = robot if robot is not None else load_robot(cs)
-    cameras = {
-        name: Camera.from_spec(spec) for name, spec in cs.sensors.items() if spec.type == "camera"
-    }
+    cameras = cameras_of(cs)
     models = []
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
-            models.append(_model(cs, robot, cameras, index, reading))
+            models.append(model_of(cs, reading, index, robot=robot, cameras=cameras))
     return models
+
+
+def cameras_of(cs: CalibrationSet) -> dict[str, Camera]:
+    """The set's cameras by sensor name."""
+    return {
+        name: Camera.from_spec(spec) for name, spec in cs.sensors.items() if spec.type == "camera"
+    }
+
+
+def model_of(
+    cs: CalibrationSet,
+    reading: Reading,
+    index: int,
+    *,
+    robot: Robot,
+    cameras: dict[str, Camera],
+) -> MeasurementModel:
+    """The model of one reading of the set (index: its place in the measurements)."""
+    return _model(cs, robot, cameras, index, reading)
 
 
 def _sensor_filter(cs: CalibrationSet, sensors: Iterable[str] | None) -> set[str]:

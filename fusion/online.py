@@ -1,0 +1,329 @@
+"""The online calibrator: EKF updates one measurement at a time, with a durable state.
+
+Built from a calibration set's robot, grid and sensor description (its measurements
+are not used), it takes readings as they arrive on site and returns the improving
+estimate after each. It runs exactly the batch EKF of :mod:`fusion.estimators.ekf`:
+readings are buffered until a prefix of them initialises the filter by the closed
+form (the same prefix the batch filter would take), then each is one predict + gated
+update. Streaming a set's readings therefore ends at the batch EKF's estimate.
+
+The complete filter state (nominal pose as a matrix, covariance, the readings still
+buffered for initialisation, the update log) is saved as JSON with exact float
+round trips, so a process killed at any point resumes where its last save left it.
+
+State file (``format: "fusion-online-state"``, version 1): ``set`` (the set's name),
+``gate_probability``, ``process_sigma``, ``readings_seen`` (readings taken into the
+filter's sequence, buffered or fused; the next reading's index), ``lines_done`` (input
+lines a stream has consumed: resume it from the next one), ``initialised``,
+``T_planned_actual`` (4x4 matrix), ``covariance`` (6x6 over ``[omega, v]``),
+``buffer``, ``init`` and ``fused`` (measurement objects of the set format with their
+index: waiting for the start, used by it, accepted as updates), ``updates``
+(``[index, nis, accepted]`` per fused reading), ``init_indices``, ``init_rejected``,
+``last_t`` (the last time stamp seen, s, or null).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from fusion.calibration import CalibrationSet, Reading
+from fusion.errors import FusionError, SetFormatError
+from fusion.estimators.base import Estimate, residual_statistics, sensors_of
+from fusion.estimators.ekf import InitialState, PoseErrorStateEKF, initial_state
+from fusion.sensors import cameras_of, load_robot, model_of
+from fusion.sensors.base import MeasurementModel
+
+STATE_FORMAT = "fusion-online-state"
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class OnlineUpdate:
+    """What one reading did.
+
+    Attributes:
+        index: the reading's index in the stream's sequence.
+        status: ``"fused"``, ``"rejected"`` (the chi-square gate), ``"buffered"`` (kept for
+            the initial closed form), ``"initialised"`` (this reading completed the start).
+        reason: why, in words.
+        nis: the update's normalised innovation squared (None when not an update).
+        T_planned_actual: the estimate after it (None before initialisation).
+        covariance: 6x6 over ``[omega, v]`` after it (None before initialisation).
+    """
+
+    index: int
+    status: str
+    reason: str
+    nis: float | None
+    T_planned_actual: gtsam.Pose3 | None
+    covariance: np.ndarray | None
+
+    @property
+    def accepted(self) -> bool:
+        """False only for a reading the gate rejected."""
+        return self.status != "rejected"
+
+
+class OnlineCalibrator:
+    """Streaming EKF calibration of ``T_planned_actual`` for one calibration set.
+
+    Args:
+        cs: the set whose robot, grid and sensors describe the site.
+        gate_probability: chi-square gate per update (None: accept all).
+        process_sigma: random walk per reading ``[rad, rad, rad, m, m, m]``, or None.
+        prior: ``(T_planned_actual, covariance)`` to start from instead of the closed form.
+    """
+
+    def __init__(
+        self,
+        cs: CalibrationSet,
+        *,
+        gate_probability: float | None = 0.999,
+        process_sigma: Sequence[float] | None = None,
+        prior: tuple[gtsam.Pose3, np.ndarray] | None = None,
+    ) -> None:
+        self.cs = cs
+        self._robot = load_robot(cs)
+        self._cameras = cameras_of(cs)
+        self.gate_probability = gate_probability
+        self.process_sigma = None if process_sigma is None else [float(s) for s in process_sigma]
+        self._filter: PoseErrorStateEKF | None = None
+        self._buffer: list[tuple[Reading, MeasurementModel]] = []  # waiting for the start
+        self._init_readings: list[tuple[Reading, MeasurementModel]] = []  # made the start
+        self._fused: list[tuple[Reading, MeasurementModel]] = []  # accepted updates
+        self._updates: list[tuple[int, float, bool]] = []  # (index, NIS, accepted)
+        self._init: InitialState | None = None
+        self.readings_seen = 0
+        self.lines_done = 0  # input lines consumed by a stream, kept for resuming it
+        self.last_t: float | None = None
+        if prior is not None:
+            self.reset(prior)
+
+    # -- the stream ---------------------------------------------------------------------
+
+    def update(self, reading: Reading) -> OnlineUpdate:
+        """Take one reading: buffer it for the start, or fuse it (gated)."""
+        index = self.readings_seen
+        model = self._model(reading, index)
+        self.readings_seen += 1
+        if self._filter is not None:
+            return self._fuse(reading, model)
+        self._buffer.append((reading, model))
+        start = initial_state(
+            [m for _, m in self._buffer],
+            gate_probability=self.gate_probability,
+            complete=False,
+        )
+        if start is None:
+            return OnlineUpdate(
+                index, "buffered", "kept for the initial closed form", None, None, None
+            )
+        self._start(start)
+        return OnlineUpdate(
+            index,
+            "initialised",
+            f"closed form on {len(start.indices)} readings started the filter",
+            None,
+            self._filter.pose,
+            self._filter.covariance,
+        )
+
+    def finish(self) -> Estimate:
+        """The estimate at the end of the stream (the start forced if still buffering)."""
+        if self._filter is None:
+            start = initial_state(
+                [m for _, m in self._buffer], gate_probability=self.gate_probability
+            )
+            self._start(start)
+        return self.estimate
+
+    @property
+    def estimate(self) -> Estimate | None:
+        """The current estimate (None before the filter has started)."""
+        if self._filter is None:
+            return None
+        init = self._init or InitialState(self._filter.pose, self._filter.covariance)
+        models = [m for _, m in (*self._init_readings, *self._fused)]
+        rejected = tuple(i for i, _, ok in self._updates if not ok)
+        nis = [n for _, n, _ in self._updates]
+        return Estimate(
+            estimator="ekf",
+            T_planned_actual=self._filter.pose,
+            covariance=self._filter.covariance,
+            converged=bool(self._updates) and len(rejected) < len(self._updates),
+            iterations=len(self._updates),
+            history=(self._filter.pose,),
+            residuals=residual_statistics(models, self._filter.pose, exclude=rejected)
+            if models
+            else {},
+            outliers=tuple(sorted((*rejected, *init.rejected))),
+            sensors=sensors_of(models),
+            diagnostics={
+                "nis": nis,
+                "mean_nis": float(np.mean(nis)) if nis else None,
+                "rejected": list(rejected),
+                "init_indices": list(init.indices),
+                "init_rejected": list(init.rejected),
+            },
+        )
+
+    def reset(self, prior: tuple[gtsam.Pose3, np.ndarray]) -> None:
+        """Start again from a prior; readings seen so far are kept in the count only."""
+        self._buffer.clear()
+        self._start(initial_state([], prior=prior, gate_probability=self.gate_probability))
+
+    # -- internals ----------------------------------------------------------------------
+
+    def _model(self, reading: Reading, index: int) -> MeasurementModel:
+        return model_of(self.cs, reading, index, robot=self._robot, cameras=self._cameras)
+
+    def _start(self, start: InitialState) -> None:
+        self._init = start
+        self._filter = PoseErrorStateEKF(
+            start.T_planned_actual,
+            start.covariance,
+            process_sigma=self.process_sigma,
+            gate_probability=self.gate_probability,
+        )
+        buffered, self._buffer = self._buffer, []
+        self._init_readings = [
+            e for position, e in enumerate(buffered) if position in start.positions
+        ]
+        for position, (reading, model) in enumerate(buffered):
+            if position not in start.positions:
+                self._fuse(reading, model)
+
+    def _fuse(self, reading: Reading, model: MeasurementModel) -> OnlineUpdate:
+        self._filter.predict()
+        record = self._filter.update(model)
+        self._updates.append((record.index, record.nis, record.accepted))
+        if record.accepted:
+            self._fused.append((reading, model))
+        status = "fused" if record.accepted else "rejected"
+        gate = self._filter.gate(record.dim)
+        reason = (
+            f"NIS {record.nis:.3g} within the gate {gate:.3g}"
+            if record.accepted
+            else f"NIS {record.nis:.3g} beyond the chi-square gate {gate:.3g}"
+        )
+        return OnlineUpdate(
+            record.index, status, reason, record.nis, self._filter.pose, self._filter.covariance
+        )
+
+    # -- state ----------------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """The complete filter state as a JSON-ready document (exact float round trip)."""
+        from fusion.io import reading_to_dict
+
+        started = self._filter is not None
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "set": self.cs.name,
+            "gate_probability": self.gate_probability,
+            "process_sigma": self.process_sigma,
+            "readings_seen": self.readings_seen,
+            "lines_done": self.lines_done,
+            "last_t": self.last_t,
+            "initialised": started,
+            "T_planned_actual": self._filter.pose.matrix().tolist() if started else None,
+            "covariance": self._filter._kf.P.tolist() if started else None,
+            "buffer": _entries(self._buffer, reading_to_dict),
+            "init": _entries(self._init_readings, reading_to_dict),
+            "fused": _entries(self._fused, reading_to_dict),
+            "updates": [[i, n, ok] for i, n, ok in self._updates],
+            "init_indices": list(self._init.indices) if self._init else [],
+            "init_rejected": list(self._init.rejected) if self._init else [],
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write the state atomically (temp file + rename): a kill leaves the old or new."""
+        from fusion.io import write_json_atomic
+
+        write_json_atomic(self.state(), path)
+
+    @classmethod
+    def load(cls, path: str | Path, cs: CalibrationSet) -> OnlineCalibrator:
+        """The calibrator saved in ``path``, for the set ``cs`` it was made for."""
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise FusionError(
+                f"cannot read the filter state ({exc})", file=path, show_value=False
+            ) from None
+        _check_state(doc, path, cs)
+        calibrator = cls(
+            cs, gate_probability=doc["gate_probability"], process_sigma=doc["process_sigma"]
+        )
+        calibrator._restore(doc, path)
+        return calibrator
+
+    def _restore(self, doc: dict, path: Path) -> None:
+        from fusion.io import reading_from_dict
+
+        def entries(key):
+            return [
+                (
+                    reading_from_dict(e["measurement"], self.cs, file=path, index=e["index"]),
+                    e["index"],
+                )
+                for e in doc[key]
+            ]
+
+        self.readings_seen = int(doc["readings_seen"])
+        self.lines_done = int(doc["lines_done"])
+        self.last_t = doc["last_t"]
+        self._updates = [(int(i), float(n), bool(ok)) for i, n, ok in doc["updates"]]
+        self._buffer = [(r, self._model(r, i)) for r, i in entries("buffer")]
+        self._init_readings = [(r, self._model(r, i)) for r, i in entries("init")]
+        self._fused = [(r, self._model(r, i)) for r, i in entries("fused")]
+        if doc["initialised"]:
+            T = gtsam.Pose3(np.array(doc["T_planned_actual"], dtype=float))
+            P = np.array(doc["covariance"], dtype=float)
+            self._init = InitialState(
+                T, P, indices=tuple(doc["init_indices"]), rejected=tuple(doc["init_rejected"])
+            )
+            self._filter = PoseErrorStateEKF(
+                T, P, process_sigma=self.process_sigma, gate_probability=self.gate_probability
+            )
+            self._filter._kf.P = P
+
+
+def _entries(pairs, to_dict) -> list[dict[str, Any]]:
+    return [{"index": m.index, "measurement": to_dict(r)} for r, m in pairs]
+
+
+def _check_state(doc: Any, path: Path, cs: CalibrationSet) -> None:
+    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
+        raise SetFormatError(
+            "not a filter state file",
+            file=path,
+            path="format",
+            value=doc.get("format") if isinstance(doc, dict) else doc,
+            expected=repr(STATE_FORMAT),
+        )
+    if doc.get("version") != STATE_VERSION:
+        raise SetFormatError(
+            "unsupported state version",
+            file=path,
+            path="version",
+            value=doc.get("version"),
+            expected=str(STATE_VERSION),
+        )
+    if doc.get("set") != cs.name:
+        raise SetFormatError(
+            "the state belongs to another set",
+            file=path,
+            path="set",
+            value=doc.get("set"),
+            expected=repr(cs.name),
+        )

@@ -1,0 +1,188 @@
+"""The online calibrator and `fusion stream`: batch equality, resume after SIGKILL, bad lines."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.estimators.ekf import ekf
+from fusion.io import read_calibration_result, read_calibration_set, reading_to_dict
+from fusion.online import OnlineCalibrator
+from fusion.sensors import build_models
+
+DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-experiment.json"
+
+
+@pytest.fixture(scope="module")
+def cs():
+    return read_calibration_set(DATASET)
+
+
+@pytest.fixture(scope="module")
+def lines(cs):
+    return [json.dumps({**reading_to_dict(r), "t": 0.5 * i}) for i, r in enumerate(cs.measurements)]
+
+
+def pose_difference(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
+    return float(np.abs(gtsam.Pose3.Logmap(a.between(b))).max())
+
+
+def fusion_command() -> list[str]:
+    script = Path(sys.executable).with_name("fusion")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "fusion.cli"]
+
+
+def test_streaming_a_set_ends_at_the_batch_ekf(cs):
+    calibrator = OnlineCalibrator(cs)
+    statuses = [calibrator.update(r).status for r in cs.measurements]
+    online = calibrator.finish()
+    batch = ekf(build_models(cs))
+    assert pose_difference(online.T_planned_actual, batch.T_planned_actual) <= 1e-12
+    np.testing.assert_allclose(online.covariance, batch.covariance, rtol=1e-12, atol=0)
+    assert statuses.count("initialised") == 1
+    assert statuses.index("initialised") == len(batch.diagnostics["init_indices"]) - 1
+
+
+def test_save_and_load_resume_exactly(cs, tmp_path):
+    reference = OnlineCalibrator(cs)
+    for reading in cs.measurements:
+        reference.update(reading)
+    for cut in (5, 21, 60):
+        first = OnlineCalibrator(cs)
+        for reading in cs.measurements[:cut]:
+            first.update(reading)
+        first.save(tmp_path / "state.json")
+        second = OnlineCalibrator.load(tmp_path / "state.json", cs)
+        for reading in cs.measurements[cut:]:
+            second.update(reading)
+        assert second.estimate.T_planned_actual.equals(reference.estimate.T_planned_actual, 0.0)
+        np.testing.assert_array_equal(second.estimate.covariance, reference.estimate.covariance)
+
+
+def test_fusion_stream_at_eof_equals_the_batch_ekf(cs, lines, tmp_path, monkeypatch, capsys):
+    import io
+
+    monkeypatch.setattr(sys, "stdin", io.StringIO("\n".join(lines) + "\n"))
+    out = tmp_path / "result.json"
+    assert main(["stream", "--set", str(DATASET), "-o", str(out)]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["line"] for r in rows] == list(range(1, len(lines) + 1))
+    result = read_calibration_result(out)
+    batch = ekf(build_models(cs))
+    assert pose_difference(result.T_planned_actual.pose3(), batch.T_planned_actual) <= 1e-12
+    np.testing.assert_allclose(
+        rows[-1]["position"], batch.T_planned_actual.translation(), atol=1e-15
+    )
+
+
+BAD_LINES = {
+    "malformed JSON": "{not json",
+    "NaN": '{"sensor": "laser", "reflector": [NaN, 0, 0], "position": [0, 0, 0]}',
+    "unknown sensor": '{"sensor": "sonar", "point": "g00"}',
+    "unknown grid point": '{"sensor": "encoders", "point": "g99", "joints": [0, 0, 0, 0, 0, 0]}',
+    "wrong joint count": '{"sensor": "encoders", "point": "g00", "joints": [0, 0]}',
+    "time going backwards": None,  # built from a good line below
+    "not an object": "[1, 2, 3]",
+    "bad time stamp": '{"t": "soon", "sensor": "laser", "reflector": [0, 0, 0], '
+    '"position": [0, 0, 0]}',
+}
+
+
+@pytest.mark.parametrize("kind", BAD_LINES)
+def test_a_bad_line_is_one_error_line_and_changes_nothing(kind, cs, lines, monkeypatch, capsys):
+    import io
+
+    bad = BAD_LINES[kind] or json.dumps({**json.loads(lines[30]), "t": 0.0})
+    stream = [*lines[:30], bad, *lines[30:]]
+    monkeypatch.setattr(sys, "stdin", io.StringIO("\n".join(stream) + "\n"))
+    assert main(["stream", "--set", str(DATASET)]) == 0
+    captured = capsys.readouterr()
+    errors = captured.err.splitlines()
+    assert len(errors) == 1 and errors[0].startswith("fusion: stream: line 31: ")
+    rows = [json.loads(line) for line in captured.out.splitlines()]
+    assert len(rows) == len(lines) and 31 not in [r["line"] for r in rows]
+    clean = OnlineCalibrator(cs)
+    for reading in cs.measurements:
+        clean.update(reading)
+    np.testing.assert_array_equal(
+        rows[-1]["position"], clean.estimate.T_planned_actual.translation()
+    )
+
+
+def run_until_killed(lines: list[str], state: Path, kill_after: int) -> None:
+    """Feed lines one at a time; SIGKILL the process once kill_after outputs came back."""
+    process = subprocess.Popen(
+        [*fusion_command(), "stream", "--set", str(DATASET), "--state", str(state)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        bufsize=1,
+    )
+    try:
+        for line in lines[:kill_after]:
+            process.stdin.write(line + "\n")
+            process.stdin.flush()
+            process.stdout.readline()
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait(timeout=30)
+
+
+def run_to_end(lines: list[str], state: Path | None, out: Path) -> list[dict]:
+    args = [*fusion_command(), "stream", "--set", str(DATASET), "-o", str(out)]
+    if state is not None:
+        args += ["--state", str(state)]
+    done = subprocess.run(
+        args, input="\n".join(lines) + "\n", capture_output=True, text=True, check=True
+    )
+    return [json.loads(line) for line in done.stdout.splitlines()]
+
+
+def test_killed_with_sigkill_and_restarted_resumes_exactly(lines, tmp_path):
+    reference_out = tmp_path / "reference.json"
+    run_to_end(lines, None, reference_out)
+    reference = read_calibration_result(reference_out)
+    rng = np.random.default_rng(4)
+    for trial, kill_after in enumerate(rng.integers(3, len(lines) - 3, size=3)):
+        state = tmp_path / f"state{trial}.json"
+        run_until_killed(lines, state, int(kill_after))
+        done = json.loads(state.read_text())["lines_done"]
+        assert kill_after - 1 <= done <= kill_after + 1
+        out = tmp_path / f"result{trial}.json"
+        run_to_end(lines[done:], state, out)
+        resumed = read_calibration_result(out)
+        assert (
+            pose_difference(resumed.T_planned_actual.pose3(), reference.T_planned_actual.pose3())
+            <= 1e-12
+        )
+        np.testing.assert_allclose(resumed.covariance, reference.covariance, rtol=1e-12, atol=0)
+        final = json.loads(state.read_text())
+        indices = [u[0] for u in final["updates"]] + final["init_indices"] + final["init_rejected"]
+        assert sorted(indices) == list(range(len(lines)))  # each reading exactly once
+
+
+def test_a_state_of_another_set_is_refused(cs, tmp_path):
+    other = tmp_path / "other.json"
+    shutil.copy(DATASET, other)
+    calibrator = OnlineCalibrator(cs)
+    calibrator.update(cs.measurements[0])
+    state = tmp_path / "state.json"
+    calibrator.save(state)
+    doc = json.loads(state.read_text())
+    doc["set"] = "someone-else"
+    state.write_text(json.dumps(doc))
+    from fusion.errors import FusionError
+
+    with pytest.raises(FusionError, match="another set"):
+        OnlineCalibrator.load(state, cs)
