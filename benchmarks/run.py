@@ -193,9 +193,11 @@ def estimator_rows():
         None,
     )
     yield "newton, N=50 (paper, beta=0.75)", median_seconds(lambda: newton(models)), None
-    yield "newton core iterations (eq. 6 on stacked pairs)", median_seconds(
-        lambda: iterate(a, b, np.zeros(6))
-    ), None
+    yield (
+        "newton core iterations (eq. 6 on stacked pairs)",
+        median_seconds(lambda: iterate(a, b, np.zeros(6))),
+        None,
+    )
     from fusion.estimators.ekf import PoseErrorStateEKF
 
     for sensor in ("encoders", "camera", "laser"):
@@ -226,6 +228,48 @@ def estimator_rows():
             ),
         )
     yield "fusion calibrate, cold process, N=50", _cold_calibrate(), None
+    yield from stream_rows()
+
+
+def stream_rows():
+    """fusion stream: seconds per line, in-process and through the command (cold start)."""
+    import io
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from fusion.io import read_calibration_set, reading_to_dict
+    from fusion.online import OnlineCalibrator
+    from fusion.streaming import run_stream
+
+    path = datasets_dir() / "paper-experiment.json"
+    cs = read_calibration_set(path)
+    lines = [json.dumps(reading_to_dict(r)) for r in cs.measurements] * 45  # ~5000 lines
+    text = "\n".join(lines) + "\n"
+
+    def in_process():
+        run_stream(OnlineCalibrator(cs), io.StringIO(text), io.StringIO(), io.StringIO())
+
+    yield (
+        f"fusion stream in-process, per line ({len(lines)} lines)",
+        median_seconds(in_process, repeat=3) / len(lines),
+        None,
+    )
+    script = Path(sys.executable).with_name("fusion")
+    start = time.perf_counter()
+    subprocess.run(
+        [str(script), "stream", "--set", str(path)],
+        input=text,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    yield (
+        "fusion stream command, per line (incl. start)",
+        (time.perf_counter() - start) / len(lines),
+        None,
+    )
 
 
 def _cold_calibrate() -> float:

@@ -314,8 +314,35 @@ def _validator(name: str, definition: str | None = None) -> Any:
     """A validator for a schema, or for one of its ``$defs`` (a reading type)."""
     root = _schema(name)
     if definition is not None:
-        root = {"$defs": root["$defs"], "$ref": f"#/$defs/{definition}"}
+        # Inlined: jsonschema resolves each $ref on every validation, which costs more
+        # than the checks when readings arrive one by one (fusion stream).
+        return _Validator(_inline_refs(root["$defs"][definition], root["$defs"]))
     return _Validator(root)
+
+
+@cache
+def _fast_validator(name: str, definition: str) -> Callable[[Any], Any]:
+    """A compiled (fastjsonschema) check of one definition: the fast path for valid input.
+
+    Only its yes is used; any no is re-checked by jsonschema, whose errors name the path
+    and the rule, so the messages never depend on this compiler.
+    """
+    import fastjsonschema
+
+    root = _schema(name)
+    return fastjsonschema.compile(_inline_refs(root["$defs"][definition], root["$defs"]))
+
+
+def _inline_refs(node: Any, definitions: dict[str, Any]) -> Any:
+    """The schema with every local ``{"$ref": "#/$defs/x"}`` replaced by its definition."""
+    if isinstance(node, dict):
+        ref = node.get("$ref", "")
+        if len(node) == 1 and ref.startswith("#/$defs/"):
+            return _inline_refs(definitions[ref.removeprefix("#/$defs/")], definitions)
+        return {key: _inline_refs(value, definitions) for key, value in node.items()}
+    if isinstance(node, list):
+        return [_inline_refs(value, definitions) for value in node]
+    return node
 
 
 def _document_order(instance: Any, error: Any) -> tuple[list[int], int]:
@@ -414,6 +441,16 @@ def _check_camera_keys(reading: dict, parts: Parts, file: str | Path | None) -> 
         raise _error("camera reading has no observation", file, parts, list(reading), expected)
 
 
+def _passes(fast_check: Callable[[Any], Any], instance: Any) -> bool:
+    import fastjsonschema
+
+    try:
+        fast_check(instance)
+    except fastjsonschema.JsonSchemaException:
+        return False
+    return True
+
+
 def _check_reading_keys(
     reading: dict, parts: Parts, sensors: dict, file: str | Path | None
 ) -> None:
@@ -424,7 +461,8 @@ def _check_reading_keys(
             "unknown sensor", file, (*parts, "sensor"), name, f"one of the sensors {list(sensors)}"
         )
     kind = sensors[name]["type"]
-    _check_schema(_validator(SET_FORMAT, f"{kind}_reading"), reading, file, parts)
+    if not _passes(_fast_validator(SET_FORMAT, f"{kind}_reading"), reading):
+        _check_schema(_validator(SET_FORMAT, f"{kind}_reading"), reading, file, parts)
     if kind == "camera":
         _check_camera_keys(reading, parts, file)
 
