@@ -15,7 +15,7 @@ from fusion.estimators.base import Estimate
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 
-ESTIMATORS = ("newton", "closed-form", "graph", "ekf")
+ESTIMATORS = ("newton", "closed-form", "graph", "ekf", "velocity-space")
 
 
 def estimate_set(
@@ -29,7 +29,8 @@ def estimate_set(
 
     Args:
         cs: the calibration set.
-        estimator: ``newton``, ``closed-form``, ``graph`` (default) or ``ekf``.
+        estimator: ``newton``, ``closed-form``, ``graph`` (default), ``ekf``, or
+            ``velocity-space`` (paper §5.2, encoder readings only).
         sensors: sensor instance names or types to use; all in the set when None.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
     """
@@ -60,6 +61,10 @@ def estimate_set(
         from fusion.estimators.newton import newton
 
         return newton(models)
+    if estimator == "velocity-space":
+        from fusion.replan.velocity_space import velocity_space
+
+        return velocity_space(models)
     from fusion.estimators.ekf import ekf
 
     return ekf(models)

@@ -297,6 +297,107 @@ def _with_sensors(config, sensors: str | None):
     )
 
 
+@app.command()
+def compare(
+    sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
+    report: Annotated[
+        Path,
+        typer.Option(
+            help="Folder to write report.html, report.md, results.json and the figures into."
+        ),
+    ],
+    estimators: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated estimators: newton, closed-form, graph, ekf; "
+            "graph:huber, graph:cauchy or graph:gnc for a robust graph."
+        ),
+    ] = "newton,closed-form,graph,ekf",
+    sensors: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Sensor subsets to compare: subsets separated by ';', the sensors of a "
+            "subset (names or types) by ','; 'all' is every sensor of the set. Repeatable. "
+            "E.g. --sensors 'encoders;camera;laser;all' compares each sensor alone and "
+            "fused. Default: all."
+        ),
+    ] = None,
+    trials: Annotated[
+        int,
+        typer.Option(help="Monte Carlo trials per set with a truth (noise re-drawn); 0: none."),
+    ] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo noise (>= 0).")] = 0,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            help="dask scheduler address (tcp://host:port) to run the Monte Carlo on; "
+            "default: a local cluster of one process per core."
+        ),
+    ] = None,
+    serial: Annotated[
+        bool, typer.Option(help="Run the Monte Carlo in this process (also below 8 trials).")
+    ] = False,
+    outliers: Annotated[
+        float | None,
+        typer.Option(help="Inject gross errors into this fraction of the Monte Carlo readings."),
+    ] = None,
+    progress: Annotated[
+        bool | None,
+        typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
+    ] = None,
+) -> None:
+    """Compare estimators and sensor subsets on calibration sets and write a report.
+
+    Per set, estimator and sensor subset: the estimate, 3-sigma bounds, residual RMS per
+    sensor, outliers, iterations, run time and, for sets with a truth, the error in mm
+    and mrad; subsets that cannot determine the pose are reported as degenerate. With
+    --trials, a Monte Carlo campaign per set with a truth gives RMSE, Cramér-Rao bound
+    and efficiency per axis, mean NEES with a chi-square verdict and failures. The
+    numbers depend only on the inputs and --seed. Exit 2 on bad input.
+    """
+    from fusion.io import read_calibration_set
+    from fusion.report import (
+        compare_sets,
+        parse_estimators,
+        parse_subsets,
+        text_summary,
+        write_report,
+    )
+    from fusion.simulate import Outliers
+
+    if trials < 0 or seed < 0 or (outliers is not None and not 0.0 <= outliers <= 1.0):
+        raise UsageError(
+            "bad option value",
+            path="--trials" if trials < 0 else "--seed" if seed < 0 else "--outliers",
+            value=trials if trials < 0 else seed if seed < 0 else outliers,
+            expected="--trials >= 0, --seed >= 0, --outliers in 0..1",
+        )
+    if report.exists() and not report.is_dir():
+        raise OutputError(
+            "the report folder is a file",
+            path="--report",
+            value=str(report),
+            expected="a folder (created if missing)",
+        )
+    specs = parse_estimators(estimators)
+    subsets = parse_subsets(sensors)
+    calibration_sets = [read_calibration_set(path) for path in sets]
+    comparison = compare_sets(
+        calibration_sets,
+        estimators=specs,
+        subsets=subsets,
+        trials=trials,
+        seed=seed,
+        scheduler=scheduler,
+        serial=serial,
+        outliers=Outliers(outliers) if outliers else None,
+        progress=progress,
+    )
+    typer.echo(text_summary(comparison))
+    written = write_report(comparison, report, protected=sets)
+    typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (2 for bad input, one line on stderr)."""
     try:

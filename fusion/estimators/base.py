@@ -39,7 +39,7 @@ class Estimate:
     """An estimate of the base error and how it was reached.
 
     Attributes:
-        estimator: ``newton``, ``closed-form``, ``graph`` or ``ekf``.
+        estimator: ``newton``, ``closed-form``, ``graph``, ``ekf`` or ``velocity-space``.
         T_planned_actual: the estimated base error.
         covariance: 6x6 over ``[omega (rad), v (m)]``, right perturbation.
         converged: whether the estimator's stopping test was met.
