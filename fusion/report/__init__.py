@@ -1,0 +1,117 @@
+"""Comparison reports: estimators x sensor subsets, Monte Carlo campaigns, figures.
+
+``fusion compare`` (and :func:`compare_sets` + :func:`write_report`) estimates each
+calibration set with every estimator on every sensor subset, optionally runs a Monte
+Carlo campaign around the set's truth (:mod:`fusion.report.montecarlo`, serial or on
+dask.distributed) and writes ``report.html`` (self-contained), ``report.md``,
+``results.json`` and the figures (PNG) into one folder (:mod:`fusion.report.render`).
+
+Modules: :mod:`~fusion.report.specs` (estimator specs, sensor subsets),
+:mod:`~fusion.report.comparison` (the runs and the results document),
+:mod:`~fusion.report.montecarlo` (noise re-draw, campaigns, CRLB, NEES),
+:mod:`~fusion.report.figures` (matplotlib, Agg), :mod:`~fusion.report.render`
+(tables, HTML, Markdown, files).
+
+``results.json`` (format ``fusion-comparison``, version 1)
+-----------------------------------------------------------
+
+SI units throughout (m, rad, s; px for camera residuals). Tangent vectors and 6x6
+covariances are over ``xi = [omega (rad), v (m)]`` with ``T_true = T_est * Exp(xi)``
+(right perturbation, body frame), in the order of ``axes``. ``null`` marks a value that
+does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
+
+    {
+      "format": "fusion-comparison", "version": 1, "fusion_version": "0.1.0",
+      "estimators": ["newton", "closed-form", "graph", "ekf", "graph:gnc", ...],
+      "sensor_subsets": ["all", "encoders", "camera,laser", ...],
+      "trials": N, "seed": S, "outliers_fraction": 0.0,
+      "axes": ["omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z"],
+      "nees_probability": 0.95,
+      "tables": ["estimates", "bounds", "residuals", "truth-errors", "montecarlo",
+                 "rmse", "crlb", "efficiency"],       # the HTML table ids written
+      "figures": [{"file": "set1-NAME-convergence.png", "title": "...",
+                   "kind": "convergence" | "runtime" | "errors" | "ellipses", "set": 0}],
+      "sets": [{
+        "name": "...", "source": "path/to/set.json" | null, "has_truth": true,
+        "truth": POSE | null,
+        "runs": [{                                     # one per subset x estimator
+          "estimator": "graph", "sensors_requested": "all",
+          "sensors": ["encoders", "camera", "laser"],  # the instances used
+          "status": "ok" | "not-converged" | "degenerate" | "unavailable" | "failed",
+          "message": "..." | null,                     # why, when not ok
+          "converged": bool, "iterations": int, "elapsed_s": s,
+          "pose": POSE, "covariance": 6x6,
+          "sigma3_position_m": [3],    # 3 sigma on the planned axes
+          "sigma3_rotation_rad": [3],  # 3 sigma on the body axes
+          "residuals": {"camera": {"n": 50, "rms": 0.49, "unit": "px"}, ...},
+          "outliers": [reading indices],
+          "error_vs_truth": {"position_m": m, "rotation_rad": rad, "tangent": [6]} | null
+        }],                            # fields after "message" are null unless ok/not-converged
+        "montecarlo": null | {
+          "trials": N, "seed": S, "runner": "serial" | "dask",
+          "runs": [{
+            "estimator": "graph", "sensors_requested": "all",
+            "status": "ok" | "failed" | "degenerate" | "unavailable", "message": ...,
+            # with status ok or failed:
+            "successes": int, "failures": int,          # failures = raised + not_converged
+            "raised": int, "not_converged": int, "failure_messages": [...],
+            "rmse": [6], "bias": [6], "crlb_sigma": [6], "efficiency": [6],  # CRLB / MSE
+            "crlb": 6x6, "mean_covariance": 6x6,        # the bound; the mean reported one
+            "mean_nees": float, "nees_interval": [low, high],
+            "nees_verdict": "consistent" | "optimistic" | "pessimistic" | "n/a",
+            "mean_position_error_m": m, "mean_rotation_error_rad": rad,
+            "median_elapsed_s": s,
+            "outliers": {"injected": int, "found": int, "hit": int},  # over successes
+            "trial_errors": [[6] | null per trial], "trial_nees": [float | null per trial]
+          }]
+        },
+        "montecarlo_note": "no truth in the set: no Monte Carlo" | null
+      }]
+    }
+
+where ``POSE = {"position_m": [3], "rpy_zyx_rad": [phi, theta, psi],
+"quaternion_wxyz": [4]}`` is ``T_planned_actual`` (``R = Rz(phi) Ry(theta) Rx(psi)``).
+The Monte Carlo statistics are over the successful trials (no exception, converged);
+``nees_interval`` is ``chi2.ppf([0.025, 0.975], 6 n) / n`` for n successes. Every number
+except the run times depends only on the sets, the options and the seed.
+"""
+
+from fusion.report.comparison import Comparison, compare_sets
+from fusion.report.montecarlo import (
+    Campaign,
+    nees_interval,
+    nees_verdict,
+    noise_free_set,
+    redraw_noise,
+    run_campaign,
+    trial_runner,
+)
+from fusion.report.render import (
+    build_figures,
+    build_tables,
+    markdown_table,
+    text_summary,
+    write_report,
+)
+from fusion.report.specs import EstimatorSpec, SensorSubset, parse_estimators, parse_subsets
+
+__all__ = [
+    "Campaign",
+    "Comparison",
+    "EstimatorSpec",
+    "SensorSubset",
+    "build_figures",
+    "build_tables",
+    "compare_sets",
+    "markdown_table",
+    "nees_interval",
+    "nees_verdict",
+    "noise_free_set",
+    "parse_estimators",
+    "parse_subsets",
+    "redraw_noise",
+    "run_campaign",
+    "text_summary",
+    "trial_runner",
+    "write_report",
+]

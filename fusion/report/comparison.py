@@ -1,0 +1,383 @@
+"""Compare estimators and sensor subsets on calibration sets (what ``fusion compare`` runs).
+
+For every set, estimator and sensor subset it estimates ``T_planned_actual`` once on the
+recorded readings; for sets with a truth and ``trials > 0`` it runs a Monte Carlo
+campaign (:mod:`fusion.report.montecarlo`). The outcome is a :class:`Comparison`: the
+results document (``results.json``, schema in :mod:`fusion.report`) plus the estimates
+and campaigns the figures are drawn from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+import fusion
+from fusion.calibration import CalibrationSet, PoseRecord
+from fusion.errors import DegenerateGrid, UsageError
+from fusion.estimators.base import Estimate
+from fusion.geometry import rotation_angle, rpy_zyx_from_rot
+from fusion.report.montecarlo import (
+    AXES,
+    NEES_PROBABILITY,
+    SERIAL_BELOW,
+    TRIAL_FAILURES,
+    Campaign,
+    Combo,
+    TrialRunner,
+    crlb,
+    noise_free_set,
+    run_campaign,
+    trial_runner,
+)
+from fusion.report.specs import (
+    EstimatorSpec,
+    SensorSubset,
+    check_subsets,
+    run_estimator,
+)
+from fusion.robot import Robot
+from fusion.sensors import build_models, load_robot
+from fusion.sensors.base import MeasurementModel
+from fusion.simulate import Outliers
+
+RESULTS_FORMAT = "fusion-comparison"
+RESULTS_VERSION = 1
+#: How many distinct failure messages a Monte Carlo entry keeps.
+MAX_FAILURE_MESSAGES = 3
+
+
+@dataclass(eq=False)
+class Comparison:
+    """The outcome of :func:`compare_sets`.
+
+    ``doc`` is the results document (JSON-ready); ``estimates[(set index, estimator label,
+    subset label)]`` the estimates of the recorded sets; ``campaigns[set index]`` the
+    Monte Carlo campaigns; ``sets`` the sets, in order.
+    """
+
+    doc: dict[str, Any]
+    sets: list[CalibrationSet]
+    estimates: dict[tuple[int, str, str], Estimate] = field(default_factory=dict)
+    campaigns: dict[int, Campaign] = field(default_factory=dict)
+
+
+def compare_sets(
+    sets: Sequence[CalibrationSet],
+    *,
+    estimators: Sequence[EstimatorSpec],
+    subsets: Sequence[SensorSubset] = (SensorSubset(),),
+    trials: int = 0,
+    seed: int = 0,
+    scheduler: str | None = None,
+    serial: bool = False,
+    outliers: Outliers | None = None,
+    progress: bool | None = None,
+    runner: TrialRunner | None = None,
+) -> Comparison:
+    """Estimate each set with every estimator on every sensor subset; Monte Carlo if asked.
+
+    Args:
+        sets: the calibration sets.
+        estimators: the estimators (:func:`fusion.report.specs.parse_estimators`).
+        subsets: the sensor subsets (:func:`fusion.report.specs.parse_subsets`).
+        trials: Monte Carlo trials per set with a truth (0: none).
+        seed: the Monte Carlo seed (>= 0).
+        scheduler: a dask scheduler address; without it a local cluster is started, unless
+            ``serial`` or fewer than ``SERIAL_BELOW`` trials, which run in-process.
+        serial: run the trials in this process.
+        outliers: gross errors injected into the Monte Carlo trials, or None.
+        progress: progress bar on stderr (None: when stderr is a terminal).
+        runner: a runner to use instead of starting one (for callers that hold a cluster).
+
+    Raises:
+        UsageError: bad options, or a sensor name no set knows.
+    """
+    if trials < 0 or seed < 0:
+        raise UsageError(
+            "bad Monte Carlo size or seed",
+            path="--trials" if trials < 0 else "--seed",
+            value=trials if trials < 0 else seed,
+            expected="trials >= 0 and seed >= 0",
+        )
+    if outliers is not None and not 0.0 <= outliers.fraction <= 1.0:
+        raise UsageError(
+            "bad outlier fraction", path="--outliers", value=outliers.fraction, expected="0..1"
+        )
+    if not estimators:
+        raise UsageError("no estimator given", path="--estimators", value=[], expected="one")
+    check_subsets(subsets, sets)
+    combos = tuple((e, s) for s in subsets for e in estimators)
+    comparison = Comparison(_header(estimators, subsets, trials, seed, outliers), list(sets))
+    for i, cs in enumerate(sets):
+        comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i))
+    wants_campaign = trials > 0 and any(cs.truth is not None for cs in sets)
+    if not wants_campaign:
+        return comparison
+    in_process = serial or (scheduler is None and trials < SERIAL_BELOW)
+    if runner is not None:
+        _campaigns(comparison, combos, trials, seed, runner, outliers, progress)
+    else:
+        with trial_runner(scheduler=scheduler, serial=in_process) as opened:
+            _campaigns(comparison, combos, trials, seed, opened, outliers, progress)
+    return comparison
+
+
+def _header(
+    estimators: Sequence[EstimatorSpec],
+    subsets: Sequence[SensorSubset],
+    trials: int,
+    seed: int,
+    outliers: Outliers | None,
+) -> dict[str, Any]:
+    return {
+        "format": RESULTS_FORMAT,
+        "version": RESULTS_VERSION,
+        "fusion_version": fusion.__version__,
+        "estimators": [e.label for e in estimators],
+        "sensor_subsets": [s.label for s in subsets],
+        "trials": int(trials),
+        "seed": int(seed),
+        "outliers_fraction": outliers.fraction if outliers is not None else 0.0,
+        "axes": list(AXES),
+        "nees_probability": NEES_PROBABILITY,
+        "sets": [],
+        "figures": [],
+    }
+
+
+# -- single estimates -------------------------------------------------------------------------
+
+
+def _set_entry(
+    cs: CalibrationSet,
+    combos: Sequence[Combo],
+    estimates: dict[tuple[int, str, str], Estimate],
+    index: int,
+) -> dict[str, Any]:
+    robot = load_robot(cs)
+    models_of: dict[SensorSubset, list] = {}
+    runs = []
+    for estimator, subset in combos:
+        run, estimate = _single_run(cs, estimator, subset, robot, models_of)
+        runs.append(run)
+        if estimate is not None:
+            estimates[(index, estimator.label, subset.label)] = estimate
+    return {
+        "name": cs.name,
+        "source": str(cs.source) if cs.source is not None else None,
+        "has_truth": cs.truth is not None,
+        "truth": _pose_entry(cs.truth.pose3()) if cs.truth is not None else None,
+        "runs": runs,
+        "montecarlo": None,
+        "montecarlo_note": None,
+    }
+
+
+def _single_run(
+    cs: CalibrationSet,
+    estimator: EstimatorSpec,
+    subset: SensorSubset,
+    robot: Robot,
+    models_of: dict[SensorSubset, list[MeasurementModel]],
+) -> tuple[dict[str, Any], Estimate | None]:
+    """One estimate on the recorded set, as a results-document run (schema in
+    :mod:`fusion.report`); the estimate too unless it could not be made."""
+    run: dict[str, Any] = {
+        "estimator": estimator.label,
+        "sensors_requested": subset.label,
+        "sensors": [],
+        "status": "ok",
+        "message": None,
+        "converged": None,
+        "iterations": None,
+        "elapsed_s": None,
+        "pose": None,
+        "covariance": None,
+        "sigma3_position_m": None,
+        "sigma3_rotation_rad": None,
+        "residuals": {},
+        "outliers": [],
+        "error_vs_truth": None,
+    }
+    missing = subset.missing(cs)
+    if missing:
+        run["status"] = "unavailable"
+        run["message"] = f"the set has no sensor {missing[0]!r}"
+        return run, None
+    try:
+        if subset not in models_of:
+            models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
+        estimate = run_estimator(models_of[subset], estimator)
+    except DegenerateGrid as exc:
+        run["status"] = "degenerate"
+        run["message"] = str(exc)
+        return run, None
+    except TRIAL_FAILURES as exc:
+        run["status"] = "failed"
+        run["message"] = f"{type(exc).__name__}: {exc}"
+        return run, None
+    T = estimate.T_planned_actual
+    R = T.rotation().matrix()
+    run.update(
+        sensors=list(estimate.sensors),
+        status="ok" if estimate.converged else "not-converged",
+        converged=bool(estimate.converged),
+        iterations=int(estimate.iterations),
+        elapsed_s=float(estimate.elapsed_s),
+        pose=_pose_entry(T),
+        covariance=_floats(estimate.covariance),
+        # The position bound on the planned axes, the rotation on the body axes (as
+        # ``fusion calibrate`` prints them).
+        sigma3_position_m=_floats(3 * np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))),
+        sigma3_rotation_rad=_floats(3 * np.sqrt(np.diag(estimate.covariance[:3, :3]))),
+        residuals={
+            name: {"n": int(r.n), "rms": float(r.rms), "unit": _unit(cs, name)}
+            for name, r in estimate.residuals.items()
+        },
+        outliers=[int(i) for i in estimate.outliers],
+    )
+    if cs.truth is not None:
+        T_true = cs.truth.pose3()
+        run["error_vs_truth"] = {
+            "position_m": float(np.linalg.norm(T_true.translation() - T.translation())),
+            "rotation_rad": rotation_angle(T_true.rotation(), T.rotation()),
+            "tangent": _floats(estimate.error_to(T_true)),
+        }
+    return run, estimate
+
+
+def _unit(cs: CalibrationSet, sensor: str) -> str:
+    return "px" if cs.sensors[sensor].type == "camera" else "m"
+
+
+def _pose_entry(T: gtsam.Pose3) -> dict[str, list[float]]:
+    record = PoseRecord.from_pose3(T)
+    return {
+        "position_m": list(record.position),
+        "rpy_zyx_rad": _floats(rpy_zyx_from_rot(T.rotation())),
+        "quaternion_wxyz": list(record.orientation_wxyz),
+    }
+
+
+def _floats(values) -> Any:
+    """Nested lists of floats; NaN becomes None (JSON has no NaN)."""
+    array = np.asarray(values, dtype=float)
+    if array.ndim == 0:
+        value = float(array)
+        return value if np.isfinite(value) else None
+    return [_floats(v) for v in array]
+
+
+# -- Monte Carlo ------------------------------------------------------------------------------
+
+
+def _campaigns(
+    comparison: Comparison,
+    combos: Sequence[Combo],
+    trials: int,
+    seed: int,
+    runner: TrialRunner,
+    outliers: Outliers | None,
+    progress: bool | None,
+) -> None:
+    """Run a campaign per set with a truth and put its entry into the results document."""
+    for i, cs in enumerate(comparison.sets):
+        entry = comparison.doc["sets"][i]
+        if cs.truth is None:
+            entry["montecarlo_note"] = "no truth in the set: no Monte Carlo"
+            continue
+        clean = noise_free_set(cs)
+        rows: list[dict[str, Any] | None] = []
+        runnable: list[Combo] = []
+        for estimator, subset in combos:
+            missing = subset.missing(cs)
+            if missing:
+                rows.append(_mc_row(estimator, subset, "unavailable", f"no sensor {missing[0]!r}"))
+                continue
+            try:
+                crlb(clean, subset)
+            except DegenerateGrid as exc:
+                rows.append(_mc_row(estimator, subset, "degenerate", str(exc)))
+                continue
+            rows.append(None)
+            runnable.append((estimator, subset))
+        campaign = None
+        if runnable:
+            campaign = run_campaign(
+                cs,
+                runnable,
+                trials,
+                seed,
+                runner=runner,
+                outliers=outliers,
+                progress=progress,
+                clean=clean,
+            )
+            comparison.campaigns[i] = campaign
+        ran = iter(range(len(runnable)))
+        entry["montecarlo"] = {
+            "trials": int(trials),
+            "seed": int(seed),
+            "runner": campaign.runner if campaign is not None else None,
+            "runs": [row if row is not None else _mc_entry(campaign, next(ran)) for row in rows],
+        }
+
+
+def _mc_row(
+    estimator: EstimatorSpec, subset: SensorSubset, status: str, message: str
+) -> dict[str, Any]:
+    return {
+        "estimator": estimator.label,
+        "sensors_requested": subset.label,
+        "status": status,
+        "message": message,
+    }
+
+
+def _mc_entry(campaign: Campaign, k: int) -> dict[str, Any]:
+    estimator, subset = campaign.combos[k]
+    stats = campaign.statistics[k]
+    messages = [m for m in dict.fromkeys(row[k] for row in campaign.failures) if m is not None]
+    not_converged = int(np.sum(~campaign.converged[:, k])) - sum(
+        row[k] is not None for row in campaign.failures
+    )
+    ok = campaign.ok()[:, k]
+    return {
+        "estimator": estimator.label,
+        "sensors_requested": subset.label,
+        "status": "ok" if stats.successes else "failed",
+        "message": messages[0] if messages and not stats.successes else None,
+        "successes": stats.successes,
+        "failures": stats.failures,
+        "raised": sum(row[k] is not None for row in campaign.failures),
+        "not_converged": not_converged,
+        "failure_messages": messages[:MAX_FAILURE_MESSAGES],
+        "rmse": _floats(stats.rmse),
+        "bias": _floats(stats.bias),
+        "crlb_sigma": _floats(stats.crlb_sigma),
+        "efficiency": _floats(stats.efficiency),
+        "crlb": _floats(campaign.crlb[k]),
+        "mean_covariance": _floats(stats.mean_covariance),
+        "mean_nees": _floats(stats.mean_nees),
+        "nees_interval": _floats(stats.nees_interval),
+        "nees_verdict": stats.nees_verdict,
+        "mean_position_error_m": _floats(stats.mean_position_error),
+        "mean_rotation_error_rad": _floats(stats.mean_rotation_error),
+        "median_elapsed_s": _floats(stats.median_elapsed_s),
+        "outliers": {
+            "injected": int(np.sum(campaign.outliers_injected[ok])),
+            "found": int(np.sum(campaign.outliers_found[ok, k])),
+            "hit": int(np.sum(campaign.outliers_hit[ok, k])),
+        },
+        "trial_errors": [
+            _floats(e) if good else None for e, good in zip(campaign.errors[:, k], ok, strict=True)
+        ],
+        "trial_nees": [
+            _floats(v) if good else None for v, good in zip(campaign.nees[:, k], ok, strict=True)
+        ],
+    }

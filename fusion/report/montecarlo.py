@@ -1,0 +1,643 @@
+"""Monte Carlo campaigns around a recorded set's truth, serial or on dask.distributed.
+
+A campaign asks how an estimator behaves on *this* set's geometry when only the
+sensor noise changes. From a set with ``truth`` it builds the noise-free readings
+(:func:`noise_free_set`) and then, for each trial, draws fresh noise from the sensors'
+own sigmas (:func:`redraw_noise`):
+
+- encoders: the true joints of a recorded set are unknown, so they are solved by
+  inverse kinematics toward the grid touch seen from the actual frame,
+  ``T_truth^-1 * grid pose`` (a position only for grid points without orientation),
+  starting from the recorded joints (the same arm configuration, the set's geometry);
+  each trial adds ``N(0, sigma_joint)`` per joint [rad];
+- camera: the true pixel and area from the camera model at the truth (readings recorded
+  as images become pixel + area readings), plus ``N(0, sigma_pixel)`` [px] per pixel
+  axis and ``N(0, sigma_area)`` [px^2];
+- laser: the reflector seen at the truth, plus ``N(0, sigma)`` [m] per axis;
+- surveyed grid points (``sigma > 0``): the recorded position is taken as the true one
+  and each trial records it with ``N(0, sigma)`` [m] per axis.
+
+Gross errors recorded in the set do not carry over (the campaign draws clean noise);
+``outliers`` injects fresh ones as :mod:`fusion.simulate` does.
+
+Trial ``i`` of seed ``S`` draws from ``numpy.random.SeedSequence(S, spawn_key=(i,))``,
+which is ``SeedSequence(S).spawn(n)[i]``: every number of a campaign depends on the seed
+and the trial indices only, never on the number of workers or the order in which trials
+finish. Only run times vary.
+
+Per estimator and sensor subset a campaign gives the RMSE per tangent axis
+``[omega (rad), v (m)]`` (``T_true = T_est * Exp(xi)``, body frame), the Cramér–Rao
+bound (inverse Fisher information of the noise-free models at the truth), the efficiency
+``CRLB / MSE`` per axis, the mean NEES with a chi-square verdict (:func:`nees_verdict`)
+and the failures (an estimator raised, or did not converge; failed trials are left out
+of the statistics).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from fusion.calibration import (
+    CalibrationSet,
+    CameraReading,
+    EncoderReading,
+    GridPoint,
+    PoseRecord,
+    Reading,
+)
+from fusion.errors import FusionError, UsageError
+from fusion.estimators.base import covariance_from_information, fisher_information
+from fusion.geometry import pose, rot_from_quaternion_wxyz, rotation_angle
+from fusion.report.specs import EstimatorSpec, SensorSubset, run_estimator
+from fusion.robot import Robot
+from fusion.sensors import build_models, load_robot
+from fusion.sensors.camera import Camera
+from fusion.simulate import OUTLIER_MIN_LEVER, Outliers
+
+#: Tangent axes, in the order of every per-axis array.
+AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
+#: Below this many trials a campaign runs in-process unless a scheduler is given.
+SERIAL_BELOW = 8
+#: How long to try to reach a given scheduler [s].
+SCHEDULER_TIMEOUT_S = 10.0
+#: The two-sided probability of the NEES consistency interval.
+NEES_PROBABILITY = 0.95
+
+Combo = tuple[EstimatorSpec, SensorSubset]
+
+
+# -- noise ----------------------------------------------------------------------------------
+
+
+def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
+    """The set's readings as its sensors would give them without noise, at ``cs.truth``.
+
+    Encoder joints come from inverse kinematics started at the recorded joints (module
+    docstring); camera readings become the exact pixel + area; laser readings the exact
+    reflector position in the laser frame [m]. Grid and sensors are kept as recorded.
+
+    Raises:
+        UsageError: the set has no truth.
+        fusion.robot.UnreachableError: a grid touch the arm cannot reach at the truth.
+    """
+    if cs.truth is None:
+        raise UsageError(
+            "a Monte Carlo campaign needs a set with a truth",
+            file=cs.source,
+            path="truth",
+            value=None,
+            expected="a set with 'truth' (a simulated set), or no --trials",
+        )
+    T_true = cs.truth.pose3()
+    robot = load_robot(cs)
+    cameras = {
+        name: Camera.from_spec(spec) for name, spec in cs.sensors.items() if spec.type == "camera"
+    }
+    readings: list[Reading] = []
+    for reading in cs.measurements:
+        if isinstance(reading, EncoderReading):
+            point = cs.grid_point(reading.point)
+            q = robot.ik(_touch_in_actual(T_true, point), np.asarray(reading.joints, float))
+            readings.append(replace(reading, joints=tuple(float(c) for c in q)))
+        elif isinstance(reading, CameraReading):
+            camera = cameras[reading.sensor]
+            p_actual = T_true.transformTo(np.asarray(cs.grid_point(reading.point).position))
+            p_camera = camera.T_actual_camera.transformTo(p_actual)
+            pixel, _ = camera.project(p_camera)
+            readings.append(
+                CameraReading(
+                    reading.sensor,
+                    reading.point,
+                    pixel=(float(pixel[0]), float(pixel[1])),
+                    area=float(camera.area_at_depth(p_camera[2])),
+                )
+            )
+        else:
+            T_planned_laser = cs.sensors[reading.sensor].T_planned_laser.pose3()
+            seen = T_planned_laser.transformTo(T_true.transformFrom(np.asarray(reading.reflector)))
+            readings.append(replace(reading, position=tuple(float(c) for c in seen)))
+    return replace(cs, measurements=tuple(readings))
+
+
+def _touch_in_actual(T_true: gtsam.Pose3, point: GridPoint) -> gtsam.Pose3 | np.ndarray:
+    """The grid touch in the actual frame: ``T_true^-1 * grid pose`` (or its position)."""
+    p_planned = np.asarray(point.position, float)
+    if point.orientation_wxyz is None:
+        return T_true.transformTo(p_planned)
+    return T_true.between(pose(p_planned, rot_from_quaternion_wxyz(point.orientation_wxyz)))
+
+
+@dataclass(frozen=True)
+class RedrawnSet:
+    """A set with fresh noise, and the indices of the readings given gross errors."""
+
+    calibration_set: CalibrationSet
+    outliers: tuple[int, ...] = ()
+
+
+def redraw_noise(
+    clean: CalibrationSet,
+    rng: np.random.Generator,
+    *,
+    outliers: Outliers | None = None,
+    robot: Robot | None = None,
+) -> RedrawnSet:
+    """Add fresh sensor noise to a noise-free set (:func:`noise_free_set`).
+
+    Draws, in this order: survey noise of each surveyed grid point (grid order), then per
+    reading in recording order its noise (encoders: one draw per joint; camera: pixel u,
+    v, then area; laser: x, y, z) followed, with ``outliers``, by the gross-error draws of
+    :mod:`fusion.simulate` (a joint off by ``joint_offset`` [rad] on a joint that moves the
+    tip, a pixel off by ``pixel_offset`` [px]).
+
+    Args:
+        clean: the noise-free set.
+        rng: the generator of this trial.
+        outliers: gross errors to inject, or None.
+        robot: the set's robot, if loaded (needed only with outliers).
+    """
+    grid = tuple(
+        replace(
+            p,
+            position=tuple(float(c) for c in np.asarray(p.position) + p.sigma * rng.normal(size=3)),
+        )
+        if p.sigma > 0
+        else p
+        for p in clean.grid
+    )
+    fraction = outliers.fraction if outliers is not None else 0.0
+    if fraction > 0 and robot is None:
+        robot = load_robot(clean)
+    readings: list[Reading] = []
+    gross: list[int] = []
+    for index, reading in enumerate(clean.measurements):
+        spec = clean.sensors[reading.sensor]
+        if isinstance(reading, EncoderReading):
+            q_true = np.asarray(reading.joints, float)
+            q = q_true + np.asarray(spec.sigmas(len(q_true))) * rng.normal(size=len(q_true))
+            if fraction > 0 and rng.uniform() < fraction:
+                levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
+                candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
+                joint = candidates[rng.integers(len(candidates))]
+                q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*outliers.joint_offset)
+                gross.append(index)
+            readings.append(replace(reading, joints=tuple(float(c) for c in q)))
+        elif isinstance(reading, CameraReading):
+            pixel = np.asarray(reading.pixel) + spec.sigma_pixel * rng.normal(size=2)
+            area = reading.area + spec.sigma_area * rng.normal()
+            if fraction > 0 and rng.uniform() < fraction:
+                direction = rng.uniform(0, 2 * np.pi)
+                offset = rng.uniform(*outliers.pixel_offset)
+                pixel = pixel + offset * np.array([np.cos(direction), np.sin(direction)])
+                gross.append(index)
+            readings.append(
+                replace(reading, pixel=(float(pixel[0]), float(pixel[1])), area=float(area))
+            )
+        else:
+            position = np.asarray(reading.position) + spec.sigma * rng.normal(size=3)
+            readings.append(replace(reading, position=tuple(float(c) for c in position)))
+    return RedrawnSet(replace(clean, grid=grid, measurements=tuple(readings)), tuple(gross))
+
+
+def trial_rng(seed: int, trial: int) -> np.random.Generator:
+    """The generator of trial ``trial`` of ``seed``: ``SeedSequence(seed).spawn(n)[trial]``."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial,)))
+
+
+# -- one trial --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class CampaignSpec:
+    """Everything a worker needs for a trial: small, picklable, the same for every trial.
+
+    ``combos`` are the (estimator, sensor subset) pairs each trial runs.
+    """
+
+    clean: CalibrationSet
+    combos: tuple[Combo, ...]
+    seed: int
+    outliers: Outliers | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class TrialResult:
+    """One trial's outcome per combo (arrays indexed by combo; NaN where a combo failed).
+
+    ``errors`` (n, 6): tangent error xi [rad, m] with ``T_true = T_est * Exp(xi)``;
+    ``covariances`` (n, 6, 6) the estimators' own; ``nees`` (n,); ``position_error`` [m]
+    and ``rotation_error`` [rad] (n,); ``converged`` (n,) bool; ``failures`` a message per
+    combo that raised (None otherwise); ``iterations`` (n,); ``elapsed_s`` (n,) [s];
+    ``outliers_found`` and ``outliers_hit`` (found and among the injected) per combo;
+    ``outliers_injected`` this trial's gross errors.
+    """
+
+    trial: int
+    errors: np.ndarray
+    covariances: np.ndarray
+    nees: np.ndarray
+    position_error: np.ndarray
+    rotation_error: np.ndarray
+    converged: np.ndarray
+    failures: tuple[str | None, ...]
+    iterations: np.ndarray
+    elapsed_s: np.ndarray
+    outliers_found: np.ndarray
+    outliers_hit: np.ndarray
+    outliers_injected: int
+
+
+#: What a failing estimator may raise on a trial: bad geometry or numerics, never a bug.
+TRIAL_FAILURES = (FusionError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError)
+
+
+def run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
+    """Draw trial ``trial``'s noise and run every combo on it (pure: seed and index only)."""
+    robot = load_robot(spec.clean)
+    redrawn = redraw_noise(
+        spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, robot=robot
+    )
+    cs = redrawn.calibration_set
+    T_true = cs.truth.pose3()
+    injected = set(redrawn.outliers)
+    n = len(spec.combos)
+    errors = np.full((n, 6), np.nan)
+    covariances = np.full((n, 6, 6), np.nan)
+    nees, position_error, rotation_error, elapsed = (np.full(n, np.nan) for _ in range(4))
+    converged = np.zeros(n, dtype=bool)
+    iterations, found, hit = (np.zeros(n, dtype=int) for _ in range(3))
+    failures: list[str | None] = [None] * n
+    models_of: dict[SensorSubset, list] = {}
+    for k, (estimator, subset) in enumerate(spec.combos):
+        try:
+            if subset not in models_of:
+                models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
+            estimate = run_estimator(models_of[subset], estimator)
+            xi = estimate.error_to(T_true)
+            nees[k] = estimate.nees(T_true)
+        except TRIAL_FAILURES as exc:
+            failures[k] = f"{type(exc).__name__}: {exc}"
+            continue
+        errors[k] = xi
+        covariances[k] = estimate.covariance
+        T_est = estimate.T_planned_actual
+        position_error[k] = np.linalg.norm(T_true.translation() - T_est.translation())
+        rotation_error[k] = rotation_angle(T_true.rotation(), T_est.rotation())
+        converged[k] = estimate.converged
+        iterations[k] = estimate.iterations
+        elapsed[k] = estimate.elapsed_s
+        found[k] = len(estimate.outliers)
+        hit[k] = len(injected & set(estimate.outliers))
+    return TrialResult(
+        trial,
+        errors,
+        covariances,
+        nees,
+        position_error,
+        rotation_error,
+        converged,
+        tuple(failures),
+        iterations,
+        elapsed,
+        found,
+        hit,
+        len(injected),
+    )
+
+
+# -- runners ----------------------------------------------------------------------------------
+
+
+class TrialRunner(Protocol):
+    """Runs trials of a campaign and returns their results in any order."""
+
+    #: ``serial`` or ``dask``, for the report.
+    kind: str
+
+    def run(
+        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
+    ) -> list[TrialResult]:
+        """Run the trials; call ``done()`` after each."""
+        ...
+
+
+class SerialRunner:
+    """Runs the trials one after the other in this process."""
+
+    kind = "serial"
+
+    def run(
+        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
+    ) -> list[TrialResult]:
+        results = []
+        for trial in trials:
+            results.append(run_trial(trial, spec))
+            done()
+        return results
+
+
+class DaskRunner:
+    """Runs one task per trial on a dask.distributed cluster (the spec is broadcast once)."""
+
+    kind = "dask"
+
+    def __init__(self, client) -> None:
+        self.client = client
+
+    def run(
+        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
+    ) -> list[TrialResult]:
+        from dask.distributed import as_completed
+
+        spec_future = self.client.scatter(spec, broadcast=True, hash=False)
+        token = uuid.uuid4().hex[:12]
+        futures = self.client.map(
+            run_trial,
+            list(trials),
+            spec=spec_future,
+            key=[f"fusion-trial-{token}-{t}" for t in trials],
+        )
+        results = []
+        try:
+            for _, result in as_completed(futures, with_results=True):
+                results.append(result)
+                done()
+        finally:
+            self.client.cancel([*futures, spec_future])
+        return results
+
+
+def default_workers() -> int:
+    """Workers of the default local cluster: one process per core."""
+    return os.cpu_count() or 2
+
+
+@contextmanager
+def trial_runner(
+    *, scheduler: str | None = None, serial: bool = False, n_workers: int | None = None
+) -> Iterator[TrialRunner]:
+    """A runner: in-process with ``serial``, else a dask client, closed on exit.
+
+    Without ``scheduler`` a :class:`~dask.distributed.LocalCluster` of ``n_workers``
+    processes (default: the number of cores), one thread each, on the loopback, is
+    started and shut down on exit; with ``scheduler`` (``tcp://host:port``) the client
+    connects to that running cluster and leaves it running.
+
+    Raises:
+        UsageError: the scheduler cannot be reached.
+    """
+    if serial:
+        yield SerialRunner()
+        return
+    from dask.distributed import Client, LocalCluster
+
+    with ExitStack() as stack:
+        if scheduler is None:
+            cluster = stack.enter_context(
+                LocalCluster(
+                    n_workers=n_workers or default_workers(),
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                )
+            )
+            client = stack.enter_context(Client(cluster))
+        else:
+            try:
+                client = stack.enter_context(Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s"))
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise UsageError(
+                    f"cannot connect to the dask scheduler ({type(exc).__name__})",
+                    path="--scheduler",
+                    value=scheduler,
+                    expected="the address of a running scheduler, e.g. tcp://host:8786",
+                ) from exc
+        yield DaskRunner(client)
+
+
+# -- campaigns --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ComboStatistics:
+    """The Monte Carlo statistics of one (estimator, sensor subset) over the successful trials.
+
+    Per-axis arrays are over ``[omega (rad), v (m)]``; ``efficiency = CRLB / MSE`` per axis
+    (1 for an efficient estimator); ``nees_interval`` is the two-sided 95 % interval of the
+    mean of ``successes`` chi-square(6) draws.
+    """
+
+    successes: int
+    failures: int
+    rmse: np.ndarray
+    bias: np.ndarray
+    crlb_sigma: np.ndarray
+    efficiency: np.ndarray
+    mean_nees: float
+    nees_interval: tuple[float, float]
+    nees_verdict: str
+    mean_position_error: float
+    mean_rotation_error: float
+    median_elapsed_s: float
+    mean_covariance: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Campaign:
+    """A campaign's trials, stacked by trial index (axis 0) and combo (axis 1).
+
+    ``crlb`` (n_combos, 6, 6) is the Cramér–Rao bound of each combo's sensor subset
+    [rad^2, m^2]; the other arrays are those of :class:`TrialResult`, stacked.
+    """
+
+    set_name: str
+    seed: int
+    trials: int
+    combos: tuple[Combo, ...]
+    truth: PoseRecord
+    crlb: np.ndarray
+    errors: np.ndarray
+    covariances: np.ndarray
+    nees: np.ndarray
+    position_error: np.ndarray
+    rotation_error: np.ndarray
+    converged: np.ndarray
+    failures: tuple[tuple[str | None, ...], ...]
+    iterations: np.ndarray
+    elapsed_s: np.ndarray
+    outliers_found: np.ndarray
+    outliers_hit: np.ndarray
+    outliers_injected: np.ndarray
+    outliers: Outliers | None = None
+    runner: str = "serial"
+    statistics: tuple[ComboStatistics, ...] = field(default=(), compare=False)
+
+    def ok(self) -> np.ndarray:
+        """(trials, n_combos) bool: the estimator did not raise and converged."""
+        raised = np.array([[f is not None for f in row] for row in self.failures], dtype=bool)
+        return self.converged & ~raised.reshape(self.converged.shape)
+
+    def index(self, estimator: str, subset: str = "all") -> int:
+        """The combo index of an estimator label and a subset label."""
+        for k, (e, s) in enumerate(self.combos):
+            if e.label == estimator and s.label == subset:
+                return k
+        raise KeyError((estimator, subset))
+
+
+def crlb(clean: CalibrationSet, subset: SensorSubset) -> np.ndarray:
+    """Cramér–Rao bound [rad^2, m^2] over ``[omega, v]``: the inverse Fisher information
+    of the subset's noise-free models at the truth.
+
+    Raises:
+        DegenerateGrid: the subset cannot determine the pose.
+    """
+    models = build_models(clean, sensors=subset.names())
+    information = fisher_information(models, clean.truth.pose3())
+    return covariance_from_information(information, models, what="the readings of the subset")
+
+
+def nees_interval(
+    n: int, dof: int = 6, probability: float = NEES_PROBABILITY
+) -> tuple[float, float]:
+    """Two-sided interval of the mean of n chi-square(dof) draws:
+    ``chi2.ppf([(1 - p) / 2, (1 + p) / 2], dof n) / n``."""
+    low, high = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], dof * n) / n
+    return float(low), float(high)
+
+
+def nees_verdict(
+    mean_nees: float, n: int, dof: int = 6, probability: float = NEES_PROBABILITY
+) -> str:
+    """``consistent`` when the mean NEES of n trials lies in :func:`nees_interval`;
+    ``optimistic`` above it (the covariance claims more certainty than the errors show),
+    ``pessimistic`` below it (the covariance is too large); ``n/a`` without trials."""
+    if n <= 0 or not np.isfinite(mean_nees):
+        return "n/a"
+    low, high = nees_interval(n, dof, probability)
+    if mean_nees > high:
+        return "optimistic"
+    if mean_nees < low:
+        return "pessimistic"
+    return "consistent"
+
+
+def combo_statistics(campaign: Campaign, k: int) -> ComboStatistics:
+    """The statistics of combo ``k`` over its successful trials (:class:`ComboStatistics`)."""
+    ok = campaign.ok()[:, k]
+    n = int(ok.sum())
+    crlb_sigma = np.sqrt(np.diag(campaign.crlb[k]))
+    nan6 = np.full(6, np.nan)
+    if n == 0:
+        return ComboStatistics(
+            0, campaign.trials, nan6, nan6, crlb_sigma, nan6, np.nan, (np.nan, np.nan), "n/a",
+            np.nan, np.nan, np.nan, np.full((6, 6), np.nan),
+        )  # fmt: skip
+    errors = campaign.errors[ok, k]
+    mse = np.mean(errors**2, axis=0)
+    mean_nees = float(np.mean(campaign.nees[ok, k]))
+    return ComboStatistics(
+        successes=n,
+        failures=campaign.trials - n,
+        rmse=np.sqrt(mse),
+        bias=np.mean(errors, axis=0),
+        crlb_sigma=crlb_sigma,
+        efficiency=np.diag(campaign.crlb[k]) / mse,
+        mean_nees=mean_nees,
+        nees_interval=nees_interval(n),
+        nees_verdict=nees_verdict(mean_nees, n),
+        mean_position_error=float(np.mean(campaign.position_error[ok, k])),
+        mean_rotation_error=float(np.mean(campaign.rotation_error[ok, k])),
+        median_elapsed_s=float(np.median(campaign.elapsed_s[ok, k])),
+        mean_covariance=np.mean(campaign.covariances[ok, k], axis=0),
+    )
+
+
+def run_campaign(
+    cs: CalibrationSet,
+    combos: Sequence[Combo],
+    trials: int,
+    seed: int = 0,
+    *,
+    runner: TrialRunner | None = None,
+    outliers: Outliers | None = None,
+    progress: bool | None = None,
+    clean: CalibrationSet | None = None,
+) -> Campaign:
+    """Run ``trials`` trials of every combo around ``cs.truth``.
+
+    Args:
+        cs: a set with truth.
+        combos: (estimator, sensor subset) pairs; every subset must determine the pose.
+        trials: number of trials (>= 1).
+        seed: the campaign's seed (>= 0).
+        runner: where to run (:func:`trial_runner`); in-process when None.
+        outliers: gross errors to inject in every trial, or None.
+        progress: a progress bar on stderr; None shows one when stderr is a terminal.
+        clean: ``noise_free_set(cs)`` if already computed.
+
+    Raises:
+        UsageError: no truth, or trials / seed out of range.
+        DegenerateGrid: a subset cannot determine the pose.
+    """
+    if trials < 1 or seed < 0:
+        raise UsageError(
+            "bad Monte Carlo size or seed",
+            path="--trials" if trials < 1 else "--seed",
+            value=trials if trials < 1 else seed,
+            expected="trials >= 1 and seed >= 0",
+        )
+    clean = clean if clean is not None else noise_free_set(cs)
+    combos = tuple(combos)
+    bounds = {subset: crlb(clean, subset) for _, subset in combos}
+    spec = CampaignSpec(clean, combos, int(seed), outliers)
+    runner = runner if runner is not None else SerialRunner()
+    from tqdm import tqdm
+
+    show = sys.stderr.isatty() if progress is None else progress
+    with tqdm(
+        total=trials, desc=f"{cs.name} Monte Carlo", unit="trial", disable=not show, file=sys.stderr
+    ) as bar:
+        results = runner.run(spec, range(trials), lambda: bar.update(1))
+    results = sorted(results, key=lambda r: r.trial)
+    if [r.trial for r in results] != list(range(trials)):
+        raise RuntimeError("the runner lost or repeated trials")
+
+    def stack(name: str) -> np.ndarray:
+        return np.stack([getattr(r, name) for r in results])
+
+    campaign = Campaign(
+        set_name=cs.name,
+        seed=int(seed),
+        trials=trials,
+        combos=combos,
+        truth=cs.truth,
+        crlb=np.stack([bounds[subset] for _, subset in combos]),
+        errors=stack("errors"),
+        covariances=stack("covariances"),
+        nees=stack("nees"),
+        position_error=stack("position_error"),
+        rotation_error=stack("rotation_error"),
+        converged=stack("converged"),
+        failures=tuple(r.failures for r in results),
+        iterations=stack("iterations"),
+        elapsed_s=stack("elapsed_s"),
+        outliers_found=stack("outliers_found"),
+        outliers_hit=stack("outliers_hit"),
+        outliers_injected=np.array([r.outliers_injected for r in results]),
+        outliers=outliers,
+        runner=runner.kind,
+    )
+    statistics = tuple(combo_statistics(campaign, k) for k in range(len(combos)))
+    return replace(campaign, statistics=statistics)

@@ -1,0 +1,517 @@
+"""Tables, figures and the written report of a comparison (HTML, Markdown, JSON, PNG).
+
+:func:`write_report` writes into one folder, each file atomically:
+
+- ``report.html``: self-contained (CSS inline, figures as base64 PNG data URIs), opens
+  offline;
+- ``report.md``: the same tables, figures linked to the PNG files next to it;
+- ``results.json``: the results document (schema in :mod:`fusion.report`);
+- ``<set>-<kind>.png``: the figures.
+
+Tables (HTML ``<table id=...>``, in this order, rows in the order of ``results.json``:
+sets, then runs): ``estimates``, ``bounds``, ``residuals``, ``truth-errors`` (sets with a
+truth), and with a Monte Carlo campaign ``montecarlo``, ``rmse``, ``crlb``, ``efficiency``.
+Numbers are shown in mm, mrad, deg, ms or px as the headers say; ``—`` marks a value that
+does not exist (a degenerate subset, a failed estimator).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusion.errors import OutputError
+from fusion.report.comparison import Comparison
+from fusion.report.figures import (
+    convergence_figure,
+    ellipse_figure,
+    error_distribution_figure,
+    png_bytes,
+    runtime_figure,
+)
+
+MISSING = "—"
+REPORT_FILES = ("report.html", "report.md", "results.json")
+AXIS_HEADERS = ("ωx", "ωy", "ωz", "vx", "vy", "vz")
+
+
+@dataclass(frozen=True)
+class Table:
+    """A named table: ``id`` (HTML id), title, one line saying what it shows, cells as text."""
+
+    id: str
+    title: str
+    description: str
+    columns: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+
+
+@dataclass(frozen=True)
+class FigureFile:
+    """A rendered figure: file name, title, kind, the set's index and the PNG bytes."""
+
+    file: str
+    title: str
+    kind: str
+    set_index: int
+    png: bytes
+
+
+def number(value: float | None, *, scale: float = 1.0, digits: int = 4) -> str:
+    """``value * scale`` with ``digits`` significant digits, or the missing mark."""
+    if value is None or not np.isfinite(value):
+        return MISSING
+    return f"{value * scale:.{digits}g}"
+
+
+# -- tables -----------------------------------------------------------------------------------
+
+
+def _key(entry: dict, run: dict) -> tuple[str, str, str]:
+    return entry["name"], run["estimator"], run["sensors_requested"]
+
+
+def _vector(values: Sequence[float | None] | None, n: int, **options) -> tuple[str, ...]:
+    if values is None:
+        return (MISSING,) * n
+    return tuple(number(v, **options) for v in values)
+
+
+def build_tables(doc: dict[str, Any]) -> list[Table]:
+    """The report's tables from a results document (:mod:`fusion.report` schema)."""
+    sets = doc["sets"]
+    estimates, bounds, residuals, errors = [], [], [], []
+    for entry in sets:
+        for run in entry["runs"]:
+            pose = run["pose"]
+            estimates.append(
+                (
+                    *_key(entry, run),
+                    run["status"],
+                    number(run["iterations"], digits=6),
+                    number(run["elapsed_s"], scale=1e3),
+                    *_vector(pose and pose["position_m"], 3, scale=1e3, digits=7),
+                    *_vector(pose and pose["rpy_zyx_rad"], 3, scale=180 / np.pi, digits=7),
+                    str(len(run["outliers"])) if pose else MISSING,
+                )
+            )
+            bounds.append(
+                (
+                    *_key(entry, run),
+                    *_vector(run["sigma3_position_m"], 3, scale=1e3),
+                    *_vector(run["sigma3_rotation_rad"], 3, scale=1e3),
+                )
+            )
+            for sensor, stats in run["residuals"].items():
+                unit = stats["unit"]
+                residuals.append(
+                    (
+                        *_key(entry, run),
+                        sensor,
+                        str(stats["n"]),
+                        number(stats["rms"], scale=1e3 if unit == "m" else 1.0),
+                        "mm" if unit == "m" else unit,
+                    )
+                )
+            if entry["has_truth"]:
+                error = run["error_vs_truth"] or {}
+                errors.append(
+                    (
+                        *_key(entry, run),
+                        number(error.get("position_m"), scale=1e3),
+                        number(error.get("rotation_rad"), scale=1e3),
+                    )
+                )
+    ident = ("Set", "Estimator", "Sensors")
+    tables = [
+        Table(
+            "estimates",
+            "Estimates",
+            "T_planned_actual per estimator and sensor subset on the recorded set; "
+            "rpy_zyx = [phi, theta, psi], R = Rz(phi) Ry(theta) Rx(psi).",
+            (*ident, "Status", "Iterations", "Runtime [ms]", "x [mm]", "y [mm]", "z [mm]",
+             "φ [deg]", "θ [deg]", "ψ [deg]", "Outliers"),
+            tuple(estimates),
+        ),
+        Table(
+            "bounds",
+            "3-sigma bounds",
+            "From the estimator's covariance: position on the planned axes, rotation on the "
+            "body axes.",
+            (*ident, "3σ x [mm]", "3σ y [mm]", "3σ z [mm]", "3σ ωx [mrad]", "3σ ωy [mrad]",
+             "3σ ωz [mrad]"),
+            tuple(bounds),
+        ),
+        Table(
+            "residuals",
+            "Residuals",
+            "RMS of the residuals per sensor at the estimate (pixels for cameras), outliers "
+            "excluded.",
+            (*ident, "Sensor", "Readings", "RMS", "Unit"),
+            tuple(residuals),
+        ),
+    ]  # fmt: skip
+    if errors:
+        tables.append(
+            Table(
+                "truth-errors",
+                "Errors against the truth",
+                "|t_true - t_est| and the angle of R_est^T R_true.",
+                (*ident, "Position error [mm]", "Rotation error [mrad]"),
+                tuple(errors),
+            )
+        )
+    tables += _monte_carlo_tables(doc)
+    return tables
+
+
+def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
+    summary, rmse, crlb, efficiency = [], [], [], []
+    trials = doc["trials"]
+    for entry in doc["sets"]:
+        mc = entry["montecarlo"]
+        if mc is None:
+            continue
+        for run in mc["runs"]:
+            key = _key(entry, run)
+            ok = run["status"] == "ok"
+            interval = run.get("nees_interval") if ok else None
+            summary.append(
+                (
+                    *key,
+                    run["status"],
+                    str(mc["trials"]),
+                    str(run["failures"]) if "failures" in run else MISSING,
+                    number(run.get("mean_nees") if ok else None),
+                    *_vector(interval, 2),
+                    run.get("nees_verdict", "n/a") if ok else "n/a",
+                    number(run.get("mean_position_error_m") if ok else None, scale=1e3),
+                    number(run.get("mean_rotation_error_rad") if ok else None, scale=1e3),
+                    number(run.get("median_elapsed_s") if ok else None, scale=1e3),
+                )
+            )
+            for rows, name in ((rmse, "rmse"), (crlb, "crlb_sigma"), (efficiency, "efficiency")):
+                values = run.get(name) if ok or name == "crlb_sigma" else None
+                scale = 1.0 if name == "efficiency" else 1e3
+                rows.append((*key, *_vector(values, 6, scale=scale)))
+    if not summary:
+        return []
+    ident = ("Set", "Estimator", "Sensors")
+    mrad_mm = tuple(f"{a} [{'mrad' if a.startswith('ω') else 'mm'}]" for a in AXIS_HEADERS)
+    return [
+        Table(
+            "montecarlo",
+            "Monte Carlo",
+            f"{trials} trials per set, noise re-drawn around the truth; failures raised or "
+            "did not converge; NEES consistent when its mean lies in the two-sided 95 % "
+            "interval of the mean of chi-square(6) draws (optimistic above, pessimistic "
+            "below).",
+            (*ident, "Status", "Trials", "Failures", "Mean NEES", "NEES 95 % low",
+             "NEES 95 % high", "Verdict", "Mean position error [mm]",
+             "Mean rotation error [mrad]", "Median runtime [ms]"),
+            tuple(summary),
+        ),
+        Table(
+            "rmse",
+            "RMSE per tangent axis",
+            "Root mean square of the tangent error xi, T_true = T_est Exp(xi), body frame.",
+            (*ident, *mrad_mm),
+            tuple(rmse),
+        ),
+        Table(
+            "crlb",
+            "Cramér–Rao bound per tangent axis",
+            "Square root of the diagonal of the inverse Fisher information at the truth.",
+            (*ident, *mrad_mm),
+            tuple(crlb),
+        ),
+        Table(
+            "efficiency",
+            "Efficiency per tangent axis",
+            "CRLB / MSE per axis: 1 for an efficient estimator.",
+            (*ident, *AXIS_HEADERS),
+            tuple(efficiency),
+        ),
+    ]  # fmt: skip
+
+
+# -- figures ----------------------------------------------------------------------------------
+
+
+def _slug(index: int, name: str) -> str:
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.") or "set"
+    return f"set{index + 1}-{safe}"
+
+
+def _main_subset(labels: Sequence[str]) -> str:
+    """The subset the per-estimator figures show: all sensors if compared, else the first."""
+    return "all" if "all" in labels else labels[0]
+
+
+def build_figures(comparison: Comparison) -> list[FigureFile]:
+    """The figures of every set: convergence (Fig. 4) and run times; with a campaign, the
+    error distributions and the covariance ellipses.
+
+    Convergence and ellipses show the estimators on the fused subset ``all`` when it is
+    compared, else on the first subset; the others show every estimator and subset.
+    """
+    figures = []
+    for i, cs in enumerate(comparison.sets):
+        entry = comparison.doc["sets"][i]
+        slug = _slug(i, cs.name)
+        runs = [r for r in entry["runs"] if r["pose"] is not None]
+        first = _main_subset(comparison.doc["sensor_subsets"])
+        histories = [
+            (label, comparison.estimates[(i, label, subset)].history)
+            for (j, label, subset) in comparison.estimates
+            if j == i
+            and subset == first
+            and len(comparison.estimates[(j, label, subset)].history) > 1
+        ]
+        if histories:
+            title = f"{cs.name}: convergence, sensors {first} (paper Fig. 4)"
+            truth = cs.truth.pose3() if cs.truth is not None else None
+            fig = convergence_figure(histories, truth=truth, title=title)
+            figures.append(
+                FigureFile(f"{slug}-convergence.png", title, "convergence", i, png_bytes(fig))
+            )
+        campaign = comparison.campaigns.get(i)
+        mc_runs = {
+            (r["estimator"], r["sensors_requested"]): r
+            for r in (entry["montecarlo"] or {}).get("runs", [])
+            if r["status"] == "ok"
+        }
+        if runs:
+            labels = [f"{r['estimator']} [{r['sensors_requested']}]" for r in runs]
+            medians = None
+            if mc_runs:
+                medians = [
+                    mc_runs.get((r["estimator"], r["sensors_requested"]), {}).get(
+                        "median_elapsed_s"
+                    )
+                    for r in runs
+                ]
+                medians = [np.nan if m is None else m for m in medians]
+            title = f"{cs.name}: run time"
+            fig = runtime_figure(labels, [r["elapsed_s"] for r in runs], medians, title=title)
+            figures.append(FigureFile(f"{slug}-runtime.png", title, "runtime", i, png_bytes(fig)))
+        if campaign is None:
+            continue
+        ok = campaign.ok()
+        labels = [f"{e.label} [{s.label}]" for e, s in campaign.combos]
+        title = f"{cs.name}: Monte Carlo errors ({campaign.trials} trials)"
+        fig = error_distribution_figure(
+            labels,
+            [campaign.position_error[ok[:, k], k] for k in range(len(labels))],
+            [campaign.rotation_error[ok[:, k], k] for k in range(len(labels))],
+            title=title,
+        )
+        figures.append(FigureFile(f"{slug}-errors.png", title, "errors", i, png_bytes(fig)))
+        fused = [s for _, s in campaign.combos if s.label == first]
+        subset = fused[0] if fused else campaign.combos[0][1]
+        rows = [
+            (
+                e.label,
+                campaign.errors[ok[:, k], k],
+                campaign.statistics[k].mean_covariance,
+                campaign.crlb[k],
+            )
+            for k, (e, s) in enumerate(campaign.combos)
+            if s == subset
+        ]
+        title = f"{cs.name}: Monte Carlo errors and 3σ ellipses, sensors {subset.label}"
+        fig = ellipse_figure(rows, title=title)
+        figures.append(FigureFile(f"{slug}-ellipses.png", title, "ellipses", i, png_bytes(fig)))
+    return figures
+
+
+# -- documents --------------------------------------------------------------------------------
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em; color: #222; }
+table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.85em; }
+caption { text-align: left; font-weight: bold; padding: 0.3em 0; }
+th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; text-align: right; }
+th { background: #f0f0f0; }
+td:nth-child(-n+3) { text-align: left; }
+figure { margin: 1em 0 2em; }
+figure img { max-width: 100%; border: 1px solid #ddd; }
+.note { color: #555; font-size: 0.9em; }
+"""
+
+
+def _run_description(doc: dict[str, Any]) -> list[str]:
+    lines = [
+        f"fusion {doc['fusion_version']}; estimators {', '.join(doc['estimators'])}; "
+        f"sensor subsets {'; '.join(doc['sensor_subsets'])}.",
+    ]
+    if doc["trials"]:
+        outliers = (
+            f", {doc['outliers_fraction']:.0%} gross outliers injected"
+            if doc["outliers_fraction"]
+            else ""
+        )
+        lines.append(f"Monte Carlo: {doc['trials']} trials per set, seed {doc['seed']}{outliers}.")
+    for entry in doc["sets"]:
+        source = f" ({entry['source']})" if entry["source"] else ""
+        note = f" {entry['montecarlo_note']}." if entry["montecarlo_note"] else ""
+        truth = "with truth" if entry["has_truth"] else "without truth"
+        lines.append(f"Set {entry['name']}{source}, {truth}.{note}")
+    return lines
+
+
+def render_html(doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]) -> str:
+    """The self-contained HTML report."""
+    e = html.escape
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en">',
+        '<head><meta charset="utf-8"><title>fusion: estimator comparison</title>',
+        f"<style>{_CSS}</style></head>",
+        "<body>",
+        "<h1>Estimator comparison</h1>",
+        *(f'<p class="note">{e(line)}</p>' for line in _run_description(doc)),
+    ]
+    for table in tables:
+        parts += [
+            f'<h2 id="section-{e(table.id)}">{e(table.title)}</h2>',
+            f'<p class="note">{e(table.description)}</p>',
+            f'<table id="{e(table.id)}"><caption>{e(table.title)}</caption>',
+            "<thead><tr>" + "".join(f"<th>{e(c)}</th>" for c in table.columns) + "</tr></thead>",
+            "<tbody>",
+            *("<tr>" + "".join(f"<td>{e(c)}</td>" for c in row) + "</tr>" for row in table.rows),
+            "</tbody></table>",
+        ]
+    if figures:
+        parts.append('<h2 id="section-figures">Figures</h2>')
+    for figure in figures:
+        data = base64.b64encode(figure.png).decode("ascii")
+        parts += [
+            f'<figure id="figure-{e(figure.file.removesuffix(".png"))}">',
+            f'<img alt="{e(figure.title)}" src="data:image/png;base64,{data}">',
+            f"<figcaption>{e(figure.title)}</figcaption>",
+            "</figure>",
+        ]
+    parts += ["</body>", "</html>", ""]
+    return "\n".join(parts)
+
+
+def _md_cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def markdown_table(table: Table) -> str:
+    """One table in GitHub Markdown (a header row and the rows)."""
+    lines = [
+        "| " + " | ".join(_md_cell(c) for c in table.columns) + " |",
+        "|" + "|".join("---" for _ in table.columns) + "|",
+        *("| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows),
+    ]
+    return "\n".join(lines)
+
+
+def render_markdown(
+    doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]
+) -> str:
+    """The Markdown report; figures link to the PNG files next to it."""
+    lines = ["# Estimator comparison", "", *(f"{line}  " for line in _run_description(doc)), ""]
+    for table in tables:
+        lines += [f"## {table.title}", "", table.description, "", markdown_table(table), ""]
+    if figures:
+        lines += ["## Figures", ""]
+    for figure in figures:
+        lines += [f"![{figure.title}]({figure.file})", "", f"*{figure.title}*", ""]
+    return "\n".join(lines)
+
+
+def write_report(
+    comparison: Comparison, directory: str | Path, *, protected: Iterable[str | Path] = ()
+) -> list[Path]:
+    """Write the report files and figures into ``directory`` (created); returns the paths.
+
+    ``comparison.doc`` gains the ``figures`` and ``tables`` it is written with.
+
+    Raises:
+        OutputError: ``directory`` is a file, a report file would replace one of
+            ``protected`` (the input sets), or a file cannot be written.
+    """
+    from fusion.io import write_bytes_atomic, write_json_atomic
+
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise OutputError(
+            "the report folder is a file",
+            path="--report",
+            value=str(directory),
+            expected="a folder (created if missing)",
+        )
+    tables = build_tables(comparison.doc)
+    figures = build_figures(comparison)
+    targets = [directory / f.file for f in figures] + [directory / n for n in REPORT_FILES]
+    inputs = {Path(p).resolve() for p in protected}
+    for target in targets:
+        if target.resolve() in inputs:
+            raise OutputError(
+                "the report would overwrite an input set",
+                path="--report",
+                value=str(target),
+                expected="a report folder apart from the input sets",
+            )
+    doc = comparison.doc
+    doc["tables"] = [t.id for t in tables]
+    doc["figures"] = [
+        {"file": f.file, "title": f.title, "kind": f.kind, "set": f.set_index} for f in figures
+    ]
+    for figure in figures:
+        write_bytes_atomic(figure.png, directory / figure.file)
+    write_json_atomic(doc, directory / "results.json")
+    write_bytes_atomic(render_markdown(doc, tables, figures).encode(), directory / "report.md")
+    write_bytes_atomic(render_html(doc, tables, figures).encode(), directory / "report.html")
+    return targets
+
+
+def text_summary(comparison: Comparison) -> str:
+    """A few lines per set for the terminal: status, error vs truth, run time, Monte Carlo."""
+    lines = []
+    for entry in comparison.doc["sets"]:
+        lines.append(f"{entry['name']}:")
+        for run in entry["runs"]:
+            head = f"  {run['estimator']:<14} [{run['sensors_requested']}]"
+            if run["pose"] is None:
+                lines.append(f"{head} {run['status']}: {run['message']}")
+                continue
+            error = run["error_vs_truth"]
+            vs_truth = ""
+            if error:
+                vs_truth = (
+                    f", vs truth {error['position_m'] * 1e3:.4f} mm "
+                    f"{error['rotation_rad'] * 1e3:.4f} mrad"
+                )
+            lines.append(
+                f"{head} {run['status']}, {run['iterations']} it, "
+                f"{run['elapsed_s'] * 1e3:.1f} ms{vs_truth}"
+            )
+        mc = entry["montecarlo"]
+        if entry["montecarlo_note"]:
+            lines.append(f"  Monte Carlo: {entry['montecarlo_note']}")
+        if mc is None:
+            continue
+        lines.append(f"  Monte Carlo, {mc['trials']} trials (seed {mc['seed']}):")
+        for run in mc["runs"]:
+            head = f"    {run['estimator']:<14} [{run['sensors_requested']}]"
+            if run["status"] != "ok":
+                lines.append(f"{head} {run['status']}")
+                continue
+            efficiency = min((e for e in run["efficiency"] if e is not None), default=np.nan)
+            lines.append(
+                f"{head} efficiency min {efficiency:.3f}, mean NEES {run['mean_nees']:.2f} "
+                f"({run['nees_verdict']}), {run['failures']} failures"
+            )
+    return "\n".join(lines)
