@@ -81,3 +81,36 @@ class DegenerateGrid(FusionError):
 
 class UsageError(FusionError):
     """A command was called with options that do not fit together."""
+
+
+class JointLimitError(FusionError):
+    """A joint would leave its limits along a motion.
+
+    Attributes (besides FusionError's): ``time`` [s] along the motion, ``joint`` (its name),
+    ``joint_value`` [rad or m] and ``limit`` (the bound crossed), ``before_motion`` (True when
+    found by a check before the robot moves).
+    """
+
+    def __init__(
+        self,
+        *,
+        time: float,
+        joint: str,
+        value: float,
+        lower: float,
+        upper: float,
+        before_motion: bool = False,
+    ) -> None:
+        self.time = float(time)
+        self.joint = joint
+        self.joint_value = float(value)
+        self.limit = float(upper if value > upper else lower)
+        self.before_motion = before_motion
+        side = "upper" if value > upper else "lower"
+        when = "would leave" if before_motion else "leaves"
+        super().__init__(
+            f"{when} its limits at t = {self.time:.4f} s ({side} limit {self.limit:.6g})",
+            path=f"joint {joint}",
+            value=round(self.joint_value, 6),
+            expected=f"a value within [{lower:.6g}, {upper:.6g}]",
+        )
