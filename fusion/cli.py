@@ -136,6 +136,44 @@ def stream(
         write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
 
 
+@app.command()
+def replan(
+    source: Annotated[
+        Path, typer.Argument(help="A calibration set, or a calibration result (JSON).")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the CSVs, summary and figures.")],
+    method: Annotated[
+        str,
+        typer.Option(
+            help="position (paper §4) | pose (§5.3, known T) | velocity-space (§5.2 + §5.3, "
+            "needs a set)."
+        ),
+    ] = "pose",
+    trajectory: Annotated[
+        str,
+        typer.Option(
+            help="circle (the paper's §6 circle) or a CSV file t,x,y,z[,qw,qx,qy,qz] "
+            "(planned frame, SI)."
+        ),
+    ] = "circle",
+    duration: Annotated[
+        float | None, typer.Option(min=0.0, help="Run length [s] (the trajectory's by default).")
+    ] = None,
+    rate: Annotated[float, typer.Option(min=1.0, help="Control rate [Hz].")] = 1000.0,
+) -> None:
+    """Replan a trajectory for a misplaced base and simulate the arm following it.
+
+    Writes trajectory.csv, tracking.csv, summary.json, fig5.png and fig6.png to --out.
+    Joint limits, reachability and singularities are checked before and during motion.
+    """
+    from fusion.replan.job import replan_job, summary_text
+
+    job = replan_job(
+        source, method=method, trajectory=trajectory, duration=duration, rate=rate, out=out
+    )
+    typer.echo(summary_text(job))
+
+
 def _result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
     if output is None:
         return [None] * len(sets)

@@ -212,3 +212,91 @@ def test_calibrate_refuses_to_overwrite_its_input(tmp_path, capsys):
     code, _, err = run(["calibrate", str(target), "-o", str(target)], capsys)
     assert code == 2 and err.count("\n") == 1
     assert target.read_bytes() == before
+
+
+# -- fusion replan ---------------------------------------------------------------------
+
+SIMULATION = DATASET.with_name("paper-simulation.json")
+
+
+def test_replan_velocity_space_writes_files_and_catches_up_by_the_horizon(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run(
+        [
+            "replan",
+            str(SIMULATION),
+            "--method",
+            "velocity-space",
+            "--duration",
+            "6",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["truth_known"] and summary["method"] == "velocity-space"
+    assert summary["final_position_error_m"] <= 1e-4
+    assert summary["max_position_error_m"] > 0.05  # it really started far off
+    assert 4.0 <= summary["converge_time_s"] <= 5.0 + 1e-9  # the 5 s calibration horizon
+    tracking = np.loadtxt(out / "tracking.csv", delimiter=",", skiprows=1)
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert "waist" in " ".join(header) and len(tracking) == 6001
+    np.testing.assert_allclose(tracking[-1, -2], summary["final_position_error_m"], rtol=1e-9)
+    for name in ("fig5.png", "fig6.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_replan_from_a_result_file(tmp_path, capsys):
+    result = tmp_path / "r.json"
+    assert run(["calibrate", str(DATASET), "-o", str(result)], capsys)[0] == 0
+    code, _, err = run(
+        [
+            "replan",
+            str(result),
+            "--method",
+            "pose",
+            "--duration",
+            "2",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capsys,
+    )
+    assert code == 0, err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["estimator"] == "graph" and not summary["truth_known"]
+    assert summary["final_position_error_m"] < 1e-6
+
+
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [
+        (["--method", "teleport"], "--method"),
+        (["--trajectory", "missing.csv"], "missing.csv"),
+    ],
+)
+def test_replan_bad_input_is_one_line_exit_2(extra, fragment, tmp_path, capsys):
+    code, _, err = run(["replan", str(SIMULATION), "--out", str(tmp_path), *extra], capsys)
+    assert code == 2 and err.count("\n") == 1 and fragment in err
+
+
+def test_replan_unreachable_trajectory_fails_before_motion(tmp_path, capsys):
+    far = tmp_path / "far.csv"
+    far.write_text("t,x,y,z\n0,2.0,0,0.2\n1,2.1,0,0.2\n")
+    code, _, err = run(
+        ["replan", str(SIMULATION), "--trajectory", str(far), "--out", str(tmp_path / "o")], capsys
+    )
+    assert code == 2 and err.count("\n") == 1
+    assert not (tmp_path / "o" / "trajectory.csv").exists()
+
+
+def test_velocity_space_needs_a_set_not_a_result(tmp_path, capsys):
+    result = tmp_path / "r.json"
+    run(["calibrate", str(DATASET), "-o", str(result)], capsys)
+    code, _, err = run(
+        ["replan", str(result), "--method", "velocity-space", "--out", str(tmp_path / "o")], capsys
+    )
+    assert code == 2 and "calibration set" in err
