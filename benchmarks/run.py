@@ -292,7 +292,11 @@ def main() -> None:
     print("-" * 107)
     from itertools import chain
 
-    for name, ours, baseline in chain(rows(), estimator_rows()):
+    from replan import replan_rows  # benchmarks/ is on the path when run as a script
+    from replan_velocity import velocity_rows
+
+    sections = [rows(), estimator_rows(), replan_rows(), velocity_rows()]
+    for name, ours, baseline in chain(*sections):
         line = f"{name:42s} {_fmt(ours):>12s}"
         if baseline:
             label, theirs = baseline
