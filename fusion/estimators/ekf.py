@@ -192,8 +192,8 @@ class PoseErrorStateEKF:
         (``dx`` is reset either way): the state is then as before the call.
         """
         T = self._T
-        r = model.residual(T).reshape(-1, 1)
-        H = model.jacobian(T)
+        r, H = model.residual_and_jacobian(T)
+        r = r.reshape(-1, 1)
         R = model.covariance(T)
         dim = r.shape[0]
         kf = self._kf

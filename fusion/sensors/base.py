@@ -59,6 +59,10 @@ class MeasurementModel(ABC):
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Covariance of the residual at the truth, shape (dim, dim)."""
 
+    def residual_and_jacobian(self, T_planned_actual: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        """Both at once (a model may share the work between them)."""
+        return self.residual(T_planned_actual), self.jacobian(T_planned_actual)
+
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The residual components in the sensor's own unit (``unit``), for statistics."""
         return self.residual(T_planned_actual)

@@ -253,6 +253,10 @@ class CameraMeasurement(MeasurementModel):
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self._batch.residuals_and_jacobians(T_planned_actual)[1][0]
 
+    def residual_and_jacobian(self, T_planned_actual: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        residuals, jacobians = self._batch.residuals_and_jacobians(T_planned_actual)
+        return residuals[0], jacobians[0]
+
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self._batch.covariances(T_planned_actual)[0]
 
