@@ -179,7 +179,13 @@ def parse_json(text: str, *, file: str | Path | None = None) -> Any:
     try:
         return json.loads(text, object_pairs_hook=_object_from_pairs)
     except json.JSONDecodeError as exc:
-        problem = f"malformed JSON at column {exc.colno}: {exc.msg}"
+        # A one-line text (a stream's line) is placed by its caller; a file by line here.
+        where = (
+            f"line {exc.lineno}, column {exc.colno}"
+            if "\n" in text.strip() or file
+            else f"column {exc.colno}"
+        )
+        problem = f"malformed JSON at {where}: {exc.msg}"
         raise SetFormatError(problem, file=file, show_value=False, expected="valid JSON") from None
     except (ValueError, RecursionError) as exc:
         raise SetFormatError(
@@ -205,15 +211,7 @@ def _load_json(path: Path) -> Any:
             show_value=False,
             expected="a UTF-8 encoded JSON file",
         ) from None
-    try:
-        return json.loads(text, object_pairs_hook=_object_from_pairs)
-    except json.JSONDecodeError as exc:
-        problem = f"malformed JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}"
-        raise SetFormatError(problem, file=path, show_value=False, expected="valid JSON") from None
-    except (ValueError, RecursionError) as exc:
-        raise SetFormatError(
-            f"malformed JSON ({exc})", file=path, show_value=False, expected="valid JSON"
-        ) from None
+    return parse_json(text, file=path)
 
 
 def _walk(doc: Any) -> Iterator[tuple[Parts, Any]]:
