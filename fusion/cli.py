@@ -160,18 +160,70 @@ def replan(
         float | None, typer.Option(min=0.0, help="Run length [s] (the trajectory's by default).")
     ] = None,
     rate: Annotated[float, typer.Option(min=1.0, help="Control rate [Hz].")] = 1000.0,
+    online: Annotated[
+        Path | None,
+        typer.Option(
+            help='A recorded measurement stream (JSON lines with "t" [s], as for `fusion '
+            "stream`) replayed at its time stamps during the run; SOURCE is then the set "
+            "describing the site. Method position or pose."
+        ),
+    ] = None,
+    blend_time: Annotated[
+        float,
+        typer.Option(min=0.0, help="With --online: blend each new estimate in over this [s]."),
+    ] = 0.5,
 ) -> None:
     """Replan a trajectory for a misplaced base and simulate the arm following it.
 
-    Writes trajectory.csv, tracking.csv, summary.json, fig5.png and fig6.png to --out.
-    Joint limits, reachability and singularities are checked before and during motion.
+    Writes trajectory.csv, tracking.csv, summary.json, fig5.png and fig6.png to --out
+    (and estimates.csv with --online). Joint limits, reachability and singularities are
+    checked before and during motion.
     """
     from fusion.replan.job import replan_job, summary_text
 
     job = replan_job(
-        source, method=method, trajectory=trajectory, duration=duration, rate=rate, out=out
+        source,
+        method=method,
+        trajectory=trajectory,
+        duration=duration,
+        rate=rate,
+        out=out,
+        online=online,
+        blend_time=blend_time,
     )
     typer.echo(summary_text(job))
+
+
+@app.command()
+def demo(
+    out: Annotated[
+        Path,
+        typer.Option("--out", help="Folder for the report and the replanned runs (created)."),
+    ] = Path("fusion-demo"),
+    trials: Annotated[
+        int, typer.Option(help="Monte Carlo trials on the paper's experiment (0: none).")
+    ] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo noise (>= 0).")] = 0,
+    progress: Annotated[
+        bool | None,
+        typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
+    ] = None,
+) -> None:
+    """The paper end to end on the shipped datasets, into one report.
+
+    Calibrates each shipped set with every estimator (newton, closed-form, graph, ekf,
+    and velocity-space on the encoders) on each sensor and on all fused, runs a Monte
+    Carlo campaign on the paper's experiment, replans the paper's circle on the §6.2
+    simulation with the graph estimate (pose control) and with the velocity-space
+    calibration, and writes OUT/report.html (self-contained, with Fig. 4-6), report.md,
+    results.json and the runs' files. Prints a short summary and the report's path.
+    Exit 2 on bad input (e.g. --out an existing file).
+    """
+    from fusion.demo import check_output, demo_summary, run_demo
+
+    check_output(out)
+    result = run_demo(out, trials=trials, seed=seed, progress=progress)
+    typer.echo(demo_summary(result))
 
 
 def _result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
@@ -450,13 +502,25 @@ def main(argv: list[str] | None = None) -> int:
         print("fusion: aborted", file=sys.stderr)
         return 130
     except Exception as exc:  # click's usage errors arrive here in non-standalone mode
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
+        if isinstance(exc, _click_exceptions()):
+            print(f"fusion: error: {exc.format_message()}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         raise
     return code if isinstance(code, int) else 0
+
+
+def _click_exceptions() -> tuple[type[Exception], ...]:
+    """click's exception base: newer typer vendors its own click (typer._click)."""
+    import click
+
+    kinds: list[type[Exception]] = [click.ClickException]
+    try:
+        from typer._click.exceptions import ClickException as VendoredClickException
+    except ImportError:
+        pass
+    else:
+        kinds.append(VendoredClickException)
+    return tuple(kinds)
 
 
 if __name__ == "__main__":

@@ -300,3 +300,18 @@ def test_velocity_space_needs_a_set_not_a_result(tmp_path, capsys):
         ["replan", str(result), "--method", "velocity-space", "--out", str(tmp_path / "o")], capsys
     )
     assert code == 2 and "calibration set" in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["stream", "--set", str(DATASET), "--gate", "2"],
+        ["calibrate"],
+        ["no-such-command"],
+        ["simulate", "--rows", "zero", "-o", "x.json"],
+        ["validate", str(DATASET), "--bogus"],
+    ],
+)
+def test_usage_errors_are_one_line_exit_2(argv, capsys):
+    code, _, err = run(argv, capsys)
+    assert code == 2 and err.count("\n") == 1 and err.startswith("fusion: error: ")
