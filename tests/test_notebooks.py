@@ -41,7 +41,11 @@ def _execute(nb, cwd: Path):
 
 def test_the_paper_notebooks_are_there():
     names = {p.name for p in NOTEBOOKS}
-    assert {"01_calibration_fig4.ipynb", "02_estimator_comparison.ipynb"} <= names
+    assert {
+        "01_calibration_fig4.ipynb",
+        "02_estimator_comparison.ipynb",
+        "03_replanning_fig5_fig6.ipynb",
+    } <= names
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)

@@ -5,12 +5,14 @@ calibration set with every estimator on every sensor subset, optionally runs a M
 Carlo campaign around the set's truth (:mod:`fusion.report.montecarlo`, serial or on
 dask.distributed) and writes ``report.html`` (self-contained), ``report.md``,
 ``results.json`` and the figures (PNG) into one folder (:mod:`fusion.report.render`).
+``fusion demo`` adds replanned runs to the same report (:mod:`fusion.report.replanning`).
 
 Modules: :mod:`~fusion.report.specs` (estimator specs, sensor subsets),
 :mod:`~fusion.report.comparison` (the runs and the results document),
 :mod:`~fusion.report.montecarlo` (noise re-draw, campaigns, CRLB, NEES),
 :mod:`~fusion.report.figures` (matplotlib, Agg), :mod:`~fusion.report.render`
-(tables, HTML, Markdown, files).
+(tables, HTML, Markdown, files), :mod:`~fusion.report.replanning` (replanned runs as
+entries and figures).
 
 ``results.json`` (format ``fusion-comparison``, version 1)
 -----------------------------------------------------------
@@ -22,15 +24,17 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
 
     {
       "format": "fusion-comparison", "version": 1, "fusion_version": "0.1.0",
-      "estimators": ["newton", "closed-form", "graph", "ekf", "graph:gnc", ...],
+      "estimators": ["newton", "closed-form", "graph", "ekf", "velocity-space",
+                     "graph:gnc", ...],
       "sensor_subsets": ["all", "encoders", "camera,laser", ...],
       "trials": N, "seed": S, "outliers_fraction": 0.0,
       "axes": ["omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z"],
       "nees_probability": 0.95,
       "tables": ["estimates", "bounds", "residuals", "truth-errors", "montecarlo",
-                 "rmse", "crlb", "efficiency"],       # the HTML table ids written
+                 "rmse", "crlb", "efficiency", "replanning"],  # the HTML table ids written
       "figures": [{"file": "set1-NAME-convergence.png", "title": "...",
-                   "kind": "convergence" | "runtime" | "errors" | "ellipses", "set": 0}],
+                   "kind": "convergence" | "runtime" | "errors" | "ellipses"
+                           | "replanning-fig5" | "replanning-fig6", "set": 0}],
       "sets": [{
         "name": "...", "source": "path/to/set.json" | null, "has_truth": true,
         "truth": POSE | null,
@@ -38,7 +42,9 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
           "estimator": "graph", "sensors_requested": "all",
           "sensors": ["encoders", "camera", "laser"],  # the instances used
           "status": "ok" | "not-converged" | "degenerate" | "unavailable" | "failed",
-          "message": "..." | null,                     # why, when not ok
+          "message": "..." | null,                     # why, when not ok (unavailable:
+                                                       # the set lacks the sensor, or the
+                                                       # estimator does not use it)
           "converged": bool, "iterations": int, "elapsed_s": s,
           "pose": POSE, "covariance": 6x6,
           "sigma3_position_m": [3],    # 3 sigma on the planned axes
@@ -65,7 +71,25 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
             "trial_errors": [[6] | null per trial], "trial_nees": [float | null per trial]
           }]
         },
-        "montecarlo_note": "no truth in the set: no Monte Carlo" | null
+        "montecarlo_note": "no truth in the set: no Monte Carlo"
+                           | "no Monte Carlo requested for this set" | null
+      }],
+      "replanning": [{                 # optional (fusion demo): replanned runs
+        "label": "...", "set": "NAME", "source": "path/to/set.json",
+        "method": "position" | "pose" | "velocity-space", "estimator": "graph" | ...,
+        "law": "...", "trajectory": "circle" | "path.csv", "duration_s": s, "rate_hz": Hz,
+        "truth_known": bool,           # simulated at the set's truth (else at the estimate)
+        "estimate": POSE,              # the T_planned_actual the controller used
+        "estimate_error_vs_truth": {"position_m": m, "rotation_rad": rad} | null,
+        "initial_position_error_m": m, "max_position_error_m": m,
+        "max_orientation_error_rad": rad,
+        "check_after_s": s,            # the velocity-space horizon
+        "max_position_error_after_m": m, "max_orientation_error_after_rad": rad,
+        "final_position_error_m": m, "final_orientation_error_rad": rad,
+        "converge_time_s": s | null,   # from when the error stays below 1 mm
+        "min_singular_value": float,
+        "files": {"trajectory": "DIR/trajectory.csv", "tracking": ..., "summary": ...,
+                  "fig5": ..., "fig6": ...}  # relative to the report folder
       }]
     }
 
@@ -93,6 +117,7 @@ from fusion.report.render import (
     text_summary,
     write_report,
 )
+from fusion.report.replanning import replanning_entry, replanning_figures
 from fusion.report.specs import EstimatorSpec, SensorSubset, parse_estimators, parse_subsets
 
 __all__ = [
@@ -110,6 +135,8 @@ __all__ = [
     "parse_estimators",
     "parse_subsets",
     "redraw_noise",
+    "replanning_entry",
+    "replanning_figures",
     "run_campaign",
     "text_summary",
     "trial_runner",

@@ -9,7 +9,7 @@ and campaigns the figures are drawn from.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,6 +78,7 @@ def compare_sets(
     outliers: Outliers | None = None,
     progress: bool | None = None,
     runner: TrialRunner | None = None,
+    monte_carlo_sets: Collection[int] | None = None,
 ) -> Comparison:
     """Estimate each set with every estimator on every sensor subset; Monte Carlo if asked.
 
@@ -93,6 +94,8 @@ def compare_sets(
         outliers: gross errors injected into the Monte Carlo trials, or None.
         progress: progress bar on stderr (None: when stderr is a terminal).
         runner: a runner to use instead of starting one (for callers that hold a cluster).
+        monte_carlo_sets: the indices (into ``sets``) of the sets to run a campaign on;
+            None: every set with a truth. A set with a truth left out is noted as such.
 
     Raises:
         UsageError: bad options, or a sensor name no set knows.
@@ -115,15 +118,27 @@ def compare_sets(
     comparison = Comparison(_header(estimators, subsets, trials, seed, outliers), list(sets))
     for i, cs in enumerate(sets):
         comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i))
-    wants_campaign = trials > 0 and any(cs.truth is not None for cs in sets)
+    chosen = set(range(len(sets))) if monte_carlo_sets is None else set(monte_carlo_sets)
+    if not chosen <= set(range(len(sets))):
+        raise UsageError(
+            "no such set for a Monte Carlo campaign",
+            path="monte_carlo_sets",
+            value=sorted(chosen),
+            expected=f"indices below {len(sets)}",
+        )
+    wants_campaign = trials > 0 and any(
+        cs.truth is not None for i, cs in enumerate(sets) if i in chosen
+    )
     if not wants_campaign:
+        if trials > 0:
+            _note_skipped(comparison, chosen)
         return comparison
     in_process = serial or (scheduler is None and trials < SERIAL_BELOW)
     if runner is not None:
-        _campaigns(comparison, combos, trials, seed, runner, outliers, progress)
+        _campaigns(comparison, combos, trials, seed, runner, outliers, progress, chosen)
     else:
         with trial_runner(scheduler=scheduler, serial=in_process) as opened:
-            _campaigns(comparison, combos, trials, seed, opened, outliers, progress)
+            _campaigns(comparison, combos, trials, seed, opened, outliers, progress, chosen)
     return comparison
 
 
@@ -209,6 +224,11 @@ def _single_run(
         run["status"] = "unavailable"
         run["message"] = f"the set has no sensor {missing[0]!r}"
         return run, None
+    reason = estimator.unavailable_on(subset, cs)
+    if reason is not None:
+        run["status"] = "unavailable"
+        run["message"] = reason
+        return run, None
     try:
         if subset not in models_of:
             models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
@@ -284,12 +304,14 @@ def _campaigns(
     runner: TrialRunner,
     outliers: Outliers | None,
     progress: bool | None,
+    chosen: Collection[int],
 ) -> None:
-    """Run a campaign per set with a truth and put its entry into the results document."""
+    """Run a campaign per chosen set with a truth and put its entry into the results
+    document."""
+    _note_skipped(comparison, chosen)
     for i, cs in enumerate(comparison.sets):
         entry = comparison.doc["sets"][i]
-        if cs.truth is None:
-            entry["montecarlo_note"] = "no truth in the set: no Monte Carlo"
+        if cs.truth is None or i not in chosen:
             continue
         clean = noise_free_set(cs)
         rows: list[dict[str, Any] | None] = []
@@ -298,6 +320,10 @@ def _campaigns(
             missing = subset.missing(cs)
             if missing:
                 rows.append(_mc_row(estimator, subset, "unavailable", f"no sensor {missing[0]!r}"))
+                continue
+            reason = estimator.unavailable_on(subset, cs)
+            if reason is not None:
+                rows.append(_mc_row(estimator, subset, "unavailable", reason))
                 continue
             try:
                 crlb(clean, subset)
@@ -326,6 +352,16 @@ def _campaigns(
             "runner": campaign.runner if campaign is not None else None,
             "runs": [row if row is not None else _mc_entry(campaign, next(ran)) for row in rows],
         }
+
+
+def _note_skipped(comparison: Comparison, chosen: Collection[int]) -> None:
+    """Say in each set without a campaign why it has none."""
+    for i, cs in enumerate(comparison.sets):
+        entry = comparison.doc["sets"][i]
+        if cs.truth is None:
+            entry["montecarlo_note"] = "no truth in the set: no Monte Carlo"
+        elif i not in chosen:
+            entry["montecarlo_note"] = "no Monte Carlo requested for this set"
 
 
 def _mc_row(

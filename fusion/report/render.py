@@ -6,11 +6,13 @@
   offline;
 - ``report.md``: the same tables, figures linked to the PNG files next to it;
 - ``results.json``: the results document (schema in :mod:`fusion.report`);
-- ``<set>-<kind>.png``: the figures.
+- ``<set>-<kind>.png``: the figures; figures passed in (a replanned run's Fig. 5 and 6)
+  where their ``file`` says, relative to the folder.
 
 Tables (HTML ``<table id=...>``, in this order, rows in the order of ``results.json``:
 sets, then runs): ``estimates``, ``bounds``, ``residuals``, ``truth-errors`` (sets with a
-truth), and with a Monte Carlo campaign ``montecarlo``, ``rmse``, ``crlb``, ``efficiency``.
+truth), with a Monte Carlo campaign ``montecarlo``, ``rmse``, ``crlb``, ``efficiency``,
+and with replanned runs (``results.json``'s ``replanning``) ``replanning``.
 Numbers are shown in mm, mrad, deg, ms or px as the headers say; ``—`` marks a value that
 does not exist (a degenerate subset, a failed estimator).
 """
@@ -169,6 +171,7 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
             )
         )
     tables += _monte_carlo_tables(doc)
+    tables += _replanning_tables(doc)
     return tables
 
 
@@ -242,10 +245,54 @@ def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
     ]  # fmt: skip
 
 
+def _replanning_tables(doc: dict[str, Any]) -> list[Table]:
+    runs = doc.get("replanning") or []
+    if not runs:
+        return []
+    rows = []
+    for run in runs:
+        error = run["estimate_error_vs_truth"] or {}
+        rows.append(
+            (
+                run["set"],
+                run["method"],
+                run["estimator"],
+                number(error.get("position_m"), scale=1e3),
+                number(error.get("rotation_rad"), scale=1e3),
+                number(run["initial_position_error_m"], scale=1e3),
+                number(run["max_position_error_m"], scale=1e3),
+                number(run["check_after_s"]),
+                number(run["max_position_error_after_m"], scale=1e3),
+                number(run["max_orientation_error_after_rad"], scale=1e3),
+                number(run["final_position_error_m"], scale=1e3),
+                number(run["final_orientation_error_rad"], scale=1e3),
+                number(run["converge_time_s"]),
+                number(run["min_singular_value"]),
+            )
+        )
+    return [
+        Table(
+            "replanning",
+            "Replanning (paper §5.3, §6.2)",
+            "The planned trajectory followed from the misplaced base: the controller uses the "
+            "estimate (pose: eq. 38-42 with the estimated T; velocity-space: eq. 43-44 driven "
+            "by the §5.2 calibration T_c(t)); errors of the tip in the planned frame with the "
+            "true base error; 'from t' is the velocity-space calibration's horizon.",
+            ("Set", "Method", "Estimator", "Estimate error [mm]", "Estimate error [mrad]",
+             "Initial position error [mm]", "Max position error [mm]", "From t [s]",
+             "Max position error from t [mm]", "Max orientation error from t [mrad]",
+             "Final position error [mm]", "Final orientation error [mrad]",
+             "Below 1 mm from [s]", "Smallest singular value"),
+            tuple(rows),
+        )
+    ]  # fmt: skip
+
+
 # -- figures ----------------------------------------------------------------------------------
 
 
-def _slug(index: int, name: str) -> str:
+def set_slug(index: int, name: str) -> str:
+    """``set<index + 1>-<name>`` with the name made file-safe: how a set's files are named."""
     safe = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.") or "set"
     return f"set{index + 1}-{safe}"
 
@@ -265,7 +312,7 @@ def build_figures(comparison: Comparison) -> list[FigureFile]:
     figures = []
     for i, cs in enumerate(comparison.sets):
         entry = comparison.doc["sets"][i]
-        slug = _slug(i, cs.name)
+        slug = set_slug(i, cs.name)
         runs = [r for r in entry["runs"] if r["pose"] is not None]
         first = _main_subset(comparison.doc["sensor_subsets"])
         histories = [
@@ -364,7 +411,17 @@ def _run_description(doc: dict[str, Any]) -> list[str]:
         note = f" {entry['montecarlo_note']}." if entry["montecarlo_note"] else ""
         truth = "with truth" if entry["has_truth"] else "without truth"
         lines.append(f"Set {entry['name']}{source}, {truth}.{note}")
+    for run in doc.get("replanning") or []:
+        lines.append(
+            f"Replanning: {run['trajectory']} on {run['set']}, {run['method']} ({run['law']}), "
+            f"base error from {run['estimator']}, {run['duration_s']:g} s at "
+            f"{run['rate_hz']:g} Hz."
+        )
     return lines
+
+
+def _title(doc: dict[str, Any]) -> str:
+    return "Estimator comparison" + (" and replanning" if doc.get("replanning") else "")
 
 
 def render_html(doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]) -> str:
@@ -373,10 +430,10 @@ def render_html(doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en">',
-        '<head><meta charset="utf-8"><title>fusion: estimator comparison</title>',
+        f'<head><meta charset="utf-8"><title>fusion: {e(_title(doc).lower())}</title>',
         f"<style>{_CSS}</style></head>",
         "<body>",
-        "<h1>Estimator comparison</h1>",
+        f"<h1>{e(_title(doc))}</h1>",
         *(f'<p class="note">{e(line)}</p>' for line in _run_description(doc)),
     ]
     for table in tables:
@@ -421,7 +478,7 @@ def render_markdown(
     doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]
 ) -> str:
     """The Markdown report; figures link to the PNG files next to it."""
-    lines = ["# Estimator comparison", "", *(f"{line}  " for line in _run_description(doc)), ""]
+    lines = [f"# {_title(doc)}", "", *(f"{line}  " for line in _run_description(doc)), ""]
     for table in tables:
         lines += [f"## {table.title}", "", table.description, "", markdown_table(table), ""]
     if figures:
@@ -432,11 +489,18 @@ def render_markdown(
 
 
 def write_report(
-    comparison: Comparison, directory: str | Path, *, protected: Iterable[str | Path] = ()
+    comparison: Comparison,
+    directory: str | Path,
+    *,
+    protected: Iterable[str | Path] = (),
+    figures: Sequence[FigureFile] = (),
 ) -> list[Path]:
     """Write the report files and figures into ``directory`` (created); returns the paths.
 
-    ``comparison.doc`` gains the ``figures`` and ``tables`` it is written with.
+    ``comparison.doc`` gains the ``figures`` and ``tables`` it is written with. ``figures``
+    are more figures to write and embed after the comparison's own (their ``file``
+    relative to ``directory``), e.g. a replanned run's
+    (:func:`fusion.report.replanning.replanning_figures`).
 
     Raises:
         OutputError: ``directory`` is a file, a report file would replace one of
@@ -453,7 +517,7 @@ def write_report(
             expected="a folder (created if missing)",
         )
     tables = build_tables(comparison.doc)
-    figures = build_figures(comparison)
+    figures = [*build_figures(comparison), *figures]
     targets = [directory / f.file for f in figures] + [directory / n for n in REPORT_FILES]
     inputs = {Path(p).resolve() for p in protected}
     for target in targets:

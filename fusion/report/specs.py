@@ -1,8 +1,10 @@
 """What a comparison runs: estimator specs, sensor subsets, and running one on models.
 
 An :class:`EstimatorSpec` is an estimator name (``newton``, ``closed-form``, ``graph``,
-``ekf``) with, for the graph, a robust loss written after a colon (``graph:gnc``). A
-:class:`SensorSubset` is a set of sensor instance names or types, or ``all``.
+``ekf``, ``velocity-space``) with, for the graph, a robust loss written after a colon
+(``graph:gnc``). A :class:`SensorSubset` is a set of sensor instance names or types, or
+``all``. The velocity-space calibration (paper §5.2) consumes encoder readings only, so
+it applies only to subsets of encoders (:meth:`EstimatorSpec.unavailable_on`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from fusion.sensors.base import MeasurementModel
 
 ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 SENSOR_TYPES = ("encoders", "camera", "laser")
+#: Estimators that consume only the readings of these sensor types.
+ONLY_TYPES = {"velocity-space": ("encoders",)}
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"
 
@@ -38,6 +42,27 @@ class EstimatorSpec:
     def iterative(self) -> bool:
         """Whether the estimator iterates (has a convergence history, paper Fig. 4)."""
         return self.name != "closed-form"
+
+    def unavailable_on(self, subset: SensorSubset, cs: CalibrationSet) -> str | None:
+        """Why this estimator cannot run on ``subset`` of ``cs``, or None when it can.
+
+        An estimator restricted to some sensor types (the velocity-space calibration:
+        encoders) does not apply to a subset holding other sensors: it would drop them
+        silently, and its Monte Carlo efficiency would be measured against a bound that
+        counts readings it never used.
+        """
+        allowed = ONLY_TYPES.get(self.name)
+        if allowed is None:
+            return None
+        names = list(cs.sensors) if subset.sensors is None else subset.sensors
+        types = {cs.sensors[n].type if n in cs.sensors else n for n in names}
+        others = sorted(types - set(allowed))
+        if not others:
+            return None
+        return (
+            f"{self.label} uses {' and '.join(allowed)} readings only, not {', '.join(others)}: "
+            f"compare it on the subset '{','.join(allowed)}'"
+        )
 
     @classmethod
     def parse(cls, text: str, *, option: str = "--estimators") -> EstimatorSpec:
@@ -168,6 +193,10 @@ def run_estimator(models: Sequence[MeasurementModel], spec: EstimatorSpec) -> Es
         from fusion.estimators.newton import newton
 
         return newton(models)
+    if spec.name == "velocity-space":
+        from fusion.replan.velocity_space import velocity_space
+
+        return velocity_space(models)
     from fusion.estimators.ekf import ekf
 
     return ekf(models)

@@ -1,0 +1,449 @@
+"""fusion demo: one run on the shipped datasets; its report's tables, figures and numbers."""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import io
+import json
+import math
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fusion.cli import main
+from fusion.demo import DEMO_SETS, ESTIMATORS, SUBSETS, TRIALS
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+TABLES = [
+    "estimates",
+    "bounds",
+    "residuals",
+    "truth-errors",
+    "montecarlo",
+    "rmse",
+    "crlb",
+    "efficiency",
+    "replanning",
+]
+ESTIMATOR_LABELS = ESTIMATORS.split(",")
+SUBSET_LABELS = SUBSETS.split(";")
+#: The replanning requirement: on the plan by the end of the 5 s horizon [m].
+REPLAN_TOLERANCE = 1e-4
+
+
+class ReportParser(HTMLParser):
+    """Tables by id (column headers and rows of cell text), every <img>, every <figure> id,
+    and any reference to an outside resource (the report must be self-contained)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: dict[str, dict[str, list]] = {}
+        self.images: list[dict[str, str]] = []
+        self.figure_ids: list[str] = []
+        self.external: list[tuple[str, str]] = []
+        self._table: str | None = None
+        self._row: list[str] | None = None
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        for name in ("src", "href"):
+            value = attrs.get(name) or ""
+            if value and not value.startswith(("data:", "#")):
+                self.external.append((tag, value))
+        if tag == "table":
+            self._table = attrs["id"]
+            self.tables[self._table] = {"columns": [], "rows": []}
+        elif tag == "tr" and self._table:
+            self._row = []
+        elif tag in ("td", "th") and self._row is not None:
+            self._cell = []
+        elif tag == "img":
+            self.images.append(attrs)
+        elif tag == "figure":
+            self.figure_ids.append(attrs.get("id", ""))
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None:
+            self._row.append("".join(self._cell).strip())
+            self._cell = None
+        elif tag == "tr" and self._row is not None:
+            table = self.tables[self._table]
+            if not table["columns"]:
+                table["columns"] = self._row
+            else:
+                table["rows"].append(self._row)
+            self._row = None
+        elif tag == "table":
+            self._table = None
+
+
+def as_number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def same(cell: str, value: float | None, scale: float = 1.0) -> bool:
+    """A table cell shows value * scale (4+ significant digits), or the missing mark."""
+    if value is None:
+        return cell == "—"
+    shown = as_number(cell)
+    return shown is not None and math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """`fusion demo --out DIR` once (the default Monte Carlo size); its outputs, parsed."""
+    out = tmp_path_factory.mktemp("demo") / "fusion-demo"
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = main(["demo", "--out", str(out), "--no-progress"])
+    parser = ReportParser()
+    parser.feed((out / "report.html").read_text(encoding="utf-8"))
+    parser.close()
+    results = json.loads((out / "results.json").read_text(encoding="utf-8"))
+    return {
+        "out": out,
+        "code": code,
+        "stdout": stdout.getvalue(),
+        "stderr": stderr.getvalue(),
+        "parser": parser,
+        "results": results,
+    }
+
+
+def _runs(results):
+    for entry in results["sets"]:
+        for run in entry["runs"]:
+            yield entry, run
+
+
+# -- the command --------------------------------------------------------------------------------
+
+
+def test_the_demo_exits_0_and_prints_a_summary_naming_the_report(demo):
+    assert demo["code"] == 0, demo["stderr"]
+    lines = demo["stdout"].strip().splitlines()
+    assert lines[-1] == f"report: {demo['out'] / 'report.html'}"
+    assert 5 <= len(lines) <= 15  # short
+    text = demo["stdout"]
+    for name in ("paper-experiment-n50", "paper-experiment-n50-images", "paper-simulation-n18"):
+        assert f"{name}:" in text
+    assert "Monte Carlo" in text and "replanning circle" in text and "velocity-space" in text
+
+
+def test_the_report_files_are_written(demo):
+    out, results = demo["out"], demo["results"]
+    for name in ("report.html", "report.md", "results.json"):
+        assert (out / name).stat().st_size > 1000, name
+    for run in results["replanning"]:
+        for name in ("trajectory", "tracking", "summary", "fig5", "fig6"):
+            assert (out / run["files"][name]).stat().st_size > 100, run["files"][name]
+    assert not list(out.rglob(".*.tmp"))
+
+
+def test_a_bad_out_exits_2_with_one_line(tmp_path, capsys):
+    existing = tmp_path / "a-file"
+    existing.write_text("not a folder")
+    code = main(["demo", "--out", str(existing)])
+    captured = capsys.readouterr()
+    assert code == 2
+    assert len(captured.err.strip().splitlines()) == 1, captured.err
+    assert "--out" in captured.err and existing.name in captured.err
+    assert existing.read_text() == "not a folder"
+
+
+def test_bad_trials_exit_2_with_one_line_before_writing(tmp_path, capsys):
+    out = tmp_path / "never"
+    code = main(["demo", "--out", str(out), "--trials", "-1"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "--trials" in err
+    assert not out.exists()
+
+
+# -- the report: tables -------------------------------------------------------------------------
+
+
+def test_the_html_has_every_named_table_with_numbers(demo):
+    parser, results = demo["parser"], demo["results"]
+    assert results["tables"] == TABLES
+    assert list(parser.tables) == TABLES
+    for name in TABLES:
+        table = parser.tables[name]
+        assert table["rows"], name
+        assert all(len(row) == len(table["columns"]) for row in table["rows"]), name
+        numbers = [as_number(c) for row in table["rows"] for c in row[3:]]
+        assert sum(n is not None for n in numbers) >= 6, name
+    columns = {name: " | ".join(parser.tables[name]["columns"]) for name in TABLES}
+    for name, wanted in {
+        "estimates": ("Iterations", "Runtime [ms]", "x [mm]", "φ [deg]", "Outliers"),
+        "bounds": ("3σ x [mm]", "3σ ωz [mrad]"),
+        "residuals": ("Sensor", "RMS", "Unit"),
+        "truth-errors": ("Position error [mm]", "Rotation error [mrad]"),
+        "montecarlo": ("Failures", "Mean NEES", "Verdict"),
+        "rmse": ("ωx [mrad]", "vz [mm]"),
+        "crlb": ("ωx [mrad]", "vz [mm]"),
+        "efficiency": ("ωx", "vz"),
+        "replanning": ("Final position error [mm]", "Max position error from t [mm]"),
+    }.items():
+        for column in wanted:
+            assert column in columns[name], (name, column)
+
+
+def test_every_set_estimator_and_subset_is_compared(demo):
+    results = demo["results"]
+    assert results["estimators"] == ESTIMATOR_LABELS
+    assert results["sensor_subsets"] == SUBSET_LABELS
+    assert [e["source"] and Path(e["source"]).stem for e in results["sets"]] == list(DEMO_SETS)
+    rows = demo["parser"].tables["estimates"]["rows"]
+    keys = [(row[0], row[1], row[2]) for row in rows]
+    expected = [
+        (entry["name"], estimator, subset)
+        for entry in results["sets"]
+        for subset in SUBSET_LABELS
+        for estimator in ESTIMATOR_LABELS
+    ]
+    assert keys == expected
+    for entry, run in _runs(results):
+        if run["estimator"] == "velocity-space" and run["sensors_requested"] != "encoders":
+            # The §5.2 calibration uses the encoders only: reported, not silently reduced.
+            assert run["status"] == "unavailable" and "encoders" in run["message"]
+            assert run["pose"] is None
+        else:
+            assert run["status"] == "ok", (entry["name"], run["estimator"], run["message"])
+            assert run["error_vs_truth"] is not None
+
+
+def test_estimate_tables_match_results_json(demo):
+    parser, results = demo["parser"], demo["results"]
+    rows = parser.tables["estimates"]["rows"]
+    bounds = parser.tables["bounds"]["rows"]
+    runs = list(_runs(results))
+    assert len(rows) == len(bounds) == len(runs) == 3 * 5 * 4
+    for row, bound, (entry, run) in zip(rows, bounds, runs, strict=True):
+        assert row[:4] == [entry["name"], run["estimator"], run["sensors_requested"], run["status"]]
+        assert bound[:3] == row[:3]
+        pose = run["pose"]
+        if pose is None:
+            assert row[4:] == ["—"] * (len(row) - 4) and bound[3:] == ["—"] * 6
+            continue
+        assert same(row[4], run["iterations"])
+        assert same(row[5], run["elapsed_s"], 1e3)
+        for i in range(3):
+            assert same(row[6 + i], pose["position_m"][i], 1e3)
+            assert same(row[9 + i], pose["rpy_zyx_rad"][i], 180 / np.pi)
+            assert same(bound[3 + i], run["sigma3_position_m"][i], 1e3)
+            assert same(bound[6 + i], run["sigma3_rotation_rad"][i], 1e3)
+        assert row[12] == str(len(run["outliers"]))
+
+
+def test_residual_and_error_tables_match_results_json(demo):
+    parser, results = demo["parser"], demo["results"]
+    expected = [
+        (entry, run, sensor, stats)
+        for entry, run in _runs(results)
+        for sensor, stats in run["residuals"].items()
+    ]
+    rows = parser.tables["residuals"]["rows"]
+    assert len(rows) == len(expected) > 0
+    for row, (entry, run, sensor, stats) in zip(rows, expected, strict=True):
+        assert row[:5] == [
+            entry["name"], run["estimator"], run["sensors_requested"], sensor, str(stats["n"]),
+        ]  # fmt: skip
+        scale, unit = (1e3, "mm") if stats["unit"] == "m" else (1.0, "px")
+        assert same(row[5], stats["rms"], scale) and row[6] == unit
+    rows = parser.tables["truth-errors"]["rows"]
+    runs = list(_runs(results))
+    assert len(rows) == len(runs)  # every shipped set has a truth
+    for row, (_, run) in zip(rows, runs, strict=True):
+        error = run["error_vs_truth"]
+        assert same(row[3], error and error["position_m"], 1e3)
+        assert same(row[4], error and error["rotation_rad"], 1e3)
+
+
+def test_monte_carlo_tables_match_results_json(demo):
+    parser, results = demo["parser"], demo["results"]
+    entry = results["sets"][DEMO_SETS.index("paper-experiment")]
+    for other in results["sets"]:
+        if other is not entry:
+            assert other["montecarlo"] is None and "no Monte Carlo" in other["montecarlo_note"]
+    mc = entry["montecarlo"]
+    assert mc["trials"] == results["trials"] == TRIALS and mc["runner"] == "serial"
+    summary = parser.tables["montecarlo"]["rows"]
+    assert len(summary) == len(mc["runs"]) == len(ESTIMATOR_LABELS) * len(SUBSET_LABELS)
+    tables = {name: parser.tables[name]["rows"] for name in ("rmse", "crlb", "efficiency")}
+    for k, run in enumerate(mc["runs"]):
+        row = summary[k]
+        assert row[:5] == [
+            entry["name"], run["estimator"], run["sensors_requested"], run["status"], str(TRIALS),
+        ]  # fmt: skip
+        if run["status"] != "ok":
+            assert run["estimator"] == "velocity-space" and run["status"] == "unavailable"
+            assert all(c == "—" for c in row[5:9])
+            continue
+        assert row[5] == str(run["failures"])
+        if run["estimator"] != "velocity-space":  # its solver may stop short on noisy data
+            assert run["failures"] == 0, run["estimator"]
+        assert same(row[6], run["mean_nees"])
+        assert same(row[7], run["nees_interval"][0]) and same(row[8], run["nees_interval"][1])
+        assert row[9] == run["nees_verdict"]
+        assert same(row[10], run["mean_position_error_m"], 1e3)
+        assert same(row[11], run["mean_rotation_error_rad"], 1e3)
+        assert same(row[12], run["median_elapsed_s"], 1e3)
+        for name, key, scale in (
+            ("rmse", "rmse", 1e3),
+            ("crlb", "crlb_sigma", 1e3),
+            ("efficiency", "efficiency", 1.0),
+        ):
+            assert tables[name][k][:3] == row[:3]
+            cells = tables[name][k][3:]
+            assert all(same(c, v, scale) for c, v in zip(cells, run[key], strict=True)), name
+        errors = np.array([e for e in run["trial_errors"] if e is not None])
+        assert len(errors) == run["successes"] == TRIALS - run["failures"]
+        np.testing.assert_allclose(run["rmse"], np.sqrt(np.mean(errors**2, axis=0)), rtol=1e-12)
+
+
+def _mc_run(results, estimator: str, subset: str) -> dict:
+    mc = results["sets"][DEMO_SETS.index("paper-experiment")]["montecarlo"]
+    (run,) = [
+        r for r in mc["runs"] if (r["estimator"], r["sensors_requested"]) == (estimator, subset)
+    ]
+    return run
+
+
+def test_the_graph_is_efficient_as_far_as_the_trial_count_can_tell(demo):
+    """With n trials an efficient estimator's measured efficiency per axis is about
+    n / chi2(n): at the demo's 50 trials it falls below 0.8 one time in ten per axis, so
+    the check here is the floor it stays above with probability 0.999 per axis (0.58 at 50
+    trials); 0.8 is asserted from 200 trials on (tests/test_report.py runs 200)."""
+    results = demo["results"]
+    trials = results["trials"]
+    floor = trials / chi2.ppf(0.999, trials)
+    if trials >= 200:
+        floor = max(floor, 0.8)
+    graph = _mc_run(results, "graph", "all")
+    assert graph["successes"] == trials and graph["failures"] == 0
+    assert min(graph["efficiency"]) >= floor, (graph["efficiency"], floor)
+    assert graph["nees_verdict"] == "consistent", graph["mean_nees"]
+    # The check can fail: the paper's unweighted Newton fit on all sensors does.
+    newton = _mc_run(results, "newton", "all")
+    assert min(newton["efficiency"]) < floor
+    # Fusion beats each sensor alone (the graph's mean squared tangent error).
+    fused = np.sum(np.square(graph["rmse"]))
+    for sensor in ("encoders", "camera", "laser"):
+        assert fused < np.sum(np.square(_mc_run(results, "graph", sensor)["rmse"])), sensor
+
+
+def test_the_velocity_space_calibration_is_in_the_comparison(demo):
+    results = demo["results"]
+    for entry in results["sets"]:
+        (run,) = [
+            r
+            for r in entry["runs"]
+            if r["estimator"] == "velocity-space" and r["sensors_requested"] == "encoders"
+        ]
+        assert run["status"] == "ok" and run["sensors"] == ["encoders"]
+    simulation = results["sets"][DEMO_SETS.index("paper-simulation")]
+    (run,) = [
+        r
+        for r in simulation["runs"]
+        if r["estimator"] == "velocity-space" and r["sensors_requested"] == "encoders"
+    ]
+    assert run["error_vs_truth"]["position_m"] < 1e-9  # noise-free: exact
+    # Unweighted: with noise its reported covariance (the bound) is optimistic.
+    assert _mc_run(results, "velocity-space", "encoders")["nees_verdict"] == "optimistic"
+
+
+# -- the report: replanning -----------------------------------------------------------------------
+
+
+def test_the_replanned_runs_are_on_the_plan_by_the_end_of_the_horizon(demo):
+    runs = demo["results"]["replanning"]
+    assert [(r["method"], r["estimator"]) for r in runs] == [
+        ("pose", "graph"),
+        ("velocity-space", "velocity-space"),
+    ]
+    for run in runs:
+        assert run["set"] == "paper-simulation-n18" and run["trajectory"] == "circle"
+        assert run["truth_known"] and run["check_after_s"] == 5.0
+        assert run["max_position_error_after_m"] <= REPLAN_TOLERANCE, run["method"]
+        assert run["final_position_error_m"] <= REPLAN_TOLERANCE, run["method"]
+        assert run["max_orientation_error_after_rad"] <= REPLAN_TOLERANCE, run["method"]
+        assert run["estimate_error_vs_truth"]["position_m"] < 1e-9
+        # What the run's own summary.json says.
+        summary = json.loads((demo["out"] / run["files"]["summary"]).read_text())
+        assert summary["method"] == run["method"]
+        assert summary["final_position_error_m"] == run["final_position_error_m"]
+        assert summary["max_position_error_m"] == run["max_position_error_m"]
+    velocity = runs[1]
+    # The velocity-space controller starts where the unreplanned plan would put the tip
+    # and catches up within the 5 s of the calibration signal (paper Fig. 5 c).
+    assert velocity["initial_position_error_m"] > 0.01
+    assert 0.0 < velocity["converge_time_s"] <= velocity["check_after_s"]
+
+
+def test_the_replanning_table_matches_results_json(demo):
+    rows = demo["parser"].tables["replanning"]["rows"]
+    runs = demo["results"]["replanning"]
+    assert len(rows) == len(runs) == 2
+    for row, run in zip(rows, runs, strict=True):
+        assert row[:3] == [run["set"], run["method"], run["estimator"]]
+        error = run["estimate_error_vs_truth"]
+        assert same(row[3], error["position_m"], 1e3)
+        assert same(row[4], error["rotation_rad"], 1e3)
+        assert same(row[5], run["initial_position_error_m"], 1e3)
+        assert same(row[6], run["max_position_error_m"], 1e3)
+        assert same(row[7], run["check_after_s"])
+        assert same(row[8], run["max_position_error_after_m"], 1e3)
+        assert same(row[9], run["max_orientation_error_after_rad"], 1e3)
+        assert same(row[10], run["final_position_error_m"], 1e3)
+        assert same(row[11], run["final_orientation_error_rad"], 1e3)
+        assert same(row[12], run["converge_time_s"])
+        assert same(row[13], run["min_singular_value"])
+
+
+# -- the report: figures --------------------------------------------------------------------------
+
+
+def test_every_figure_is_an_embedded_non_empty_png(demo):
+    out, parser, results = demo["out"], demo["parser"], demo["results"]
+    assert parser.external == []  # self-contained: nothing to fetch
+    kinds = [f["kind"] for f in results["figures"]]
+    # Fig. 4 (convergence) and run times per set, the campaign's errors and ellipses, and
+    # each replanned run's Fig. 5 and Fig. 6.
+    assert kinds.count("convergence") == kinds.count("runtime") == 3
+    assert kinds.count("errors") == kinds.count("ellipses") == 1
+    assert kinds.count("replanning-fig5") == kinds.count("replanning-fig6") == 2
+    assert len(parser.images) == len(results["figures"]) == len(parser.figure_ids)
+    for image, figure in zip(parser.images, results["figures"], strict=True):
+        prefix = "data:image/png;base64,"
+        assert image["src"].startswith(prefix)
+        data = base64.b64decode(image["src"][len(prefix) :], validate=True)
+        assert data.startswith(PNG_SIGNATURE) and len(data) > 1000
+        assert data == (out / figure["file"]).read_bytes()
+        assert image["alt"] == figure["title"]
+    replanning = {run["files"]["fig5"] for run in results["replanning"]}
+    replanning |= {run["files"]["fig6"] for run in results["replanning"]}
+    assert replanning == {f["file"] for f in results["figures"] if f["kind"].startswith("repl")}
+
+
+def test_markdown_has_the_tables_and_links_the_figures(demo):
+    out, parser, results = demo["out"], demo["parser"], demo["results"]
+    text = (out / "report.md").read_text(encoding="utf-8")
+    for name, table in parser.tables.items():
+        assert "| " + " | ".join(table["columns"]) + " |" in text, name
+        assert "| " + " | ".join(table["rows"][0]) + " |" in text, name
+    for figure in results["figures"]:
+        assert f"]({figure['file']})" in text
+        assert (out / figure["file"]).is_file()
