@@ -51,6 +51,7 @@ Discretization = Callable[[Vector, Vector, float], tuple[Vector, np.ndarray, np.
 LINEARIZATIONS = ("exact", "frozen")
 #: A step removing less than this fraction of eps lowers ||eps|| by under its round-off
 #: (by ~ removable^2 / (2 ||eps||)): the least-squares optimum is reached.
+_LINE_SEARCH_FLOOR = 1e-6
 _STATIONARY = np.sqrt(np.finfo(float).eps)
 #: Gram pivots below this fraction of the largest diagonal are round-off (~64 machine eps).
 _GRAM_FLOOR = 64 * np.finfo(float).eps
@@ -274,6 +275,10 @@ def solve(
             break
         accepted = _line_search(problem, u, du, norms[-1], step, backtracking, min_step)
         if accepted is None:
+            # No step lowers ||eps|| in floating point. If what a step could still remove is
+            # this small, ||eps|| can drop by at most removable^2 / (2 ||eps||) <= 5e-13 of
+            # itself: the least-squares optimum is reached (noisy data), not a failure.
+            converged = removable <= _LINE_SEARCH_FLOOR * norms[-1]
             break
         u, xs, eps, gamma = accepted
         norms.append(float(np.linalg.norm(eps)))
