@@ -367,3 +367,16 @@ def test_degenerate_and_wrong_inputs(paper_models):
         velocity_space([m for m in paper_models if m.sensor != "encoders"])
     with pytest.raises(ValueError):
         GridPoses(np.zeros((3, 3)), np.zeros((2, 3)), np.zeros(0), np.zeros((0, 4)), np.zeros(0))
+
+
+def test_noisy_grids_converge_to_the_least_squares_optimum():
+    """On noisy data |eps| cannot reach zero; the solver must still say it converged."""
+    from dataclasses import replace as replace_config
+
+    from fusion.replan.velocity_space import velocity_space
+
+    for seed in range(10):
+        cs = simulate(replace_config(preset("paper-experiment"), seed=seed)).calibration_set
+        estimate = velocity_space(build_models(cs, sensors=["encoders"]))
+        assert estimate.converged, seed
+        assert estimate.nees(cs.truth.pose3()) < 200  # near the truth, not stuck far off
