@@ -293,9 +293,10 @@ def main() -> None:
     from itertools import chain
 
     from replan import replan_rows  # benchmarks/ is on the path when run as a script
+    from replan_online import online_rows
     from replan_velocity import velocity_rows
 
-    sections = [rows(), estimator_rows(), replan_rows(), velocity_rows()]
+    sections = [rows(), estimator_rows(), replan_rows(), velocity_rows(), online_rows()]
     for name, ours, baseline in chain(*sections):
         line = f"{name:42s} {_fmt(ours):>12s}"
         if baseline:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
@@ -37,6 +38,28 @@ def run_stream(
     state: Path | None = None,
 ) -> Estimate:
     """Feed every input line to the calibrator; returns the estimate at end of input."""
+    for number, t, update in replay(calibrator, lines, err):
+        if update is not None:
+            out.write(json.dumps(_line(number, t, update)) + "\n")
+            out.flush()
+        if state is not None:
+            calibrator.save(state)
+    return calibrator.finish()
+
+
+def replay(
+    calibrator: OnlineCalibrator,
+    lines: Iterable[str],
+    err: IO[str],
+    *,
+    prefix: str = "fusion: stream",
+) -> Iterator[tuple[int, float | None, OnlineUpdate | None]]:
+    """Parse and feed each line; yields ``(line number, t [s] or None, update)`` per
+    non-blank line.
+
+    ``update`` is None for a bad line, which also gets one ``{prefix}: line N: ...`` line
+    on ``err`` and leaves the filter as it was.
+    """
     from fusion.io import parse_json, reading_from_dict
 
     for text in lines:
@@ -53,15 +76,12 @@ def run_stream(
             reading = reading_from_dict(measurement, calibrator.cs, index=calibrator.readings_seen)
             update = calibrator.update(reading)
         except FusionError as exc:
-            err.write(f"fusion: stream: line {number}: {exc}\n")
+            err.write(f"{prefix}: line {number}: {exc}\n")
             err.flush()
+            yield number, None, None
         else:
             calibrator.last_t = t if t is not None else calibrator.last_t
-            out.write(json.dumps(_line(number, t, update)) + "\n")
-            out.flush()
-        if state is not None:
-            calibrator.save(state)
-    return calibrator.finish()
+            yield number, t, update
 
 
 def _time_stamp(obj, last_t: float | None) -> float | None:

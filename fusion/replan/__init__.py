@@ -9,4 +9,6 @@
   joint-limit checks, and the :class:`~fusion.replan.simulation.ReplanRun` result.
 - :mod:`fusion.replan.control_space`, :mod:`fusion.replan.velocity_space`: §5.1 path
   planning and the §5.2 velocity-space calibration.
+- :mod:`fusion.replan.online`: the hand-off from the online EKF: a schedule of estimates
+  blended into the §4 / §5.3 laws during a run, with a bound on the joint-rate step.
 """

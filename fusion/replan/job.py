@@ -12,13 +12,23 @@ Output folder: ``trajectory.csv`` (t, commanded q and q_dot by joint name),
 ``summary.json`` (final and max errors, time to converge below 1 mm, smallest singular
 value met, and what was run), ``fig5.png`` and ``fig6.png`` in the style of the
 paper's Fig. 5 (control signals and tracking error) and Fig. 6 (the tracked circle).
+
+Online (``online=STREAM``, position or pose): the set describes the site; the stream file
+holds the recorded measurements (JSON lines with ``"t"`` [s], ``fusion stream``'s input),
+replayed through the online EKF into an :class:`~fusion.replan.online.EstimateSchedule`
+that :class:`~fusion.replan.online.OnlineLaw` blends in over ``blend_time`` during the
+run. Also written: ``estimates.csv`` (t, position, rpy_zyx per estimate); summary.json
+gets ``online`` (the stream, the estimates, skipped lines, the largest joint-rate step
+per control period and its bound B).
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import gtsam
 
@@ -45,6 +55,7 @@ class _Source:
     truth_known: bool
     estimator: str
     calibration: object | None  # a VelocitySpaceCalibration for that method
+    schedule: object | None = None  # an EstimateSchedule for an online run
 
 
 def replan_job(
@@ -55,17 +66,25 @@ def replan_job(
     duration: float | None = None,
     rate: float = 1000.0,
     out: Path | None = None,
+    online: Path | None = None,
+    blend_time: float = 0.5,
+    err: IO[str] | None = None,
 ) -> ReplanJob:
     """Replan ``trajectory`` for the base error of ``source`` and simulate it.
 
     Args:
-        source: a calibration set (JSON) or a calibration result (JSON).
+        source: a calibration set (JSON) or a calibration result (JSON); a set with
+            ``online``.
         method: ``position`` (§4), ``pose`` (§5.3, known T) or ``velocity-space``
-            (§5.2 + §5.3, needs a set).
+            (§5.2 + §5.3, needs a set); ``position`` or ``pose`` with ``online``.
         trajectory: ``circle`` (the paper's §6 circle) or a CSV file (planned frame).
         duration: [s]; the trajectory's own when None.
         rate: control rate [Hz].
         out: the folder for the files; none written when None.
+        online: a recorded measurement stream (JSON lines with ``"t"`` [s]) replayed at
+            its time stamps during the run.
+        blend_time: the blend time constant tau [s] of an online run.
+        err: where a bad stream line is reported (stderr when None).
     """
     if method not in METHODS:
         raise UsageError(
@@ -73,18 +92,22 @@ def replan_job(
         )
     from fusion.replan.simulation import simulate_replan
 
-    src = _load_source(Path(source), method)
+    if online is not None:
+        if not blend_time >= 0.0:  # also NaN
+            raise UsageError(
+                "bad blend time", path="--blend-time", value=blend_time, expected="a time >= 0 [s]"
+            )
+        src = _online_source(Path(source), Path(online), method, err or sys.stderr)
+    else:
+        src = _load_source(Path(source), method)
     plan = _trajectory(trajectory, src.robot, duration)
+    law = _law(method, src, blend_time)
     run = simulate_replan(
-        src.robot,
-        plan,
-        _law(method, src),
-        src.T_true,
-        duration=duration,
-        rate=rate,
-        q_guess=_home(src.robot),
+        src.robot, plan, law, src.T_true, duration=duration, rate=rate, q_guess=_home(src.robot)
     )
     summary = _summary(run, src, method, trajectory, source)
+    if online is not None:
+        summary["online"] = _online_summary(src, plan, law, run, Path(online), blend_time)
     files = _write(run, summary, src, plan, Path(out)) if out is not None else {}
     return ReplanJob(run, summary, files)
 
@@ -145,6 +168,62 @@ def _from_set(path: Path, method: str) -> _Source:
     )
 
 
+def _online_source(path: Path, stream: Path, method: str, err: IO[str]) -> _Source:
+    """The site from the set, the schedule from the stream (truth: the set's, else the
+    last estimate)."""
+    from fusion.replan.online import ONLINE_METHODS, schedule_from_stream
+    from fusion.sensors import load_robot
+
+    if method not in ONLINE_METHODS:
+        raise UsageError(
+            "online replanning drives the position or pose method",
+            path="--method",
+            value=method,
+            expected=f"one of {ONLINE_METHODS} with --online",
+        )
+    cs = _read_online_set(path)
+    try:
+        with stream.open() as lines:
+            schedule = schedule_from_stream(cs, lines, err, prefix=f"fusion: replan: {stream}")
+    except OSError as exc:
+        raise UsageError(
+            f"cannot read the stream ({exc.strerror})", path="--online", value=str(stream)
+        ) from None
+    except UnicodeDecodeError:
+        raise UsageError(
+            "the stream is not UTF-8 text", path="--online", value=str(stream)
+        ) from None
+    T_estimate = gtsam.Pose3() if schedule.final is None else schedule.final
+    truth = cs.truth.pose3() if cs.truth is not None else None
+    return _Source(
+        load_robot(cs),
+        T_estimate,
+        truth or T_estimate,
+        truth is not None,
+        "ekf (online)",
+        None,
+        schedule,
+    )
+
+
+def _read_online_set(path: Path):
+    """The calibration set at ``path``; a result file is refused."""
+    from fusion.io import parse_json, read_calibration_set
+
+    try:
+        kind = parse_json(path.read_text(), file=path).get("format")
+    except (OSError, AttributeError):
+        kind = None
+    if kind == "calibration-result":
+        raise UsageError(
+            "--online needs the calibration set describing the site, not a result",
+            path="SET_OR_RESULT",
+            value=str(path),
+            expected="a calibration set (its robot, grid and sensors)",
+        )
+    return read_calibration_set(path)
+
+
 def _home(robot: Robot):
     """The Zebra ZERO's tool-down home as the IK start (its wrist far from the limits)."""
     from fusion.simulate import ZEBRA_ZERO_HOME
@@ -161,7 +240,11 @@ def _trajectory(spec: str, robot: Robot, duration: float | None):
     return read_trajectory_csv(Path(spec))
 
 
-def _law(method: str, src: _Source):
+def _law(method: str, src: _Source, blend_time: float = 0.5):
+    if src.schedule is not None:
+        from fusion.replan.online import OnlineLaw
+
+        return OnlineLaw(src.schedule, method=method, tau=blend_time)
     if method == "position":
         from fusion.replan.cartesian import CartesianLaw
 
@@ -173,6 +256,22 @@ def _law(method: str, src: _Source):
     from fusion.replan.control import VelocitySpaceLaw
 
     return VelocitySpaceLaw(src.calibration)
+
+
+def _online_summary(src: _Source, trajectory, law, run, stream: Path, blend_time: float) -> dict:
+    from fusion.replan.online import rate_step_bound
+
+    bound = rate_step_bound(src.robot, trajectory, law, run, src.T_true)
+    return {
+        "stream": str(stream),
+        "blend_time_s": float(blend_time),
+        "estimates": len(src.schedule.entries),
+        "first_estimate_t_s": src.schedule.entries[0].t if src.schedule.entries else None,
+        "last_estimate_t_s": src.schedule.entries[-1].t if src.schedule.entries else None,
+        "skipped_lines": list(src.schedule.bad_lines),
+        "prior": "identity (the planned base) until the first estimate",
+        **bound.summary(),
+    }
 
 
 def _summary(run, src: _Source, method: str, trajectory: str, source: Path) -> dict:
@@ -210,6 +309,8 @@ def _write(run, summary: dict, src: _Source, plan, out: Path) -> dict[str, Path]
     write_bytes_atomic(figure5(run, src.calibration), files["fig5"])
     files["fig6"] = out / "fig6.png"
     write_bytes_atomic(figure6(run, plan), files["fig6"])
+    if src.schedule is not None:
+        files["estimates"] = src.schedule.write_csv(out / "estimates.csv")
     return files
 
 
@@ -227,5 +328,19 @@ def summary_text(job: ReplanJob) -> str:
         f"  below 1 mm   {'never' if converge is None else f'from {converge:.3f} s'}",
         f"  smallest singular value {s['min_singular_value']:.4f}",
     ]
+    if "online" in s:
+        o = s["online"]
+        lines += [
+            f"  online       {o['estimates']} estimates from {o['stream']} blended over "
+            f"{o['blend_time_s']:g} s, {len(o['skipped_lines'])} bad lines skipped",
+            f"  joint-rate step per period {o['max_joint_rate_step_rad_s']:.4g} rad/s "
+            f"(bound {_bound_text(o['joint_rate_step_bound_rad_s'])})",
+        ]
     lines += [f"  wrote        {path}" for path in job.files.values()]
     return "\n".join(lines)
+
+
+def _bound_text(bound: float | None) -> str:
+    if bound is None:
+        return "none: the run met the damped inverse"
+    return f"{bound:.4g} rad/s"
