@@ -6,8 +6,6 @@ import base64
 import contextlib
 import io
 import json
-import math
-from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ from scipy.stats import chi2
 
 from fusion.cli import main
 from fusion.demo import DEMO_SETS, ESTIMATORS, SUBSETS, TRIALS
+from tests.report_html import ReportParser, as_number, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TABLES = [
@@ -33,72 +32,6 @@ ESTIMATOR_LABELS = ESTIMATORS.split(",")
 SUBSET_LABELS = SUBSETS.split(";")
 #: The replanning requirement: on the plan by the end of the 5 s horizon [m].
 REPLAN_TOLERANCE = 1e-4
-
-
-class ReportParser(HTMLParser):
-    """Tables by id (column headers and rows of cell text), every <img>, every <figure> id,
-    and any reference to an outside resource (the report must be self-contained)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.tables: dict[str, dict[str, list]] = {}
-        self.images: list[dict[str, str]] = []
-        self.figure_ids: list[str] = []
-        self.external: list[tuple[str, str]] = []
-        self._table: str | None = None
-        self._row: list[str] | None = None
-        self._cell: list[str] | None = None
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        for name in ("src", "href"):
-            value = attrs.get(name) or ""
-            if value and not value.startswith(("data:", "#")):
-                self.external.append((tag, value))
-        if tag == "table":
-            self._table = attrs["id"]
-            self.tables[self._table] = {"columns": [], "rows": []}
-        elif tag == "tr" and self._table:
-            self._row = []
-        elif tag in ("td", "th") and self._row is not None:
-            self._cell = []
-        elif tag == "img":
-            self.images.append(attrs)
-        elif tag == "figure":
-            self.figure_ids.append(attrs.get("id", ""))
-
-    def handle_data(self, data):
-        if self._cell is not None:
-            self._cell.append(data)
-
-    def handle_endtag(self, tag):
-        if tag in ("td", "th") and self._cell is not None:
-            self._row.append("".join(self._cell).strip())
-            self._cell = None
-        elif tag == "tr" and self._row is not None:
-            table = self.tables[self._table]
-            if not table["columns"]:
-                table["columns"] = self._row
-            else:
-                table["rows"].append(self._row)
-            self._row = None
-        elif tag == "table":
-            self._table = None
-
-
-def as_number(text: str) -> float | None:
-    try:
-        return float(text)
-    except ValueError:
-        return None
-
-
-def same(cell: str, value: float | None, scale: float = 1.0) -> bool:
-    """A table cell shows value * scale (4+ significant digits), or the missing mark."""
-    if value is None:
-        return cell == "—"
-    shown = as_number(cell)
-    return shown is not None and math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
 
 
 @pytest.fixture(scope="module")

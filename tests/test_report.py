@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
-import math
 from dataclasses import replace
-from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from fusion.report import montecarlo, nees_interval, nees_verdict
 from fusion.report.montecarlo import run_campaign
 from fusion.report.specs import EstimatorSpec, SensorSubset
 from fusion.simulate import LaserSetup, preset, simulate, write_simulated_set
+from tests.report_html import ReportParser, as_number, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TABLES = (
@@ -33,63 +32,6 @@ TABLES = (
 )
 ESTIMATORS = ("newton", "closed-form", "graph", "ekf")
 SUBSETS = ("encoders", "laser", "all")
-
-
-class ReportParser(HTMLParser):
-    """Tables by id (header and rows of cell text) and every <img> src."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.tables: dict[str, dict[str, list]] = {}
-        self.images: list[str] = []
-        self._table: str | None = None
-        self._row: list[str] | None = None
-        self._cell: list[str] | None = None
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        if tag == "table":
-            self._table = attrs["id"]
-            self.tables[self._table] = {"columns": [], "rows": []}
-        elif tag == "tr" and self._table:
-            self._row = []
-        elif tag in ("td", "th") and self._row is not None:
-            self._cell = []
-        elif tag == "img":
-            self.images.append(attrs["src"])
-
-    def handle_data(self, data):
-        if self._cell is not None:
-            self._cell.append(data)
-
-    def handle_endtag(self, tag):
-        if tag in ("td", "th") and self._cell is not None:
-            self._row.append("".join(self._cell).strip())
-            self._cell = None
-        elif tag == "tr" and self._row is not None:
-            table = self.tables[self._table]
-            if not table["columns"]:
-                table["columns"] = self._row
-            else:
-                table["rows"].append(self._row)
-            self._row = None
-        elif tag == "table":
-            self._table = None
-
-
-def as_number(text: str) -> float | None:
-    try:
-        return float(text)
-    except ValueError:
-        return None
-
-
-def same(cell: str, value: float | None, scale: float = 1.0) -> bool:
-    """A table cell shows value * scale (4+ significant digits), or the missing mark."""
-    if value is None:
-        return cell == "—"
-    shown = as_number(cell)
-    return shown is not None and math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +89,8 @@ def test_every_figure_is_an_embedded_png(report):
         "convergence", "runtime", "errors", "ellipses", "convergence", "runtime",
     ]  # fmt: skip
     assert len(parser.images) == len(results["figures"])
-    for src, figure in zip(parser.images, results["figures"], strict=True):
+    sources = [image["src"] for image in parser.images]
+    for src, figure in zip(sources, results["figures"], strict=True):
         prefix = "data:image/png;base64,"
         assert src.startswith(prefix)
         data = base64.b64decode(src[len(prefix) :], validate=True)
