@@ -70,3 +70,28 @@ def same(cell: str, value: float | None, scale: float = 1.0) -> bool:
         return cell == "—"
     shown = as_number(cell)
     return shown is not None and math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
+
+
+def runs_of(results: dict):
+    """``(set entry, run)`` for every run of a results.json document, in table order."""
+    for entry in results["sets"]:
+        for run in entry["runs"]:
+            yield entry, run
+
+
+def check_estimate_row(row: list[str], bound: list[str], entry: dict, run: dict) -> None:
+    """One row of the estimates table and of the bounds table against its results.json run."""
+    assert row[:4] == [entry["name"], run["estimator"], run["sensors_requested"], run["status"]]
+    assert bound[:3] == row[:3]
+    pose = run["pose"]
+    if pose is None:
+        assert row[4:] == ["—"] * (len(row) - 4)
+        return
+    assert same(row[4], run["iterations"])
+    assert same(row[5], run["elapsed_s"], 1e3)
+    for i in range(3):
+        assert same(row[6 + i], pose["position_m"][i], 1e3)
+        assert same(row[9 + i], pose["rpy_zyx_rad"][i], 180 / math.pi)
+        assert same(bound[3 + i], run["sigma3_position_m"][i], 1e3)
+        assert same(bound[6 + i], run["sigma3_rotation_rad"][i], 1e3)
+    assert row[12] == str(len(run["outliers"]))

@@ -14,7 +14,7 @@ from scipy.stats import chi2
 
 from fusion.cli import main
 from fusion.demo import DEMO_SETS, ESTIMATORS, SUBSETS, TRIALS
-from tests.report_html import ReportParser, as_number, same
+from tests.report_html import ReportParser, as_number, check_estimate_row, runs_of, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TABLES = [
@@ -53,12 +53,6 @@ def demo(tmp_path_factory):
         "parser": parser,
         "results": results,
     }
-
-
-def _runs(results):
-    for entry in results["sets"]:
-        for run in entry["runs"]:
-            yield entry, run
 
 
 # -- the command --------------------------------------------------------------------------------
@@ -148,7 +142,7 @@ def test_every_set_estimator_and_subset_is_compared(demo):
         for estimator in ESTIMATOR_LABELS
     ]
     assert keys == expected
-    for entry, run in _runs(results):
+    for entry, run in runs_of(results):
         if run["estimator"] == "velocity-space" and run["sensors_requested"] != "encoders":
             # The §5.2 calibration uses the encoders only: reported, not silently reduced.
             assert run["status"] == "unavailable" and "encoders" in run["message"]
@@ -162,30 +156,19 @@ def test_estimate_tables_match_results_json(demo):
     parser, results = demo["parser"], demo["results"]
     rows = parser.tables["estimates"]["rows"]
     bounds = parser.tables["bounds"]["rows"]
-    runs = list(_runs(results))
+    runs = list(runs_of(results))
     assert len(rows) == len(bounds) == len(runs) == 3 * 5 * 4
     for row, bound, (entry, run) in zip(rows, bounds, runs, strict=True):
-        assert row[:4] == [entry["name"], run["estimator"], run["sensors_requested"], run["status"]]
-        assert bound[:3] == row[:3]
-        pose = run["pose"]
-        if pose is None:
-            assert row[4:] == ["—"] * (len(row) - 4) and bound[3:] == ["—"] * 6
-            continue
-        assert same(row[4], run["iterations"])
-        assert same(row[5], run["elapsed_s"], 1e3)
-        for i in range(3):
-            assert same(row[6 + i], pose["position_m"][i], 1e3)
-            assert same(row[9 + i], pose["rpy_zyx_rad"][i], 180 / np.pi)
-            assert same(bound[3 + i], run["sigma3_position_m"][i], 1e3)
-            assert same(bound[6 + i], run["sigma3_rotation_rad"][i], 1e3)
-        assert row[12] == str(len(run["outliers"]))
+        check_estimate_row(row, bound, entry, run)
+        if run["pose"] is None:
+            assert bound[3:] == ["—"] * 6
 
 
 def test_residual_and_error_tables_match_results_json(demo):
     parser, results = demo["parser"], demo["results"]
     expected = [
         (entry, run, sensor, stats)
-        for entry, run in _runs(results)
+        for entry, run in runs_of(results)
         for sensor, stats in run["residuals"].items()
     ]
     rows = parser.tables["residuals"]["rows"]
@@ -197,7 +180,7 @@ def test_residual_and_error_tables_match_results_json(demo):
         scale, unit = (1e3, "mm") if stats["unit"] == "m" else (1.0, "px")
         assert same(row[5], stats["rms"], scale) and row[6] == unit
     rows = parser.tables["truth-errors"]["rows"]
-    runs = list(_runs(results))
+    runs = list(runs_of(results))
     assert len(rows) == len(runs)  # every shipped set has a truth
     for row, (_, run) in zip(rows, runs, strict=True):
         error = run["error_vs_truth"]

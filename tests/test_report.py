@@ -17,7 +17,7 @@ from fusion.report import montecarlo, nees_interval, nees_verdict
 from fusion.report.montecarlo import run_campaign
 from fusion.report.specs import EstimatorSpec, SensorSubset
 from fusion.simulate import LaserSetup, preset, simulate, write_simulated_set
-from tests.report_html import ReportParser, as_number, same
+from tests.report_html import ReportParser, as_number, check_estimate_row, runs_of, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TABLES = (
@@ -109,40 +109,21 @@ def test_markdown_has_the_tables_and_links_the_figures(report):
         assert f"]({figure['file']})" in text
 
 
-def _runs(results):
-    for entry in results["sets"]:
-        for run in entry["runs"]:
-            yield entry, run
-
-
 def test_estimate_tables_match_results_json(report):
     _, parser, results = report
     rows = parser.tables["estimates"]["rows"]
     bounds = parser.tables["bounds"]["rows"]
-    runs = list(_runs(results))
+    runs = list(runs_of(results))
     assert len(rows) == len(bounds) == len(runs) == 2 * len(ESTIMATORS) * len(SUBSETS)
     for row, bound, (entry, run) in zip(rows, bounds, runs, strict=True):
-        assert row[:4] == [entry["name"], run["estimator"], run["sensors_requested"], run["status"]]
-        assert bound[:3] == row[:3]
-        pose = run["pose"]
-        if pose is None:
-            assert row[4:] == ["—"] * (len(row) - 4)
-            continue
-        assert same(row[4], run["iterations"])
-        assert same(row[5], run["elapsed_s"], 1e3)
-        for i in range(3):
-            assert same(row[6 + i], pose["position_m"][i], 1e3)
-            assert same(row[9 + i], pose["rpy_zyx_rad"][i], 180 / np.pi)
-            assert same(bound[3 + i], run["sigma3_position_m"][i], 1e3)
-            assert same(bound[6 + i], run["sigma3_rotation_rad"][i], 1e3)
-        assert row[12] == str(len(run["outliers"]))
+        check_estimate_row(row, bound, entry, run)
 
 
 def test_residual_and_error_tables_match_results_json(report):
     _, parser, results = report
     expected = [
         (entry, run, sensor, stats)
-        for entry, run in _runs(results)
+        for entry, run in runs_of(results)
         for sensor, stats in run["residuals"].items()
     ]
     rows = parser.tables["residuals"]["rows"]
@@ -153,7 +134,7 @@ def test_residual_and_error_tables_match_results_json(report):
         ]  # fmt: skip
         scale, unit = (1e3, "mm") if stats["unit"] == "m" else (1.0, "px")
         assert same(row[5], stats["rms"], scale) and row[6] == unit
-    truth_runs = [(e, r) for e, r in _runs(results) if e["has_truth"]]
+    truth_runs = [(e, r) for e, r in runs_of(results) if e["has_truth"]]
     rows = parser.tables["truth-errors"]["rows"]
     assert len(rows) == len(truth_runs) == len(ESTIMATORS) * len(SUBSETS)
     for row, (_, run) in zip(rows, truth_runs, strict=True):
@@ -205,7 +186,7 @@ def test_monte_carlo_tables_match_results_json(report):
 
 def test_a_degenerate_subset_is_reported_not_raised(report):
     _, parser, results = report
-    laser = [(e, r) for e, r in _runs(results) if r["sensors_requested"] == "laser"]
+    laser = [(e, r) for e, r in runs_of(results) if r["sensors_requested"] == "laser"]
     assert len(laser) == 2 * len(ESTIMATORS)
     for _, run in laser:
         assert run["status"] == "degenerate"
