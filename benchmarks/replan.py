@@ -19,12 +19,12 @@ except ImportError:  # imported as benchmarks.replan from the repository root
     from benchmarks.run import median_seconds
 
 from fusion.data import models_dir
+from fusion.evaluation.synthesis import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME
 from fusion.replan.cartesian import CartesianLaw
 from fusion.replan.control import PoseLaw, VelocitySpaceLaw, pose_control_rates
 from fusion.replan.simulation import check_reachable, simulate_replan, start_configuration
 from fusion.replan.trajectories import CircleTrajectory
 from fusion.robot import Robot
-from fusion.simulate import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME
 
 Row = tuple[str, float, tuple[str, float] | None]
 
@@ -43,7 +43,7 @@ def _literal_loop(robot: Robot, trajectory, T: gtsam.Pose3, steps: int, h: float
 def _velocity_space_calibration(T: gtsam.Pose3, horizon: float = 5.0):
     """A §5.2 calibration motion with one constant twist over the horizon, or None."""
     try:
-        from fusion.replan.velocity_space import VelocitySpaceCalibration
+        from fusion.estimators.velocity_space import VelocitySpaceCalibration
     except ImportError:
         return None
     twist = np.r_[np.asarray(T.translation()), gtsam.Rot3.Logmap(T.rotation())] / horizon

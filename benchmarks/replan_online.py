@@ -13,13 +13,13 @@ import io
 import json
 from collections.abc import Iterator
 
-from fusion.io import reading_to_dict
+from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
+from fusion.format import reading_to_dict
+from fusion.replan.blend import OnlineLaw, rate_step_bound, schedule_from_stream
 from fusion.replan.control import PoseLaw
-from fusion.replan.online import OnlineLaw, rate_step_bound, schedule_from_stream
 from fusion.replan.simulation import simulate_replan
 from fusion.replan.trajectories import CircleTrajectory, TrajectorySamples
 from fusion.sensors import load_robot
-from fusion.simulate import ZEBRA_ZERO_HOME, preset, simulate
 
 Row = tuple[str, float, tuple[str, float] | None]
 

@@ -11,16 +11,16 @@ from __future__ import annotations
 import numpy as np
 
 from fusion.estimators.graph import graph
-from fusion.replan.control_space import d_matrix, plan_joint_path
-from fusion.replan.velocity_space import (
+from fusion.estimators.velocity_space import (
     calibrate_velocity_space,
     encoder_models,
     grid_poses,
     velocity_space,
     velocity_space_problem,
 )
+from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
+from fusion.replan.control_space import d_matrix, plan_joint_path
 from fusion.sensors import build_models, load_robot
-from fusion.simulate import ZEBRA_ZERO_HOME, preset, simulate
 
 
 def velocity_rows():

@@ -16,9 +16,9 @@ import gtsam
 import numpy as np
 
 from fusion.data import datasets_dir, models_dir
+from fusion.evaluation.synthesis import preset, simulate
 from fusion.robot import Robot
 from fusion.sensors import build_models
-from fusion.simulate import preset, simulate
 
 
 def median_seconds(fn: Callable[[], object], repeat: int = 7, min_time: float = 0.05) -> float:
@@ -106,7 +106,7 @@ def rows():
         None,
     )
     try:
-        from fusion.io import read_calibration_set
+        from fusion.format import read_calibration_set
     except ImportError:
         return
     path = datasets_dir() / "paper-experiment.json"
@@ -170,7 +170,7 @@ def estimator_rows():
     from fusion.estimators.ekf import ekf
     from fusion.estimators.graph import graph
     from fusion.estimators.newton import iterate, newton
-    from fusion.simulate import GridLayout
+    from fusion.evaluation.synthesis import GridLayout
 
     cs = simulate(preset("paper-experiment")).calibration_set
     models = build_models(cs)
@@ -239,9 +239,9 @@ def stream_rows():
     import sys
     from pathlib import Path
 
-    from fusion.io import read_calibration_set, reading_to_dict
-    from fusion.online import OnlineCalibrator
-    from fusion.streaming import run_stream
+    from fusion.estimators.online import OnlineCalibrator
+    from fusion.format import read_calibration_set, reading_to_dict
+    from fusion.tools.stream import run_stream
 
     path = datasets_dir() / "paper-experiment.json"
     cs = read_calibration_set(path)

@@ -15,8 +15,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from fusion.calibration import PoseRecord
 from fusion.errors import FusionError, OutputError, UsageError
+from fusion.format.records import PoseRecord
 from fusion.geometry import pose_from_rpy_zyx
 
 PRESET_NAMES = ("paper-experiment", "paper-experiment-images", "paper-simulation")
@@ -38,11 +38,10 @@ def validate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON) to check.")],
 ) -> None:
     """Check calibration sets against the file format and print a summary of each."""
-    from fusion.io import read_calibration_set
-    from fusion.summary import describe_set
+    from fusion.tools.validate import validate_set
 
     for path in sets:
-        typer.echo(describe_set(read_calibration_set(path)))
+        typer.echo(validate_set(path))
 
 
 EXIT_NOT_CONVERGED = 3
@@ -76,8 +75,8 @@ def calibrate(
     Exit code 3 when an estimator did not converge (its result is still written, with
     converged: false); 2 on bad input.
     """
-    from fusion.calibrate import estimate_set, summary
-    from fusion.io import read_calibration_set, write_calibration_result
+    from fusion.format import read_calibration_set, write_calibration_result
+    from fusion.tools.calibrate import estimate_set, summary
 
     chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
     targets = _result_paths(sets, output)
@@ -122,9 +121,9 @@ def stream(
     rpy_zyx [rad] and the covariance diagonal over [omega, v]. A bad line gives one error
     line on stderr and changes nothing. At end of input the result is written to -o.
     """
-    from fusion.io import read_calibration_set, write_calibration_result
-    from fusion.online import OnlineCalibrator
-    from fusion.streaming import run_stream
+    from fusion.estimators.online import OnlineCalibrator
+    from fusion.format import read_calibration_set, write_calibration_result
+    from fusion.tools.stream import run_stream
 
     cs = read_calibration_set(set_path)
     if state is not None and state.exists():
@@ -179,7 +178,7 @@ def replan(
     (and estimates.csv with --online). Joint limits, reachability and singularities are
     checked before and during motion.
     """
-    from fusion.replan.job import replan_job, summary_text
+    from fusion.tools.replan import replan_job, summary_text
 
     job = replan_job(
         source,
@@ -219,7 +218,7 @@ def demo(
     results.json and the runs' files. Prints a short summary and the report's path.
     Exit 2 on bad input (e.g. --out an existing file).
     """
-    from fusion.demo import check_output, demo_summary, run_demo
+    from fusion.tools.demo import check_output, demo_summary, run_demo
 
     check_output(out)
     result = run_demo(out, trials=trials, seed=seed, progress=progress)
@@ -317,7 +316,7 @@ def simulate(
     force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
 ) -> None:
     """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
-    from fusion import simulate as sim
+    from fusion.evaluation import synthesis as sim
 
     config = sim.preset(preset) if preset else sim.SimulationConfig(q_home=sim.ZEBRA_ZERO_HOME)
     grid = config.grid
@@ -377,7 +376,7 @@ def _with_sensors(config, sensors: str | None):
             value=sensors,
             expected="some of encoders,camera,laser",
         )
-    from fusion import simulate as sim
+    from fusion.evaluation import synthesis as sim
 
     return replace(
         config,
@@ -445,7 +444,8 @@ def compare(
     and efficiency per axis, mean NEES with a chi-square verdict and failures. The
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
-    from fusion.io import read_calibration_set
+    from fusion.evaluation.synthesis import Outliers
+    from fusion.format import read_calibration_set
     from fusion.report import (
         compare_sets,
         parse_estimators,
@@ -453,7 +453,6 @@ def compare(
         text_summary,
         write_report,
     )
-    from fusion.simulate import Outliers
 
     if trials < 0 or seed < 0 or (outliers is not None and not 0.0 <= outliers <= 1.0):
         raise UsageError(

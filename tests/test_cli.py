@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fusion.cli import main
-from fusion.io import read_calibration_set
+from fusion.format import read_calibration_set
 from fusion.sensors import build_models
 
 DATA = Path(__file__).parent / "data"
@@ -178,7 +178,7 @@ def test_calibrate_with_a_sensor_subset(tmp_path, capsys):
 def test_calibrate_exit_3_when_not_converged_and_still_writes(tmp_path, capsys, monkeypatch):
     from dataclasses import replace
 
-    import fusion.calibrate as calibrate_module
+    import fusion.tools.calibrate as calibrate_module
 
     real = calibrate_module.estimate_set
     monkeypatch.setattr(

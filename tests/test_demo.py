@@ -13,7 +13,7 @@ import pytest
 from scipy.stats import chi2
 
 from fusion.cli import main
-from fusion.demo import DEMO_SETS, ESTIMATORS, SUBSETS, TRIALS
+from fusion.tools.demo import DEMO_SETS, ESTIMATORS, SUBSETS, TRIALS
 from tests.report_html import ReportParser, as_number, check_estimate_row, runs_of, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from fusion.calibration import PoseRecord
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import fisher_information
 from fusion.estimators.closed_form import closed_form
 from fusion.estimators.ekf import PoseErrorStateEKF, ekf, gtsam_ekf, initial_state
+from fusion.evaluation.synthesis import Outliers, preset, simulate
+from fusion.format.records import PoseRecord
 from fusion.geometry import local, retract
 from fusion.sensors import build_models
-from fusion.simulate import Outliers, preset, simulate
 
 #: Monte Carlo seeds (the acceptance runs over >= 200).
 SEEDS = 200

@@ -9,16 +9,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from fusion.calibration import PoseRecord
 from fusion.errors import DegenerateGrid
 from fusion.estimators.base import fisher_information
 from fusion.estimators.closed_form import closed_form
 from fusion.estimators.ekf import ekf
 from fusion.estimators.graph import graph
 from fusion.estimators.newton import newton
-from fusion.geometry import pose_from_rpy_zyx
-from fusion.sensors import build_models
-from fusion.simulate import (
+from fusion.evaluation.synthesis import (
     ZEBRA_ZERO_HOME,
     GridLayout,
     LaserSetup,
@@ -29,6 +26,9 @@ from fusion.simulate import (
     relocate,
     simulate,
 )
+from fusion.format.records import PoseRecord
+from fusion.geometry import pose_from_rpy_zyx
+from fusion.sensors import build_models
 
 DATA = Path(__file__).parent / "data"
 ESTIMATORS = {

@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fusion.calibration import CameraSpec, PoseRecord
 from fusion.errors import CheiralityError, ImageError
+from fusion.format.records import CameraSpec, PoseRecord
 from fusion.sensors.camera import Camera
 from fusion.sensors.images import (
     BACKGROUND_LEVEL,

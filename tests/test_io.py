@@ -1,4 +1,4 @@
-"""Calibration-set and calibration-result files: reading, validation, writing (fusion.io).
+"""Calibration sets and results: reading, validation, writing (fusion.format, fusion.files).
 
 The reference set below is written by hand from shared/docs/calibration-set-format.md,
 not produced by our writer, so the reader is checked against the document itself.
@@ -8,14 +8,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.util
 import json
 import math
 import os
 import shutil
-import sys
 import tempfile
-import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -27,8 +24,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import fusion.io as fio
-from fusion.calibration import (
+import fusion.files as files
+import fusion.format as fio
+import fusion.robot
+from fusion.cli import main
+from fusion.data import models_dir
+from fusion.errors import CheiralityError, FusionError, ModelError, OutputError, SetFormatError
+from fusion.format.records import (
     CalibrationResult,
     CalibrationSet,
     CameraReading,
@@ -43,10 +45,8 @@ from fusion.calibration import (
     RobotSpec,
     SensorResiduals,
 )
-from fusion.cli import main
-from fusion.data import models_dir
-from fusion.errors import CheiralityError, FusionError, ModelError, OutputError, SetFormatError
 from fusion.geometry import quaternion_wxyz_from_rot, rot_from_quaternion_wxyz, rot_from_rpy_zyx
+from fusion.sensors import load_robot
 
 JOINTS = ("waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll")
 
@@ -593,7 +593,8 @@ def test_the_bad_sets_are_many_and_distinct():
 def test_bad_set_is_refused_with_path_and_value(set_dir, mutation, error, path, value):
     doc = bad_doc(mutation)
     with pytest.raises(error) as info:
-        fio.calibration_set_from_dict(doc, file=set_dir / "set.json", base_dir=set_dir)
+        cs = fio.calibration_set_from_dict(doc, file=set_dir / "set.json", base_dir=set_dir)
+        load_robot(cs)  # the robot's own checks: URDF, tip frame, joint names
     exc = info.value
     assert type(exc) is error
     assert exc.path == path
@@ -607,6 +608,18 @@ def test_bad_set_is_refused_with_path_and_value(set_dir, mutation, error, path, 
         assert value in message or (len(repr(exc.value)) > 80 and value in repr(exc.value))
     assert exc.expected and exc.expected in message
     assert "\n" not in message
+
+
+def test_reading_a_set_builds_no_robot(set_dir, monkeypatch):
+    """The format is checked without Pinocchio: a bad URDF is the robot model's error."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the reader built a Robot")
+
+    monkeypatch.setattr(fusion.robot.Robot, "__init__", refuse)
+    doc = bad_doc(put("robot", "urdf", value="nope.urdf"))
+    cs = fio.calibration_set_from_dict(doc, file=set_dir / "set.json", base_dir=set_dir)
+    assert cs.robot.urdf == "nope.urdf"
 
 
 def test_an_unknown_key_error_lists_the_allowed_keys(set_dir):
@@ -714,27 +727,12 @@ def test_unreadable_files_are_fusion_errors(tmp_path):
         fio.read_calibration_set(latin1)
 
 
-@pytest.fixture
-def cli_summary(monkeypatch):
-    """fusion validate imports fusion.summary; stand in for it if the lead's is not there yet."""
-    if importlib.util.find_spec("fusion.summary") is None:
-        stub = types.ModuleType("fusion.summary")
-
-        def describe_set(cs):
-            raise AssertionError("a bad set must not reach the summary")
-
-        stub.describe_set = describe_set
-        monkeypatch.setitem(sys.modules, "fusion.summary", stub)
-
-
 @pytest.mark.parametrize(("mutation", "error", "path", "value"), case_params())
-def test_cli_validate_bad_set_exits_2_with_one_line(
-    set_dir, capsys, cli_summary, mutation, error, path, value
-):
+def test_cli_validate_bad_set_exits_2_with_one_line(set_dir, capsys, mutation, error, path, value):
     bad = set_dir / "bad.json"
     bad.write_text(json.dumps(bad_doc(mutation), indent=2), encoding="utf-8")  # NaN as a token
     with pytest.raises(error) as info:
-        fio.read_calibration_set(bad)
+        load_robot(fio.read_calibration_set(bad))
     assert info.value.path == path
     assert main(["validate", str(bad)]) == 2
     captured = capsys.readouterr()
@@ -743,7 +741,7 @@ def test_cli_validate_bad_set_exits_2_with_one_line(
     assert str(bad) in captured.err and (path is None or f": {path}: " in captured.err)
 
 
-def test_cli_validate_malformed_json_exits_2_with_one_line(tmp_path, capsys, cli_summary):
+def test_cli_validate_malformed_json_exits_2_with_one_line(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "calibration-set",\n "version": 1\n "name": "x"}')
     assert main(["validate", str(bad)]) == 2
@@ -752,7 +750,6 @@ def test_cli_validate_malformed_json_exits_2_with_one_line(tmp_path, capsys, cli
 
 
 def test_cli_validate_good_set_exits_0(set_path, capsys):
-    pytest.importorskip("fusion.summary")
     assert main(["validate", str(set_path)]) == 0
     assert capsys.readouterr().err == ""
 
@@ -939,7 +936,7 @@ def test_generated_sets_round_trip_exactly(cs):
         folder = Path(tmp)
         for image in IMAGES:
             _, png = cv2.imencode(".png", np.full((4, 4), 200, np.uint8))
-            fio.write_bytes_atomic(png.tobytes(), folder / image)
+            files.write_bytes_atomic(png.tobytes(), folder / image)
         cs = dataclasses.replace(cs, base_dir=folder)
         fio.write_calibration_set(cs, folder / "set.json")
         again = fio.read_calibration_set(folder / "set.json")
@@ -1003,7 +1000,12 @@ def calibration_results(draw) -> CalibrationResult:
         outliers=tuple(draw(st.lists(st.integers(0, 10**6), max_size=5))),
         elapsed_s=draw(NONNEGATIVE),
         error_vs_truth=draw(st.none() | st.tuples(NONNEGATIVE, NONNEGATIVE)),
+        robot=draw(st.none() | st.builds(RobotSpec, st.just("zebra_zero.urdf"), NAME, JOINT_NAMES)),
     )
+
+
+NAME = st.text(min_size=1, max_size=8)
+JOINT_NAMES = st.lists(NAME, min_size=1, max_size=7).map(tuple)
 
 
 @given(calibration_results())
@@ -1013,7 +1015,10 @@ def test_generated_results_round_trip_exactly(result):
         fio.write_calibration_result(result, path)
         assert fio.read_calibration_result(path) == result
         doc = json.loads(path.read_text())
-        assert doc["format"] == "calibration-result" and doc["version"] == 1
+        # A result without a robot (read from a version 1 file) stays version 1.
+        assert doc["format"] == "calibration-result"
+        assert doc["version"] == (1 if result.robot is None else 2)
+        assert ("robot" in doc) == (result.robot is not None)
         assert ("error_vs_truth" in doc) == (result.error_vs_truth is not None)
         R_rpy = R_zyx(*doc["T_planned_actual"]["rpy_zyx"])
         np.testing.assert_allclose(
@@ -1061,7 +1066,14 @@ def test_result_document_has_every_field_of_the_format(tmp_path):
 
 BAD_RESULTS = [
     ("format", put("format", value="calibration-set"), "format", "'calibration-set'"),
-    ("version", put("version", value=2), "version", "2"),
+    ("version", put("version", value=3), "version", "3"),
+    ("version-2-without-robot", put("version", value=2), "robot", None),
+    (
+        "robot-in-version-1",
+        put("robot", value={"urdf": "a.urdf", "tip_frame": "tip", "joint_names": ["j"]}),
+        "robot",
+        "'robot'",
+    ),
     ("unknown-key", put("notes", value=""), "notes", "'notes'"),
     ("missing-covariance", drop("covariance"), "covariance", None),
     (
@@ -1206,9 +1218,9 @@ def test_a_json_dump_failing_midway_leaves_the_target_and_no_temp_file(tmp_path,
         real_dump({"partial": list(range(100))}, stream, **kwargs)
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(fio.json, "dump", dump_then_fail)
+    monkeypatch.setattr(files.json, "dump", dump_then_fail)
     with pytest.raises(OutputError, match="No space left"):
-        fio.write_json_atomic({"new": 1}, target)
+        files.write_json_atomic({"new": 1}, target)
     assert target.read_bytes() == before
     assert list(tmp_path.iterdir()) == [target]
 
@@ -1220,11 +1232,11 @@ def test_a_failing_replace_leaves_the_target_and_no_temp_file(set_path, tmp_path
     def refuse(src, dst):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(fio.os, "replace", refuse)
+    monkeypatch.setattr(files.os, "replace", refuse)
     for write in (
         lambda: fio.write_calibration_set(cs, target),
         lambda: fio.write_calibration_result(example_result(), target),
-        lambda: fio.write_bytes_atomic(b"\x89PNG...", target),
+        lambda: files.write_bytes_atomic(b"\x89PNG...", target),
     ):
         with pytest.raises(OutputError, match="Permission denied"):
             write()
@@ -1239,9 +1251,9 @@ def test_a_bug_while_writing_propagates_but_still_cleans_up(tmp_path, monkeypatc
         stream.write("{")
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(fio.json, "dump", crash)
+    monkeypatch.setattr(files.json, "dump", crash)
     with pytest.raises(RuntimeError, match="boom"):
-        fio.write_json_atomic({"new": 1}, target)
+        files.write_json_atomic({"new": 1}, target)
     assert target.read_bytes() == before and list(tmp_path.iterdir()) == [target]
 
 
@@ -1249,30 +1261,30 @@ def test_a_bug_while_writing_propagates_but_still_cleans_up(tmp_path, monkeypatc
 def test_non_finite_or_non_json_values_are_never_written(tmp_path, bad):
     target, before = existing_target(tmp_path)
     with pytest.raises(OutputError):
-        fio.write_json_atomic({"x": [1.0, bad]}, target)
+        files.write_json_atomic({"x": [1.0, bad]}, target)
     assert target.read_bytes() == before and list(tmp_path.iterdir()) == [target]
 
 
 def test_atomic_writes_keep_the_mode_of_a_replaced_file_and_honour_the_umask(tmp_path):
     old = os.umask(0o027)
     try:
-        fio.write_bytes_atomic(b"new", tmp_path / "new.bin")
+        files.write_bytes_atomic(b"new", tmp_path / "new.bin")
     finally:
         os.umask(old)
     assert (tmp_path / "new.bin").stat().st_mode & 0o777 == 0o640
     target = tmp_path / "kept.json"
     target.write_text("{}")
     target.chmod(0o604)
-    fio.write_json_atomic({"a": 1}, target)
+    files.write_json_atomic({"a": 1}, target)
     assert target.stat().st_mode & 0o777 == 0o604 and json.loads(target.read_text()) == {"a": 1}
 
 
 def test_atomic_writers_create_folders_and_replace_files(tmp_path):
     png = tmp_path / "a" / "b" / "img.png"
-    fio.write_bytes_atomic(b"first", png)
-    fio.write_bytes_atomic(b"second", png)
+    files.write_bytes_atomic(b"first", png)
+    files.write_bytes_atomic(b"second", png)
     assert png.read_bytes() == b"second"
-    fio.write_json_atomic({"x": 0.1, "name": "café"}, tmp_path / "c" / "doc.json")
+    files.write_json_atomic({"x": 0.1, "name": "café"}, tmp_path / "c" / "doc.json")
     text = (tmp_path / "c" / "doc.json").read_text(encoding="utf-8")
     assert text == '{\n  "x": 0.1,\n  "name": "café"\n}\n'
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b", "c", "doc.json", "img.png"]

@@ -8,11 +8,11 @@ import numpy as np
 import psutil
 import pytest
 
-from fusion.calibration import CameraReading, EncoderReading, LaserReading
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate
-from fusion.report import montecarlo
-from fusion.report.montecarlo import (
+from fusion.estimators.registry import EstimatorSpec, SensorSubset
+from fusion.evaluation import montecarlo
+from fusion.evaluation.montecarlo import (
     DaskRunner,
     SerialRunner,
     noise_free_set,
@@ -21,9 +21,9 @@ from fusion.report.montecarlo import (
     trial_rng,
     trial_runner,
 )
-from fusion.report.specs import EstimatorSpec, SensorSubset
+from fusion.evaluation.synthesis import Outliers, preset, simulate
+from fusion.format.records import CameraReading, EncoderReading, LaserReading
 from fusion.sensors import build_models
-from fusion.simulate import Outliers, preset, simulate
 
 GRAPH_ALL = (EstimatorSpec("graph"), SensorSubset())
 

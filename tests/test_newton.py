@@ -15,7 +15,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fusion.calibration import PoseRecord
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.closed_form import closed_form, horn, point_pairs, stack_pairs
 from fusion.estimators.newton import (
@@ -25,10 +24,16 @@ from fusion.estimators.newton import (
     residual,
     rotation_and_derivatives,
 )
+from fusion.evaluation.synthesis import (
+    PAPER_T_PLANNED_ACTUAL,
+    preset,
+    random_misplacements,
+    simulate,
+)
+from fusion.format.records import PoseRecord
 from fusion.geometry import pose_from_rpy_zyx, rot_from_rpy_zyx, rotation_angle, rpy_zyx_from_rot
 from fusion.sensors import build_models
 from fusion.sensors.laser import LaserMeasurement
-from fusion.simulate import PAPER_T_PLANNED_ACTUAL, preset, random_misplacements, simulate
 from tests.conftest import unit_vectors
 from tests.jacobians import assert_jacobian_close, numerical_jacobian
 

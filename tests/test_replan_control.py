@@ -18,6 +18,13 @@ from scipy.stats import chi2
 
 from fusion.errors import JointLimitError
 from fusion.estimators.graph import graph
+from fusion.evaluation.synthesis import (
+    PAPER_T_PLANNED_ACTUAL,
+    R_TOOL_DOWN,
+    ZEBRA_ZERO_HOME,
+    preset,
+    simulate,
+)
 from fusion.geometry import adjoint_v_omega
 from fusion.replan.cartesian import (
     CartesianLaw,
@@ -53,13 +60,6 @@ from fusion.replan.trajectories import (
     write_trajectory_csv,
 )
 from fusion.sensors import build_models
-from fusion.simulate import (
-    PAPER_T_PLANNED_ACTUAL,
-    R_TOOL_DOWN,
-    ZEBRA_ZERO_HOME,
-    preset,
-    simulate,
-)
 
 T_PAPER = PAPER_T_PLANNED_ACTUAL.pose3()
 IDENTITY = gtsam.Pose3()
@@ -423,7 +423,7 @@ def test_velocity_space_control_catches_up_by_the_horizon(zebra):
 
 
 def test_velocity_space_control_with_the_real_calibration(zebra):
-    velocity_space = pytest.importorskip("fusion.replan.velocity_space")
+    velocity_space = pytest.importorskip("fusion.estimators.velocity_space")
     cs = simulate(preset("paper-simulation")).calibration_set
     encoders = velocity_space.encoder_models(build_models(cs))
     calibration = velocity_space.calibrate_velocity_space(encoders)

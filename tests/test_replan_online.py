@@ -19,21 +19,21 @@ import pytest
 from fusion.cli import main
 from fusion.errors import UsageError
 from fusion.estimators.ekf import ekf
-from fusion.io import reading_to_dict, write_calibration_set
-from fusion.online import OnlineCalibrator
-from fusion.replan.control import PoseLaw
-from fusion.replan.job import replan_job
-from fusion.replan.online import (
+from fusion.estimators.online import OnlineCalibrator
+from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
+from fusion.format import reading_to_dict, write_calibration_set
+from fusion.replan.blend import (
     EstimateSchedule,
     OnlineLaw,
     jacobian_lipschitz,
     rate_step_bound,
     schedule_from_stream,
 )
+from fusion.replan.control import PoseLaw
 from fusion.replan.simulation import simulate_replan
 from fusion.replan.trajectories import CIRCLE_CENTRE, CircleTrajectory
 from fusion.sensors import build_models, load_robot
-from fusion.simulate import ZEBRA_ZERO_HOME, preset, simulate
+from fusion.tools.replan import replan_job
 
 STREAM_SECONDS = 4.0  # the readings arrive over the first 4 s of the 20 s circle
 R0, W0 = 0.075, np.pi / 5  # paper §6

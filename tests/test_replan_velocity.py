@@ -18,14 +18,7 @@ from hypothesis import strategies as st
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.graph import graph
-from fusion.replan.control_space import (
-    ControlSpaceProblem,
-    d_matrix,
-    joint_space_problem,
-    plan_joint_path,
-    solve,
-)
-from fusion.replan.velocity_space import (
+from fusion.estimators.velocity_space import (
     GridPoses,
     VelocitySpaceCalibration,
     calibrate_velocity_space,
@@ -35,8 +28,15 @@ from fusion.replan.velocity_space import (
     velocity_space,
     velocity_space_problem,
 )
+from fusion.evaluation.synthesis import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME, preset, simulate
+from fusion.replan.control_space import (
+    ControlSpaceProblem,
+    d_matrix,
+    joint_space_problem,
+    plan_joint_path,
+    solve,
+)
 from fusion.sensors import build_models
-from fusion.simulate import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME, preset, simulate
 
 HOME = np.array(ZEBRA_ZERO_HOME)
 
@@ -373,7 +373,7 @@ def test_noisy_grids_converge_to_the_least_squares_optimum():
     """On noisy data |eps| cannot reach zero; the solver must still say it converged."""
     from dataclasses import replace as replace_config
 
-    from fusion.replan.velocity_space import velocity_space
+    from fusion.estimators.velocity_space import velocity_space
 
     for seed in range(10):
         cs = simulate(replace_config(preset("paper-experiment"), seed=seed)).calibration_set

@@ -12,11 +12,11 @@ import pytest
 from scipy.stats import chi2
 
 from fusion.cli import main
-from fusion.io import write_calibration_set
-from fusion.report import montecarlo, nees_interval, nees_verdict
-from fusion.report.montecarlo import run_campaign
-from fusion.report.specs import EstimatorSpec, SensorSubset
-from fusion.simulate import LaserSetup, preset, simulate, write_simulated_set
+from fusion.estimators.registry import EstimatorSpec, SensorSubset
+from fusion.evaluation import montecarlo
+from fusion.evaluation.montecarlo import nees_interval, nees_verdict, run_campaign
+from fusion.evaluation.synthesis import LaserSetup, preset, simulate, write_simulated_set
+from fusion.format import write_calibration_set
 from tests.report_html import ReportParser, as_number, check_estimate_row, runs_of, same
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from fusion.evaluation.synthesis import preset, simulate
 from fusion.geometry import pose, pose_from_rpy_zyx
 from fusion.sensors import (
     Camera,
@@ -16,7 +17,6 @@ from fusion.sensors import (
     LaserMeasurement,
     build_models,
 )
-from fusion.simulate import preset, simulate
 from tests.conftest import poses, rotation_angles, unit_vectors
 from tests.jacobians import assert_jacobian_close, numerical_jacobian, numerical_pose_jacobian
 

@@ -9,11 +9,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from fusion.calibration import PoseRecord
 from fusion.data import datasets_dir
-from fusion.geometry import pose_from_rpy_zyx, rotation_angle
-from fusion.sensors import build_models
-from fusion.simulate import (
+from fusion.evaluation.synthesis import (
     PRESETS,
     GridLayout,
     Outliers,
@@ -21,6 +18,9 @@ from fusion.simulate import (
     preset,
     simulate,
 )
+from fusion.format.records import PoseRecord
+from fusion.geometry import pose_from_rpy_zyx, rotation_angle
+from fusion.sensors import build_models
 
 DATA = Path(__file__).parent / "data"
 
@@ -135,8 +135,8 @@ def test_grid_orientations_are_tool_down_within_the_asked_spread():
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_shipped_datasets_regenerate_from_their_seeds(name, tmp_path):
-    from fusion.io import read_calibration_set
-    from fusion.simulate import write_simulated_set
+    from fusion.evaluation.synthesis import write_simulated_set
+    from fusion.format import read_calibration_set
 
     shipped = read_calibration_set(datasets_dir() / f"{name}.json")
     regenerated_path = write_simulated_set(

@@ -16,8 +16,8 @@ import pytest
 
 from fusion.cli import main
 from fusion.estimators.ekf import ekf
-from fusion.io import read_calibration_result, read_calibration_set, reading_to_dict
-from fusion.online import OnlineCalibrator
+from fusion.estimators.online import OnlineCalibrator
+from fusion.format import read_calibration_result, read_calibration_set, reading_to_dict
 from fusion.sensors import build_models
 
 DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-experiment.json"

@@ -16,14 +16,14 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fusion.calibration import (
+from fusion.errors import DegenerateGrid
+from fusion.format.records import (
     CalibrationResult,
     CalibrationSet,
     HistoryEntry,
     PoseRecord,
     SensorResiduals,
 )
-from fusion.errors import DegenerateGrid
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.camera import CameraBatch, CameraMeasurement
@@ -99,6 +99,8 @@ class Estimate:
             outliers=tuple(int(i) for i in self.outliers),
             elapsed_s=float(self.elapsed_s),
             error_vs_truth=error,
+            robot=cs.robot,
+            base_dir=cs.base_dir,
         )
 
 

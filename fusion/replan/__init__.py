@@ -7,8 +7,8 @@
   eq. (38)-(42), and with the velocity-space calibration signal, eq. (43)-(44).
 - :mod:`fusion.replan.simulation`: the kinematic simulation loop, the reachability and
   joint-limit checks, and the :class:`~fusion.replan.simulation.ReplanRun` result.
-- :mod:`fusion.replan.control_space`, :mod:`fusion.replan.velocity_space`: §5.1 path
+- :mod:`fusion.replan.control_space`, :mod:`fusion.estimators.velocity_space`: §5.1 path
   planning and the §5.2 velocity-space calibration.
-- :mod:`fusion.replan.online`: the hand-off from the online EKF: a schedule of estimates
+- :mod:`fusion.replan.blend`: the hand-off from the online EKF: a schedule of estimates
   blended into the §4 / §5.3 laws during a run, with a bound on the joint-rate step.
 """

@@ -68,7 +68,7 @@ from fusion.robot import Robot
 class VelocityCalibration(Protocol):
     """What :class:`VelocitySpaceLaw` needs of a velocity-space calibration (paper §5.2).
 
-    :class:`fusion.replan.velocity_space.VelocitySpaceCalibration` has it.
+    :class:`fusion.estimators.velocity_space.VelocitySpaceCalibration` has it.
     """
 
     horizon: float

@@ -42,7 +42,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusion.errors import JointLimitError
-from fusion.io import write_bytes_atomic
+from fusion.files import write_bytes_atomic
 from fusion.replan.cartesian import DEFAULT_DAMPING, ControlPlan, DampedInverse
 from fusion.replan.trajectories import Trajectory, TrajectorySamples, _pin_order
 from fusion.robot import Robot, UnreachableError

@@ -35,10 +35,11 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from fusion.errors import FusionError
+from fusion.evaluation.synthesis import R_TOOL_DOWN
+from fusion.files import write_bytes_atomic
+from fusion.format.schema import QUATERNION_TOLERANCE
 from fusion.geometry import quaternion_wxyz_from_rot
-from fusion.io import QUATERNION_TOLERANCE, write_bytes_atomic
 from fusion.robot import Robot
-from fusion.simulate import R_TOOL_DOWN
 
 #: Paper §6: radius r0 [m] and angular rate w0 [rad/s] of the reference circle.
 PAPER_RADIUS = 0.075

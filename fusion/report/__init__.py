@@ -2,14 +2,14 @@
 
 ``fusion compare`` (and :func:`compare_sets` + :func:`write_report`) estimates each
 calibration set with every estimator on every sensor subset, optionally runs a Monte
-Carlo campaign around the set's truth (:mod:`fusion.report.montecarlo`, serial or on
+Carlo campaign around the set's truth (:mod:`fusion.evaluation.montecarlo`, serial or on
 dask.distributed) and writes ``report.html`` (self-contained), ``report.md``,
 ``results.json`` and the figures (PNG) into one folder (:mod:`fusion.report.render`).
 ``fusion demo`` adds replanned runs to the same report (:mod:`fusion.report.replanning`).
 
-Modules: :mod:`~fusion.report.specs` (estimator specs, sensor subsets),
+Modules: :mod:`~fusion.estimators.registry` (estimator specs, sensor subsets),
 :mod:`~fusion.report.comparison` (the runs and the results document),
-:mod:`~fusion.report.montecarlo` (noise re-draw, campaigns, CRLB, NEES),
+:mod:`~fusion.evaluation.montecarlo` (noise re-draw, campaigns, CRLB, NEES),
 :mod:`~fusion.report.figures` (matplotlib, Agg), :mod:`~fusion.report.render`
 (tables, HTML, Markdown, files), :mod:`~fusion.report.replanning` (replanned runs as
 entries and figures).
@@ -100,8 +100,8 @@ The Monte Carlo statistics are over the successful trials (no exception, converg
 except the run times depends only on the sets, the options and the seed.
 """
 
-from fusion.report.comparison import Comparison, compare_sets
-from fusion.report.montecarlo import (
+from fusion.estimators.registry import EstimatorSpec, SensorSubset, parse_estimators, parse_subsets
+from fusion.evaluation.montecarlo import (
     Campaign,
     nees_interval,
     nees_verdict,
@@ -110,6 +110,7 @@ from fusion.report.montecarlo import (
     run_campaign,
     trial_runner,
 )
+from fusion.report.comparison import Comparison, compare_sets
 from fusion.report.render import (
     build_figures,
     build_tables,
@@ -118,7 +119,6 @@ from fusion.report.render import (
     write_report,
 )
 from fusion.report.replanning import replanning_entry, replanning_figures
-from fusion.report.specs import EstimatorSpec, SensorSubset, parse_estimators, parse_subsets
 
 __all__ = [
     "Campaign",

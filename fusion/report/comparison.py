@@ -2,7 +2,7 @@
 
 For every set, estimator and sensor subset it estimates ``T_planned_actual`` once on the
 recorded readings; for sets with a truth and ``trials > 0`` it runs a Monte Carlo
-campaign (:mod:`fusion.report.montecarlo`). The outcome is a :class:`Comparison`: the
+campaign (:mod:`fusion.evaluation.montecarlo`). The outcome is a :class:`Comparison`: the
 results document (``results.json``, schema in :mod:`fusion.report`) plus the estimates
 and campaigns the figures are drawn from.
 """
@@ -17,11 +17,15 @@ import gtsam
 import numpy as np
 
 import fusion
-from fusion.calibration import CalibrationSet, PoseRecord
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate
-from fusion.geometry import rotation_angle, rpy_zyx_from_rot
-from fusion.report.montecarlo import (
+from fusion.estimators.registry import (
+    EstimatorSpec,
+    SensorSubset,
+    check_subsets,
+    run_estimator,
+)
+from fusion.evaluation.montecarlo import (
     AXES,
     NEES_PROBABILITY,
     SERIAL_BELOW,
@@ -34,16 +38,12 @@ from fusion.report.montecarlo import (
     run_campaign,
     trial_runner,
 )
-from fusion.report.specs import (
-    EstimatorSpec,
-    SensorSubset,
-    check_subsets,
-    run_estimator,
-)
+from fusion.evaluation.synthesis import Outliers
+from fusion.format.records import CalibrationSet, PoseRecord
+from fusion.geometry import rotation_angle, rpy_zyx_from_rot
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import MeasurementModel
-from fusion.simulate import Outliers
 
 RESULTS_FORMAT = "fusion-comparison"
 RESULTS_VERSION = 1
@@ -84,8 +84,8 @@ def compare_sets(
 
     Args:
         sets: the calibration sets.
-        estimators: the estimators (:func:`fusion.report.specs.parse_estimators`).
-        subsets: the sensor subsets (:func:`fusion.report.specs.parse_subsets`).
+        estimators: the estimators (:func:`fusion.estimators.registry.parse_estimators`).
+        subsets: the sensor subsets (:func:`fusion.estimators.registry.parse_subsets`).
         trials: Monte Carlo trials per set with a truth (0: none).
         seed: the Monte Carlo seed (>= 0).
         scheduler: a dask scheduler address; without it a local cluster is started, unless

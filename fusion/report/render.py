@@ -506,7 +506,7 @@ def write_report(
         OutputError: ``directory`` is a file, a report file would replace one of
             ``protected`` (the input sets), or a file cannot be written.
     """
-    from fusion.io import write_bytes_atomic, write_json_atomic
+    from fusion.files import write_bytes_atomic, write_json_atomic
 
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():

@@ -1,7 +1,7 @@
 """The replanning section of a report: replanned runs as results entries and figures.
 
 A comparison report can carry replanned runs (``fusion demo`` adds the paper's §6.2
-circle): :func:`replanning_entry` turns a finished :class:`~fusion.replan.job.ReplanJob`
+circle): :func:`replanning_entry` turns a finished :class:`~fusion.tools.replan.ReplanJob`
 into an entry of the results document's ``replanning`` list (schema in
 :mod:`fusion.report`), from which :func:`fusion.report.render.build_tables` draws the
 ``replanning`` table; :func:`replanning_figures` gives the run's Fig. 5 and Fig. 6 as
@@ -16,7 +16,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.calibration import PoseRecord
+from fusion.format.records import PoseRecord
 from fusion.geometry import rotation_angle
 from fusion.report.comparison import _floats, _pose_entry
 from fusion.report.render import FigureFile
@@ -47,7 +47,7 @@ def replanning_entry(
     """A results-document entry (schema in :mod:`fusion.report`) of a replanned run.
 
     Args:
-        job: a :class:`~fusion.replan.job.ReplanJob` (its ``summary``, ``run``, ``files``).
+        job: a :class:`~fusion.tools.replan.ReplanJob` (its ``summary``, ``run``, ``files``).
         set_name: the name of the calibration set the run replanned for.
         label: how the report names the run, e.g. ``pose, graph estimate``.
         check_after_s: the time [s] from which the largest error is reported (the

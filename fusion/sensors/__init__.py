@@ -9,14 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from fusion.calibration import (
+from fusion.errors import UsageError
+from fusion.format.records import (
     CalibrationSet,
     CameraReading,
     EncoderReading,
     LaserReading,
     Reading,
 )
-from fusion.errors import UsageError
 from fusion.geometry import rot_from_quaternion_wxyz
 from fusion.robot import Robot
 from fusion.sensors.base import MeasurementModel, PointPair

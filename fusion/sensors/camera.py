@@ -22,8 +22,8 @@ import cv2
 import gtsam
 import numpy as np
 
-from fusion.calibration import CameraSpec, PoseRecord
 from fusion.errors import CheiralityError
+from fusion.format.records import CameraSpec, PoseRecord
 from fusion.geometry import pose, skew_rows
 from fusion.sensors.base import MeasurementModel, PointPair
 

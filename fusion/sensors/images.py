@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fusion.calibration import CameraSpec
 from fusion.errors import CheiralityError, ImageError
+from fusion.format.records import CameraSpec
 
 if TYPE_CHECKING:
     from fusion.sensors.camera import Camera

@@ -4,7 +4,7 @@ These immutable records hold exactly what ``shared/docs/calibration-set-format.m
 defines, in SI units, as plain tuples of floats, so that reading and writing a
 file is lossless and two sets compare equal field by field. Poses are kept as
 :class:`PoseRecord` (position + unit quaternion ``[w, x, y, z]``) and turned into
-the library's pose type with :meth:`PoseRecord.pose3`. :mod:`fusion.io` reads and
+the library's pose type with :meth:`PoseRecord.pose3`. :mod:`fusion.format` reads and
 writes them; :mod:`fusion.sensors` builds measurement models from them.
 """
 
@@ -177,11 +177,7 @@ class CalibrationSet:
 
     def urdf_path(self) -> Path:
         """``robot.urdf`` resolved: first next to the set, then in the package's models/."""
-        local = self.base_dir / self.robot.urdf
-        if local.is_file():
-            return local
-        shipped = models_dir() / self.robot.urdf
-        return shipped if shipped.is_file() else local
+        return resolve_urdf(self.robot.urdf, self.base_dir)
 
     def image_path(self, reading: CameraReading) -> Path:
         """A camera reading's image file, resolved against the set's folder."""
@@ -212,7 +208,12 @@ class HistoryEntry:
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """A calibration result (format version 1); ``covariance`` is 6x6 over ``[omega, v]``."""
+    """A calibration result; ``covariance`` is 6x6 over ``[omega, v]``.
+
+    ``robot`` is the robot the estimate was computed for (format version 2; None for a
+    result read from a version 1 file); ``base_dir`` is where its relative URDF path
+    resolves (the result file's folder, or the set's for a result made in memory).
+    """
 
     set: str
     estimator: str
@@ -226,3 +227,18 @@ class CalibrationResult:
     outliers: tuple[int, ...]
     elapsed_s: float
     error_vs_truth: tuple[float, float] | None = None
+    robot: RobotSpec | None = None
+    base_dir: Path = field(default=Path("."), compare=False)
+
+    def urdf_path(self) -> Path | None:
+        """``robot.urdf`` resolved (as a set's), or None without a robot."""
+        return None if self.robot is None else resolve_urdf(self.robot.urdf, self.base_dir)
+
+
+def resolve_urdf(urdf: str, base_dir: Path) -> Path:
+    """A URDF path as files write it: relative to ``base_dir``, else in the package models/."""
+    local = base_dir / urdf
+    if local.is_file():
+        return local
+    shipped = models_dir() / urdf
+    return shipped if shipped.is_file() else local

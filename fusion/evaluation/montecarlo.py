@@ -18,7 +18,7 @@ own sigmas (:func:`redraw_noise`):
   and each trial records it with ``N(0, sigma)`` [m] per axis.
 
 Gross errors recorded in the set do not carry over (the campaign draws clean noise);
-``outliers`` injects fresh ones as :mod:`fusion.simulate` does.
+``outliers`` injects fresh ones as :mod:`fusion.evaluation.synthesis` does.
 
 Trial ``i`` of seed ``S`` draws from ``numpy.random.SeedSequence(S, spawn_key=(i,))``,
 which is ``SeedSequence(S).spawn(n)[i]``: every number of a campaign depends on the seed
@@ -47,7 +47,11 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from fusion.calibration import (
+from fusion.errors import FusionError, UsageError
+from fusion.estimators.base import covariance_from_information, fisher_information
+from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
+from fusion.evaluation.synthesis import OUTLIER_MIN_LEVER, Outliers
+from fusion.format.records import (
     CalibrationSet,
     CameraReading,
     EncoderReading,
@@ -55,14 +59,10 @@ from fusion.calibration import (
     PoseRecord,
     Reading,
 )
-from fusion.errors import FusionError, UsageError
-from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.geometry import pose, rot_from_quaternion_wxyz, rotation_angle
-from fusion.report.specs import EstimatorSpec, SensorSubset, run_estimator
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.camera import Camera
-from fusion.simulate import OUTLIER_MIN_LEVER, Outliers
 
 #: Tangent axes, in the order of every per-axis array.
 AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
@@ -157,8 +157,8 @@ def redraw_noise(
     Draws, in this order: survey noise of each surveyed grid point (grid order), then per
     reading in recording order its noise (encoders: one draw per joint; camera: pixel u,
     v, then area; laser: x, y, z) followed, with ``outliers``, by the gross-error draws of
-    :mod:`fusion.simulate` (a joint off by ``joint_offset`` [rad] on a joint that moves the
-    tip, a pixel off by ``pixel_offset`` [px]).
+    :mod:`fusion.evaluation.synthesis` (a joint off by ``joint_offset`` [rad] on a joint
+    that moves the tip, a pixel off by ``pixel_offset`` [px]).
 
     Args:
         clean: the noise-free set.

@@ -9,9 +9,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fusion.calibration import CalibrationSet
 from fusion.errors import UsageError
 from fusion.estimators.base import Estimate
+from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 
@@ -62,7 +62,7 @@ def estimate_set(
 
         return newton(models)
     if estimator == "velocity-space":
-        from fusion.replan.velocity_space import velocity_space
+        from fusion.estimators.velocity_space import velocity_space
 
         return velocity_space(models)
     from fusion.estimators.ekf import ekf

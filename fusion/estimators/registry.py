@@ -12,11 +12,11 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from fusion.calibrate import ESTIMATORS
-from fusion.calibration import CalibrationSet
 from fusion.errors import UsageError
 from fusion.estimators.base import Estimate
+from fusion.format.records import CalibrationSet
 from fusion.sensors.base import MeasurementModel
+from fusion.tools.calibrate import ESTIMATORS
 
 ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 SENSOR_TYPES = ("encoders", "camera", "laser")
@@ -194,7 +194,7 @@ def run_estimator(models: Sequence[MeasurementModel], spec: EstimatorSpec) -> Es
 
         return newton(models)
     if spec.name == "velocity-space":
-        from fusion.replan.velocity_space import velocity_space
+        from fusion.estimators.velocity_space import velocity_space
 
         return velocity_space(models)
     from fusion.estimators.ekf import ekf

@@ -22,7 +22,9 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from fusion.calibration import (
+from fusion.data import models_dir
+from fusion.errors import UsageError
+from fusion.format.records import (
     CalibrationSet,
     CameraReading,
     CameraSpec,
@@ -35,8 +37,6 @@ from fusion.calibration import (
     Reading,
     RobotSpec,
 )
-from fusion.data import models_dir
-from fusion.errors import UsageError
 from fusion.geometry import pose, pose_from_rpy_zyx, quaternion_wxyz_from_rot
 from fusion.robot import Robot
 from fusion.sensors.camera import Camera
@@ -407,7 +407,8 @@ def _laser_readings(config, T_planned_actual, rng) -> list[LaserReading]:
 
 def write_simulated_set(simulated: SimulatedSet, path: str | Path) -> Path:
     """Write the set (JSON) and its images (PNG, next to it) atomically; returns the path."""
-    from fusion.io import write_bytes_atomic, write_calibration_set
+    from fusion.files import write_bytes_atomic
+    from fusion.format import write_calibration_set
     from fusion.sensors.images import encode_png
 
     path = Path(path)

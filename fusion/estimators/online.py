@@ -33,10 +33,10 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.calibration import CalibrationSet, Reading
 from fusion.errors import FusionError, SetFormatError
 from fusion.estimators.base import Estimate, residual_statistics, sensors_of
 from fusion.estimators.ekf import InitialState, PoseErrorStateEKF, initial_state
+from fusion.format.records import CalibrationSet, Reading
 from fusion.sensors import cameras_of, load_robot, model_of
 from fusion.sensors.base import MeasurementModel
 
@@ -221,7 +221,7 @@ class OnlineCalibrator:
 
     def state(self) -> dict[str, Any]:
         """The complete filter state as a JSON-ready document (exact float round trip)."""
-        from fusion.io import reading_to_dict
+        from fusion.format import reading_to_dict
 
         started = self._filter is not None
         return {
@@ -246,7 +246,7 @@ class OnlineCalibrator:
 
     def save(self, path: str | Path) -> None:
         """Write the state atomically (temp file + rename): a kill leaves the old or new."""
-        from fusion.io import write_json_atomic
+        from fusion.files import write_json_atomic
 
         write_json_atomic(self.state(), path)
 
@@ -268,7 +268,7 @@ class OnlineCalibrator:
         return calibrator
 
     def _restore(self, doc: dict, path: Path) -> None:
-        from fusion.io import reading_from_dict
+        from fusion.format import reading_from_dict
 
         def entries(key):
             return [

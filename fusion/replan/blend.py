@@ -1,6 +1,6 @@
 """Hand-off to the replanner: a sequence of estimates blended into the §4 / §5.3 laws.
 
-The online calibrator (:mod:`fusion.online`) refines ``T_planned_actual`` while the arm
+The online calibrator (:mod:`fusion.estimators.online`) refines ``T_planned_actual`` while the arm
 already tracks its plan. Each accepted update at time ``t_k`` [s] is one entry of an
 :class:`EstimateSchedule`; :class:`OnlineLaw` hands the schedule to the position (§4,
 eq. 20-23) or pose (§5.3, eq. 38-44) replanner without a jump in the commanded joint rates.
@@ -82,9 +82,9 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusion.calibration import CalibrationSet
+from fusion.files import write_bytes_atomic
+from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
-from fusion.io import write_bytes_atomic
 from fusion.replan.cartesian import (
     DEFAULT_DAMPING,
     PAPER_K_O,
@@ -179,15 +179,15 @@ def schedule_from_stream(
 ) -> EstimateSchedule:
     """Replay a recorded measurement stream through the online EKF into a schedule.
 
-    ``lines``: the JSON lines of ``fusion stream`` (:mod:`fusion.streaming`), measurements
+    ``lines``: the JSON lines of ``fusion stream`` (:mod:`fusion.tools.stream`), measurements
     of ``cs``'s format with ``"t"`` [s]. Each update whose status is ``initialised`` or
     ``fused`` gives an entry at its line's time (a line without ``"t"``: the last time
     seen, 0 before any). A bad line gets one ``{prefix}: line N: ...`` line on ``err``
     and is skipped. If the stream ends before the filter started, its forced start
     (:meth:`OnlineCalibrator.finish`) is the one entry, at the last time seen.
     """
-    from fusion.online import OnlineCalibrator
-    from fusion.streaming import replay
+    from fusion.estimators.online import OnlineCalibrator
+    from fusion.tools.stream import replay
 
     calibrator = OnlineCalibrator(
         cs, gate_probability=gate_probability, process_sigma=process_sigma

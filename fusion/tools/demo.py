@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING
 from fusion.errors import OutputError
 
 if TYPE_CHECKING:
-    from fusion.replan.job import ReplanJob
     from fusion.report import Comparison
+    from fusion.tools.replan import ReplanJob
 
 #: The shipped sets the demo reads (``datasets/<name>.json``), in report order.
 DEMO_SETS = ("paper-experiment", "paper-experiment-images", "paper-simulation")
@@ -52,6 +52,8 @@ REPLAN_RUNS = (
     ("pose", "pose control with the graph estimate"),
     ("velocity-space", "velocity-space calibration T_c(t)"),
 )
+#: The comparison run (estimator, sensor subset) whose estimate each replanned run uses.
+REPLAN_ESTIMATES = {"pose": ("graph", "all"), "velocity-space": ("velocity-space", "encoders")}
 #: The default output folder.
 DEFAULT_OUT = Path("fusion-demo")
 
@@ -64,7 +66,7 @@ class DemoResult:
         directory: the output folder.
         report: ``directory / "report.html"``.
         comparison: the estimator comparison (its ``doc`` is what ``results.json`` holds).
-        replanning: the replanned runs (:class:`~fusion.replan.job.ReplanJob`), in the
+        replanning: the replanned runs (:class:`~fusion.tools.replan.ReplanJob`), in the
             order of :data:`REPLAN_RUNS`.
         files: every file written.
         elapsed_s: wall time of the whole demo [s].
@@ -113,9 +115,8 @@ def run_demo(
         UsageError: ``trials`` or ``seed`` below 0.
     """
     from fusion.data import datasets_dir
-    from fusion.io import read_calibration_set
-    from fusion.replan.job import replan_job
-    from fusion.replan.velocity_space import HORIZON
+    from fusion.estimators.velocity_space import HORIZON
+    from fusion.format import read_calibration_set
     from fusion.report import (
         compare_sets,
         parse_estimators,
@@ -125,6 +126,7 @@ def run_demo(
         write_report,
     )
     from fusion.report.render import set_slug
+    from fusion.tools.replan import replan_job
 
     start = time.perf_counter()
     directory = Path(out)
@@ -145,8 +147,11 @@ def run_demo(
     replan_set = sets[index]
     jobs, entries, figures = [], [], []
     for method, label in REPLAN_RUNS:
+        # The comparison has estimated this set already: the run reuses its estimate.
+        estimator, subset = REPLAN_ESTIMATES[method]
         job = replan_job(
-            paths[index],
+            replan_set,
+            estimate=comparison.estimates[(index, estimator, subset)],
             method=method,
             trajectory="circle",
             out=directory / f"{set_slug(index, replan_set.name)}-replan-{method}",

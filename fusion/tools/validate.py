@@ -1,13 +1,33 @@
-"""Short human summaries of calibration sets (what ``fusion validate`` prints)."""
+"""``fusion validate``: a set checked as every estimator will use it, and summarised.
+
+The file format (:mod:`fusion.format`) and then the robot (:func:`fusion.sensors.load_robot`:
+the URDF loads, the tip frame and joint names exist), so a set that validates is one
+``fusion calibrate`` can start on.
+"""
 
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
-from fusion.calibration import CalibrationSet
+from fusion.format import read_calibration_set
+from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
+from fusion.sensors import load_robot
+
+
+def validate_set(path: str | Path) -> str:
+    """Read the set at ``path``, load its robot, and return :func:`describe_set` of it.
+
+    Raises:
+        SetFormatError, CheiralityError: the file does not follow the format.
+        ModelError: the robot cannot be loaded as the set describes it.
+    """
+    cs = read_calibration_set(path)
+    load_robot(cs)
+    return describe_set(cs)
 
 
 def describe_set(cs: CalibrationSet) -> str:

@@ -25,8 +25,8 @@ import numpy as np
 
 from fusion.errors import FusionError, SetFormatError
 from fusion.estimators.base import Estimate
+from fusion.estimators.online import OnlineCalibrator, OnlineUpdate
 from fusion.geometry import rpy_zyx_from_rot
-from fusion.online import OnlineCalibrator, OnlineUpdate
 
 
 def run_stream(
@@ -60,7 +60,8 @@ def replay(
     ``update`` is None for a bad line, which also gets one ``{prefix}: line N: ...`` line
     on ``err`` and leaves the filter as it was.
     """
-    from fusion.io import parse_json, reading_from_dict
+    from fusion.files import parse_json
+    from fusion.format import reading_from_dict
 
     for text in lines:
         calibrator.lines_done += 1

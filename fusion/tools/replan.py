@@ -1,22 +1,24 @@
 """``fusion replan``: a replanned run from a set or a result, with its files and figures.
 
 The tool layer between the replanning modules and the command. The base error comes
-from a calibration result file (any estimator) or from a calibration set (then the
-factor graph estimates it, or, for ``velocity-space``, the §5.2 calibration drives the
-§5.3 controller). The robot is simulated standing at the set's ``truth`` when there is
-one; otherwise at the estimate itself (the run then shows the control, not the
-calibration error).
+from a calibration result (any estimator; the robot it names is the robot replanned) or
+from a calibration set (then the factor graph estimates it, or, for ``velocity-space``,
+the §5.2 calibration drives the §5.3 controller; a caller that already holds the set's
+estimate passes it and nothing is solved again). The robot is simulated standing at the
+set's ``truth`` when there is one; otherwise at the estimate itself (the run then shows
+the control, not the calibration error).
 
 Output folder: ``trajectory.csv`` (t, commanded q and q_dot by joint name),
 ``tracking.csv`` (t, position and orientation error in the planned frame),
 ``summary.json`` (final and max errors, time to converge below 1 mm, smallest singular
-value met, and what was run), ``fig5.png`` and ``fig6.png`` in the style of the
+value met, and what was run: method, estimator, and the robot simulated, its URDF and
+tip frame), ``fig5.png`` and ``fig6.png`` in the style of the
 paper's Fig. 5 (control signals and tracking error) and Fig. 6 (the tracked circle).
 
 Online (``online=STREAM``, position or pose): the set describes the site; the stream file
 holds the recorded measurements (JSON lines with ``"t"`` [s], ``fusion stream``'s input),
-replayed through the online EKF into an :class:`~fusion.replan.online.EstimateSchedule`
-that :class:`~fusion.replan.online.OnlineLaw` blends in over ``blend_time`` during the
+replayed through the online EKF into an :class:`~fusion.replan.blend.EstimateSchedule`
+that :class:`~fusion.replan.blend.OnlineLaw` blends in over ``blend_time`` during the
 run. Also written: ``estimates.csv`` (t, position, rpy_zyx per estimate); summary.json
 gets ``online`` (the stream, the estimates, skipped lines, the largest joint-rate step
 per control period and its bound B).
@@ -24,18 +26,48 @@ per control period and its bound B).
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import IO
 
 import gtsam
 
-from fusion.errors import UsageError
+from fusion.errors import SetFormatError, UsageError
+from fusion.estimators.base import Estimate
+from fusion.estimators.graph import graph
+from fusion.estimators.velocity_space import (
+    VelocitySpaceCalibration,
+    calibrate_velocity_space,
+    encoder_models,
+)
+from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME
+from fusion.files import parse_json, write_bytes_atomic, write_json_atomic
+from fusion.format import read_calibration_result, read_calibration_set
+from fusion.format.records import CalibrationResult, CalibrationSet
+from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
+from fusion.replan.blend import ONLINE_METHODS, OnlineLaw, rate_step_bound, schedule_from_stream
+from fusion.replan.cartesian import CartesianLaw
+from fusion.replan.control import PoseLaw, VelocitySpaceLaw
+from fusion.replan.figures import figure5, figure6
+from fusion.replan.simulation import simulate_replan
+from fusion.replan.trajectories import CircleTrajectory, read_trajectory_csv
 from fusion.robot import Robot
+from fusion.sensors import build_models, load_robot
 
-METHODS = ("position", "pose", "velocity-space")
+
+class Method(StrEnum):
+    """How the base error enters the controller."""
+
+    position = "position"  # paper §4, eq. (20)-(23)
+    pose = "pose"  # §5.3 with the known T, eq. (38)-(42)
+    velocity_space = "velocity-space"  # §5.2 calibration signal T_c(t) into §5.3, eq. (43)-(44)
+
+
+METHODS = tuple(m.value for m in Method)
+
+Source = str | Path | CalibrationSet | CalibrationResult
 
 
 @dataclass(frozen=True)
@@ -54,13 +86,15 @@ class _Source:
     T_true: gtsam.Pose3
     truth_known: bool
     estimator: str
-    calibration: object | None  # a VelocitySpaceCalibration for that method
+    origin: str  # the file, or the set's name for one made in memory
+    calibration: VelocitySpaceCalibration | None = None  # for the velocity-space method
     schedule: object | None = None  # an EstimateSchedule for an online run
 
 
 def replan_job(
-    source: Path,
+    source: Source,
     *,
+    estimate: Estimate | None = None,
     method: str = "pose",
     trajectory: str = "circle",
     duration: float | None = None,
@@ -73,8 +107,11 @@ def replan_job(
     """Replan ``trajectory`` for the base error of ``source`` and simulate it.
 
     Args:
-        source: a calibration set (JSON) or a calibration result (JSON); a set with
+        source: a calibration set or result, as a file (JSON) or in memory; a set with
             ``online``.
+        estimate: the set's estimate, when the caller holds it (a set only): nothing is
+            estimated again. For ``velocity-space`` it must be that estimator's (it
+            carries the calibration signal).
         method: ``position`` (§4), ``pose`` (§5.3, known T) or ``velocity-space``
             (§5.2 + §5.3, needs a set); ``position`` or ``pose`` with ``online``.
         trajectory: ``circle`` (the paper's §6 circle) or a CSV file (planned frame).
@@ -85,95 +122,139 @@ def replan_job(
             its time stamps during the run.
         blend_time: the blend time constant tau [s] of an online run.
         err: where a bad stream line is reported (stderr when None).
-    """
-    if method not in METHODS:
-        raise UsageError(
-            "unknown method", path="--method", value=method, expected=f"one of {METHODS}"
-        )
-    from fusion.replan.simulation import simulate_replan
 
+    Raises:
+        UsageError: a bad option, or an option that does not fit the source.
+        SetFormatError: a result that does not name its robot (format version 1).
+    """
+    method = _method(method)
     if online is not None:
         if not blend_time >= 0.0:  # also NaN
             raise UsageError(
                 "bad blend time", path="--blend-time", value=blend_time, expected="a time >= 0 [s]"
             )
-        src = _online_source(Path(source), Path(online), method, err or sys.stderr)
+        src = _online_source(source, Path(online), method, err or sys.stderr)
     else:
-        src = _load_source(Path(source), method)
-    plan = _trajectory(trajectory, src.robot, duration)
+        src = _source(source, method, estimate)
+    plan = _trajectory(trajectory, duration)
     law = _law(method, src, blend_time)
     run = simulate_replan(
         src.robot, plan, law, src.T_true, duration=duration, rate=rate, q_guess=_home(src.robot)
     )
-    summary = _summary(run, src, method, trajectory, source)
+    summary = _summary(run, src, method, trajectory)
     if online is not None:
         summary["online"] = _online_summary(src, plan, law, run, Path(online), blend_time)
     files = _write(run, summary, src, plan, Path(out)) if out is not None else {}
     return ReplanJob(run, summary, files)
 
 
-def _load_source(path: Path, method: str) -> _Source:
-    from fusion.io import parse_json
+def _method(method: str) -> str:
+    value = method.value if isinstance(method, Method) else method
+    if value not in METHODS:
+        raise UsageError(
+            "unknown method", path="--method", value=method, expected=f"one of {METHODS}"
+        )
+    return value
 
+
+def _source(source: Source, method: str, estimate: Estimate | None) -> _Source:
+    loaded = _read(source) if isinstance(source, str | Path) else source
+    if isinstance(loaded, CalibrationResult):
+        if estimate is not None:
+            raise UsageError(
+                "an estimate goes with a calibration set, not a result",
+                path="estimate",
+                value=estimate.estimator,
+                expected="the set the estimate was computed from",
+            )
+        return _from_result(loaded, method, _origin(source, loaded))
+    return _from_set(loaded, method, estimate, _origin(source, loaded))
+
+
+def _origin(source: Source, loaded: CalibrationSet | CalibrationResult) -> str:
+    if isinstance(source, str | Path):
+        return str(source)
+    if isinstance(loaded, CalibrationSet) and loaded.source is not None:
+        return str(loaded.source)
+    return loaded.name if isinstance(loaded, CalibrationSet) else loaded.set
+
+
+def _kind(path: Path) -> str | None:
+    """The ``format`` a JSON file declares (None when it is not an object)."""
     try:
-        kind = parse_json(path.read_text(), file=path).get("format")
+        doc = parse_json(path.read_text(encoding="utf-8"), file=path)
     except OSError as exc:
         raise UsageError(
             f"cannot read the file ({exc.strerror})", path="SET_OR_RESULT", value=str(path)
         ) from None
-    except AttributeError:
-        kind = None
-    if kind == "calibration-result":
-        return _from_result(path, method)
-    return _from_set(path, method)
+    return doc.get("format") if isinstance(doc, dict) else None
 
 
-def _from_result(path: Path, method: str) -> _Source:
-    from fusion.data import models_dir
-    from fusion.io import read_calibration_result
+def _read(path: str | Path) -> CalibrationSet | CalibrationResult:
+    path = Path(path)
+    if _kind(path) == "calibration-result":
+        return read_calibration_result(path)
+    return read_calibration_set(path)
 
-    if method == "velocity-space":
+
+def _from_result(result: CalibrationResult, method: str, origin: str) -> _Source:
+    if method == Method.velocity_space.value:
         raise UsageError(
             "velocity-space replanning calibrates from the grid: give the calibration set",
             path="--method",
             value=method,
             expected="a calibration set, or --method position|pose",
         )
-    result = read_calibration_result(path)
-    robot = Robot(models_dir() / "zebra_zero.urdf", "tool_tip")
+    if result.robot is None:
+        raise SetFormatError(
+            "the result does not name its robot (format version 1): cannot replan",
+            file=origin,
+            path="robot",
+            show_value=False,
+            expected='a version 2 result with "robot" (re-run fusion calibrate), or the set',
+        )
+    robot = Robot(
+        result.urdf_path(), result.robot.tip_frame, result.robot.joint_names, source=origin
+    )
     T = result.T_planned_actual.pose3()
-    return _Source(robot, T, T, False, result.estimator, None)
+    return _Source(robot, T, T, False, result.estimator, origin)
 
 
-def _from_set(path: Path, method: str) -> _Source:
-    from fusion.io import read_calibration_set
-    from fusion.sensors import build_models, load_robot
-
-    cs = read_calibration_set(path)
+def _from_set(cs: CalibrationSet, method: str, estimate: Estimate | None, origin: str) -> _Source:
     robot = load_robot(cs)
-    models = build_models(cs, robot=robot)
     calibration = None
-    if method == "velocity-space":
-        from fusion.replan.velocity_space import calibrate_velocity_space, encoder_models
-
-        calibration = calibrate_velocity_space(encoder_models(models))
+    if method == Method.velocity_space.value:
+        calibration = _velocity_space_calibration(cs, robot, estimate)
         T_estimate, estimator = calibration.T_planned_actual, "velocity-space"
+    elif estimate is not None:
+        T_estimate, estimator = estimate.T_planned_actual, estimate.estimator
     else:
-        from fusion.estimators.graph import graph
-
-        T_estimate, estimator = graph(models).T_planned_actual, "graph"
+        T_estimate, estimator = graph(build_models(cs, robot=robot)).T_planned_actual, "graph"
     truth = cs.truth.pose3() if cs.truth is not None else None
     return _Source(
-        robot, T_estimate, truth or T_estimate, truth is not None, estimator, calibration
+        robot, T_estimate, truth or T_estimate, truth is not None, estimator, origin, calibration
     )
 
 
-def _online_source(path: Path, stream: Path, method: str, err: IO[str]) -> _Source:
+def _velocity_space_calibration(
+    cs: CalibrationSet, robot: Robot, estimate: Estimate | None
+) -> VelocitySpaceCalibration:
+    if estimate is None:
+        return calibrate_velocity_space(encoder_models(build_models(cs, robot=robot)))
+    calibration = estimate.diagnostics.get("calibration")
+    if not isinstance(calibration, VelocitySpaceCalibration):
+        raise UsageError(
+            "velocity-space replanning needs the velocity-space calibration's estimate",
+            path="estimate",
+            value=estimate.estimator,
+            expected="an estimate of the velocity-space estimator, or none",
+        )
+    return calibration
+
+
+def _online_source(source: Source, stream: Path, method: str, err: IO[str]) -> _Source:
     """The site from the set, the schedule from the stream (truth: the set's, else the
     last estimate)."""
-    from fusion.replan.online import ONLINE_METHODS, schedule_from_stream
-    from fusion.sensors import load_robot
-
     if method not in ONLINE_METHODS:
         raise UsageError(
             "online replanning drives the position or pose method",
@@ -181,9 +262,16 @@ def _online_source(path: Path, stream: Path, method: str, err: IO[str]) -> _Sour
             value=method,
             expected=f"one of {ONLINE_METHODS} with --online",
         )
-    cs = _read_online_set(path)
+    cs = _read(source) if isinstance(source, str | Path) else source
+    if not isinstance(cs, CalibrationSet):
+        raise UsageError(
+            "--online needs the calibration set describing the site, not a result",
+            path="SET_OR_RESULT",
+            value=_origin(source, cs),
+            expected="a calibration set (its robot, grid and sensors)",
+        )
     try:
-        with stream.open() as lines:
+        with stream.open(encoding="utf-8") as lines:
             schedule = schedule_from_stream(cs, lines, err, prefix=f"fusion: replan: {stream}")
     except OSError as exc:
         raise UsageError(
@@ -201,40 +289,18 @@ def _online_source(path: Path, stream: Path, method: str, err: IO[str]) -> _Sour
         truth or T_estimate,
         truth is not None,
         "ekf (online)",
-        None,
-        schedule,
+        _origin(source, cs),
+        schedule=schedule,
     )
-
-
-def _read_online_set(path: Path):
-    """The calibration set at ``path``; a result file is refused."""
-    from fusion.io import parse_json, read_calibration_set
-
-    try:
-        kind = parse_json(path.read_text(), file=path).get("format")
-    except (OSError, AttributeError):
-        kind = None
-    if kind == "calibration-result":
-        raise UsageError(
-            "--online needs the calibration set describing the site, not a result",
-            path="SET_OR_RESULT",
-            value=str(path),
-            expected="a calibration set (its robot, grid and sensors)",
-        )
-    return read_calibration_set(path)
 
 
 def _home(robot: Robot):
     """The Zebra ZERO's tool-down home as the IK start (its wrist far from the limits)."""
-    from fusion.simulate import ZEBRA_ZERO_HOME
-
     zebra = ("waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll")
     return ZEBRA_ZERO_HOME if robot.joint_names == zebra else None
 
 
-def _trajectory(spec: str, robot: Robot, duration: float | None):
-    from fusion.replan.trajectories import CircleTrajectory, read_trajectory_csv
-
+def _trajectory(spec: str, duration: float | None):
     if spec == "circle":
         return CircleTrajectory(duration=duration or 20.0)
     return read_trajectory_csv(Path(spec))
@@ -242,25 +308,15 @@ def _trajectory(spec: str, robot: Robot, duration: float | None):
 
 def _law(method: str, src: _Source, blend_time: float = 0.5):
     if src.schedule is not None:
-        from fusion.replan.online import OnlineLaw
-
         return OnlineLaw(src.schedule, method=method, tau=blend_time)
-    if method == "position":
-        from fusion.replan.cartesian import CartesianLaw
-
+    if method == Method.position.value:
         return CartesianLaw(src.T_estimate)
-    if method == "pose":
-        from fusion.replan.control import PoseLaw
-
+    if method == Method.pose.value:
         return PoseLaw(src.T_estimate)
-    from fusion.replan.control import VelocitySpaceLaw
-
     return VelocitySpaceLaw(src.calibration)
 
 
 def _online_summary(src: _Source, trajectory, law, run, stream: Path, blend_time: float) -> dict:
-    from fusion.replan.online import rate_step_bound
-
     bound = rate_step_bound(src.robot, trajectory, law, run, src.T_true)
     return {
         "stream": str(stream),
@@ -274,37 +330,38 @@ def _online_summary(src: _Source, trajectory, law, run, stream: Path, blend_time
     }
 
 
-def _summary(run, src: _Source, method: str, trajectory: str, source: Path) -> dict:
-    def pose_dict(T: gtsam.Pose3) -> dict:
-        from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
-
-        return {
-            "position": [float(c) for c in T.translation()],
-            "orientation_wxyz": [float(c) for c in quaternion_wxyz_from_rot(T.rotation())],
-            "rpy_zyx": [float(c) for c in rpy_zyx_from_rot(T.rotation())],
-        }
-
+def _pose_dict(T: gtsam.Pose3) -> dict:
     return {
-        "source": str(source),
+        "position": [float(c) for c in T.translation()],
+        "orientation_wxyz": [float(c) for c in quaternion_wxyz_from_rot(T.rotation())],
+        "rpy_zyx": [float(c) for c in rpy_zyx_from_rot(T.rotation())],
+    }
+
+
+def _summary(run, src: _Source, method: str, trajectory: str) -> dict:
+    return {
+        "source": src.origin,
         "method": method,
         "trajectory": trajectory,
         "estimator": src.estimator,
-        "T_planned_actual_used": pose_dict(src.T_estimate),
-        "T_planned_actual_simulated": pose_dict(src.T_true),
+        "robot": {
+            "urdf": str(src.robot.urdf_path),
+            "tip_frame": src.robot.tip_frame,
+            "joint_names": list(src.robot.joint_names),
+        },
+        "T_planned_actual_used": _pose_dict(src.T_estimate),
+        "T_planned_actual_simulated": _pose_dict(src.T_true),
         "truth_known": src.truth_known,
         **run.summary(),
     }
 
 
 def _write(run, summary: dict, src: _Source, plan, out: Path) -> dict[str, Path]:
-    from fusion.io import write_bytes_atomic
-    from fusion.replan.figures import figure5, figure6
-
     out.mkdir(parents=True, exist_ok=True)
     trajectory_csv, tracking_csv = run.write_csv(out)
     files = {"trajectory": trajectory_csv, "tracking": tracking_csv}
     files["summary"] = out / "summary.json"
-    write_bytes_atomic((json.dumps(summary, indent=2) + "\n").encode(), files["summary"])
+    write_json_atomic(summary, files["summary"])
     files["fig5"] = out / "fig5.png"
     write_bytes_atomic(figure5(run, src.calibration), files["fig5"])
     files["fig6"] = out / "fig6.png"
@@ -321,6 +378,7 @@ def summary_text(job: ReplanJob) -> str:
     lines = [
         f"{s['method']} replanning of {s['trajectory']} ({s['law']}), base error from "
         f"{s['estimator']}{'' if s['truth_known'] else ' (no truth: simulated at the estimate)'}",
+        f"  robot        {s['robot']['urdf']} (tip {s['robot']['tip_frame']})",
         f"  final error  {s['final_position_error_m'] * 1e3:.6f} mm, "
         f"{s['final_orientation_error_rad'] * 1e3:.6f} mrad",
         f"  max error    {s['max_position_error_m'] * 1e3:.3f} mm, "

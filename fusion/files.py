@@ -1,0 +1,217 @@
+"""Reading JSON and writing files: the one place that touches the file system for outputs.
+
+- :func:`parse_json` / :func:`load_json`: JSON text or a file to a document, with keys
+  given twice remembered (Python's json keeps the last) and one-line errors naming the
+  line and column;
+- atomic writes (:func:`write_json_atomic`, :func:`write_bytes_atomic`,
+  :func:`write_text_atomic`, :func:`write_csv_atomic`): a temporary file in the target's
+  folder, fsync, then ``os.replace``, so a reader sees the old file or the new one, never
+  half of one; JSON is written with ``allow_nan=False`` (NaN and Infinity are not JSON)
+  and floats by ``repr`` (exact round trip);
+- :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import stat
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from fusion.errors import FusionError, OutputError, SetFormatError
+
+__all__ = [
+    "load_json",
+    "parse_json",
+    "refuse_overwrite",
+    "same_file",
+    "write_bytes_atomic",
+    "write_csv_atomic",
+    "write_json_atomic",
+    "write_text_atomic",
+]
+
+
+class _JSONObject(dict):
+    """A parsed JSON object that remembers keys given more than once (json keeps the last)."""
+
+    duplicates: tuple[str, ...] = ()
+
+
+def _object_from_pairs(pairs: list[tuple[str, Any]]) -> _JSONObject:
+    obj = _JSONObject(pairs)
+    if len(obj) != len(pairs):
+        keys = [key for key, _ in pairs]
+        obj.duplicates = tuple(dict.fromkeys(k for i, k in enumerate(keys) if k in keys[:i]))
+    return obj
+
+
+def parse_json(text: str, *, file: str | Path | None = None) -> Any:
+    """A JSON document from text, remembering duplicate keys for validation.
+
+    Raises:
+        SetFormatError: the text is not JSON.
+    """
+    try:
+        return json.loads(text, object_pairs_hook=_object_from_pairs)
+    except json.JSONDecodeError as exc:
+        # A one-line text (a stream's line) is placed by its caller; a file by line here.
+        where = (
+            f"line {exc.lineno}, column {exc.colno}"
+            if "\n" in text.strip() or file
+            else f"column {exc.colno}"
+        )
+        problem = f"malformed JSON at {where}: {exc.msg}"
+        raise SetFormatError(problem, file=file, show_value=False, expected="valid JSON") from None
+    except (ValueError, RecursionError) as exc:
+        raise SetFormatError(
+            f"malformed JSON ({exc})", file=file, show_value=False, expected="valid JSON"
+        ) from None
+
+
+def load_json(path: Path) -> Any:
+    """The JSON document in ``path``; the file is only read, never modified."""
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as exc:
+        raise FusionError(
+            f"cannot read the file ({exc.strerror})",
+            file=path,
+            show_value=False,
+            expected="a readable JSON file",
+        ) from None
+    except UnicodeDecodeError as exc:
+        raise SetFormatError(
+            f"not UTF-8 text (bad byte at offset {exc.start})",
+            file=path,
+            show_value=False,
+            expected="a UTF-8 encoded JSON file",
+        ) from None
+    return parse_json(text, file=path)
+
+
+def same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def refuse_overwrite(path: Path, protected: Iterable[str | Path | None], what: str) -> None:
+    for other in protected:
+        if other is None:
+            continue
+        other = Path(other)
+        if path.resolve() == other.resolve() or same_file(path, other):
+            raise OutputError(
+                f"refusing to overwrite {what}",
+                file=path,
+                value=str(other),
+                expected="an output path different from the input files",
+            )
+
+
+def _fsync_folder(folder: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _write_atomic(path: Path, write: Callable[[IO[Any]], Any], *, binary: bool) -> None:
+    """Write through ``write`` into a temporary file next to ``path``, then ``os.replace``.
+
+    On any failure the temporary file is removed and an existing ``path`` is untouched.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+        if path.exists():
+            os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
+        mode, options = ("wb", {}) if binary else ("w", {"encoding": "utf-8", "newline": "\n"})
+        with os.fdopen(fd, mode, **options) as stream:
+            write(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OutputError(
+                f"cannot write the file ({exc})", file=path, show_value=False
+            ) from exc
+        if isinstance(exc, (ValueError, TypeError)):
+            raise OutputError(
+                f"cannot write the document as JSON ({exc})",
+                file=path,
+                show_value=False,
+                expected="finite numbers and JSON types only",
+            ) from exc
+        raise
+    _fsync_folder(path.parent)
+
+
+def write_json_atomic(doc: Any, path: str | Path) -> None:
+    """Write a JSON document atomically: indent 2, floats by ``repr``, UTF-8, final newline.
+
+    Raises:
+        OutputError: the document holds NaN / Infinity or a non-JSON value, or the
+            file cannot be written; an existing file at ``path`` is then untouched.
+    """
+
+    def dump(stream: IO[str]) -> None:
+        json.dump(doc, stream, indent=2, allow_nan=False, ensure_ascii=False)
+        stream.write("\n")
+
+    _write_atomic(Path(path), dump, binary=False)
+
+
+def write_bytes_atomic(data: bytes, path: str | Path) -> None:
+    """Write bytes (e.g. a PNG from ``cv2.imencode``) atomically, creating parent folders.
+
+    Raises:
+        OutputError: the file cannot be written; an existing file is then untouched.
+    """
+    _write_atomic(Path(path), lambda stream: stream.write(data), binary=True)
+
+
+def write_text_atomic(text: str, path: str | Path) -> None:
+    """Write UTF-8 text atomically (``\\n`` line ends), creating parent folders.
+
+    Raises:
+        OutputError: the file cannot be written; an existing file is then untouched.
+    """
+    _write_atomic(Path(path), lambda stream: stream.write(text), binary=False)
+
+
+def csv_text(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A CSV table (the csv module's quoting, ``\\n`` line ends); floats by ``repr``."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows([[_cell(value) for value in row] for row in rows])
+    return buffer.getvalue()
+
+
+def write_csv_atomic(
+    header: Sequence[str], rows: Iterable[Sequence[Any]], path: str | Path
+) -> Path:
+    """Write a CSV table atomically (:func:`csv_text`); returns the path."""
+    path = Path(path)
+    write_text_atomic(csv_text(header, rows), path)
+    return path
+
+
+def _cell(value: Any) -> Any:
+    # numpy floats print as np.float64(...) under repr in numpy 2; the csv module uses
+    # str(), which for Python and numpy floats alike is the shortest exact form.
+    return float(value) if hasattr(value, "dtype") and value.dtype.kind == "f" else value

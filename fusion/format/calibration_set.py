@@ -1,0 +1,569 @@
+"""Read, validate and write calibration sets (file format version 1).
+
+The format is ``docs/calibration-set-format.md``; other people's tools read and write
+these files without our code, so this module follows it to the letter. Reading runs the
+shared steps of :mod:`fusion.format.schema` (file, header, values, JSON Schema), then:
+
+4. structure the schema cannot say well: one orientation per pose, each reading's keys
+   fit the type of the sensor it names, a camera reading has ``pixel`` + ``area`` or
+   ``image``;
+5. meaning: unit quaternions, unique grid ids, known grid points, joint counts (against
+   ``robot.joint_names``), pixels inside the image, images on disk, and under ``truth``
+   every camera-measured point in front of its camera.
+
+Whether the robot's URDF loads, and has the tip frame and joints named, is checked when
+the robot is built (:func:`fusion.sensors.load_robot`): a file is read without Pinocchio.
+
+Writing is atomic, floats are written with ``repr`` (exact round trip), and a set is
+validated before it is written, so this module never writes a file it would refuse to
+read.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusion.data import models_dir
+from fusion.errors import CheiralityError
+from fusion.files import load_json, refuse_overwrite, same_file, write_json_atomic
+from fusion.format.records import (
+    CalibrationSet,
+    CameraReading,
+    CameraSpec,
+    EncoderReading,
+    EncoderSpec,
+    GridPoint,
+    LaserReading,
+    LaserSpec,
+    Reading,
+    RobotSpec,
+    SensorSpec,
+)
+from fusion.format.schema import (
+    FORMAT_VERSION,
+    SET_FORMAT,
+    Parts,
+    check_header,
+    check_schema,
+    check_values,
+    fast_validator,
+    floats,
+    format_error,
+    orientation,
+    passes,
+    pose_record,
+    pose_to_dict,
+    schema_validator,
+)
+
+__all__ = [
+    "calibration_set_from_dict",
+    "calibration_set_to_dict",
+    "read_calibration_set",
+    "reading_from_dict",
+    "reading_to_dict",
+    "relocated_path",
+    "write_calibration_set",
+]
+
+_ORIENTATION_KEYS = ("orientation_wxyz", "rpy_zyx")
+_POSE_KEY = {"camera": "T_actual_camera", "laser": "T_planned_laser"}
+
+
+# -- calibration set: structure beyond the schema ----------------------------------
+
+
+def _check_orientation_keys(
+    obj: dict, parts: Parts, file: str | Path | None, *, required: bool
+) -> None:
+    """A pose has exactly one of orientation_wxyz / rpy_zyx; a grid point at most one."""
+    given = [k for k in _ORIENTATION_KEYS if k in obj]
+    if len(given) == 2:
+        raise format_error(
+            "both orientation_wxyz and rpy_zyx given",
+            file,
+            parts,
+            list(obj),
+            "exactly one of orientation_wxyz, rpy_zyx"
+            if required
+            else "at most one of orientation_wxyz, rpy_zyx",
+        )
+    if required and not given:
+        raise format_error(
+            "pose has no orientation", file, parts, list(obj), "one of orientation_wxyz, rpy_zyx"
+        )
+
+
+def _check_camera_keys(reading: dict, parts: Parts, file: str | Path | None) -> None:
+    """A camera reading has ``pixel`` + ``area``, or ``image``, never both."""
+    given = [k for k in ("pixel", "area", "image") if k in reading]
+    expected = 'either "pixel" + "area" or "image"'
+    if "image" in reading and len(given) > 1:
+        raise format_error("both an image and pixel/area given", file, parts, given, expected)
+    if "image" not in reading and len(given) < 2:
+        if given:
+            missing = "area" if given == ["pixel"] else "pixel"
+            raise format_error(
+                f"{given[0]} without {missing}",
+                file,
+                (*parts, missing),
+                None,
+                expected,
+                show_value=False,
+            )
+        raise format_error(
+            "camera reading has no observation", file, parts, list(reading), expected
+        )
+
+
+def _check_reading_keys(
+    reading: dict, parts: Parts, sensors: dict, file: str | Path | None
+) -> None:
+    """The reading names a known sensor and has exactly the keys of that sensor's type."""
+    name = reading["sensor"]
+    if name not in sensors:
+        raise format_error(
+            "unknown sensor", file, (*parts, "sensor"), name, f"one of the sensors {list(sensors)}"
+        )
+    kind = sensors[name]["type"]
+    if not passes(fast_validator(SET_FORMAT, f"{kind}_reading"), reading):
+        check_schema(schema_validator(SET_FORMAT, f"{kind}_reading"), reading, file, parts)
+    if kind == "camera":
+        _check_camera_keys(reading, parts, file)
+
+
+def _check_set_structure(doc: dict, file: str | Path | None) -> None:
+    for i, point in enumerate(doc["grid"]):
+        _check_orientation_keys(point, ("grid", i), file, required=False)
+    for name, sensor in doc["sensors"].items():
+        key = _POSE_KEY.get(sensor["type"])
+        if key is not None:
+            _check_orientation_keys(sensor[key], ("sensors", name, key), file, required=True)
+    for i, reading in enumerate(doc["measurements"]):
+        _check_reading_keys(reading, ("measurements", i), doc["sensors"], file)
+    if "truth" in doc:
+        parts = ("truth", "T_planned_actual")
+        _check_orientation_keys(doc["truth"]["T_planned_actual"], parts, file, required=True)
+
+
+# -- calibration set: meaning, while building the records --------------------------
+
+
+@dataclass(frozen=True)
+class _Context:
+    """What the checks of one set need to know about it."""
+
+    file: str | Path | None
+    base_dir: Path
+    joint_names: tuple[str, ...] = ()
+    grid_ids: frozenset[str] = frozenset()
+
+
+def _robot(obj: dict) -> RobotSpec:
+    """``robot`` as written; whether the URDF loads is the robot model's question
+    (:func:`fusion.sensors.load_robot`, run by ``fusion validate`` and every estimator)."""
+    return RobotSpec(obj["urdf"], obj["tip_frame"], tuple(obj["joint_names"]))
+
+
+def _grid(items: list[dict], ctx: _Context) -> tuple[GridPoint, ...]:
+    first: dict[str, int] = {}
+    points = []
+    for i, obj in enumerate(items):
+        point_id = obj["id"]
+        if point_id in first:
+            raise format_error(
+                "duplicate grid id",
+                ctx.file,
+                ("grid", i, "id"),
+                point_id,
+                f"unique ids (first used by grid[{first[point_id]}])",
+            )
+        first[point_id] = i
+        q = orientation(obj, ("grid", i), ctx.file)
+        sigma = float(obj.get("sigma", 0.0))
+        points.append(GridPoint(point_id, floats(obj["position"]), q, sigma))
+    return tuple(points)
+
+
+def _encoders(obj: dict, parts: Parts, ctx: _Context) -> EncoderSpec:
+    sigma = obj["sigma"]
+    if not isinstance(sigma, list):
+        return EncoderSpec(float(sigma))
+    dof = len(ctx.joint_names)
+    if len(sigma) != dof:
+        raise format_error(
+            f"wrong number of encoder sigmas ({len(sigma)})",
+            ctx.file,
+            (*parts, "sigma"),
+            sigma,
+            f"one number, or {dof} numbers (one per robot.joint_names)",
+        )
+    return EncoderSpec(floats(sigma))
+
+
+def _camera(obj: dict, parts: Parts, ctx: _Context) -> CameraSpec:
+    intrinsics, target = obj["intrinsics"], obj["target"]
+    width, height = obj["image_size"]
+    return CameraSpec(
+        T_actual_camera=pose_record(obj["T_actual_camera"], (*parts, "T_actual_camera"), ctx.file),
+        fx=float(intrinsics["fx"]),
+        fy=float(intrinsics["fy"]),
+        cx=float(intrinsics["cx"]),
+        cy=float(intrinsics["cy"]),
+        image_size=(int(width), int(height)),
+        area_ref=float(target["area_ref"]),
+        depth_ref=float(target["depth_ref"]),
+        sigma_pixel=float(obj["sigma_pixel"]),
+        sigma_area=float(obj["sigma_area"]),
+        distortion=floats(obj.get("distortion", (0.0,) * 5)),
+    )
+
+
+def _laser(obj: dict, parts: Parts, ctx: _Context) -> LaserSpec:
+    T_planned_laser = pose_record(obj["T_planned_laser"], (*parts, "T_planned_laser"), ctx.file)
+    return LaserSpec(T_planned_laser, float(obj["sigma"]))
+
+
+_SENSOR_BUILDERS: dict[str, Callable[[dict, Parts, _Context], SensorSpec]] = {
+    "encoders": _encoders,
+    "camera": _camera,
+    "laser": _laser,
+}
+
+
+def _check_point(obj: dict, parts: Parts, ctx: _Context) -> None:
+    if obj["point"] not in ctx.grid_ids:
+        known = sorted(ctx.grid_ids)
+        shown = f"{known[:10]} and {len(known) - 10} more" if len(known) > 10 else str(known)
+        raise format_error(
+            "unknown grid point", ctx.file, (*parts, "point"), obj["point"], f"one of {shown}"
+        )
+
+
+def _encoder_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> EncoderReading:
+    _check_point(obj, parts, ctx)
+    joints = obj["joints"]
+    if len(joints) != len(ctx.joint_names):
+        raise format_error(
+            f"wrong number of joint values ({len(joints)})",
+            ctx.file,
+            (*parts, "joints"),
+            joints,
+            f"{len(ctx.joint_names)} values [rad] in the order {list(ctx.joint_names)}",
+        )
+    return EncoderReading(obj["sensor"], obj["point"], floats(joints))
+
+
+def _camera_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> CameraReading:
+    _check_point(obj, parts, ctx)
+    if "image" in obj:
+        image = obj["image"]
+        if not (ctx.base_dir / image).is_file():
+            raise format_error(
+                "image file not found",
+                ctx.file,
+                (*parts, "image"),
+                image,
+                f"an image file relative to the set's folder ({ctx.base_dir / image})",
+            )
+        return CameraReading(obj["sensor"], obj["point"], image=image)
+    assert isinstance(spec, CameraSpec)  # _check_reading_keys ran; not input validation
+    u, v = floats(obj["pixel"])
+    width, height = spec.image_size
+    if not (-0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5):
+        raise format_error(
+            "pixel outside the image",
+            ctx.file,
+            (*parts, "pixel"),
+            obj["pixel"],
+            f"u in [-0.5, {width - 0.5}] and v in [-0.5, {height - 0.5}] "
+            f"(image_size [{width}, {height}] of sensor {obj['sensor']!r})",
+        )
+    return CameraReading(obj["sensor"], obj["point"], pixel=(u, v), area=float(obj["area"]))
+
+
+def _laser_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> LaserReading:
+    return LaserReading(obj["sensor"], floats(obj["reflector"]), floats(obj["position"]))
+
+
+_READING_BUILDERS: dict[str, Callable[[dict, Parts, SensorSpec, _Context], Reading]] = {
+    "encoders": _encoder_reading,
+    "camera": _camera_reading,
+    "laser": _laser_reading,
+}
+
+
+def _readings(
+    items: list[dict], sensors: dict[str, SensorSpec], ctx: _Context
+) -> tuple[Reading, ...]:
+    readings = []
+    for i, obj in enumerate(items):
+        spec = sensors[obj["sensor"]]
+        readings.append(_READING_BUILDERS[spec.type](obj, ("measurements", i), spec, ctx))
+    return tuple(readings)
+
+
+def reading_from_dict(
+    obj: Any, cs: CalibrationSet, *, file: str | Path | None = None, index: int = 0
+) -> Reading:
+    """One measurement object of the set format, validated against a set's sensors and grid.
+
+    For measurements that arrive one at a time (``fusion stream``): the same checks as a
+    set's ``measurements[index]``, with errors naming ``file`` and that path.
+
+    Raises:
+        SetFormatError: the object is not a valid measurement of this set.
+    """
+    parts: Parts = ("measurements", index)
+    if not isinstance(obj, dict):
+        raise format_error("a measurement must be an object", file, parts, obj, "a JSON object")
+    check_values(obj, file)
+    sensors = {name: {"type": spec.type} for name, spec in cs.sensors.items()}
+    if "sensor" not in obj:
+        raise format_error("missing field", file, (*parts, "sensor"), None, "the sensor's name")
+    _check_reading_keys(obj, parts, sensors, file)
+    ctx = _Context(file, cs.base_dir, cs.robot.joint_names, frozenset(p.id for p in cs.grid))
+    spec = cs.sensors[obj["sensor"]]
+    return _READING_BUILDERS[spec.type](obj, parts, spec, ctx)
+
+
+def reading_to_dict(reading: Reading) -> dict[str, Any]:
+    """A reading as the set format's measurement object (paths as they are)."""
+    return _reading_to_dict(reading, None, None)
+
+
+def _check_cheirality(cs: CalibrationSet, file: str | Path | None) -> None:
+    """Under ``truth``, every camera-measured grid point has depth z > 0 in its camera's frame."""
+    assert cs.truth is not None
+    T_planned_actual = cs.truth.pose3()
+    grid = {point.id: point for point in cs.grid}
+    for i, reading in enumerate(cs.measurements):
+        if not isinstance(reading, CameraReading):
+            continue
+        camera = cs.sensors[reading.sensor]
+        assert isinstance(camera, CameraSpec)
+        p_planned = np.asarray(grid[reading.point].position)
+        p_actual = T_planned_actual.transformTo(p_planned)
+        p_camera = camera.T_actual_camera.pose3().transformTo(p_actual)
+        depth = float(p_camera[2])
+        if not depth > 0.0:
+            raise format_error(
+                f"grid point {reading.point!r} is behind camera {reading.sensor!r} under truth "
+                f"(depth {depth:.6g} m in the camera frame)",
+                file,
+                ("measurements", i, "point"),
+                reading.point,
+                "a point in front of the camera (z > 0 in the camera frame)",
+                cls=CheiralityError,
+            )
+
+
+def _build_set(doc: dict, ctx: _Context) -> CalibrationSet:
+    robot = _robot(doc["robot"])
+    ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names)
+    grid = _grid(doc["grid"], ctx)
+    sensors = {
+        name: _SENSOR_BUILDERS[obj["type"]](obj, ("sensors", name), ctx)
+        for name, obj in doc["sensors"].items()
+    }
+    ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names, frozenset(p.id for p in grid))
+    measurements = _readings(doc["measurements"], sensors, ctx)
+    truth = None
+    if "truth" in doc:
+        truth = pose_record(
+            doc["truth"]["T_planned_actual"], ("truth", "T_planned_actual"), ctx.file
+        )
+    cs = CalibrationSet(
+        name=doc["name"],
+        robot=robot,
+        grid=grid,
+        sensors=sensors,
+        measurements=measurements,
+        description=doc.get("description", ""),
+        truth=truth,
+        base_dir=ctx.base_dir,
+        source=Path(ctx.file) if ctx.file is not None else None,
+    )
+    if truth is not None:
+        _check_cheirality(cs, ctx.file)
+    return cs
+
+
+# -- calibration set: public API ---------------------------------------------------
+
+
+def calibration_set_from_dict(
+    doc: Any, *, file: str | Path | None = None, base_dir: str | Path = Path(".")
+) -> CalibrationSet:
+    """Validate a parsed calibration-set document and build the :class:`CalibrationSet`.
+
+    Args:
+        doc: the JSON document (as from ``json.load``); it is not modified.
+        file: the file it came from, for messages; becomes ``CalibrationSet.source``.
+        base_dir: the folder relative paths (URDF, images) resolve against.
+
+    Raises:
+        SetFormatError: the document does not follow the format (first problem found).
+        ModelError: the robot's URDF, tip frame or joint names cannot be used.
+        CheiralityError: under ``truth``, a camera-measured grid point is behind the camera.
+    """
+    check_header(doc, file, SET_FORMAT)
+    check_values(doc, file)
+    check_schema(schema_validator(SET_FORMAT), doc, file)
+    _check_set_structure(doc, file)
+    return _build_set(doc, _Context(file, Path(base_dir)))
+
+
+def read_calibration_set(path: str | Path) -> CalibrationSet:
+    """Read and validate a calibration set file; the file is never modified.
+
+    ``base_dir`` of the result is the file's folder and ``source`` the path.
+    Raises the errors of :func:`calibration_set_from_dict`, naming the file.
+    """
+    path = Path(path)
+    return calibration_set_from_dict(load_json(path), file=path, base_dir=path.parent)
+
+
+def relocated_path(written: str, target: Path, new_base: Path, fallback: Path | None = None) -> str:
+    """How to write a relative path in a file in ``new_base`` so it resolves to ``target``.
+
+    The string is kept when it already resolves to the same file from ``new_base``
+    (or, failing that, from ``fallback``: the package models/ folder for URDFs).
+    """
+    if Path(written).is_absolute():
+        return written
+    candidate = new_base / written
+    if fallback is not None and not candidate.is_file():
+        candidate = fallback / written
+    if same_file(candidate, target):
+        return written
+    try:
+        return Path(os.path.relpath(target.resolve(), new_base.resolve())).as_posix()
+    except ValueError:  # another drive (Windows): no relative path exists
+        return str(target.resolve())
+
+
+def _grid_point_to_dict(point: GridPoint) -> dict[str, Any]:
+    obj: dict[str, Any] = {"id": point.id, "position": list(floats(point.position))}
+    if point.orientation_wxyz is not None:
+        obj["orientation_wxyz"] = list(floats(point.orientation_wxyz))
+    if point.sigma != 0.0:
+        obj["sigma"] = float(point.sigma)
+    return obj
+
+
+def _sensor_to_dict(spec: SensorSpec) -> dict[str, Any]:
+    if isinstance(spec, EncoderSpec):
+        sigma = spec.sigma
+        return {
+            "type": "encoders",
+            "sigma": list(floats(sigma)) if isinstance(sigma, tuple) else float(sigma),
+        }
+    if isinstance(spec, LaserSpec):
+        return {
+            "type": "laser",
+            "T_planned_laser": pose_to_dict(spec.T_planned_laser),
+            "sigma": float(spec.sigma),
+        }
+    return {
+        "type": "camera",
+        "T_actual_camera": pose_to_dict(spec.T_actual_camera),
+        "intrinsics": {
+            "fx": float(spec.fx),
+            "fy": float(spec.fy),
+            "cx": float(spec.cx),
+            "cy": float(spec.cy),
+        },
+        "distortion": list(floats(spec.distortion)),
+        "image_size": [int(n) for n in spec.image_size],
+        "target": {"area_ref": float(spec.area_ref), "depth_ref": float(spec.depth_ref)},
+        "sigma_pixel": float(spec.sigma_pixel),
+        "sigma_area": float(spec.sigma_area),
+    }
+
+
+def _reading_to_dict(reading: Reading, cs: CalibrationSet, base_dir: Path | None) -> dict[str, Any]:
+    if isinstance(reading, EncoderReading):
+        return {
+            "sensor": reading.sensor,
+            "point": reading.point,
+            "joints": list(floats(reading.joints)),
+        }
+    if isinstance(reading, LaserReading):
+        return {
+            "sensor": reading.sensor,
+            "reflector": list(floats(reading.reflector)),
+            "position": list(floats(reading.position)),
+        }
+    obj: dict[str, Any] = {"sensor": reading.sensor, "point": reading.point}
+    if reading.pixel is not None:
+        obj["pixel"] = list(floats(reading.pixel))
+    if reading.area is not None:
+        obj["area"] = float(reading.area)
+    if reading.image is not None:
+        image = reading.image
+        if base_dir is not None:
+            image = relocated_path(image, cs.image_path(reading), base_dir)
+        obj["image"] = image
+    return obj
+
+
+def calibration_set_to_dict(
+    cs: CalibrationSet, *, base_dir: str | Path | None = None
+) -> dict[str, Any]:
+    """The calibration-set document of ``cs`` (poses as position + ``orientation_wxyz``).
+
+    Args:
+        base_dir: the folder the file will be written to. Relative paths (URDF, images)
+            are rewritten so they resolve from there to the same files; a path that
+            already does (e.g. a URDF found in the package models/ folder) is kept as
+            written. None keeps every path as written.
+    """
+    urdf = cs.robot.urdf
+    if base_dir is not None:
+        urdf = relocated_path(urdf, cs.urdf_path(), Path(base_dir), models_dir())
+    doc: dict[str, Any] = {
+        "format": SET_FORMAT,
+        "version": FORMAT_VERSION,
+        "name": cs.name,
+        "description": cs.description,
+        "robot": {
+            "urdf": urdf,
+            "tip_frame": cs.robot.tip_frame,
+            "joint_names": list(cs.robot.joint_names),
+        },
+        "grid": [_grid_point_to_dict(point) for point in cs.grid],
+        "sensors": {name: _sensor_to_dict(spec) for name, spec in cs.sensors.items()},
+        "measurements": [
+            _reading_to_dict(r, cs, Path(base_dir) if base_dir is not None else None)
+            for r in cs.measurements
+        ],
+    }
+    if cs.truth is not None:
+        doc["truth"] = {"T_planned_actual": pose_to_dict(cs.truth)}
+    return doc
+
+
+def write_calibration_set(cs: CalibrationSet, path: str | Path) -> None:
+    """Write ``cs`` to ``path`` atomically, creating parent folders.
+
+    Relative paths are rewritten for the new folder (:func:`calibration_set_to_dict`),
+    and the document is validated before anything is written.
+
+    Raises:
+        OutputError: ``path`` is the set's own source file (or the same file by
+            another name), or cannot be written.
+        SetFormatError, ModelError, CheiralityError: ``cs`` is not a valid set.
+    """
+    path = Path(path)
+    refuse_overwrite(path, [cs.source], "the file the set was read from")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = calibration_set_to_dict(cs, base_dir=path.parent)
+    calibration_set_from_dict(doc, file=path, base_dir=path.parent)
+    write_json_atomic(doc, path)
