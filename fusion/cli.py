@@ -8,18 +8,19 @@ library and is allowed to show its traceback.
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
-from fusion.errors import FusionError, OutputError, UsageError
-from fusion.format.records import PoseRecord
-from fusion.geometry import pose_from_rpy_zyx
+from fusion.errors import FusionError, OutputError
+from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
+from fusion.evaluation.synthesis import PRESETS
+from fusion.replan import Method
 
-PRESET_NAMES = ("paper-experiment", "paper-experiment-images", "paper-simulation")
+#: The simulator's presets as a choice of the command line.
+Preset = StrEnum("Preset", {name: name for name in PRESETS})
 
 app = typer.Typer(
     name="fusion",
@@ -50,7 +51,9 @@ EXIT_NOT_CONVERGED = 3
 @app.command()
 def calibrate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
-    estimator: Annotated[str, typer.Option(help="newton | closed-form | graph | ekf.")] = "graph",
+    estimator: Annotated[
+        EstimatorName, typer.Option(help=f"The estimator: {help_text()}.")
+    ] = EstimatorName.graph,
     sensors: Annotated[
         str | None,
         typer.Option(
@@ -58,8 +61,8 @@ def calibrate(
         ),
     ] = None,
     robust: Annotated[
-        str, typer.Option(help="Robust loss of the graph: none | huber | cauchy | gnc.")
-    ] = "none",
+        RobustLoss, typer.Option(help="Robust loss of the graph (GNC: truncated least squares).")
+    ] = RobustLoss.none,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -76,10 +79,10 @@ def calibrate(
     converged: false); 2 on bad input.
     """
     from fusion.format import read_calibration_set, write_calibration_result
-    from fusion.tools.calibrate import estimate_set, summary
+    from fusion.tools.calibrate import estimate_set, result_paths, summary
 
     chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
-    targets = _result_paths(sets, output)
+    targets = result_paths(sets, output)
     all_converged = True
     for path, target in zip(sets, targets, strict=True):
         cs = read_calibration_set(path)
@@ -142,12 +145,12 @@ def replan(
     ],
     out: Annotated[Path, typer.Option("--out", help="Folder for the CSVs, summary and figures.")],
     method: Annotated[
-        str,
+        Method,
         typer.Option(
-            help="position (paper §4) | pose (§5.3, known T) | velocity-space (§5.2 + §5.3, "
-            "needs a set)."
+            help="position: paper §4; pose: §5.3 with the known T; velocity-space: §5.2 + "
+            "§5.3 (needs a set)."
         ),
-    ] = "pose",
+    ] = Method.pose,
     trajectory: Annotated[
         str,
         typer.Option(
@@ -225,50 +228,10 @@ def demo(
     typer.echo(demo_summary(result))
 
 
-def _result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
-    if output is None:
-        return [None] * len(sets)
-    if len(sets) == 1 and not output.is_dir():
-        return [output]
-    if output.exists() and not output.is_dir():
-        raise UsageError(
-            "-o must be a folder when several sets are calibrated",
-            path="-o",
-            value=str(output),
-            expected="a folder (created if missing)",
-        )
-    stems = [p.stem for p in sets]
-    if len(set(stems)) != len(stems):
-        raise UsageError(
-            "two sets would write the same result file",
-            path="SET",
-            value=[str(p) for p in sets],
-            expected="sets with distinct file names",
-        )
-    return [output / f"{stem}.result.json" for stem in stems]
-
-
-def _csv_floats(text: str | None, n: int, option: str) -> tuple[float, ...] | None:
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != n or not all(np.isfinite(values)):
-        raise UsageError(
-            "bad option value", path=option, value=text, expected=f"{n} comma-separated numbers"
-        )
-    return values
-
-
 @app.command()
 def simulate(
     output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set file to write.")],
-    preset: Annotated[
-        str | None,
-        typer.Option(help="Start from a paper preset: " + ", ".join(PRESET_NAMES) + "."),
-    ] = None,
+    preset: Annotated[Preset | None, typer.Option(help="Start from a paper preset.")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the noise and misplacement.")] = None,
     urdf: Annotated[
         str | None, typer.Option(help="Robot URDF (next to -o, or in models/).")
@@ -316,74 +279,31 @@ def simulate(
     force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
 ) -> None:
     """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
-    from fusion.evaluation import synthesis as sim
+    from fusion.tools.simulate import SimulateOptions, simulate_set
 
-    config = sim.preset(preset) if preset else sim.SimulationConfig(q_home=sim.ZEBRA_ZERO_HOME)
-    grid = config.grid
-    grid = replace(
-        grid,
-        rows=rows or grid.rows,
-        cols=cols or grid.cols,
-        spacing=(spacing, spacing) if spacing is not None else grid.spacing,
-        centre=_csv_floats(centre, 3, "--centre") or grid.centre,
-        levels=tuple(float(v) for v in levels.split(",")) if levels else grid.levels,
-        relative_to="actual" if grid_in_actual else grid.relative_to,
-        orientations=grid.orientations if orientations is None else orientations,
+    options = SimulateOptions(
+        preset=preset.value if preset is not None else None,
+        seed=seed,
+        urdf=urdf,
+        tip_frame=tip_frame,
+        rows=rows,
+        cols=cols,
+        spacing=spacing,
+        centre=centre,
+        levels=levels,
+        grid_in_actual=grid_in_actual,
+        orientations=orientations,
+        misplacement=misplacement,
+        max_angle=max_angle,
+        max_translation=max_translation,
+        sensors=sensors,
+        images=images,
+        survey_sigma=survey_sigma,
+        outliers=outliers,
+        noise_scale=noise_scale,
     )
-    changes = {
-        "grid": grid,
-        "seed": seed,
-        "urdf": urdf,
-        "tip_frame": tip_frame,
-        "max_angle": max_angle,
-        "max_translation": max_translation,
-        "camera_images": images,
-        "survey_sigma": survey_sigma,
-        "noise_scale": noise_scale,
-        "outliers": sim.Outliers(outliers) if outliers is not None else None,
-    }
-    if urdf is not None and urdf != config.urdf:
-        changes["q_home"] = None  # the Zebra ZERO's home pose means nothing to another arm
-        changes["joint_names"] = None
-    pose_values = _csv_floats(misplacement, 6, "--misplacement")
-    if pose_values is not None:
-        changes["T_planned_actual"] = PoseRecord.from_pose3(
-            pose_from_rpy_zyx(pose_values[:3], pose_values[3:])
-        )
-    elif preset is None:
-        changes["T_planned_actual"] = None
-    config = replace(config, **{k: v for k, v in changes.items() if v is not None})
-    config = _with_sensors(config, sensors)
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
-    simulated = sim.simulate(config, base_dir=output.parent)
-    sim.write_simulated_set(simulated, output)
-    cs = simulated.calibration_set
+    cs = simulate_set(output, options, force=force)
     typer.echo(f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings")
-
-
-def _with_sensors(config, sensors: str | None):
-    if sensors is None:
-        return config
-    wanted = {s.strip() for s in sensors.split(",") if s.strip()}
-    unknown = wanted - {"encoders", "camera", "laser"}
-    if unknown or not wanted:
-        raise UsageError(
-            "unknown sensor",
-            path="--sensors",
-            value=sensors,
-            expected="some of encoders,camera,laser",
-        )
-    from fusion.evaluation import synthesis as sim
-
-    return replace(
-        config,
-        encoder_sigma=(config.encoder_sigma or 5e-4) if "encoders" in wanted else None,
-        camera=(config.camera or sim.default_camera_spec()) if "camera" in wanted else None,
-        laser=(config.laser or sim.LaserSetup()) if "laser" in wanted else None,
-    )
 
 
 @app.command()
@@ -398,8 +318,8 @@ def compare(
     estimators: Annotated[
         str,
         typer.Option(
-            help="Comma-separated estimators: newton, closed-form, graph, ekf; "
-            "graph:huber, graph:cauchy or graph:gnc for a robust graph."
+            help="Comma-separated estimators (graph:huber, graph:cauchy or graph:gnc for a "
+            f"robust graph); {help_text()}."
         ),
     ] = "newton,closed-form,graph,ekf",
     sensors: Annotated[
@@ -454,13 +374,6 @@ def compare(
         write_report,
     )
 
-    if trials < 0 or seed < 0 or (outliers is not None and not 0.0 <= outliers <= 1.0):
-        raise UsageError(
-            "bad option value",
-            path="--trials" if trials < 0 else "--seed" if seed < 0 else "--outliers",
-            value=trials if trials < 0 else seed if seed < 0 else outliers,
-            expected="--trials >= 0, --seed >= 0, --outliers in 0..1",
-        )
     if report.exists() and not report.is_dir():
         raise OutputError(
             "the report folder is a file",

@@ -24,6 +24,29 @@ def run(argv, capsys):
     return code, captured.out, captured.err
 
 
+def test_calibrate_help_lists_every_registered_estimator_and_loss(capsys):
+    from fusion.estimators.registry import ESTIMATORS, ROBUST_LOSSES
+
+    code, out, _ = run(["calibrate", "--help"], capsys)
+    assert code == 0
+    text = " ".join(out.split())
+    assert "<" + "|".join(ESTIMATORS) + ">" in text and "velocity-space" in text
+    assert "<" + "|".join(ROBUST_LOSSES) + ">" in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "choices"),
+    [
+        (["calibrate", "--estimator", "kalman", "x.json"], "'newton', 'closed-form'"),
+        (["calibrate", "--robust", "tukey", "x.json"], "'none', 'huber'"),
+        (["replan", "x.json", "--out", "o", "--method", "warp"], "'position', 'pose'"),
+    ],
+)
+def test_a_bad_choice_is_refused_by_the_parser_listing_the_choices(argv, choices, capsys):
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == "" and err.count("\n") == 1 and choices in err
+
+
 def test_help_lists_the_subcommands(capsys):
     code, out, _ = run(["--help"], capsys)
     assert code == 0
@@ -95,10 +118,7 @@ def test_simulate_another_urdf_next_to_the_output(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "fragment"),
     [
-        (
-            ["simulate", "--preset", "nope", "-o", "{tmp}/x.json"],
-            "--preset: unknown preset; got 'nope'",
-        ),
+        (["simulate", "--preset", "nope", "-o", "{tmp}/x.json"], "'--preset'"),
         (["simulate", "--misplacement", "1,2", "-o", "{tmp}/x.json"], "--misplacement"),
         (["simulate", "--sensors", "sonar", "-o", "{tmp}/x.json"], "--sensors"),
         (["simulate", "--urdf", "missing.urdf", "-o", "{tmp}/x.json"], "missing.urdf"),
@@ -315,3 +335,65 @@ def test_velocity_space_needs_a_set_not_a_result(tmp_path, capsys):
 def test_usage_errors_are_one_line_exit_2(argv, capsys):
     code, _, err = run(argv, capsys)
     assert code == 2 and err.count("\n") == 1 and err.startswith("fusion: error: ")
+
+
+# -- replanning names and uses the result's robot ----------------------------------------
+
+
+def scara_result(tmp_path, capsys) -> Path:
+    """A graph result of a simulated SCARA set, written into another folder than the set."""
+    shutil.copy(DATA / "scara6.urdf", tmp_path / "scara6.urdf")
+    cs_path = tmp_path / "scara.json"
+    code, _, err = run(
+        [
+            "simulate", "-o", str(cs_path), "--urdf", "scara6.urdf", "--tip-frame", "probe_tip",
+            "--centre", "0.4,0,0.1", "--rows", "3", "--cols", "3", "--spacing", "0.03",
+            "--misplacement", "0.02,0.01,0,0.1,0,0",
+        ],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, err
+    result = tmp_path / "results" / "scara.result.json"
+    assert run(["calibrate", str(cs_path), "-o", str(result)], capsys)[0] == 0
+    return result
+
+
+def test_replan_from_a_result_uses_the_robot_it_names(tmp_path, capsys):
+    result = scara_result(tmp_path, capsys)
+    doc = json.loads(result.read_text())
+    assert doc["version"] == 2 and doc["robot"]["urdf"] == "../scara6.urdf"
+    path = tmp_path / "line.csv"
+    path.write_text("t,x,y,z\n0,0.40,0.0,0.10\n1,0.42,0.01,0.10\n2,0.40,0.02,0.10\n")
+    out = tmp_path / "run"
+    code, _, err = run(
+        ["replan", str(result), "--trajectory", str(path), "--out", str(out)], capsys
+    )
+    assert code == 0, err
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    joints = doc["robot"]["joint_names"]
+    assert header == ["t", *joints, *(f"{j}_dot" for j in joints)]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robot"]["tip_frame"] == "probe_tip"
+    assert Path(summary["robot"]["urdf"]) == (tmp_path / "scara6.urdf").resolve()
+    assert summary["robot"]["joint_names"] == joints
+    assert summary["final_position_error_m"] < 1e-6
+
+
+def test_replan_refuses_a_version_1_result_naming_the_robot_field(tmp_path, capsys):
+    result = scara_result(tmp_path, capsys)
+    doc = json.loads(result.read_text())
+    del doc["robot"]
+    doc["version"] = 1
+    result.write_text(json.dumps(doc))
+    code, out, err = run(["replan", str(result), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and err.count("\n") == 1 and out == ""
+    assert f"{result}: robot: " in err and "version 1" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_replan_summary_names_the_simulated_robot(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run(["replan", str(SIMULATION), "--duration", "1", "--out", str(out)], capsys)
+    assert code == 0, err
+    robot = json.loads((out / "summary.json").read_text())["robot"]
+    assert Path(robot["urdf"]).name == "zebra_zero.urdf" and robot["tip_frame"] == "tool_tip"

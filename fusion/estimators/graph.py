@@ -39,6 +39,7 @@ from fusion.estimators.base import (
     sensors_of,
 )
 from fusion.estimators.closed_form import closed_form_pose
+from fusion.estimators.registry import ROBUST_LOSSES
 from fusion.geometry import rotation_angle
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.camera import CameraBatch, CameraMeasurement
@@ -46,7 +47,6 @@ from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
 
 KEY = gtsam.symbol("x", 0)
-ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 #: Readings down-weighted below this fraction are outliers (the result format's rule).
 OUTLIER_WEIGHT = 0.1
 #: Huber and Cauchy thresholds on the whitened error (95 % efficiency under Gaussian noise).

@@ -1,29 +1,124 @@
-"""What a comparison runs: estimator specs, sensor subsets, and running one on models.
+"""The estimators by name: what each is, which options and sensors it takes.
 
-An :class:`EstimatorSpec` is an estimator name (``newton``, ``closed-form``, ``graph``,
-``ekf``, ``velocity-space``) with, for the graph, a robust loss written after a colon
-(``graph:gnc``). A :class:`SensorSubset` is a set of sensor instance names or types, or
-``all``. The velocity-space calibration (paper §5.2) consumes encoder readings only, so
-it applies only to subsets of encoders (:meth:`EstimatorSpec.unavailable_on`).
+One table (:data:`ESTIMATORS`) that ``fusion calibrate``, ``fusion compare``, the demo,
+the Monte Carlo campaigns and the CLI's choices all read, so adding an estimator is one
+entry here. Each :class:`EstimatorEntry` holds the function (models in, an
+:class:`~fusion.estimators.base.Estimate` out), its one-line description, the options
+the command line exposes (the graph's robust loss) and the sensor types it consumes
+(None: every one).
+
+An :class:`EstimatorSpec` is an estimator name with, for the graph, a robust loss
+written after a colon (``graph:gnc``). A :class:`SensorSubset` is a set of sensor
+instance names or types, or ``all``. The velocity-space calibration (paper §5.2)
+consumes encoder readings only, so it applies only to subsets of encoders
+(:meth:`EstimatorSpec.unavailable_on`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import importlib
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
 
 from fusion.errors import UsageError
-from fusion.estimators.base import Estimate
-from fusion.format.records import CalibrationSet
-from fusion.sensors.base import MeasurementModel
-from fusion.tools.calibrate import ESTIMATORS
+from fusion.format.records import SENSOR_TYPES, CalibrationSet
 
+if TYPE_CHECKING:
+    from fusion.estimators.base import Estimate
+    from fusion.sensors.base import MeasurementModel
+
+#: The graph's robust losses: none (Gaussian), Huber, Cauchy, GNC with truncated least
+#: squares (:func:`fusion.estimators.graph.graph`).
 ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
-SENSOR_TYPES = ("encoders", "camera", "laser")
-#: Estimators that consume only the readings of these sensor types.
-ONLY_TYPES = {"velocity-space": ("encoders",)}
+
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"
+
+
+@dataclass(frozen=True)
+class EstimatorEntry:
+    """One estimator of the registry.
+
+    Attributes:
+        name: how commands, tables and result files name it.
+        function: ``"module:function"`` of ``function(models, **options) -> Estimate``,
+            imported on first use (the command line's help needs no estimator loaded).
+        summary: one line for help texts.
+        robust: whether it takes the graph's robust losses (``robust=``).
+        sensor_types: the sensor types it consumes, or None for every type.
+        iterative: whether it iterates (has a convergence history, paper Fig. 4).
+    """
+
+    name: str
+    function: str
+    summary: str
+    robust: bool = False
+    sensor_types: tuple[str, ...] | None = None
+    iterative: bool = True
+
+    @property
+    def run(self) -> Callable[..., Estimate]:
+        """The estimator function: ``run(models, **options) -> Estimate``."""
+        module, _, name = self.function.partition(":")
+        return getattr(importlib.import_module(module), name)
+
+
+#: Every estimator, in the order reports list them.
+ESTIMATORS: dict[str, EstimatorEntry] = {
+    entry.name: entry
+    for entry in (
+        EstimatorEntry(
+            "newton",
+            "fusion.estimators.newton:newton",
+            "the paper's Newton baseline (§3.1, eq. 4-6)",
+        ),
+        EstimatorEntry(
+            "closed-form",
+            "fusion.estimators.closed_form:closed_form",
+            "weighted Horn/Umeyama on point pairs (the others' initializer)",
+            iterative=False,
+        ),
+        EstimatorEntry(
+            "graph",
+            "fusion.estimators.graph:graph",
+            "GTSAM factor graph, maximum likelihood (default)",
+            robust=True,
+        ),
+        EstimatorEntry(
+            "ekf", "fusion.estimators.ekf:ekf", "error-state EKF on Pose3, one update per reading"
+        ),
+        EstimatorEntry(
+            "velocity-space",
+            "fusion.estimators.velocity_space:velocity_space",
+            "the paper's §5.2 calibration in the velocity space (encoders only)",
+            sensor_types=("encoders",),
+        ),
+    )
+}
+
+#: The estimator and robust-loss choices of the command line (help, validation, completion).
+EstimatorName = StrEnum("EstimatorName", {name: name for name in ESTIMATORS})
+RobustLoss = StrEnum("RobustLoss", {name: name for name in ROBUST_LOSSES})
+
+
+def estimator(name: str, *, option: str = "--estimator") -> EstimatorEntry:
+    """The registry entry of ``name``.
+
+    Raises:
+        UsageError: no estimator has that name (the message lists them).
+    """
+    if name not in ESTIMATORS:
+        raise UsageError(
+            "unknown estimator", path=option, value=name, expected=f"one of {tuple(ESTIMATORS)}"
+        )
+    return ESTIMATORS[name]
+
+
+def help_text() -> str:
+    """The estimators with their one-line summaries, for ``--help``."""
+    return "; ".join(f"{entry.name}: {entry.summary}" for entry in ESTIMATORS.values())
 
 
 @dataclass(frozen=True)
@@ -39,9 +134,14 @@ class EstimatorSpec:
         return self.name if self.robust == "none" else f"{self.name}:{self.robust}"
 
     @property
+    def entry(self) -> EstimatorEntry:
+        """The estimator's registry entry."""
+        return ESTIMATORS[self.name]
+
+    @property
     def iterative(self) -> bool:
         """Whether the estimator iterates (has a convergence history, paper Fig. 4)."""
-        return self.name != "closed-form"
+        return self.entry.iterative
 
     def unavailable_on(self, subset: SensorSubset, cs: CalibrationSet) -> str | None:
         """Why this estimator cannot run on ``subset`` of ``cs``, or None when it can.
@@ -51,7 +151,7 @@ class EstimatorSpec:
         silently, and its Monte Carlo efficiency would be measured against a bound that
         counts readings it never used.
         """
-        allowed = ONLY_TYPES.get(self.name)
+        allowed = self.entry.sensor_types
         if allowed is None:
             return None
         names = list(cs.sensors) if subset.sensors is None else subset.sensors
@@ -73,10 +173,7 @@ class EstimatorSpec:
         """
         name, _, robust = text.strip().partition(":")
         robust = robust or "none"
-        if name not in ESTIMATORS:
-            raise UsageError(
-                "unknown estimator", path=option, value=text, expected=f"one of {ESTIMATORS}"
-            )
+        entry = estimator(name, option=option)
         if robust not in ROBUST_LOSSES:
             raise UsageError(
                 "unknown robust loss",
@@ -84,13 +181,13 @@ class EstimatorSpec:
                 value=text,
                 expected=f"graph:LOSS with LOSS one of {ROBUST_LOSSES[1:]}",
             )
-        if robust != "none" and name != "graph":
-            raise UsageError(
-                "robust losses are options of the graph estimator",
-                path=option,
-                value=text,
-                expected="graph:huber, graph:cauchy or graph:gnc",
-            )
+        check_robust(
+            entry,
+            robust,
+            option=option,
+            value=text,
+            expected="graph:huber, graph:cauchy or graph:gnc",
+        )
         return cls(name, robust)
 
 
@@ -106,6 +203,28 @@ def parse_estimators(text: str, *, option: str = "--estimators") -> tuple[Estima
             "no estimator given", path=option, value=text, expected="e.g. newton,graph"
         )
     return tuple(dict.fromkeys(specs))
+
+
+def check_robust(
+    entry: EstimatorEntry,
+    robust: str,
+    *,
+    option: str = "--robust",
+    value: str | None = None,
+    expected: str = "none, or --estimator graph",
+) -> None:
+    """Refuse a robust loss for an estimator that takes none.
+
+    Raises:
+        UsageError: ``robust`` is not ``none`` and ``entry`` has no robust losses.
+    """
+    if robust != "none" and not entry.robust:
+        raise UsageError(
+            "robust losses are options of the graph estimator",
+            path=option,
+            value=robust if value is None else value,
+            expected=expected,
+        )
 
 
 @dataclass(frozen=True)
@@ -181,22 +300,5 @@ def check_subsets(subsets: Sequence[SensorSubset], sets: Sequence[CalibrationSet
 
 def run_estimator(models: Sequence[MeasurementModel], spec: EstimatorSpec) -> Estimate:
     """Run one estimator with its defaults (as ``fusion calibrate``) on the models."""
-    if spec.name == "graph":
-        from fusion.estimators.graph import graph
-
-        return graph(models, robust=spec.robust)
-    if spec.name == "closed-form":
-        from fusion.estimators.closed_form import closed_form
-
-        return closed_form(models)
-    if spec.name == "newton":
-        from fusion.estimators.newton import newton
-
-        return newton(models)
-    if spec.name == "velocity-space":
-        from fusion.estimators.velocity_space import velocity_space
-
-        return velocity_space(models)
-    from fusion.estimators.ekf import ekf
-
-    return ekf(models)
+    options = {"robust": spec.robust} if spec.entry.robust else {}
+    return spec.entry.run(models, **options)

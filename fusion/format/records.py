@@ -22,6 +22,9 @@ from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_
 
 Vector = tuple[float, ...]
 
+#: The sensor types a set may hold (each has one model in :mod:`fusion.sensors`).
+SENSOR_TYPES = ("encoders", "camera", "laser")
+
 
 @dataclass(frozen=True)
 class PoseRecord:

@@ -12,3 +12,16 @@
 - :mod:`fusion.replan.blend`: the hand-off from the online EKF: a schedule of estimates
   blended into the §4 / §5.3 laws during a run, with a bound on the joint-rate step.
 """
+
+from enum import StrEnum
+
+
+class Method(StrEnum):
+    """How the base error enters the controller."""
+
+    position = "position"  # paper §4, eq. (20)-(23)
+    pose = "pose"  # §5.3 with the known T, eq. (38)-(42)
+    velocity_space = "velocity-space"  # §5.2 calibration signal T_c(t) into §5.3, eq. (43)-(44)
+
+
+__all__ = ["Method"]

@@ -74,7 +74,6 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from io import StringIO
 from pathlib import Path
 from typing import IO
 
@@ -82,7 +81,7 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusion.files import write_bytes_atomic
+from fusion.files import write_csv_atomic
 from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.replan.cartesian import (
@@ -147,8 +146,9 @@ class EstimateSchedule:
         """The last estimate (None for an empty schedule)."""
         return self.entries[-1].T_planned_actual if self.entries else None
 
-    def csv_bytes(self) -> bytes:
-        """``t`` [s], ``x, y, z`` [m] and ``phi, theta, psi`` (rpy_zyx) [rad] per entry."""
+    def write_csv(self, path: str | Path) -> Path:
+        """Write ``t`` [s], ``x, y, z`` [m] and ``phi, theta, psi`` (rpy_zyx) [rad] per entry
+        to ``path`` (atomically)."""
         rows = [
             [
                 e.t,
@@ -157,15 +157,7 @@ class EstimateSchedule:
             ]
             for e in self.entries
         ]
-        stream = StringIO()
-        stream.write("t,x,y,z,phi,theta,psi\n")
-        np.savetxt(stream, np.reshape(rows, (-1, 7)), fmt="%.17g", delimiter=",")
-        return stream.getvalue().encode()
-
-    def write_csv(self, path: str | Path) -> Path:
-        """Write :meth:`csv_bytes` to ``path`` (atomically)."""
-        write_bytes_atomic(self.csv_bytes(), Path(path))
-        return Path(path)
+        return write_csv_atomic(["t", "x", "y", "z", "phi", "theta", "psi"], rows, path)
 
 
 def schedule_from_stream(

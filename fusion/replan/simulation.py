@@ -33,7 +33,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from io import StringIO
 from pathlib import Path
 from typing import Protocol
 
@@ -42,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusion.errors import JointLimitError
-from fusion.files import write_bytes_atomic
+from fusion.files import write_csv_atomic
 from fusion.replan.cartesian import DEFAULT_DAMPING, ControlPlan, DampedInverse
 from fusion.replan.trajectories import Trajectory, TrajectorySamples, _pin_order
 from fusion.robot import Robot, UnreachableError
@@ -197,17 +196,11 @@ class ReplanRun:
         )
         columns = ["t", "position_error_x", "position_error_y", "position_error_z"]
         paths = folder / "trajectory.csv", folder / "tracking.csv"
-        write_bytes_atomic(_csv_bytes(header, trajectory), paths[0])
-        write_bytes_atomic(
-            _csv_bytes([*columns, "position_error", "orientation_error"], tracking), paths[1]
+        write_csv_atomic(header, trajectory.tolist(), paths[0])
+        write_csv_atomic(
+            [*columns, "position_error", "orientation_error"], tracking.tolist(), paths[1]
         )
         return paths
-
-
-def _csv_bytes(header: list[str], table: np.ndarray) -> bytes:
-    stream = StringIO()
-    np.savetxt(stream, table, fmt="%.17g", delimiter=",", header=",".join(header), comments="")
-    return stream.getvalue().encode()
 
 
 # -- the simulation ------------------------------------------------------------------------

@@ -11,6 +11,7 @@ from collections.abc import Iterable
 
 from fusion.errors import UsageError
 from fusion.format.records import (
+    SENSOR_TYPES,
     CalibrationSet,
     CameraReading,
     EncoderReading,
@@ -25,6 +26,7 @@ from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
 
 __all__ = [
+    "SENSOR_TYPES",
     "Camera",
     "CameraMeasurement",
     "EncoderMeasurement",

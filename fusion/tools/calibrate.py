@@ -6,16 +6,16 @@ The tool layer between the estimators and the ``fusion calibrate`` command.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from fusion.errors import UsageError
+from fusion.estimators import registry
 from fusion.estimators.base import Estimate
 from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
-
-ESTIMATORS = ("newton", "closed-form", "graph", "ekf", "velocity-space")
 
 
 def estimate_set(
@@ -25,49 +25,22 @@ def estimate_set(
     sensors: Sequence[str] | None = None,
     robust: str = "none",
 ) -> Estimate:
-    """Estimate ``T_planned_actual`` of a set with one estimator.
+    """Estimate ``T_planned_actual`` of a set with one estimator of the registry.
 
     Args:
         cs: the calibration set.
-        estimator: ``newton``, ``closed-form``, ``graph`` (default), ``ekf``, or
-            ``velocity-space`` (paper §5.2, encoder readings only).
+        estimator: a name of :data:`fusion.estimators.registry.ESTIMATORS` (``graph``
+            by default).
         sensors: sensor instance names or types to use; all in the set when None.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
+
+    Raises:
+        UsageError: an unknown estimator, or a robust loss for one that takes none.
     """
-    if estimator not in ESTIMATORS:
-        raise UsageError(
-            "unknown estimator",
-            path="--estimator",
-            value=estimator,
-            expected=f"one of {ESTIMATORS}",
-        )
-    if robust != "none" and estimator != "graph":
-        raise UsageError(
-            "robust losses are options of the graph estimator",
-            path="--robust",
-            value=robust,
-            expected="none, or --estimator graph",
-        )
+    entry = registry.estimator(str(estimator))
+    registry.check_robust(entry, str(robust))
     models = build_models(cs, robot=load_robot(cs), sensors=sensors)
-    if estimator == "graph":
-        from fusion.estimators.graph import graph
-
-        return graph(models, robust=robust)
-    if estimator == "closed-form":
-        from fusion.estimators.closed_form import closed_form
-
-        return closed_form(models)
-    if estimator == "newton":
-        from fusion.estimators.newton import newton
-
-        return newton(models)
-    if estimator == "velocity-space":
-        from fusion.estimators.velocity_space import velocity_space
-
-        return velocity_space(models)
-    from fusion.estimators.ekf import ekf
-
-    return ekf(models)
+    return registry.run_estimator(models, registry.EstimatorSpec(entry.name, str(robust)))
 
 
 def summary(estimate: Estimate, cs: CalibrationSet) -> str:
@@ -106,3 +79,46 @@ def _rms(sensor: str, cs: CalibrationSet, rms: float) -> str:
     if cs.sensors[sensor].type == "camera":
         return f"{rms:.3f} px"
     return f"{rms * 1e3:.4f} mm"
+
+
+def result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
+    """Where each set's result goes: ``output`` for one set, ``output/<stem>.result.json``
+    for several (None each without ``output``).
+
+    Raises:
+        UsageError: ``output`` is a file for several sets, or two sets share a stem.
+    """
+    if output is None:
+        return [None] * len(sets)
+    if len(sets) == 1 and not output.is_dir():
+        return [output]
+    if output.exists() and not output.is_dir():
+        raise UsageError(
+            "-o must be a folder when several sets are calibrated",
+            path="-o",
+            value=str(output),
+            expected="a folder (created if missing)",
+        )
+    stems = [p.stem for p in sets]
+    if len(set(stems)) != len(stems):
+        raise UsageError(
+            "two sets would write the same result file",
+            path="SET",
+            value=[str(p) for p in sets],
+            expected="sets with distinct file names",
+        )
+    return [output / f"{stem}.result.json" for stem in stems]
+
+
+def _csv_floats(text: str | None, n: int, option: str) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(np.isfinite(values)):
+        raise UsageError(
+            "bad option value", path=option, value=text, expected=f"{n} comma-separated numbers"
+        )
+    return values

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 from typing import IO
 
@@ -47,6 +46,7 @@ from fusion.files import parse_json, write_bytes_atomic, write_json_atomic
 from fusion.format import read_calibration_result, read_calibration_set
 from fusion.format.records import CalibrationResult, CalibrationSet
 from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
+from fusion.replan import Method
 from fusion.replan.blend import ONLINE_METHODS, OnlineLaw, rate_step_bound, schedule_from_stream
 from fusion.replan.cartesian import CartesianLaw
 from fusion.replan.control import PoseLaw, VelocitySpaceLaw
@@ -55,15 +55,6 @@ from fusion.replan.simulation import simulate_replan
 from fusion.replan.trajectories import CircleTrajectory, read_trajectory_csv
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
-
-
-class Method(StrEnum):
-    """How the base error enters the controller."""
-
-    position = "position"  # paper §4, eq. (20)-(23)
-    pose = "pose"  # §5.3 with the known T, eq. (38)-(42)
-    velocity_space = "velocity-space"  # §5.2 calibration signal T_c(t) into §5.3, eq. (43)-(44)
-
 
 METHODS = tuple(m.value for m in Method)
 
@@ -345,7 +336,7 @@ def _summary(run, src: _Source, method: str, trajectory: str) -> dict:
         "trajectory": trajectory,
         "estimator": src.estimator,
         "robot": {
-            "urdf": str(src.robot.urdf_path),
+            "urdf": str(src.robot.urdf_path.resolve()),
             "tip_frame": src.robot.tip_frame,
             "joint_names": list(src.robot.joint_names),
         },

@@ -1,0 +1,145 @@
+"""``fusion simulate``: a synthetic calibration set from a preset and the options changed.
+
+The tool layer between the simulator (:mod:`fusion.evaluation.synthesis`) and the command:
+the command's options, parsed from text (``"x,y,z"`` vectors, comma-separated sensors), are
+applied on top of a paper preset or the default configuration, and the set and its images
+are written next to each other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from fusion.errors import OutputError, UsageError
+from fusion.evaluation import synthesis as sim
+from fusion.format.records import CalibrationSet, PoseRecord
+from fusion.geometry import pose_from_rpy_zyx
+from fusion.sensors import SENSOR_TYPES
+
+
+@dataclass(frozen=True)
+class SimulateOptions:
+    """The options of ``fusion simulate``; None leaves the preset's value."""
+
+    preset: str | None = None
+    seed: int | None = None
+    urdf: str | None = None
+    tip_frame: str | None = None
+    rows: int | None = None
+    cols: int | None = None
+    spacing: float | None = None
+    centre: str | None = None
+    levels: str | None = None
+    grid_in_actual: bool = False
+    orientations: bool | None = None
+    misplacement: str | None = None
+    max_angle: float | None = None
+    max_translation: float | None = None
+    sensors: str | None = None
+    images: bool | None = None
+    survey_sigma: float | None = None
+    outliers: float | None = None
+    noise_scale: float | None = None
+
+
+def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
+    """The simulator's configuration: the preset (or default) with the options applied.
+
+    Raises:
+        UsageError: a malformed vector or an unknown sensor.
+    """
+    if options.preset:
+        config = sim.preset(options.preset)
+    else:
+        config = sim.SimulationConfig(q_home=sim.ZEBRA_ZERO_HOME)
+    grid = config.grid
+    grid = replace(
+        grid,
+        rows=options.rows or grid.rows,
+        cols=options.cols or grid.cols,
+        spacing=(options.spacing, options.spacing) if options.spacing is not None else grid.spacing,
+        centre=_csv_floats(options.centre, 3, "--centre") or grid.centre,
+        levels=_csv_floats(options.levels, None, "--levels") or grid.levels,
+        relative_to="actual" if options.grid_in_actual else grid.relative_to,
+        orientations=grid.orientations if options.orientations is None else options.orientations,
+    )
+    changes = {
+        "grid": grid,
+        "seed": options.seed,
+        "urdf": options.urdf,
+        "tip_frame": options.tip_frame,
+        "max_angle": options.max_angle,
+        "max_translation": options.max_translation,
+        "camera_images": options.images,
+        "survey_sigma": options.survey_sigma,
+        "noise_scale": options.noise_scale,
+        "outliers": sim.Outliers(options.outliers) if options.outliers is not None else None,
+    }
+    if options.urdf is not None and options.urdf != config.urdf:
+        changes["q_home"] = None  # the Zebra ZERO's home pose means nothing to another arm
+        changes["joint_names"] = None
+    pose_values = _csv_floats(options.misplacement, 6, "--misplacement")
+    if pose_values is not None:
+        changes["T_planned_actual"] = PoseRecord.from_pose3(
+            pose_from_rpy_zyx(pose_values[:3], pose_values[3:])
+        )
+    elif options.preset is None:
+        changes["T_planned_actual"] = None
+    config = replace(config, **{k: v for k, v in changes.items() if v is not None})
+    return _with_sensors(config, options.sensors)
+
+
+def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False) -> CalibrationSet:
+    """Simulate a set with ``options`` and write it (and its images) to ``output``.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is not given.
+        UsageError: a bad option.
+    """
+    config = simulation_config(options)
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    simulated = sim.simulate(config, base_dir=output.parent)
+    sim.write_simulated_set(simulated, output)
+    return simulated.calibration_set
+
+
+def _csv_floats(text: str | None, n: int | None, option: str) -> tuple[float, ...] | None:
+    """``"a,b,c"`` as floats (``n`` of them, any count when None), or None for no text."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or (n is not None and len(values) != n) or not all(np.isfinite(values)):
+        count = "numbers" if n is None else f"{n} numbers"
+        raise UsageError(
+            "bad option value", path=option, value=text, expected=f"comma-separated {count}"
+        )
+    return values
+
+
+def _with_sensors(config: sim.SimulationConfig, sensors: str | None) -> sim.SimulationConfig:
+    if sensors is None:
+        return config
+    wanted = {s.strip() for s in sensors.split(",") if s.strip()}
+    unknown = wanted - set(SENSOR_TYPES)
+    if unknown or not wanted:
+        raise UsageError(
+            "unknown sensor",
+            path="--sensors",
+            value=sensors,
+            expected=f"some of {','.join(SENSOR_TYPES)}",
+        )
+    return replace(
+        config,
+        encoder_sigma=(config.encoder_sigma or 5e-4) if "encoders" in wanted else None,
+        camera=(config.camera or sim.default_camera_spec()) if "camera" in wanted else None,
+        laser=(config.laser or sim.LaserSetup()) if "laser" in wanted else None,
+    )
