@@ -8,6 +8,7 @@ import shutil
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -51,6 +52,38 @@ def test_streaming_a_set_ends_at_the_batch_ekf(cs):
     np.testing.assert_allclose(online.covariance, batch.covariance, rtol=1e-12, atol=0)
     assert statuses.count("initialised") == 1
     assert statuses.index("initialised") == len(batch.diagnostics["init_indices"]) - 1
+
+
+@pytest.mark.parametrize("outlier", [False, True])
+def test_the_online_estimate_is_the_batch_ekf_estimate_field_by_field(cs, outlier):
+    """One "EKF state -> Estimate": converged, NIS, outliers and residuals agree too."""
+    readings = list(cs.measurements)
+    if outlier:  # a gross encoder error late in the stream: the gate rejects it
+        index = next(i for i in range(len(readings) - 1, 0, -1) if readings[i].sensor == "encoders")
+        joints = list(readings[index].joints)
+        joints[1] += 0.05
+        readings[index] = replace(readings[index], joints=tuple(joints))
+    calibrator = OnlineCalibrator(cs)
+    for reading in readings:
+        calibrator.update(reading)
+    online = calibrator.finish()
+    batch = ekf(build_models(replace(cs, measurements=tuple(readings))))
+    assert bool(online.outliers) == outlier
+    for name in ("estimator", "converged", "iterations", "outliers", "sensors", "residuals"):
+        assert getattr(online, name) == getattr(batch, name), name
+    for key in ("nis", "mean_nis", "mean_nis_per_dof", "rejected", "init_indices"):
+        np.testing.assert_allclose(online.diagnostics[key], batch.diagnostics[key], rtol=1e-9)
+
+
+def test_the_calibrator_counts_lines_itself(cs, lines):
+    calibrator = OnlineCalibrator(cs)
+    results = list(calibrator.take_lines(["", lines[0], "{bad", lines[1]]))
+    assert [r.number for r in results] == [2, 3, 4]
+    assert results[1].error is not None and results[1].update is None
+    assert calibrator.lines_done == 4 and calibrator.readings_seen == 2
+    assert calibrator.last_t == 0.5
+    with pytest.raises(AttributeError):
+        calibrator.lines_done = 0  # the stream's bookkeeping is the calibrator's own
 
 
 def test_save_and_load_resume_exactly(cs, tmp_path):

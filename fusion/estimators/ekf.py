@@ -171,6 +171,11 @@ class PoseErrorStateEKF:
         P = self._kf.P
         return 0.5 * (P + P.T)
 
+    @property
+    def P(self) -> np.ndarray:
+        """A copy of the filter's ``P`` as it is (for a saved state that resumes exactly)."""
+        return self._kf.P.copy()
+
     def gate(self, dim: int) -> float:
         """The NIS threshold for a reading of dimension ``dim`` (inf without a gate)."""
         if self._gate_probability is None:
@@ -260,8 +265,16 @@ def ekf(
         filt.predict()
         records.append(filt.update(model))
         history.append(filt.pose)
-    return _estimate(
-        "ekf", models, initial, updates, records, history, filt.covariance, start, process_sigma
+    return ekf_estimate(
+        "ekf",
+        models,
+        initial,
+        records,
+        history,
+        filt.covariance,
+        update_indices=[m.index for m in updates],
+        elapsed_s=time.perf_counter() - start,
+        process_sigma=process_sigma,
     )
 
 
@@ -323,16 +336,16 @@ def gtsam_ekf(
             T = filt.update(gtsam.CustomFactor(noise, [key], _custom_error(model)))
         history.append(T)
     covariance = np.linalg.inv(filt.Density().information())
-    return _estimate(
+    return ekf_estimate(
         "gtsam-ekf",
         models,
         initial,
-        updates,
         records,
         history,
         0.5 * (covariance + covariance.T),
-        start,
-        process_sigma,
+        update_indices=[m.index for m in updates],
+        elapsed_s=time.perf_counter() - start,
+        process_sigma=process_sigma,
     )
 
 
@@ -348,17 +361,32 @@ def _custom_error(model: MeasurementModel):
     return error
 
 
-def _estimate(
+def ekf_estimate(
     name: str,
     models: Sequence[MeasurementModel],
     initial: InitialState,
-    updates: Sequence[MeasurementModel],
     records: Sequence[UpdateRecord],
     history: Sequence[gtsam.Pose3],
     covariance: np.ndarray,
-    start: float,
-    process_sigma: ArrayLike | None,
+    *,
+    update_indices: Sequence[int],
+    elapsed_s: float = 0.0,
+    process_sigma: ArrayLike | None = None,
 ) -> Estimate:
+    """The :class:`Estimate` of a filter's state: the batch EKF's and the online one's.
+
+    Args:
+        name: the estimator's name (``ekf``, ``gtsam-ekf``).
+        models: the readings the filter was given (a rejected one may be left out: its
+            index is in ``records``).
+        initial: where the filter started.
+        records: one per update, in order.
+        history: the pose after each update, the initial one first.
+        covariance: the filter's covariance now.
+        update_indices: the reading indices fed as updates.
+        elapsed_s: wall time [s].
+        process_sigma: the random walk per reading, or None.
+    """
     rejected = tuple(r.index for r in records if not r.accepted)
     outliers = tuple(sorted((*initial.rejected, *rejected)))
     nis = [r.nis for r in records]
@@ -372,9 +400,9 @@ def _estimate(
         converged=not records or any(r.accepted for r in records),
         iterations=len(records),
         history=tuple(history),
-        residuals=residual_statistics(models, T, exclude=outliers),
+        residuals=residual_statistics(models, T, exclude=outliers) if models else {},
         outliers=outliers,
-        elapsed_s=time.perf_counter() - start,
+        elapsed_s=elapsed_s,
         sensors=sensors_of(used),
         diagnostics={
             "nis": nis,
@@ -386,7 +414,7 @@ def _estimate(
             "init_indices": initial.indices,
             "init_rejected": initial.rejected,
             "init_well_conditioned": initial.well_conditioned,
-            "update_indices": tuple(m.index for m in updates),
+            "update_indices": tuple(update_indices),
             "process_sigma": (
                 None if process_sigma is None else np.asarray(process_sigma, float).tolist()
             ),

@@ -11,21 +11,29 @@ The complete filter state (nominal pose as a matrix, covariance, the readings st
 buffered for initialisation, the update log) is saved as JSON with exact float
 round trips, so a process killed at any point resumes where its last save left it.
 
-State file (``format: "fusion-online-state"``, version 1): ``set`` (the set's name),
+The line protocol of ``fusion stream`` is the calibrator's own input
+(:meth:`OnlineCalibrator.take_line`): one measurement object of the calibration-set
+format per line, optionally with ``"t"`` (time stamp [s], never decreasing). The
+calibrator counts the lines and keeps the last time stamp, so a saved state says where
+a stream resumes.
+
+State file (``format: "fusion-online-state"``, version 2): ``set`` (the set's name),
 ``gate_probability``, ``process_sigma``, ``readings_seen`` (readings taken into the
 filter's sequence, buffered or fused; the next reading's index), ``lines_done`` (input
 lines a stream has consumed: resume it from the next one), ``initialised``,
 ``T_planned_actual`` (4x4 matrix), ``covariance`` (6x6 over ``[omega, v]``),
 ``buffer``, ``init`` and ``fused`` (measurement objects of the set format with their
 index: waiting for the start, used by it, accepted as updates), ``updates``
-(``[index, nis, accepted]`` per fused reading), ``init_indices``, ``init_rejected``,
-``last_t`` (the last time stamp seen, s, or null).
+(``[index, nis, accepted, dim]`` per update), ``init_indices``, ``init_rejected``,
+``last_t`` (the last time stamp seen, s, or null). Version 1 states (written before the
+update dimension was kept) are refused with a message: re-run the stream from its start.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,14 +42,22 @@ import gtsam
 import numpy as np
 
 from fusion.errors import FusionError, SetFormatError
-from fusion.estimators.base import Estimate, residual_statistics, sensors_of
-from fusion.estimators.ekf import InitialState, PoseErrorStateEKF, initial_state
+from fusion.estimators.base import Estimate
+from fusion.estimators.ekf import (
+    InitialState,
+    PoseErrorStateEKF,
+    UpdateRecord,
+    ekf_estimate,
+    initial_state,
+)
+from fusion.files import parse_json, write_json_atomic
+from fusion.format import reading_from_dict, reading_to_dict
 from fusion.format.records import CalibrationSet, Reading
 from fusion.sensors import cameras_of, load_robot, model_of
 from fusion.sensors.base import MeasurementModel
 
 STATE_FORMAT = "fusion-online-state"
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -71,6 +87,23 @@ class OnlineUpdate:
         return self.status != "rejected"
 
 
+@dataclass(frozen=True)
+class LineResult:
+    """What one input line of the stream protocol did.
+
+    Attributes:
+        number: the line's number in the stream (1-based, blank lines counted).
+        t: its time stamp [s], or None.
+        update: what the reading did (None for a blank or a bad line).
+        error: why a bad line was refused (None otherwise); the filter is unchanged.
+    """
+
+    number: int
+    t: float | None
+    update: OnlineUpdate | None
+    error: FusionError | None = None
+
+
 class OnlineCalibrator:
     """Streaming EKF calibration of ``T_planned_actual`` for one calibration set.
 
@@ -98,21 +131,68 @@ class OnlineCalibrator:
         self._buffer: list[tuple[Reading, MeasurementModel]] = []  # waiting for the start
         self._init_readings: list[tuple[Reading, MeasurementModel]] = []  # made the start
         self._fused: list[tuple[Reading, MeasurementModel]] = []  # accepted updates
-        self._updates: list[tuple[int, float, bool]] = []  # (index, NIS, accepted)
+        self._records: list[UpdateRecord] = []  # every update, rejected ones too
         self._init: InitialState | None = None
-        self.readings_seen = 0
-        self.lines_done = 0  # input lines consumed by a stream, kept for resuming it
-        self.last_t: float | None = None
+        self._readings_seen = 0
+        self._lines_done = 0  # input lines consumed by a stream, kept for resuming it
+        self._last_t: float | None = None
         if prior is not None:
             self.reset(prior)
 
     # -- the stream ---------------------------------------------------------------------
 
+    @property
+    def readings_seen(self) -> int:
+        """Readings taken into the filter's sequence (buffered or fused)."""
+        return self._readings_seen
+
+    @property
+    def lines_done(self) -> int:
+        """Input lines :meth:`take_line` has consumed: a stream resumes at the next one."""
+        return self._lines_done
+
+    @property
+    def last_t(self) -> float | None:
+        """The last time stamp [s] a line gave, or None."""
+        return self._last_t
+
+    def take_line(self, text: str) -> LineResult:
+        """One line of the stream protocol: counted, parsed, validated, fused.
+
+        A blank line is counted and does nothing. A bad line (malformed JSON, NaN, an
+        unknown sensor or grid point, a wrong joint count, time going backwards, ...) is
+        counted and returned with its error; the filter is as it was.
+        """
+        self._lines_done += 1
+        number = self._lines_done
+        if not text.strip():
+            return LineResult(number, None, None)
+        try:
+            obj = parse_json(text)
+            t = _time_stamp(obj, self._last_t)
+            measurement = (
+                {k: v for k, v in obj.items() if k != "t"} if isinstance(obj, dict) else obj
+            )
+            reading = reading_from_dict(measurement, self.cs, index=self._readings_seen)
+            update = self.update(reading)
+        except FusionError as exc:
+            return LineResult(number, None, None, exc)
+        if t is not None:
+            self._last_t = t
+        return LineResult(number, t, update)
+
+    def take_lines(self, lines: Iterable[str]) -> Iterator[LineResult]:
+        """:meth:`take_line` of each line, as they come (blank lines are not yielded)."""
+        for text in lines:
+            result = self.take_line(text)
+            if result.update is not None or result.error is not None:
+                yield result
+
     def update(self, reading: Reading) -> OnlineUpdate:
         """Take one reading: buffer it for the start, or fuse it (gated)."""
-        index = self.readings_seen
+        index = self._readings_seen
         model = self._model(reading, index)
-        self.readings_seen += 1
+        self._readings_seen += 1
         if self._filter is not None:
             return self._fuse(reading, model)
         self._buffer.append((reading, model))
@@ -146,32 +226,21 @@ class OnlineCalibrator:
 
     @property
     def estimate(self) -> Estimate | None:
-        """The current estimate (None before the filter has started)."""
+        """The current estimate (None before the filter has started): the batch EKF's
+        :func:`~fusion.estimators.ekf.ekf_estimate` of this state, with the current pose
+        as its one history entry."""
         if self._filter is None:
             return None
         init = self._init or InitialState(self._filter.pose, self._filter.covariance)
-        models = [m for _, m in (*self._init_readings, *self._fused)]
-        rejected = tuple(i for i, _, ok in self._updates if not ok)
-        nis = [n for _, n, _ in self._updates]
-        return Estimate(
-            estimator="ekf",
-            T_planned_actual=self._filter.pose,
-            covariance=self._filter.covariance,
-            converged=bool(self._updates) and len(rejected) < len(self._updates),
-            iterations=len(self._updates),
-            history=(self._filter.pose,),
-            residuals=residual_statistics(models, self._filter.pose, exclude=rejected)
-            if models
-            else {},
-            outliers=tuple(sorted((*rejected, *init.rejected))),
-            sensors=sensors_of(models),
-            diagnostics={
-                "nis": nis,
-                "mean_nis": float(np.mean(nis)) if nis else None,
-                "rejected": list(rejected),
-                "init_indices": list(init.indices),
-                "init_rejected": list(init.rejected),
-            },
+        return ekf_estimate(
+            "ekf",
+            [m for _, m in (*self._init_readings, *self._fused)],
+            init,
+            self._records,
+            (self._filter.pose,),
+            self._filter.covariance,
+            update_indices=[r.index for r in self._records],
+            process_sigma=self.process_sigma,
         )
 
     def reset(self, prior: tuple[gtsam.Pose3, np.ndarray]) -> None:
@@ -203,7 +272,7 @@ class OnlineCalibrator:
     def _fuse(self, reading: Reading, model: MeasurementModel) -> OnlineUpdate:
         self._filter.predict()
         record = self._filter.update(model)
-        self._updates.append((record.index, record.nis, record.accepted))
+        self._records.append(record)
         if record.accepted:
             self._fused.append((reading, model))
         status = "fused" if record.accepted else "rejected"
@@ -221,8 +290,6 @@ class OnlineCalibrator:
 
     def state(self) -> dict[str, Any]:
         """The complete filter state as a JSON-ready document (exact float round trip)."""
-        from fusion.format import reading_to_dict
-
         started = self._filter is not None
         return {
             "format": STATE_FORMAT,
@@ -230,24 +297,22 @@ class OnlineCalibrator:
             "set": self.cs.name,
             "gate_probability": self.gate_probability,
             "process_sigma": self.process_sigma,
-            "readings_seen": self.readings_seen,
-            "lines_done": self.lines_done,
-            "last_t": self.last_t,
+            "readings_seen": self._readings_seen,
+            "lines_done": self._lines_done,
+            "last_t": self._last_t,
             "initialised": started,
             "T_planned_actual": self._filter.pose.matrix().tolist() if started else None,
-            "covariance": self._filter._kf.P.tolist() if started else None,
+            "covariance": self._filter.P.tolist() if started else None,
             "buffer": _entries(self._buffer, reading_to_dict),
             "init": _entries(self._init_readings, reading_to_dict),
             "fused": _entries(self._fused, reading_to_dict),
-            "updates": [[i, n, ok] for i, n, ok in self._updates],
+            "updates": [[r.index, r.nis, r.accepted, r.dim] for r in self._records],
             "init_indices": list(self._init.indices) if self._init else [],
             "init_rejected": list(self._init.rejected) if self._init else [],
         }
 
     def save(self, path: str | Path) -> None:
         """Write the state atomically (temp file + rename): a kill leaves the old or new."""
-        from fusion.files import write_json_atomic
-
         write_json_atomic(self.state(), path)
 
     @classmethod
@@ -268,8 +333,6 @@ class OnlineCalibrator:
         return calibrator
 
     def _restore(self, doc: dict, path: Path) -> None:
-        from fusion.format import reading_from_dict
-
         def entries(key):
             return [
                 (
@@ -279,10 +342,12 @@ class OnlineCalibrator:
                 for e in doc[key]
             ]
 
-        self.readings_seen = int(doc["readings_seen"])
-        self.lines_done = int(doc["lines_done"])
-        self.last_t = doc["last_t"]
-        self._updates = [(int(i), float(n), bool(ok)) for i, n, ok in doc["updates"]]
+        self._readings_seen = int(doc["readings_seen"])
+        self._lines_done = int(doc["lines_done"])
+        self._last_t = doc["last_t"]
+        self._records = [
+            UpdateRecord(int(i), float(n), bool(ok), int(dim)) for i, n, ok, dim in doc["updates"]
+        ]
         self._buffer = [(r, self._model(r, i)) for r, i in entries("buffer")]
         self._init_readings = [(r, self._model(r, i)) for r, i in entries("init")]
         self._fused = [(r, self._model(r, i)) for r, i in entries("fused")]
@@ -295,7 +360,6 @@ class OnlineCalibrator:
             self._filter = PoseErrorStateEKF(
                 T, P, process_sigma=self.process_sigma, gate_probability=self.gate_probability
             )
-            self._filter._kf.P = P
 
 
 def _entries(pairs, to_dict) -> list[dict[str, Any]]:
@@ -317,7 +381,8 @@ def _check_state(doc: Any, path: Path, cs: CalibrationSet) -> None:
             file=path,
             path="version",
             value=doc.get("version"),
-            expected=str(STATE_VERSION),
+            expected=f"{STATE_VERSION} (an older state cannot resume: run the stream from its "
+            "start without it)",
         )
     if doc.get("set") != cs.name:
         raise SetFormatError(
@@ -327,3 +392,17 @@ def _check_state(doc: Any, path: Path, cs: CalibrationSet) -> None:
             value=doc.get("set"),
             expected=repr(cs.name),
         )
+
+
+def _time_stamp(obj: Any, last_t: float | None) -> float | None:
+    """The line's ``"t"`` [s] (finite, never decreasing), or None without one."""
+    if not isinstance(obj, dict) or "t" not in obj:
+        return None
+    t = obj["t"]
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        raise SetFormatError("bad time stamp", path="t", value=t, expected="a finite number [s]")
+    if last_t is not None and t < last_t:
+        raise SetFormatError(
+            "time going backwards", path="t", value=t, expected=f"t >= {last_t} (the last one)"
+        )
+    return float(t)

@@ -81,6 +81,7 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fusion.estimators.online import OnlineCalibrator
 from fusion.files import write_csv_atomic
 from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
@@ -178,19 +179,19 @@ def schedule_from_stream(
     and is skipped. If the stream ends before the filter started, its forced start
     (:meth:`OnlineCalibrator.finish`) is the one entry, at the last time seen.
     """
-    from fusion.estimators.online import OnlineCalibrator
-    from fusion.tools.stream import replay
-
     calibrator = OnlineCalibrator(
         cs, gate_probability=gate_probability, process_sigma=process_sigma
     )
     entries, bad = [], []
-    for number, t, update in replay(calibrator, lines, err, prefix=prefix):
-        if update is None:
-            bad.append(number)
+    for result in calibrator.take_lines(lines):
+        if result.error is not None:
+            err.write(f"{prefix}: line {result.number}: {result.error}\n")
+            err.flush()
+            bad.append(result.number)
             continue
+        update = result.update
         if update.status in ("initialised", "fused"):
-            time = t if t is not None else (calibrator.last_t or 0.0)
+            time = result.t if result.t is not None else (calibrator.last_t or 0.0)
             entries.append(ScheduleEntry(time, update.T_planned_actual, update.covariance))
     if calibrator.estimate is None and calibrator.readings_seen:
         estimate = calibrator.finish()

@@ -16,16 +16,13 @@ leaves the filter as it was; the stream goes on.
 from __future__ import annotations
 
 import json
-import math
-from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from fusion.errors import FusionError, SetFormatError
 from fusion.estimators.base import Estimate
-from fusion.estimators.online import OnlineCalibrator, OnlineUpdate
+from fusion.estimators.online import LineResult, OnlineCalibrator
 from fusion.geometry import rpy_zyx_from_rot
 
 
@@ -37,78 +34,37 @@ def run_stream(
     *,
     state: Path | None = None,
 ) -> Estimate:
-    """Feed every input line to the calibrator; returns the estimate at end of input."""
-    for number, t, update in replay(calibrator, lines, err):
-        if update is not None:
-            out.write(json.dumps(_line(number, t, update)) + "\n")
+    """Feed every input line to the calibrator; returns the estimate at end of input.
+
+    Each good line gets its output line on ``out``, each bad one its
+    ``fusion: stream: line N: ...`` line on ``err``; with ``state`` the calibrator is
+    saved after every line.
+    """
+    for text in lines:
+        result = calibrator.take_line(text)
+        if result.error is not None:
+            err.write(f"fusion: stream: line {result.number}: {result.error}\n")
+            err.flush()
+        elif result.update is not None:
+            out.write(json.dumps(_line(result)) + "\n")
             out.flush()
         if state is not None:
             calibrator.save(state)
     return calibrator.finish()
 
 
-def replay(
-    calibrator: OnlineCalibrator,
-    lines: Iterable[str],
-    err: IO[str],
-    *,
-    prefix: str = "fusion: stream",
-) -> Iterator[tuple[int, float | None, OnlineUpdate | None]]:
-    """Parse and feed each line; yields ``(line number, t [s] or None, update)`` per
-    non-blank line.
-
-    ``update`` is None for a bad line, which also gets one ``{prefix}: line N: ...`` line
-    on ``err`` and leaves the filter as it was.
-    """
-    from fusion.files import parse_json
-    from fusion.format import reading_from_dict
-
-    for text in lines:
-        calibrator.lines_done += 1
-        number = calibrator.lines_done
-        if not text.strip():
-            continue
-        try:
-            obj = parse_json(text)
-            t = _time_stamp(obj, calibrator.last_t)
-            measurement = (
-                {k: v for k, v in obj.items() if k != "t"} if isinstance(obj, dict) else obj
-            )
-            reading = reading_from_dict(measurement, calibrator.cs, index=calibrator.readings_seen)
-            update = calibrator.update(reading)
-        except FusionError as exc:
-            err.write(f"{prefix}: line {number}: {exc}\n")
-            err.flush()
-            yield number, None, None
-        else:
-            calibrator.last_t = t if t is not None else calibrator.last_t
-            yield number, t, update
-
-
-def _time_stamp(obj, last_t: float | None) -> float | None:
-    if not isinstance(obj, dict) or "t" not in obj:
-        return None
-    t = obj["t"]
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
-        raise SetFormatError("bad time stamp", path="t", value=t, expected="a finite number [s]")
-    if last_t is not None and t < last_t:
-        raise SetFormatError(
-            "time going backwards", path="t", value=t, expected=f"t >= {last_t} (the last one)"
-        )
-    return float(t)
-
-
-def _line(number: int, t: float | None, update: OnlineUpdate) -> dict:
+def _line(result: LineResult) -> dict:
+    update = result.update
     started = update.T_planned_actual is not None
     T = update.T_planned_actual
     return {
-        "line": number,
+        "line": result.number,
         "index": update.index,
         "status": update.status,
         "accepted": update.accepted,
         "reason": update.reason,
         "nis": update.nis,
-        "t": t,
+        "t": result.t,
         "position": [float(c) for c in T.translation()] if started else None,
         "rpy_zyx": [float(c) for c in rpy_zyx_from_rot(T.rotation())] if started else None,
         "covariance_diagonal": [float(c) for c in np.diag(update.covariance)] if started else None,
