@@ -259,3 +259,25 @@ def test_dask_campaign_equals_the_serial_one_bit_for_bit(recorded):
         and "resource_tracker" not in " ".join(p.cmdline())
     ]
     assert not left, left
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.2])
+def test_the_redraw_is_the_simulators_own_noise(fraction):
+    """Re-drawing a simulated set's noise-free readings with the simulator's generator gives
+    back the simulator's readings: the campaign draws noise exactly as the simulator does."""
+    config = replace(
+        preset("paper-experiment"), survey_sigma=1e-4, outliers=Outliers(fraction), seed=5
+    )
+    simulated = simulate(config)
+    clean_config = replace(config, noise_scale=0.0, outliers=Outliers())
+    clean = noise_free_set(simulate(clean_config).calibration_set)
+    rng = np.random.default_rng(config.seed)  # the preset's truth is given: no pose draws
+    redrawn = redraw_noise(clean, rng, outliers=Outliers(fraction))
+    assert redrawn.outliers == simulated.outliers and (fraction == 0) == (not redrawn.outliers)
+    expected = simulated.calibration_set
+    for a, b in zip(redrawn.calibration_set.grid, expected.grid, strict=True):
+        np.testing.assert_allclose(a.position, b.position, rtol=0, atol=1e-12)
+    for a, b in zip(redrawn.calibration_set.measurements, expected.measurements, strict=True):
+        for field in ("joints", "pixel", "area", "position"):
+            if hasattr(a, field):
+                np.testing.assert_allclose(getattr(a, field), getattr(b, field), atol=1e-9)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import gtsam
 import numpy as np
@@ -26,9 +27,6 @@ from fusion.format.records import (
 )
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
 from fusion.sensors.base import MeasurementModel
-from fusion.sensors.camera import CameraBatch, CameraMeasurement
-from fusion.sensors.encoders import EncoderMeasurement
-from fusion.sensors.laser import LaserMeasurement
 
 #: Information eigenvalue ratio below which a direction counts as undetermined.
 CONDITION_LIMIT = 1e-12
@@ -111,16 +109,26 @@ def _history_entry(T: gtsam.Pose3) -> HistoryEntry:
     )
 
 
+class ModelBatch(Protocol):
+    """Readings an estimator already evaluates together (a camera's :class:`CameraBatch`)."""
+
+    models: Sequence[MeasurementModel]
+
+    def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray: ...
+
+
 def residual_statistics(
     models: Sequence[MeasurementModel],
     T: gtsam.Pose3,
     exclude: Sequence[int] = (),
-    batches: Sequence[CameraBatch] = (),
+    batches: Sequence[ModelBatch] = (),
 ) -> dict[str, SensorResiduals]:
     """Per sensor instance: readings used and RMS of their residuals in the sensor's unit.
 
-    ``batches`` are camera batches the caller already holds (reused, not rebuilt); each
-    covers all readings of its camera, none of them excluded.
+    Each sensor's readings are one model class, which squares their unit residuals in one
+    call (:meth:`MeasurementModel.squared_unit_residuals`). ``batches`` are batches the
+    caller already holds (reused, not rebuilt); each covers all readings of its sensor,
+    none of them excluded.
     """
     skip = set(exclude)
     in_batches = {id(m) for batch in batches for m in batch.models}
@@ -128,42 +136,20 @@ def residual_statistics(
     for model in models:
         if model.index not in skip and id(model) not in in_batches:
             groups[model.sensor].append(model)
-    statistics = {}
-    for batch in batches:
-        squares = np.square(batch.residuals(T)[:, :2])
-        statistics[batch.models[0].sensor] = SensorResiduals(
-            len(batch), float(np.sqrt(np.mean(squares)))
-        )
+    statistics = {
+        batch.models[0].sensor: _statistics(len(batch.models), batch.squared_unit_residuals(T))
+        for batch in batches
+    }
     statistics |= {
-        sensor: SensorResiduals(
-            len(group), float(np.sqrt(np.mean(_squared_unit_residuals(group, T))))
-        )
+        sensor: _statistics(len(group), type(group[0]).squared_unit_residuals(group, T))
         for sensor, group in groups.items()
     }
     order = {sensor: i for i, sensor in enumerate(dict.fromkeys(m.sensor for m in models))}
     return dict(sorted(statistics.items(), key=lambda item: order[item[0]]))
 
 
-def _squared_unit_residuals(group: list[MeasurementModel], T: gtsam.Pose3) -> np.ndarray:
-    """Squared residual components of one sensor's readings, vectorised where possible."""
-    if all(isinstance(m, CameraMeasurement) for m in group):
-        by_camera: dict[int, list[CameraMeasurement]] = defaultdict(list)
-        for m in group:
-            by_camera[id(m.camera)].append(m)
-        return np.concatenate(
-            [np.square(CameraBatch(ms).residuals(T)[:, :2]).ravel() for ms in by_camera.values()]
-        )
-    if all(isinstance(m, LaserMeasurement | EncoderMeasurement) for m in group):
-        # Their unit residual is the point-pair residual T p_actual - p_planned, or that
-        # rotated into the laser frame: the same components' squares sum per reading.
-        pairs = [m.point_pair() for m in group]
-        p_planned = np.array([p.p_planned for p in pairs])
-        p_actual = np.array([p.p_actual for p in pairs])
-        residuals = p_actual @ T.rotation().matrix().T + T.translation() - p_planned
-        if all(isinstance(m, EncoderMeasurement) for m in group):
-            return np.square(residuals)
-        return np.repeat(np.sum(np.square(residuals), axis=1) / 3, 3)
-    return np.concatenate([np.square(m.unit_residual(T)) for m in group])
+def _statistics(n: int, squares: np.ndarray) -> SensorResiduals:
+    return SensorResiduals(n, float(np.sqrt(np.mean(squares))))
 
 
 def fisher_information(models: Sequence[MeasurementModel], T: gtsam.Pose3) -> np.ndarray:

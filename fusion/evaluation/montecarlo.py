@@ -50,7 +50,13 @@ from scipy.stats import chi2
 from fusion.errors import FusionError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
-from fusion.evaluation.synthesis import OUTLIER_MIN_LEVER, Outliers
+from fusion.evaluation.synthesis import (
+    Outliers,
+    camera_noise,
+    encoder_noise,
+    laser_noise,
+    survey_noise,
+)
 from fusion.format.records import (
     CalibrationSet,
     CameraReading,
@@ -59,10 +65,11 @@ from fusion.format.records import (
     PoseRecord,
     Reading,
 )
+from fusion.format.schema import floats
 from fusion.geometry import pose, rot_from_quaternion_wxyz, rotation_angle
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
-from fusion.sensors.camera import Camera
+from fusion.sensors.base import MeasurementModel
 
 #: Tangent axes, in the order of every per-axis array.
 AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
@@ -82,9 +89,10 @@ Combo = tuple[EstimatorSpec, SensorSubset]
 def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
     """The set's readings as its sensors would give them without noise, at ``cs.truth``.
 
-    Encoder joints come from inverse kinematics started at the recorded joints (module
-    docstring); camera readings become the exact pixel + area; laser readings the exact
-    reflector position in the laser frame [m]. Grid and sensors are kept as recorded.
+    Camera and laser readings are their models' predictions at the truth (the camera's
+    ``[u, v, z]`` becomes the exact pixel + area, readings recorded as images included);
+    encoder joints come from inverse kinematics started at the recorded joints (module
+    docstring). Grid and sensors are kept as recorded.
 
     Raises:
         UsageError: the set has no truth.
@@ -100,33 +108,26 @@ def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
         )
     T_true = cs.truth.pose3()
     robot = load_robot(cs)
-    cameras = {
-        name: Camera.from_spec(spec) for name, spec in cs.sensors.items() if spec.type == "camera"
-    }
-    readings: list[Reading] = []
-    for reading in cs.measurements:
-        if isinstance(reading, EncoderReading):
-            point = cs.grid_point(reading.point)
-            q = robot.ik(_touch_in_actual(T_true, point), np.asarray(reading.joints, float))
-            readings.append(replace(reading, joints=tuple(float(c) for c in q)))
-        elif isinstance(reading, CameraReading):
-            camera = cameras[reading.sensor]
-            p_actual = T_true.transformTo(np.asarray(cs.grid_point(reading.point).position))
-            p_camera = camera.T_actual_camera.transformTo(p_actual)
-            pixel, _ = camera.project(p_camera)
-            readings.append(
-                CameraReading(
-                    reading.sensor,
-                    reading.point,
-                    pixel=(float(pixel[0]), float(pixel[1])),
-                    area=float(camera.area_at_depth(p_camera[2])),
-                )
-            )
-        else:
-            T_planned_laser = cs.sensors[reading.sensor].T_planned_laser.pose3()
-            seen = T_planned_laser.transformTo(T_true.transformFrom(np.asarray(reading.reflector)))
-            readings.append(replace(reading, position=tuple(float(c) for c in seen)))
+    models = build_models(cs, robot=robot)
+    readings = [
+        _noise_free(cs, reading, model, T_true, robot)
+        for reading, model in zip(cs.measurements, models, strict=True)
+    ]
     return replace(cs, measurements=tuple(readings))
+
+
+def _noise_free(
+    cs: CalibrationSet, reading: Reading, model: MeasurementModel, T_true: gtsam.Pose3, robot
+) -> Reading:
+    if isinstance(reading, EncoderReading):
+        point = cs.grid_point(reading.point)
+        q = robot.ik(_touch_in_actual(T_true, point), np.asarray(reading.joints, float))
+        return replace(reading, joints=floats(q))
+    if isinstance(reading, CameraReading):
+        u, v, depth = model.predict(T_true)
+        area = model.camera.area_at_depth(depth)
+        return CameraReading(reading.sensor, reading.point, pixel=(float(u), float(v)), area=area)
+    return replace(reading, position=floats(model.predict(T_true)))
 
 
 def _touch_in_actual(T_true: gtsam.Pose3, point: GridPoint) -> gtsam.Pose3 | np.ndarray:
@@ -154,11 +155,12 @@ def redraw_noise(
 ) -> RedrawnSet:
     """Add fresh sensor noise to a noise-free set (:func:`noise_free_set`).
 
-    Draws, in this order: survey noise of each surveyed grid point (grid order), then per
-    reading in recording order its noise (encoders: one draw per joint; camera: pixel u,
-    v, then area; laser: x, y, z) followed, with ``outliers``, by the gross-error draws of
-    :mod:`fusion.evaluation.synthesis` (a joint off by ``joint_offset`` [rad] on a joint
-    that moves the tip, a pixel off by ``pixel_offset`` [px]).
+    The draws are the simulator's own (:func:`~fusion.evaluation.synthesis.survey_noise`,
+    :func:`~fusion.evaluation.synthesis.encoder_noise`,
+    :func:`~fusion.evaluation.synthesis.camera_noise`,
+    :func:`~fusion.evaluation.synthesis.laser_noise`), in this order: the survey error of
+    each grid point (grid order; zero where ``sigma`` is 0), then per reading in recording
+    order its noise and outlier decision.
 
     Args:
         clean: the noise-free set.
@@ -166,46 +168,38 @@ def redraw_noise(
         outliers: gross errors to inject, or None.
         robot: the set's robot, if loaded (needed only with outliers).
     """
+    gross_errors = outliers if outliers is not None else Outliers()
+    if gross_errors.fraction > 0 and robot is None:
+        robot = load_robot(clean)
     grid = tuple(
-        replace(
-            p,
-            position=tuple(float(c) for c in np.asarray(p.position) + p.sigma * rng.normal(size=3)),
-        )
-        if p.sigma > 0
-        else p
+        replace(p, position=floats(np.asarray(p.position) + survey_noise(p.sigma, rng)))
         for p in clean.grid
     )
-    fraction = outliers.fraction if outliers is not None else 0.0
-    if fraction > 0 and robot is None:
-        robot = load_robot(clean)
     readings: list[Reading] = []
     gross: list[int] = []
     for index, reading in enumerate(clean.measurements):
         spec = clean.sensors[reading.sensor]
         if isinstance(reading, EncoderReading):
             q_true = np.asarray(reading.joints, float)
-            q = q_true + np.asarray(spec.sigmas(len(q_true))) * rng.normal(size=len(q_true))
-            if fraction > 0 and rng.uniform() < fraction:
-                levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
-                candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
-                joint = candidates[rng.integers(len(candidates))]
-                q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*outliers.joint_offset)
-                gross.append(index)
-            readings.append(replace(reading, joints=tuple(float(c) for c in q)))
-        elif isinstance(reading, CameraReading):
-            pixel = np.asarray(reading.pixel) + spec.sigma_pixel * rng.normal(size=2)
-            area = reading.area + spec.sigma_area * rng.normal()
-            if fraction > 0 and rng.uniform() < fraction:
-                direction = rng.uniform(0, 2 * np.pi)
-                offset = rng.uniform(*outliers.pixel_offset)
-                pixel = pixel + offset * np.array([np.cos(direction), np.sin(direction)])
-                gross.append(index)
-            readings.append(
-                replace(reading, pixel=(float(pixel[0]), float(pixel[1])), area=float(area))
+            q, is_gross = encoder_noise(
+                q_true, spec.sigmas(len(q_true)), rng, outliers=gross_errors, robot=robot
             )
+            reading = replace(reading, joints=floats(q))
+        elif isinstance(reading, CameraReading):
+            pixel, area, is_gross = camera_noise(
+                reading.pixel,
+                reading.area,
+                spec.sigma_pixel,
+                spec.sigma_area,
+                rng,
+                outliers=gross_errors,
+            )
+            reading = replace(reading, pixel=floats(pixel), area=area)
         else:
-            position = np.asarray(reading.position) + spec.sigma * rng.normal(size=3)
-            readings.append(replace(reading, position=tuple(float(c) for c in position)))
+            position = np.asarray(reading.position) + laser_noise(spec.sigma, rng)
+            reading, is_gross = replace(reading, position=floats(position)), False
+        readings.append(reading)
+        gross += [index] if is_gross else []
     return RedrawnSet(replace(clean, grid=grid, measurements=tuple(readings)), tuple(gross))
 
 

@@ -268,7 +268,7 @@ def _grid(config: SimulationConfig, T_planned_actual: gtsam.Pose3, rng: np.rando
         R_planned_tip = T_planned_layout.rotation().compose(orientations[i])
         p_planned = T_planned_layout.transformFrom(p_layout)
         targets.append(gtsam.Pose3(R_planned_tip, p_planned))
-        survey_error = config.noise_scale * config.survey_sigma * rng.normal(size=3)
+        survey_error = survey_noise(config.survey_sigma, rng, scale=config.noise_scale)
         grid.append(
             GridPoint(
                 id=f"g{i:02d}",
@@ -338,14 +338,10 @@ OUTLIER_MIN_LEVER = 0.02
 
 
 def _encoder_reading(config, robot, point_id, q_true, rng) -> tuple[EncoderReading, bool]:
-    sigma = np.broadcast_to(config.encoder_sigma, (robot.dof,))
-    q = q_true + config.noise_scale * sigma * rng.normal(size=robot.dof)
-    gross = bool(rng.uniform() < config.outliers.fraction)
-    if gross:
-        levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
-        candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
-        joint = candidates[rng.integers(len(candidates))]
-        q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*config.outliers.joint_offset)
+    sigmas = np.broadcast_to(config.encoder_sigma, (robot.dof,))
+    q, gross = encoder_noise(
+        q_true, sigmas, rng, outliers=config.outliers, robot=robot, scale=config.noise_scale
+    )
     return EncoderReading("encoders", point_id, tuple(float(c) for c in q)), gross
 
 
@@ -353,18 +349,85 @@ def _camera_reading(
     config, camera: Camera, point_id, p_camera, rng, images
 ) -> tuple[CameraReading, bool]:
     pixel, _ = camera.project(p_camera)
-    pixel = pixel + config.noise_scale * camera.sigma_pixel * rng.normal(size=2)
-    area = camera.area_at_depth(p_camera[2]) + config.noise_scale * camera.sigma_area * rng.normal()
-    gross = bool(rng.uniform() < config.outliers.fraction)
-    if gross:
-        direction = rng.uniform(0, 2 * np.pi)
-        pixel = pixel + rng.uniform(*config.outliers.pixel_offset) * np.array(
-            [np.cos(direction), np.sin(direction)]
-        )
+    pixel, area, gross = camera_noise(
+        pixel,
+        camera.area_at_depth(p_camera[2]),
+        camera.sigma_pixel,
+        camera.sigma_area,
+        rng,
+        outliers=config.outliers,
+        scale=config.noise_scale,
+    )
     if not config.camera_images:
         pixel_xy = (float(pixel[0]), float(pixel[1]))
         return CameraReading("camera", point_id, pixel=pixel_xy, area=float(area)), gross
     return _image_reading(config, camera, point_id, pixel, area, rng, images), gross
+
+
+# -- the sensors' noise draws (the Monte Carlo re-draws with these too) ----------------------
+
+
+def survey_noise(sigma: float, rng: np.random.Generator, *, scale: float = 1.0) -> np.ndarray:
+    """A grid point's survey error [m] (3,): ``N(0, sigma)`` per axis."""
+    return scale * sigma * rng.normal(size=3)
+
+
+def encoder_noise(
+    q_true: np.ndarray,
+    sigmas: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    outliers: Outliers,
+    robot: Robot | None,
+    scale: float = 1.0,
+) -> tuple[np.ndarray, bool]:
+    """Encoder readings [rad] at ``q_true``, and whether one joint got a gross error.
+
+    Draws ``N(0, sigma_j)`` per joint, then a uniform for the outlier decision and, for an
+    outlier, the joint (among those that move the tip by at least OUTLIER_MIN_LEVER), the
+    sign and the offset in ``outliers.joint_offset`` [rad]. ``robot`` is needed for an
+    outlier only.
+    """
+    q = q_true + scale * np.asarray(sigmas) * rng.normal(size=len(q_true))
+    gross = bool(rng.uniform() < outliers.fraction)
+    if gross:
+        levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
+        candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
+        joint = candidates[rng.integers(len(candidates))]
+        q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*outliers.joint_offset)
+    return q, gross
+
+
+def camera_noise(
+    pixel: np.ndarray,
+    area: float,
+    sigma_pixel: float,
+    sigma_area: float,
+    rng: np.random.Generator,
+    *,
+    outliers: Outliers,
+    scale: float = 1.0,
+) -> tuple[np.ndarray, float, bool]:
+    """A camera reading's pixel [px] and area [px^2] with noise, and whether it is gross.
+
+    Draws ``N(0, sigma_pixel)`` for u and v, ``N(0, sigma_area)`` for the area, a uniform for
+    the outlier decision and, for an outlier, a direction and an offset in
+    ``outliers.pixel_offset`` [px].
+    """
+    pixel = np.asarray(pixel, float) + scale * sigma_pixel * rng.normal(size=2)
+    area = area + scale * sigma_area * rng.normal()
+    gross = bool(rng.uniform() < outliers.fraction)
+    if gross:
+        direction = rng.uniform(0, 2 * np.pi)
+        pixel = pixel + rng.uniform(*outliers.pixel_offset) * np.array(
+            [np.cos(direction), np.sin(direction)]
+        )
+    return pixel, float(area), gross
+
+
+def laser_noise(sigma: float, rng: np.random.Generator, *, scale: float = 1.0) -> np.ndarray:
+    """A laser reading's error [m] (3,): ``N(0, sigma)`` per axis."""
+    return scale * sigma * rng.normal(size=3)
 
 
 def _image_reading(config, camera: Camera, point_id, pixel, area, rng, images) -> CameraReading:
@@ -398,7 +461,7 @@ def _laser_readings(config, T_planned_actual, rng) -> list[LaserReading]:
             p_laser = T_planned_laser.transformTo(
                 T_planned_actual.transformFrom(np.asarray(reflector))
             )
-            p_laser = p_laser + config.noise_scale * setup.sigma * rng.normal(size=3)
+            p_laser = p_laser + laser_noise(setup.sigma, rng, scale=config.noise_scale)
             readings.append(
                 LaserReading("laser", tuple(reflector), tuple(float(c) for c in p_laser))
             )

@@ -10,7 +10,9 @@ covariance. Whitening is done once, here, for every model.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -67,6 +69,15 @@ class MeasurementModel(ABC):
         """The residual components in the sensor's own unit (``unit``), for statistics."""
         return self.residual(T_planned_actual)
 
+    @classmethod
+    def squared_unit_residuals(
+        cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+    ) -> np.ndarray:
+        """The squares of every :meth:`unit_residual` component of ``models`` (readings of
+        this class), flat: what residual statistics are made of. A sensor type whose
+        readings can be evaluated together overrides this with one vectorised call."""
+        return np.concatenate([np.square(m.unit_residual(T_planned_actual)) for m in models])
+
     def label(self) -> str:
         """What this reading is about, for messages (a grid id, a reflector)."""
         return f"measurements[{self.index}]"
@@ -76,9 +87,11 @@ class MeasurementModel(ABC):
 
         Computed once: a reading does not change, and point-based estimators ask often.
         """
-        if not hasattr(self, "_point_pair_cache"):
-            self._point_pair_cache = self._compute_point_pair()
-        return self._point_pair_cache
+        return self._point_pair
+
+    @cached_property
+    def _point_pair(self) -> PointPair | None:
+        return self._compute_point_pair()
 
     def _compute_point_pair(self) -> PointPair | None:
         return None
@@ -97,3 +110,14 @@ class MeasurementModel(ABC):
         """``J^T Sigma^-1 J`` (6x6), this reading's share of the Fisher information."""
         _, Jw = self.whitened(T_planned_actual)
         return Jw.T @ Jw
+
+
+def point_pair_residuals(
+    models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+) -> np.ndarray:
+    """``T p_actual - p_planned`` [m] (n, 3) of readings that are point pairs, vectorised."""
+    pairs = [m.point_pair() for m in models]
+    p_planned = np.array([p.p_planned for p in pairs])
+    p_actual = np.array([p.p_actual for p in pairs])
+    R = T_planned_actual.rotation().matrix()
+    return p_actual @ R.T + T_planned_actual.translation() - p_planned

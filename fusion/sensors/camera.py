@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import gtsam
@@ -237,11 +238,9 @@ class CameraMeasurement(MeasurementModel):
         """``[u, v, z]`` as measured [px, px, m]."""
         return self._measured
 
-    @property
+    @cached_property
     def _batch(self) -> CameraBatch:
-        if not hasattr(self, "_batch_of_one"):
-            self._batch_of_one = CameraBatch([self])
-        return self._batch_of_one
+        return CameraBatch([self])
 
     def predict(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """``[u, v, z]`` the camera would measure if the base error were T_planned_actual."""
@@ -263,6 +262,17 @@ class CameraMeasurement(MeasurementModel):
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The pixel residual [px] (the depth part is in m)."""
         return self.residual(T_planned_actual)[:2]
+
+    @classmethod
+    def squared_unit_residuals(
+        cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+    ) -> np.ndarray:
+        by_camera: dict[int, list[CameraMeasurement]] = {}
+        for m in models:
+            by_camera.setdefault(id(m.camera), []).append(m)
+        return np.concatenate(
+            [CameraBatch(ms).squared_unit_residuals(T_planned_actual) for ms in by_camera.values()]
+        )
 
     def label(self) -> str:
         return self.point_id or super().label()
@@ -336,6 +346,10 @@ class CameraBatch:
             p_camera, np.zeros(3), np.zeros(3), self.camera.K, self.camera.distortion
         )
         return image.reshape(-1, 2), J[:, 3:6].reshape(-1, 2, 3)
+
+    def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """Squared pixel residuals [px^2] of every reading, flat (residual statistics)."""
+        return np.square(self.residuals(T_planned_actual)[:, :2]).ravel()
 
     def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Predicted minus measured ``[u, v, z]``, shape (n, 3)."""

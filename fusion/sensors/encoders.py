@@ -24,7 +24,7 @@ import numpy as np
 
 from fusion.geometry import skew
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.base import MeasurementModel, PointPair, point_pair_residuals
 
 
 class EncoderMeasurement(MeasurementModel):
@@ -122,6 +122,13 @@ class EncoderMeasurement(MeasurementModel):
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The position residual [m] (the orientation part is in rad)."""
         return self.residual(T_planned_actual)[:3]
+
+    @classmethod
+    def squared_unit_residuals(
+        cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+    ) -> np.ndarray:
+        # The position residual is the point pair's, eq. (4): one call for all readings.
+        return np.square(point_pair_residuals(models, T_planned_actual)).ravel()
 
     def label(self) -> str:
         return self.point_id or super().label()

@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from fusion.geometry import skew
-from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.base import MeasurementModel, PointPair, point_pair_residuals
 
 
 class LaserMeasurement(MeasurementModel):
@@ -69,6 +69,15 @@ class LaserMeasurement(MeasurementModel):
 
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.sigma**2 * np.eye(3)
+
+    @classmethod
+    def squared_unit_residuals(
+        cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+    ) -> np.ndarray:
+        # The residual is the point pair's rotated into the laser frame: the same length,
+        # so each reading's squared norm is shared evenly by its three components.
+        squared_norms = np.sum(np.square(point_pair_residuals(models, T_planned_actual)), axis=1)
+        return np.repeat(squared_norms / 3, 3)
 
     def label(self) -> str:
         return f"reflector {[round(float(c), 4) for c in self.reflector_actual]}"
