@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fusion.control_newton import d_matrix
 from fusion.estimators.graph import graph
 from fusion.estimators.velocity_space import (
     calibrate_velocity_space,
@@ -19,7 +20,7 @@ from fusion.estimators.velocity_space import (
     velocity_space_problem,
 )
 from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
-from fusion.replan.control_space import d_matrix, plan_joint_path
+from fusion.replan.control_space import plan_joint_path
 from fusion.sensors import build_models, load_robot
 
 

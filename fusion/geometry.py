@@ -22,6 +22,11 @@ Pose3 = gtsam.Pose3
 Rot3 = gtsam.Rot3
 
 
+#: Tool pointing down (approach axis -z), its x axis toward the base, as in the Zebra
+#: ZERO's home pose: the orientation grid points are touched with and trajectories keep.
+R_TOOL_DOWN = gtsam.Rot3.Ry(np.pi)
+
+
 def rot_from_rpy_zyx(rpy_zyx: Sequence[float]) -> gtsam.Rot3:
     """Rotation ``Rz(phi) Ry(theta) Rx(psi)`` from ``[phi, theta, psi]`` [rad] (paper eq. 2)."""
     phi, theta, psi = (float(a) for a in rpy_zyx)

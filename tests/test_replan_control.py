@@ -20,12 +20,11 @@ from fusion.errors import JointLimitError
 from fusion.estimators.graph import graph
 from fusion.evaluation.synthesis import (
     PAPER_T_PLANNED_ACTUAL,
-    R_TOOL_DOWN,
     ZEBRA_ZERO_HOME,
     preset,
     simulate,
 )
-from fusion.geometry import adjoint_v_omega
+from fusion.geometry import R_TOOL_DOWN, adjoint_v_omega
 from fusion.replan.cartesian import (
     CartesianLaw,
     DampedInverse,

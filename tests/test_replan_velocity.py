@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fusion.control_newton import ControlSpaceProblem, d_matrix, solve
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.graph import graph
@@ -29,13 +30,7 @@ from fusion.estimators.velocity_space import (
     velocity_space_problem,
 )
 from fusion.evaluation.synthesis import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME, preset, simulate
-from fusion.replan.control_space import (
-    ControlSpaceProblem,
-    d_matrix,
-    joint_space_problem,
-    plan_joint_path,
-    solve,
-)
+from fusion.replan.control_space import joint_space_problem, plan_joint_path
 from fusion.sensors import build_models
 
 HOME = np.array(ZEBRA_ZERO_HOME)

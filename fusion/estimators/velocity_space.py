@@ -62,6 +62,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from fusion.control_newton import ControlSpaceProblem, ControlSpaceSolution, solve
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import (
     Estimate,
@@ -71,7 +72,6 @@ from fusion.estimators.base import (
     sensors_of,
 )
 from fusion.geometry import quaternion_wxyz_from_rot, rot_from_quaternion_wxyz, skew, skew_rows
-from fusion.replan.control_space import ControlSpaceProblem, ControlSpaceSolution, solve
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.encoders import EncoderMeasurement
 

@@ -37,7 +37,7 @@ from fusion.format.records import (
     Reading,
     RobotSpec,
 )
-from fusion.geometry import pose, pose_from_rpy_zyx, quaternion_wxyz_from_rot
+from fusion.geometry import R_TOOL_DOWN, pose, pose_from_rpy_zyx, quaternion_wxyz_from_rot
 from fusion.robot import Robot
 from fusion.sensors.camera import Camera
 
@@ -45,10 +45,6 @@ from fusion.sensors.camera import Camera
 PAPER_T_PLANNED_ACTUAL = PoseRecord.from_pose3(
     pose_from_rpy_zyx([-0.0118, -0.0577, 0.0026], [0.38, 0.0, 0.0])
 )
-
-#: Tool pointing down (approach axis -z), its x axis toward the base, as in the Zebra
-#: ZERO's home pose: the orientation grid points are touched with.
-R_TOOL_DOWN = gtsam.Rot3.Ry(np.pi)
 
 
 @dataclass(frozen=True)

@@ -35,10 +35,9 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from fusion.errors import FusionError
-from fusion.evaluation.synthesis import R_TOOL_DOWN
 from fusion.files import write_bytes_atomic
 from fusion.format.schema import QUATERNION_TOLERANCE
-from fusion.geometry import quaternion_wxyz_from_rot
+from fusion.geometry import R_TOOL_DOWN, quaternion_wxyz_from_rot
 from fusion.robot import Robot
 
 #: Paper §6: radius r0 [m] and angular rate w0 [rad/s] of the reference circle.
