@@ -109,12 +109,7 @@ def rotation_angle(R_a: gtsam.Rot3, R_b: gtsam.Rot3) -> float:
 def adjoint_v_omega(T: gtsam.Pose3) -> np.ndarray:
     """Adjoint of T acting on twists ordered ``[v, omega]`` (paper eq. 38, 43; Murray et al.).
 
-    ``[[R, [p]x R], [0, R]]``. GTSAM's ``AdjointMap`` uses ``[omega, v]``; the paper and
-    Pinocchio's Jacobians use ``[v, omega]``.
+    ``[[R, [p]x R], [0, R]]``: Pinocchio's ``SE3.action``. GTSAM's ``AdjointMap`` uses
+    ``[omega, v]``; the paper and Pinocchio's Jacobians use ``[v, omega]``.
     """
-    R = T.rotation().matrix()
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[:3, 3:] = skew(T.translation()) @ R
-    A[3:, 3:] = R
-    return A
+    return np.asarray(pose_to_pin(T).action)

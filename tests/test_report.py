@@ -321,3 +321,18 @@ def test_compare_without_trials_needs_no_truth_and_no_cluster(set_file, tmp_path
     assert results["sets"][0]["montecarlo"] is None
     assert results["sets"][0]["runs"][0]["estimator"] == "graph:gnc"
     assert "graph:gnc" in captured.out and "wrote" in captured.out
+
+
+def test_the_html_report_escapes_what_it_shows():
+    from fusion.report.render import FigureFile, Table, render_html, render_markdown
+
+    table = Table("t", "A <b> title", "a & b", ("x<y",), (("<script>alert(1)</script>",),))
+    figure = FigureFile("set1-a.png", 'fig "1"', "runtime", 0, b"\x89PNG")
+    doc = {"fusion_version": "x", "estimators": ["graph"], "sensor_subsets": ["all"]}
+    doc |= {"sets": [], "trials": 0}
+    page = render_html(doc, [table], [figure])
+    assert "<script>alert" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert "<th>x&lt;y</th>" in page and 'alt="fig &#34;1&#34;"' in page
+    assert "data:image/png;base64,iVBORw==" in page
+    markdown = render_markdown(doc, [table], [figure])
+    assert "| <script>alert(1)</script> |" in markdown and "![fig \"1\"](set1-a.png)" in markdown

@@ -61,6 +61,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fusion.control_newton import ControlSpaceProblem, ControlSpaceSolution, solve
 from fusion.errors import DegenerateGrid, UsageError
@@ -104,8 +105,7 @@ def _left(q: np.ndarray) -> np.ndarray:
 
 def _exp_quaternion(phi: np.ndarray) -> np.ndarray:
     """The quaternion of ``Exp(phi)`` continuous from identity: ``w = cos(|phi| / 2)``."""
-    q = quaternion_wxyz_from_rot(gtsam.Rot3.Expmap(phi))  # w >= 0
-    return -q if np.linalg.norm(phi) > np.pi else q
+    return Rotation.from_rotvec(phi).as_quat(scalar_first=True)  # not canonicalised
 
 
 # -- the grid in both frames ----------------------------------------------------------------

@@ -20,16 +20,18 @@ does not exist (a degenerate subset, a failed estimator).
 from __future__ import annotations
 
 import base64
-import html
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any
 
+import jinja2
 import numpy as np
 
 from fusion.errors import OutputError
+from fusion.files import write_bytes_atomic, write_json_atomic, write_text_atomic
 from fusion.report.comparison import Comparison
 from fusion.report.figures import (
     convergence_figure,
@@ -424,40 +426,39 @@ def _title(doc: dict[str, Any]) -> str:
     return "Estimator comparison" + (" and replanning" if doc.get("replanning") else "")
 
 
+@cache
+def _environment() -> jinja2.Environment:
+    """The report templates (``fusion/report/templates``); HTML is autoescaped."""
+    environment = jinja2.Environment(
+        loader=jinja2.PackageLoader("fusion.report", "templates"),
+        autoescape=jinja2.select_autoescape(enabled_extensions=("html.j2",)),
+        trim_blocks=True,
+        lstrip_blocks=True,
+        keep_trailing_newline=True,
+        undefined=jinja2.StrictUndefined,
+    )
+    environment.filters["base64"] = lambda data: base64.b64encode(data).decode("ascii")
+    environment.filters["markdown_table"] = markdown_table
+    return environment
+
+
+def _render(template: str, doc: dict[str, Any], tables, figures) -> str:
+    return (
+        _environment()
+        .get_template(template)
+        .render(
+            title=_title(doc),
+            description=_run_description(doc),
+            tables=tables,
+            figures=figures,
+            css=_CSS,
+        )
+    )
+
+
 def render_html(doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]) -> str:
-    """The self-contained HTML report."""
-    e = html.escape
-    parts = [
-        "<!DOCTYPE html>",
-        '<html lang="en">',
-        f'<head><meta charset="utf-8"><title>fusion: {e(_title(doc).lower())}</title>',
-        f"<style>{_CSS}</style></head>",
-        "<body>",
-        f"<h1>{e(_title(doc))}</h1>",
-        *(f'<p class="note">{e(line)}</p>' for line in _run_description(doc)),
-    ]
-    for table in tables:
-        parts += [
-            f'<h2 id="section-{e(table.id)}">{e(table.title)}</h2>',
-            f'<p class="note">{e(table.description)}</p>',
-            f'<table id="{e(table.id)}"><caption>{e(table.title)}</caption>',
-            "<thead><tr>" + "".join(f"<th>{e(c)}</th>" for c in table.columns) + "</tr></thead>",
-            "<tbody>",
-            *("<tr>" + "".join(f"<td>{e(c)}</td>" for c in row) + "</tr>" for row in table.rows),
-            "</tbody></table>",
-        ]
-    if figures:
-        parts.append('<h2 id="section-figures">Figures</h2>')
-    for figure in figures:
-        data = base64.b64encode(figure.png).decode("ascii")
-        parts += [
-            f'<figure id="figure-{e(figure.file.removesuffix(".png"))}">',
-            f'<img alt="{e(figure.title)}" src="data:image/png;base64,{data}">',
-            f"<figcaption>{e(figure.title)}</figcaption>",
-            "</figure>",
-        ]
-    parts += ["</body>", "</html>", ""]
-    return "\n".join(parts)
+    """The self-contained HTML report (template ``report.html.j2``)."""
+    return _render("report.html.j2", doc, tables, figures)
 
 
 def _md_cell(text: str) -> str:
@@ -477,15 +478,8 @@ def markdown_table(table: Table) -> str:
 def render_markdown(
     doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]
 ) -> str:
-    """The Markdown report; figures link to the PNG files next to it."""
-    lines = [f"# {_title(doc)}", "", *(f"{line}  " for line in _run_description(doc)), ""]
-    for table in tables:
-        lines += [f"## {table.title}", "", table.description, "", markdown_table(table), ""]
-    if figures:
-        lines += ["## Figures", ""]
-    for figure in figures:
-        lines += [f"![{figure.title}]({figure.file})", "", f"*{figure.title}*", ""]
-    return "\n".join(lines)
+    """The Markdown report (template ``report.md.j2``); figures link to the PNG files."""
+    return _render("report.md.j2", doc, tables, figures)
 
 
 def write_report(
@@ -506,8 +500,6 @@ def write_report(
         OutputError: ``directory`` is a file, a report file would replace one of
             ``protected`` (the input sets), or a file cannot be written.
     """
-    from fusion.files import write_bytes_atomic, write_json_atomic
-
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
         raise OutputError(
@@ -536,8 +528,8 @@ def write_report(
     for figure in figures:
         write_bytes_atomic(figure.png, directory / figure.file)
     write_json_atomic(doc, directory / "results.json")
-    write_bytes_atomic(render_markdown(doc, tables, figures).encode(), directory / "report.md")
-    write_bytes_atomic(render_html(doc, tables, figures).encode(), directory / "report.html")
+    write_text_atomic(render_markdown(doc, tables, figures), directory / "report.md")
+    write_text_atomic(render_html(doc, tables, figures), directory / "report.html")
     return targets
 
 
