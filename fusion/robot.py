@@ -183,9 +183,21 @@ class Robot:
             if err_norm <= tol:
                 break
             damping = 1e-6 + 1e-3 * min(err_norm, 1.0)
-            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), err)
+            dq = _damped_step(J, err, damping)
+            # A joint held at its limit while the step pushes it out would be clipped back
+            # every iteration, and the others would creep: step with the free joints only.
+            blocked = ~self._full_turn & (
+                ((q <= self.lower) & (dq < 0)) | ((q >= self.upper) & (dq > 0))
+            )
+            if blocked.any():
+                dq = _damped_step(np.where(blocked, 0.0, J), err, damping)
             q = self._into_limits(q + dq)
         return q, err_norm
+
+
+def _damped_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
+    """The damped least-squares step ``J^T (J J^T + d^2 I)^-1 err``."""
+    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(J.shape[0]), err)
 
 
 def _describe_target(target) -> list[float]:
