@@ -11,6 +11,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
 from fusion.data import models_dir
+from fusion.evaluation.synthesis import SimulatedSet, preset, simulate
 from fusion.robot import Robot
 
 settings.register_profile(
@@ -54,3 +55,18 @@ def rotations():
 def poses(max_translation: float = 1.0):
     translations = st.tuples(*[st.floats(-max_translation, max_translation)] * 3).map(np.array)
     return st.builds(lambda R, t: gtsam.Pose3(R, t), rotations(), translations)
+
+
+# -- the paper presets, simulated once per session ----------------------------------------
+
+
+@pytest.fixture(scope="session")
+def paper_experiment() -> SimulatedSet:
+    """``simulate(preset("paper-experiment"))``: the §6.1 experiment (seed 2024, noisy)."""
+    return simulate(preset("paper-experiment"))
+
+
+@pytest.fixture(scope="session")
+def paper_simulation() -> SimulatedSet:
+    """``simulate(preset("paper-simulation"))``: the §6.2 N = 18 grid, noise-free."""
+    return simulate(preset("paper-simulation"))

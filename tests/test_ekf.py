@@ -10,7 +10,6 @@ from __future__ import annotations
 import functools
 from dataclasses import replace
 
-import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -23,6 +22,7 @@ from fusion.evaluation.synthesis import Outliers, preset, simulate
 from fusion.format.records import PoseRecord
 from fusion.geometry import local, retract
 from fusion.sensors import build_models
+from tests.poses import pose_difference
 
 #: Monte Carlo seeds (the acceptance runs over >= 200).
 SEEDS = 200
@@ -38,10 +38,6 @@ def models_of(name: str = "paper-experiment", **changes):
 @pytest.fixture(scope="module")
 def experiment():
     return models_of()
-
-
-def pose_difference(T_a: gtsam.Pose3, T_b: gtsam.Pose3) -> float:
-    return float(np.abs(local(T_a, T_b)).max())
 
 
 def relative_difference(A: np.ndarray, B: np.ndarray) -> float:

@@ -58,7 +58,7 @@ def scara_config(**changes) -> SimulationConfig:
 
 NOISE_FREE = {
     "zebra-experiment": lambda: simulate(replace(preset("paper-experiment"), noise_scale=0.0)),
-    "zebra-simulation-orientations": lambda: simulate(preset("paper-simulation")),
+    "zebra-simulation-orientations": "paper_simulation",  # the session fixture
     "scara6": lambda: simulate(scara_config(noise_scale=0.0), base_dir=DATA),
     "scara6-orientations": lambda: simulate(
         scara_config(noise_scale=0.0, grid=replace(scara_config().grid, orientations=True)),
@@ -72,8 +72,10 @@ def tangent_error(T_est: gtsam.Pose3, T_true: gtsam.Pose3) -> np.ndarray:
 
 
 @pytest.mark.parametrize("scenario", NOISE_FREE)
-def test_every_estimator_recovers_noise_free_truth_and_they_agree(scenario):
-    cs = NOISE_FREE[scenario]().calibration_set
+def test_every_estimator_recovers_noise_free_truth_and_they_agree(scenario, request):
+    make = NOISE_FREE[scenario]
+    simulated = request.getfixturevalue(make) if isinstance(make, str) else make()
+    cs = simulated.calibration_set
     models = build_models(cs)
     T_true = cs.truth.pose3()
     estimates = {name: fn(models) for name, fn in ESTIMATORS.items()}
@@ -222,15 +224,15 @@ def test_too_few_points_is_a_named_error():
         closed_form(build_models(simulate(config).calibration_set))
 
 
-def test_graph_history_starts_at_the_closed_form_and_ends_at_the_estimate():
-    models = build_models(simulate(preset("paper-experiment")).calibration_set)
+def test_graph_history_starts_at_the_closed_form_and_ends_at_the_estimate(paper_experiment):
+    models = build_models(paper_experiment.calibration_set)
     estimate = graph(models)
     assert estimate.history[0].equals(closed_form(models).T_planned_actual, 1e-12)
     assert estimate.history[-1].equals(estimate.T_planned_actual, 1e-15)
 
 
-def test_reported_residuals_match_the_models():
-    cs = simulate(preset("paper-experiment")).calibration_set
+def test_reported_residuals_match_the_models(paper_experiment):
+    cs = paper_experiment.calibration_set
     models = build_models(cs)
     estimate = graph(models)
     T = estimate.T_planned_actual

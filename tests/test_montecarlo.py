@@ -29,9 +29,9 @@ GRAPH_ALL = (EstimatorSpec("graph"), SensorSubset())
 
 
 @pytest.fixture(scope="module")
-def recorded():
+def recorded(paper_experiment):
     """The paper experiment as recorded (noisy), with its truth."""
-    return simulate(preset("paper-experiment")).calibration_set
+    return paper_experiment.calibration_set
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +58,8 @@ def test_noise_free_set_is_the_noise_free_simulation(clean):
         np.testing.assert_allclose(model.residual(T_true), 0.0, atol=1e-9)
 
 
-def test_noise_free_set_with_grid_orientations_touches_the_pose():
-    cs = simulate(preset("paper-simulation")).calibration_set  # noise-free, with orientations
+def test_noise_free_set_with_grid_orientations_touches_the_pose(paper_simulation):
+    cs = paper_simulation.calibration_set  # noise-free, with orientations
     clean = noise_free_set(cs)
     for ours, theirs in zip(clean.measurements, cs.measurements, strict=True):
         if isinstance(ours, EncoderReading):  # a full pose fixes the joints (away from limits)

@@ -36,6 +36,7 @@ from fusion.sensors import build_models
 from fusion.sensors.laser import LaserMeasurement
 from tests.conftest import unit_vectors
 from tests.jacobians import assert_jacobian_close, numerical_jacobian
+from tests.poses import pose_difference
 
 BETA = 0.75
 DEG = np.pi / 180
@@ -50,15 +51,10 @@ def pose_of(x: np.ndarray) -> gtsam.Pose3:
     return pose_from_rpy_zyx(x[:3], x[3:])
 
 
-def pose_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3) -> float:
-    """Largest tangent component [rad or m] of ``Log(T_a^-1 T_b)``."""
-    return float(np.abs(gtsam.Pose3.Logmap(T_a.between(T_b))).max())
-
-
 @pytest.fixture(scope="module")
-def noisy_models():
+def noisy_models(paper_experiment):
     """The paper-experiment preset as shipped (seed 2024): 112 readings, 112 pairs."""
-    return build_models(simulate(preset("paper-experiment")).calibration_set)
+    return build_models(paper_experiment.calibration_set)
 
 
 @pytest.fixture(scope="module")
@@ -133,14 +129,14 @@ def test_noise_free_presets_recover_the_truth_and_agree_with_the_closed_form(nam
     T_true = cs.truth.pose3()
     tight = newton(models, tol=1e-12)
     assert tight.converged
-    assert pose_error(tight.T_planned_actual, T_true) <= 1e-9
-    assert pose_error(tight.T_planned_actual, closed_form(models).T_planned_actual) <= 1e-9
+    assert pose_difference(tight.T_planned_actual, T_true) <= 1e-9
+    assert pose_difference(tight.T_planned_actual, closed_form(models).T_planned_actual) <= 1e-9
     # The default tol stops while beta = 0.75 still leaves (1 - beta) / beta of the last
     # step: ~1e-7 here (measured 9.8e-8), not 1e-9.
     default = newton(models)
     stop_precision = (1 - BETA) / BETA * 1e-6 * np.linalg.norm(x_of(T_true))
     assert default.converged and default.iterations == 11
-    assert 1e-9 < pose_error(default.T_planned_actual, T_true) <= 1.5 * stop_precision
+    assert 1e-9 < pose_difference(default.T_planned_actual, T_true) <= 1.5 * stop_precision
 
 
 # --- convergence on the noisy paper experiment -------------------------------------------
@@ -188,13 +184,16 @@ def test_the_estimate_records_the_iterates_and_the_unweighted_optimum(noisy_mode
     estimate = newton(noisy_models)
     assert estimate.estimator == "newton" and estimate.converged
     assert len(estimate.history) == estimate.iterations + 1
-    assert pose_error(estimate.history[0], gtsam.Pose3()) == 0.0
+    assert pose_difference(estimate.history[0], gtsam.Pose3()) == 0.0
     assert estimate.history[-1].equals(estimate.T_planned_actual, 0.0)
-    assert pose_error(estimate.T_planned_actual, pose_of(x_star)) <= 1e-6
+    assert pose_difference(estimate.T_planned_actual, pose_of(x_star)) <= 1e-6
     assert set(estimate.residuals) == {"encoders", "camera", "laser"}
     assert estimate.sensors == ("encoders", "camera", "laser")
     # Unweighted, so not the weighted closed form: they differ by far more than 1e-6.
-    assert pose_error(estimate.T_planned_actual, closed_form(noisy_models).T_planned_actual) > 1e-5
+    assert (
+        pose_difference(estimate.T_planned_actual, closed_form(noisy_models).T_planned_actual)
+        > 1e-5
+    )
 
 
 def test_max_iterations_reached_is_not_converged(noisy_models):
@@ -205,8 +204,8 @@ def test_max_iterations_reached_is_not_converged(noisy_models):
 def test_a_pose_initial_guess_is_the_first_iterate(noisy_models, x_star):
     start = closed_form(noisy_models).T_planned_actual
     estimate = newton(noisy_models, x0=start, tol=1e-10)
-    assert pose_error(estimate.history[0], start) <= 1e-12
-    assert pose_error(estimate.T_planned_actual, pose_of(x_star)) <= 1e-9
+    assert pose_difference(estimate.history[0], start) <= 1e-12
+    assert pose_difference(estimate.T_planned_actual, pose_of(x_star)) <= 1e-9
 
 
 def test_the_covariance_is_the_spread_of_the_estimates_over_noise_draws():
@@ -252,11 +251,11 @@ def test_lm_finds_the_closed_form_where_newton_wanders_on_a_nearly_collinear_gri
     reference = closed_form(models).T_planned_actual
     lm = newton(models, method="lm", tol=1e-12, max_iterations=400)
     assert lm.converged
-    assert pose_error(lm.T_planned_actual, reference) <= 1e-6
+    assert pose_difference(lm.T_planned_actual, reference) <= 1e-6
     for beta in (0.75, 1.0):
         wandering = newton(models, beta=beta, tol=1e-12, max_iterations=300)
         assert not wandering.converged
-        assert pose_error(wandering.T_planned_actual, reference) > 0.1
+        assert pose_difference(wandering.T_planned_actual, reference) > 0.1
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -266,7 +265,7 @@ def test_newton_is_not_worse_than_lm_while_the_lateral_spread_exceeds_the_noise(
     for kwargs in ({"beta": 0.75}, {"beta": 1.0}, {"method": "lm"}):
         estimate = newton(models, tol=1e-12, max_iterations=200, **kwargs)
         assert estimate.converged
-        assert pose_error(estimate.T_planned_actual, reference) <= 1e-6
+        assert pose_difference(estimate.T_planned_actual, reference) <= 1e-6
 
 
 # --- the basin of Newton from identity ---------------------------------------------------
@@ -320,7 +319,7 @@ def basin_fractions(p_actual, misplacements, **kwargs) -> dict[tuple[int, int], 
     for T in misplacements:
         angle = rotation_angle(gtsam.Rot3(), T.rotation()) / DEG
         run = iterate(planned_for(T, p_actual), p_actual, np.zeros(6), **kwargs)
-        ok = run.converged and pose_error(pose_of(run.x), T) <= 1e-6
+        ok = run.converged and pose_difference(pose_of(run.x), T) <= 1e-6
         found[BINS[min(int(angle // 30), 5)]].append(ok)
     return {b: (len(v), float(np.mean(v))) for b, v in found.items()}
 
@@ -338,7 +337,7 @@ def test_with_the_default_tol_the_error_left_is_the_stop_precision(actual_points
     for T in random_misplacements(300, seed=3):
         run = iterate(planned_for(T, actual_points), actual_points, np.zeros(6))
         bound = (1 - BETA) / BETA * 1e-6 * np.linalg.norm(x_of(T))
-        assert run.converged and pose_error(pose_of(run.x), T) <= 2 * bound
+        assert run.converged and pose_difference(pose_of(run.x), T) <= 2 * bound
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
@@ -355,7 +354,7 @@ def test_a_half_turn_about_a_principal_axis_stops_undamped_newton_at_a_saddle(ac
     # rounding error grows along the unstable direction until they leave it.
     for kwargs in ({"beta": BETA, "max_iterations": 200}, {"method": "lm"}):
         run = iterate(p_planned, actual_points, np.zeros(6), tol=1e-12, **kwargs)
-        assert run.converged and pose_error(pose_of(run.x), T) <= 1e-6
+        assert run.converged and pose_difference(pose_of(run.x), T) <= 1e-6
 
 
 @pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
@@ -365,7 +364,7 @@ def test_a_truth_at_gimbal_lock_makes_newton_raise_and_lm_recover(actual_points,
     with pytest.raises(DegenerateGrid, match="gimbal lock"):
         iterate(p_planned, actual_points, np.zeros(6), tol=1e-12)
     run = iterate(p_planned, actual_points, np.zeros(6), tol=1e-12, method="lm")
-    assert run.converged and pose_error(pose_of(run.x), T) <= 1e-9
+    assert run.converged and pose_difference(pose_of(run.x), T) <= 1e-9
 
 
 @settings(max_examples=8, deadline=None)
@@ -379,7 +378,7 @@ def test_newton_recovers_noise_free_misplacements_within_60_deg(axis, angle, tra
     models = build_models(simulate(misplaced_config(T)).calibration_set)
     estimate = newton(models, tol=1e-12)
     assert estimate.converged and estimate.iterations <= 25
-    assert pose_error(estimate.T_planned_actual, T) <= 1e-9
+    assert pose_difference(estimate.T_planned_actual, T) <= 1e-9
 
 
 # --- degenerate grids and bad options ----------------------------------------------------

@@ -18,6 +18,7 @@ from scipy.stats import chi2
 
 from fusion.errors import JointLimitError
 from fusion.estimators.graph import graph
+from fusion.estimators.velocity_space import calibrate_velocity_space, encoder_models
 from fusion.evaluation.synthesis import (
     PAPER_T_PLANNED_ACTUAL,
     ZEBRA_ZERO_HOME,
@@ -421,11 +422,9 @@ def test_velocity_space_control_catches_up_by_the_horizon(zebra):
     assert run.max_position_error_after(5.0) <= 1e-4
 
 
-def test_velocity_space_control_with_the_real_calibration(zebra):
-    velocity_space = pytest.importorskip("fusion.estimators.velocity_space")
-    cs = simulate(preset("paper-simulation")).calibration_set
-    encoders = velocity_space.encoder_models(build_models(cs))
-    calibration = velocity_space.calibrate_velocity_space(encoders)
+def test_velocity_space_control_with_the_real_calibration(zebra, paper_simulation):
+    cs = paper_simulation.calibration_set
+    calibration = calibrate_velocity_space(encoder_models(build_models(cs)))
     T_true = cs.truth.pose3()
     run = simulate_replan(
         zebra, CircleTrajectory(duration=6.0), VelocitySpaceLaw(calibration), T_true, q_guess=HOME

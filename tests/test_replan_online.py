@@ -20,7 +20,7 @@ from fusion.cli import main
 from fusion.errors import UsageError
 from fusion.estimators.ekf import ekf
 from fusion.estimators.online import OnlineCalibrator
-from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
+from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME
 from fusion.format import reading_to_dict, write_calibration_set
 from fusion.replan.blend import (
     EstimateSchedule,
@@ -34,14 +34,15 @@ from fusion.replan.simulation import simulate_replan
 from fusion.replan.trajectories import CIRCLE_CENTRE, CircleTrajectory
 from fusion.sensors import build_models, load_robot
 from fusion.tools.replan import replan_job
+from tests.poses import pose_difference
 
 STREAM_SECONDS = 4.0  # the readings arrive over the first 4 s of the 20 s circle
 R0, W0 = 0.075, np.pi / 5  # paper §6
 
 
 @pytest.fixture(scope="module")
-def cs():
-    return simulate(preset("paper-experiment")).calibration_set
+def cs(paper_experiment):
+    return paper_experiment.calibration_set
 
 
 @pytest.fixture(scope="module")
@@ -85,10 +86,6 @@ def circle() -> CircleTrajectory:
 def paper_circle(t: float) -> np.ndarray:
     """Paper §6 written out: c + [r0 sin(w0 t), 0, r0 cos(w0 t)]."""
     return np.asarray(CIRCLE_CENTRE) + R0 * np.array([np.sin(W0 * t), 0.0, np.cos(W0 * t)])
-
-
-def pose_difference(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
-    return float(np.abs(gtsam.Pose3.Logmap(a.between(b))).max())
 
 
 def max_rate_step(run) -> float:

@@ -32,15 +32,9 @@ from fusion.estimators.velocity_space import (
 from fusion.evaluation.synthesis import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME, preset, simulate
 from fusion.replan.control_space import joint_space_problem, plan_joint_path
 from fusion.sensors import build_models
+from tests.poses import pose_distance
 
 HOME = np.array(ZEBRA_ZERO_HOME)
-
-
-def pose_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3) -> tuple[float, float]:
-    """Translation [m] and rotation [rad] distance between two poses."""
-    dp = float(np.linalg.norm(np.asarray(T_a.translation()) - np.asarray(T_b.translation())))
-    dR = float(np.linalg.norm(gtsam.Rot3.Logmap(T_a.rotation().between(T_b.rotation()))))
-    return dp, dR
 
 
 def assert_never_increases(history: np.ndarray) -> None:
@@ -72,7 +66,7 @@ def check_plan(robot, q_target: np.ndarray, horizon: float = 1.0, M: int = 10) -
     # Independent: integrate theta_dot = u ourselves, then forward kinematics.
     theta_T = HOME + (horizon / M) * solution.u.sum(axis=0)
     np.testing.assert_allclose(solution.x[-1], theta_T, atol=1e-12)
-    dp, dR = pose_error(robot.T_actual_tip(theta_T), T_target)
+    dp, dR = pose_distance(robot.T_actual_tip(theta_T), T_target)
     assert dp <= 1e-8 and dR <= 1e-8
 
 
@@ -153,8 +147,8 @@ def test_line_search_never_accepts_an_increase():
 
 
 @pytest.fixture(scope="module")
-def paper_models():
-    cs = simulate(preset("paper-simulation")).calibration_set
+def paper_models(paper_simulation):
+    cs = paper_simulation.calibration_set
     return build_models(cs)
 
 
@@ -174,9 +168,9 @@ def test_recovers_the_truth_and_agrees_with_the_graph(paper_models, encoders, ca
     assert_never_increases(calibration.eps_history)
     assert calibration.eps_history[-1] <= 1e-12
     truth = PAPER_T_PLANNED_ACTUAL.pose3()
-    assert max(pose_error(calibration.T_planned_actual, truth)) <= 1e-6
+    assert max(pose_distance(calibration.T_planned_actual, truth)) <= 1e-6
     T_graph = graph(paper_models).T_planned_actual
-    assert max(pose_error(calibration.T_planned_actual, T_graph)) <= 1e-6
+    assert max(pose_distance(calibration.T_planned_actual, T_graph)) <= 1e-6
 
 
 def test_the_motion_carries_the_actual_grid_onto_the_planned_grid(encoders, calibration):
@@ -193,9 +187,9 @@ def test_the_motion_carries_the_actual_grid_onto_the_planned_grid(encoders, cali
 
 def test_transform_at_the_horizon_is_the_estimate(calibration):
     T = calibration.T_planned_actual
-    assert max(pose_error(calibration.transform_at(calibration.horizon), T)) == 0.0
-    assert max(pose_error(calibration.transform_at(7.0), T)) == 0.0
-    assert max(pose_error(calibration.transform_at(0.0), gtsam.Pose3())) == 0.0
+    assert max(pose_distance(calibration.transform_at(calibration.horizon), T)) == 0.0
+    assert max(pose_distance(calibration.transform_at(7.0), T)) == 0.0
+    assert max(pose_distance(calibration.transform_at(0.0), gtsam.Pose3())) == 0.0
     np.testing.assert_array_equal(calibration.twist_at(calibration.horizon), np.zeros(6))
     np.testing.assert_array_equal(calibration.twist_at(9.0), np.zeros(6))
     assert calibration.twists.shape == (50, 6) and calibration.horizon == 5.0
@@ -265,7 +259,7 @@ def test_a_quaternion_of_the_other_sign_gives_the_same_answer(encoders, calibrat
     ):
         other = calibrate_velocity_space(changed)
         assert other.converged
-        assert max(pose_error(other.T_planned_actual, calibration.T_planned_actual)) <= 1e-12
+        assert max(pose_distance(other.T_planned_actual, calibration.T_planned_actual)) <= 1e-12
 
 
 def test_consistent_signs_agree_on_the_implied_rotation():
@@ -301,7 +295,7 @@ def test_pose_lists_give_the_same_answer(encoders, calibration):
     planned = [gtsam.Pose3(m.R_planned_grid, m.p_planned_grid) for m in encoders]
     actual = [gtsam.Pose3(m.R_actual_tip, m.p_actual_tip) for m in encoders]
     other = calibrate_velocity_space((planned, actual), horizon=5.0, M=50)
-    assert max(pose_error(other.T_planned_actual, calibration.T_planned_actual)) <= 1e-12
+    assert max(pose_distance(other.T_planned_actual, calibration.T_planned_actual)) <= 1e-12
 
 
 def kabsch(p_actual: np.ndarray, p_planned: np.ndarray) -> gtsam.Pose3:
@@ -313,22 +307,22 @@ def kabsch(p_actual: np.ndarray, p_planned: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3(R), cp - R @ ca)
 
 
-def test_noisy_positions_give_the_least_squares_fit():
+def test_noisy_positions_give_the_least_squares_fit(paper_experiment):
     # paper-experiment: N = 50 points without orientation, noisy encoders.
-    models = encoder_models(build_models(simulate(preset("paper-experiment")).calibration_set))
+    models = encoder_models(build_models(paper_experiment.calibration_set))
     result = calibrate_velocity_space(models)
     assert result.converged and result.eps_history[-1] > 1e-5  # inconsistent data
     assert_never_increases(result.eps_history)
     grid = grid_poses(models)
     T_fit = kabsch(grid.p_actual, grid.p_planned)
-    assert max(pose_error(result.T_planned_actual, T_fit)) <= 1e-9
+    assert max(pose_distance(result.T_planned_actual, T_fit)) <= 1e-9
 
 
 def test_estimate_conversion(paper_models, encoders):
     estimate = velocity_space(paper_models)
     assert estimate.estimator == "velocity-space" and estimate.sensors == ("encoders",)
     truth = PAPER_T_PLANNED_ACTUAL.pose3()
-    assert max(pose_error(estimate.T_planned_actual, truth)) <= 1e-6
+    assert max(pose_distance(estimate.T_planned_actual, truth)) <= 1e-6
     expected = covariance_from_information(
         fisher_information(encoders, estimate.T_planned_actual), encoders
     )

@@ -200,8 +200,8 @@ def test_a_degenerate_subset_is_reported_not_raised(report):
 
 
 @pytest.fixture(scope="module")
-def paper_set():
-    return simulate(preset("paper-experiment")).calibration_set
+def paper_set(paper_experiment):
+    return paper_experiment.calibration_set
 
 
 def test_graph_is_efficient_at_200_trials_on_the_paper_preset(paper_set):
@@ -257,9 +257,9 @@ def test_nees_verdict_on_drawn_chi_square_samples():
 
 
 @pytest.fixture(scope="module")
-def set_file(tmp_path_factory) -> Path:
+def set_file(tmp_path_factory, paper_experiment) -> Path:
     folder = tmp_path_factory.mktemp("bad-input")
-    return write_simulated_set(simulate(preset("paper-experiment")), folder / "set.json")
+    return write_simulated_set(paper_experiment, folder / "set.json")
 
 
 @pytest.mark.parametrize(
@@ -335,4 +335,4 @@ def test_the_html_report_escapes_what_it_shows():
     assert "<th>x&lt;y</th>" in page and 'alt="fig &#34;1&#34;"' in page
     assert "data:image/png;base64,iVBORw==" in page
     markdown = render_markdown(doc, [table], [figure])
-    assert "| <script>alert(1)</script> |" in markdown and "![fig \"1\"](set1-a.png)" in markdown
+    assert "| <script>alert(1)</script> |" in markdown and '![fig "1"](set1-a.png)' in markdown

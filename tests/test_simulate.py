@@ -37,8 +37,8 @@ def test_a_seed_gives_the_same_set_and_another_seed_another():
     assert simulate(replace(config, seed=config.seed + 1)).calibration_set != a
 
 
-def test_paper_experiment_preset_matches_the_paper():
-    cs = simulate(preset("paper-experiment")).calibration_set
+def test_paper_experiment_preset_matches_the_paper(paper_experiment):
+    cs = paper_experiment.calibration_set
     assert len(cs.grid) == 50
     assert set(cs.sensors) == {"encoders", "camera", "laser"}
     T = cs.truth.pose3()
@@ -46,8 +46,10 @@ def test_paper_experiment_preset_matches_the_paper():
     np.testing.assert_allclose(T.rotation().ypr(), [0.38, 0, 0], atol=1e-15)
 
 
-def test_paper_simulation_preset_is_the_n18_grid_with_orientations_and_no_noise():
-    cs = simulate(preset("paper-simulation")).calibration_set
+def test_paper_simulation_preset_is_the_n18_grid_with_orientations_and_no_noise(
+    paper_simulation,
+):
+    cs = paper_simulation.calibration_set
     assert len(cs.grid) == 18
     assert all(p.orientation_wxyz is not None for p in cs.grid)
     assert len({p.position[2] for p in cs.grid}) == 2  # two levels

@@ -11,7 +11,6 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import gtsam
 import numpy as np
 import pytest
 
@@ -20,6 +19,7 @@ from fusion.estimators.ekf import ekf
 from fusion.estimators.online import OnlineCalibrator
 from fusion.format import read_calibration_result, read_calibration_set, reading_to_dict
 from fusion.sensors import build_models
+from tests.poses import pose_difference
 
 DATASET = Path(__file__).resolve().parents[1] / "datasets" / "paper-experiment.json"
 
@@ -32,10 +32,6 @@ def cs():
 @pytest.fixture(scope="module")
 def lines(cs):
     return [json.dumps({**reading_to_dict(r), "t": 0.5 * i}) for i, r in enumerate(cs.measurements)]
-
-
-def pose_difference(a: gtsam.Pose3, b: gtsam.Pose3) -> float:
-    return float(np.abs(gtsam.Pose3.Logmap(a.between(b))).max())
 
 
 def fusion_command() -> list[str]:

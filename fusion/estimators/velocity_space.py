@@ -61,7 +61,6 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from fusion.control_newton import ControlSpaceProblem, ControlSpaceSolution, solve
 from fusion.errors import DegenerateGrid, UsageError
@@ -104,8 +103,13 @@ def _left(q: np.ndarray) -> np.ndarray:
 
 
 def _exp_quaternion(phi: np.ndarray) -> np.ndarray:
-    """The quaternion of ``Exp(phi)`` continuous from identity: ``w = cos(|phi| / 2)``."""
-    return Rotation.from_rotvec(phi).as_quat(scalar_first=True)  # not canonicalised
+    """The quaternion of ``Exp(phi)`` continuous from identity: ``w = cos(|phi| / 2)``.
+
+    (scipy's ``Rotation.from_rotvec(phi).as_quat(scalar_first=True)`` is the same maths at
+    ten times the cost per call, and this runs once per interval of every rollout.)
+    """
+    q = quaternion_wxyz_from_rot(gtsam.Rot3.Expmap(phi))  # w >= 0
+    return -q if np.linalg.norm(phi) > np.pi else q
 
 
 # -- the grid in both frames ----------------------------------------------------------------
