@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from fusion.errors import FusionError, OutputError
+from fusion.errors import FusionError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.replan import Method
@@ -124,18 +124,9 @@ def stream(
     rpy_zyx [rad] and the covariance diagonal over [omega, v]. A bad line gives one error
     line on stderr and changes nothing. At end of input the result is written to -o.
     """
-    from fusion.estimators.online import OnlineCalibrator
-    from fusion.format import read_calibration_set, write_calibration_result
-    from fusion.tools.stream import run_stream
+    from fusion.tools.stream import stream_set
 
-    cs = read_calibration_set(set_path)
-    if state is not None and state.exists():
-        calibrator = OnlineCalibrator.load(state, cs)
-    else:
-        calibrator = OnlineCalibrator(cs, gate_probability=gate)
-    estimate = run_stream(calibrator, sys.stdin, sys.stdout, sys.stderr, state=state)
-    if output is not None:
-        write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
+    stream_set(set_path, sys.stdin, sys.stdout, sys.stderr, state=state, gate=gate, output=output)
 
 
 @app.command()
@@ -364,39 +355,22 @@ def compare(
     and efficiency per axis, mean NEES with a chi-square verdict and failures. The
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
-    from fusion.evaluation.synthesis import Outliers
-    from fusion.format import read_calibration_set
-    from fusion.report import (
-        compare_sets,
-        parse_estimators,
-        parse_subsets,
-        text_summary,
-        write_report,
-    )
+    from fusion.report import text_summary
+    from fusion.tools.compare import compare_files
 
-    if report.exists() and not report.is_dir():
-        raise OutputError(
-            "the report folder is a file",
-            path="--report",
-            value=str(report),
-            expected="a folder (created if missing)",
-        )
-    specs = parse_estimators(estimators)
-    subsets = parse_subsets(sensors)
-    calibration_sets = [read_calibration_set(path) for path in sets]
-    comparison = compare_sets(
-        calibration_sets,
-        estimators=specs,
-        subsets=subsets,
+    comparison, written = compare_files(
+        sets,
+        report,
+        estimators=estimators,
+        sensors=sensors,
         trials=trials,
         seed=seed,
         scheduler=scheduler,
         serial=serial,
-        outliers=Outliers(outliers) if outliers else None,
+        outliers=outliers,
         progress=progress,
     )
     typer.echo(text_summary(comparison))
-    written = write_report(comparison, report, protected=sets)
     typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
 
 

@@ -2,14 +2,13 @@
 
 ``fusion compare`` (and :func:`compare_sets` + :func:`write_report`) estimates each
 calibration set with every estimator on every sensor subset, optionally runs a Monte
-Carlo campaign around the set's truth (:mod:`fusion.evaluation.montecarlo`, serial or on
-dask.distributed) and writes ``report.html`` (self-contained), ``report.md``,
+Carlo campaign around the set's truth (:mod:`fusion.evaluation.montecarlo`: noise re-draw,
+campaigns, CRLB, NEES, serial or on dask.distributed; the estimator specs and sensor subsets
+are :mod:`fusion.estimators.registry`'s) and writes ``report.html`` (self-contained), ``report.md``,
 ``results.json`` and the figures (PNG) into one folder (:mod:`fusion.report.render`).
 ``fusion demo`` adds replanned runs to the same report (:mod:`fusion.report.replanning`).
 
-Modules: :mod:`~fusion.estimators.registry` (estimator specs, sensor subsets),
-:mod:`~fusion.report.comparison` (the runs and the results document),
-:mod:`~fusion.evaluation.montecarlo` (noise re-draw, campaigns, CRLB, NEES),
+Modules: :mod:`~fusion.report.comparison` (the runs and the results document),
 :mod:`~fusion.report.figures` (matplotlib, Agg), :mod:`~fusion.report.render`
 (tables, HTML, Markdown, files), :mod:`~fusion.report.replanning` (replanned runs as
 entries and figures).
@@ -100,16 +99,6 @@ The Monte Carlo statistics are over the successful trials (no exception, converg
 except the run times depends only on the sets, the options and the seed.
 """
 
-from fusion.estimators.registry import EstimatorSpec, SensorSubset, parse_estimators, parse_subsets
-from fusion.evaluation.montecarlo import (
-    Campaign,
-    nees_interval,
-    nees_verdict,
-    noise_free_set,
-    redraw_noise,
-    run_campaign,
-    trial_runner,
-)
 from fusion.report.comparison import Comparison, compare_sets
 from fusion.report.render import (
     build_figures,
@@ -121,24 +110,13 @@ from fusion.report.render import (
 from fusion.report.replanning import replanning_entry, replanning_figures
 
 __all__ = [
-    "Campaign",
     "Comparison",
-    "EstimatorSpec",
-    "SensorSubset",
     "build_figures",
     "build_tables",
     "compare_sets",
     "markdown_table",
-    "nees_interval",
-    "nees_verdict",
-    "noise_free_set",
-    "parse_estimators",
-    "parse_subsets",
-    "redraw_noise",
     "replanning_entry",
     "replanning_figures",
-    "run_campaign",
     "text_summary",
-    "trial_runner",
     "write_report",
 ]

@@ -115,16 +115,10 @@ def run_demo(
         UsageError: ``trials`` or ``seed`` below 0.
     """
     from fusion.data import datasets_dir
+    from fusion.estimators.registry import parse_estimators, parse_subsets
     from fusion.estimators.velocity_space import HORIZON
     from fusion.format import read_calibration_set
-    from fusion.report import (
-        compare_sets,
-        parse_estimators,
-        parse_subsets,
-        replanning_entry,
-        replanning_figures,
-        write_report,
-    )
+    from fusion.report import compare_sets, replanning_entry, replanning_figures, write_report
     from fusion.report.render import set_slug
     from fusion.tools.replan import replan_job
 

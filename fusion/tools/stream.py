@@ -23,7 +23,31 @@ import numpy as np
 
 from fusion.estimators.base import Estimate
 from fusion.estimators.online import LineResult, OnlineCalibrator
+from fusion.format import read_calibration_set, write_calibration_result
 from fusion.geometry import rpy_zyx_from_rot
+
+
+def stream_set(
+    set_path: Path,
+    lines: IO[str],
+    out: IO[str],
+    err: IO[str],
+    *,
+    state: Path | None = None,
+    gate: float = 0.999,
+    output: Path | None = None,
+) -> Estimate:
+    """``fusion stream``: the set's calibrator (resumed from ``state`` when that exists)
+    fed every line; the result written to ``output`` at end of input."""
+    cs = read_calibration_set(set_path)
+    if state is not None and state.exists():
+        calibrator = OnlineCalibrator.load(state, cs)
+    else:
+        calibrator = OnlineCalibrator(cs, gate_probability=gate)
+    estimate = run_stream(calibrator, lines, out, err, state=state)
+    if output is not None:
+        write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
+    return estimate
 
 
 def run_stream(

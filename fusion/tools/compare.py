@@ -1,0 +1,61 @@
+"""``fusion compare``: estimators x sensor subsets on calibration set files, into a report.
+
+The tool layer between the comparison (:mod:`fusion.report`) and the command: the option
+texts (``newton,graph:gnc``, ``encoders;camera,laser``) are parsed by the registry, the
+sets read, compared (with a Monte Carlo campaign when asked) and the report written.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from fusion.errors import OutputError
+from fusion.estimators.registry import parse_estimators, parse_subsets
+from fusion.evaluation.synthesis import Outliers
+from fusion.format import read_calibration_set
+from fusion.report import Comparison, compare_sets, write_report
+
+
+def compare_files(
+    paths: Sequence[Path],
+    report: Path,
+    *,
+    estimators: str,
+    sensors: Sequence[str] | None = None,
+    trials: int = 0,
+    seed: int = 0,
+    scheduler: str | None = None,
+    serial: bool = False,
+    outliers: float | None = None,
+    progress: bool | None = None,
+) -> tuple[Comparison, list[Path]]:
+    """Compare the sets at ``paths`` and write the report into ``report``.
+
+    Returns the comparison and the files written.
+
+    Raises:
+        OutputError: ``report`` is a file, or a report file would replace an input.
+        UsageError: a bad estimator list, sensor subset or Monte Carlo option.
+    """
+    if report.exists() and not report.is_dir():
+        raise OutputError(
+            "the report folder is a file",
+            path="--report",
+            value=str(report),
+            expected="a folder (created if missing)",
+        )
+    specs = parse_estimators(estimators)
+    subsets = parse_subsets(sensors)
+    comparison = compare_sets(
+        [read_calibration_set(path) for path in paths],
+        estimators=specs,
+        subsets=subsets,
+        trials=trials,
+        seed=seed,
+        scheduler=scheduler,
+        serial=serial,
+        outliers=Outliers(outliers) if outliers else None,
+        progress=progress,
+    )
+    return comparison, write_report(comparison, report, protected=paths)
