@@ -108,17 +108,3 @@ def result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
             expected="sets with distinct file names",
         )
     return [output / f"{stem}.result.json" for stem in stems]
-
-
-def _csv_floats(text: str | None, n: int, option: str) -> tuple[float, ...] | None:
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != n or not all(np.isfinite(values)):
-        raise UsageError(
-            "bad option value", path=option, value=text, expected=f"{n} comma-separated numbers"
-        )
-    return values
