@@ -227,10 +227,22 @@ def fast_validator(name: str, definition: str) -> Callable[[Any], Any]:
     """
     import fastjsonschema
 
-    root = _schema(name)
-    return fastjsonschema.compile(
-        {"$defs": root["$defs"], "$ref": f"#/$defs/{definition}"}, use_default=False
-    )
+    # Compiled with its references resolved in place: fastjsonschema's own $ref calls
+    # cost 3-4 us a reading, more than the rest of the check.
+    resolved = _registry(name).resolver().lookup(_definition_ref(name, definition)["$ref"])
+    return fastjsonschema.compile(_inlined(resolved.contents, resolved.resolver))
+
+
+def _inlined(node: Any, resolver: Any) -> Any:
+    """``node`` with every ``{"$ref": ...}`` replaced by what ``resolver`` finds there."""
+    if isinstance(node, dict):
+        if set(node) == {"$ref"}:
+            resolved = resolver.lookup(node["$ref"])
+            return _inlined(resolved.contents, resolved.resolver)
+        return {key: _inlined(value, resolver) for key, value in node.items()}
+    if isinstance(node, list):
+        return [_inlined(value, resolver) for value in node]
+    return node
 
 
 class _EarliestFirst:
