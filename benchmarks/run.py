@@ -11,6 +11,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -287,6 +288,30 @@ def _cold_calibrate() -> float:
     return statistics.median(samples)
 
 
+def positioner_rows():
+    """The real positioner recording (when ../shared/data has it): base + target, one solve."""
+    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "two-axis-positioner"
+    if not (data / "measurements.yaml").is_file():
+        return []
+    from fusion.estimators.graph import graph
+    from fusion.sensors import build_models
+    from fusion.tools.imports import industrial_calibration_set
+
+    cs = industrial_calibration_set(data / "measurements.yaml", data / "pose_initial_guesses.yaml")
+    models = build_models(cs)
+    solve = lambda: graph(models, unknowns=("base", "target"))  # noqa: E731
+    return [("positioner 205, graph base + target", _median(solve, 5), None)]
+
+
+def _median(f, repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        f()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
 def main() -> None:
     print(f"{'operation':42s} {'median':>12s}   {'baseline':28s} {'median':>12s} {'ratio':>7s}")
     print("-" * 107)
@@ -296,7 +321,14 @@ def main() -> None:
     from replan_online import online_rows
     from replan_velocity import velocity_rows
 
-    sections = [rows(), estimator_rows(), replan_rows(), velocity_rows(), online_rows()]
+    sections = [
+        rows(),
+        estimator_rows(),
+        positioner_rows(),
+        replan_rows(),
+        velocity_rows(),
+        online_rows(),
+    ]
     for name, ours, baseline in chain(*sections):
         line = f"{name:42s} {_fmt(ours):>12s}"
         if baseline:

@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from fusion.errors import FusionError
+from fusion.errors import FusionError, OutputError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.replan import Method
@@ -63,6 +63,13 @@ def calibrate(
     robust: Annotated[
         RobustLoss, typer.Option(help="Robust loss of the graph (GNC: truncated least squares).")
     ] = RobustLoss.none,
+    unknowns: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated unknowns to estimate: base (always), target (each tool "
+            "tracker's target on the tool; graph only)."
+        ),
+    ] = "base",
     output: Annotated[
         Path | None,
         typer.Option(
@@ -86,7 +93,13 @@ def calibrate(
     all_converged = True
     for path, target in zip(sets, targets, strict=True):
         cs = read_calibration_set(path)
-        estimate = estimate_set(cs, estimator=estimator, sensors=chosen, robust=robust)
+        estimate = estimate_set(
+            cs,
+            estimator=estimator,
+            sensors=chosen,
+            robust=robust,
+            unknowns=[u.strip() for u in unknowns.split(",") if u.strip()],
+        )
         typer.echo(summary(estimate, cs))
         if target is not None:
             write_calibration_result(estimate.to_result(cs), target, input_sets=sets)
@@ -372,6 +385,54 @@ def compare(
     )
     typer.echo(text_summary(comparison))
     typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
+
+
+import_app = typer.Typer(
+    help="Recorded data from other tools into a calibration set (format version 2).",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+)
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("industrial-calibration")
+def import_industrial_calibration(
+    measurements: Annotated[
+        Path, typer.Argument(help="industrial_calibration's kinematic measurements (YAML).")
+    ],
+    guesses: Annotated[
+        Path, typer.Option(help="Its pose initial guesses (YAML): target_mount_to_target_guess.")
+    ],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
+    urdf: Annotated[
+        str, typer.Option(help="The robot's URDF (next to -o, or in models/).")
+    ] = "two_axis_positioner.urdf",
+    tip_frame: Annotated[str, typer.Option(help="The frame the target is mounted on.")] = "tool0",
+    joints: Annotated[
+        str, typer.Option(help="Comma-separated joint names, in target_joints order.")
+    ] = "j1,j2",
+    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+) -> None:
+    """A kinematic calibration recording of ROS-Industrial industrial_calibration: each
+    observation's target_joints and the target's pose in the (fixed) camera frame become
+    pose-tracker readings; the camera is the planned frame."""
+    from fusion.format import write_calibration_set
+    from fusion.tools.imports import industrial_calibration_set
+
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    cs = industrial_calibration_set(
+        measurements,
+        guesses,
+        urdf=urdf,
+        tip_frame=tip_frame,
+        joint_names=tuple(j.strip() for j in joints.split(",") if j.strip()),
+        name=output.stem,
+    )
+    write_calibration_set(cs, output)
+    typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -295,7 +295,7 @@ BAD_SETS = [
     Bad("top-level-not-object", replace_doc([1, 2]), None, "[1, 2]"),
     Bad("format", put("format", value="calibration-result"), "format", "'calibration-result'"),
     Bad("format-missing", drop("format"), "format", None),
-    Bad("version", put("version", value=2), "version", "2"),
+    Bad("version", put("version", value=3), "version", "3"),
     Bad("version-bool", put("version", value=True), "version", "True"),
     Bad("version-float", put("version", value=1.0), "version", "1.0"),
     # unknown and missing keys

@@ -24,12 +24,28 @@ from fusion.format.records import (
     HistoryEntry,
     PoseRecord,
     SensorResiduals,
+    UnknownRecord,
 )
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
 from fusion.sensors.base import MeasurementModel
 
 #: Information eigenvalue ratio below which a direction counts as undetermined.
 CONDITION_LIMIT = 1e-12
+
+
+@dataclass(frozen=True)
+class EstimatedUnknown:
+    """An unknown beyond the base as estimated: ``value`` (a gtsam.Pose3 or a 3-vector [m])
+    and its marginal covariance over its tangent (``[omega, v]`` for a pose)."""
+
+    name: str
+    kind: str
+    value: object
+    covariance: np.ndarray
+
+    def sigma(self) -> np.ndarray:
+        """1-sigma per tangent axis."""
+        return np.sqrt(np.diag(self.covariance))
 
 
 @dataclass(frozen=True)
@@ -48,6 +64,7 @@ class Estimate:
         elapsed_s: wall time of the estimation [s].
         sensors: the sensor instances used.
         diagnostics: estimator-specific extras (weights, NIS, rejected updates, ...).
+        unknowns: the unknowns beyond the base the estimator estimated, by name.
     """
 
     estimator: str
@@ -61,6 +78,7 @@ class Estimate:
     elapsed_s: float = 0.0
     sensors: tuple[str, ...] = ()
     diagnostics: dict = field(default_factory=dict)
+    unknowns: dict[str, EstimatedUnknown] = field(default_factory=dict)
 
     def sigma(self) -> np.ndarray:
         """1-sigma per tangent axis ``[omega (rad), v (m)]``."""
@@ -98,8 +116,22 @@ class Estimate:
             elapsed_s=float(self.elapsed_s),
             error_vs_truth=error,
             robot=cs.robot,
+            unknowns=tuple(_unknown_record(u) for u in self.unknowns.values()),
+            noise=self.diagnostics.get("noise", {}),
+            fit={"in_sample": self.diagnostics["fit"]} if self.diagnostics.get("fit") else {},
             base_dir=cs.base_dir,
         )
+
+
+def _unknown_record(unknown: EstimatedUnknown) -> UnknownRecord:
+    value = (
+        PoseRecord.from_pose3(unknown.value)
+        if unknown.kind == "pose"
+        else tuple(float(c) for c in unknown.value)
+    )
+    return UnknownRecord(
+        unknown.name, unknown.kind, value, tuple(float(s) for s in unknown.sigma())
+    )
 
 
 def _history_entry(T: gtsam.Pose3) -> HistoryEntry:

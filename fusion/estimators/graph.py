@@ -84,6 +84,7 @@ def graph(
     models: Sequence[MeasurementModel],
     *,
     robust: str = "none",
+    unknowns: Sequence[str] = ("base",),
     initial: gtsam.Pose3 | None = None,
     max_iterations: int = 100,
     relative_tolerance: float = 1e-10,
@@ -93,6 +94,8 @@ def graph(
     Args:
         models: the readings' measurement models.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (truncated least squares).
+        unknowns: what is estimated: ``base`` (always) and ``target`` (each tracker's
+            target on the tool, :mod:`fusion.estimators.joint`).
         initial: the starting pose; the closed-form estimate when None.
         max_iterations: Levenberg-Marquardt iterations per solve.
         relative_tolerance: LM's relative error decrease at which it stops.
@@ -100,6 +103,17 @@ def graph(
     if robust not in ROBUST_LOSSES:
         raise UsageError(
             "unknown robust loss", path="--robust", value=robust, expected=f"one of {ROBUST_LOSSES}"
+        )
+    if tuple(unknowns) != ("base",) or not all(m.noise_stated for m in models):
+        from fusion.estimators.joint import joint_graph
+
+        return joint_graph(
+            models,
+            unknowns=unknowns,
+            robust=robust,
+            initial=initial,
+            max_iterations=max_iterations,
+            relative_tolerance=relative_tolerance,
         )
     start = time.perf_counter()
     T = initial if initial is not None else closed_form_pose(models)

@@ -32,6 +32,9 @@ if TYPE_CHECKING:
 #: The graph's robust losses: none (Gaussian), Huber, Cauchy, GNC with truncated least
 #: squares (:func:`fusion.estimators.graph.graph`).
 ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
+#: What an estimator may estimate: the base always; ``target``, each tool tracker's target
+#: on the tool (the graph only, :mod:`fusion.estimators.joint`).
+UNKNOWNS = ("base", "target")
 
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"
@@ -49,6 +52,8 @@ class EstimatorEntry:
         robust: whether it takes the graph's robust losses (``robust=``).
         sensor_types: the sensor types it consumes, or None for every type.
         iterative: whether it iterates (has a convergence history, paper Fig. 4).
+        beyond_base: whether it estimates unknowns beyond the base and noise the set does
+            not state (the graph); the others take the set's values and sigmas as known.
     """
 
     name: str
@@ -57,6 +62,7 @@ class EstimatorEntry:
     robust: bool = False
     sensor_types: tuple[str, ...] | None = None
     iterative: bool = True
+    beyond_base: bool = False
 
     @property
     def run(self) -> Callable[..., Estimate]:
@@ -85,6 +91,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
             "fusion.estimators.graph:graph",
             "GTSAM factor graph, maximum likelihood (default)",
             robust=True,
+            beyond_base=True,
         ),
         EstimatorEntry(
             "ekf", "fusion.estimators.ekf:ekf", "error-state EKF on Pose3, one update per reading"
@@ -298,7 +305,45 @@ def check_subsets(subsets: Sequence[SensorSubset], sets: Sequence[CalibrationSet
             )
 
 
-def run_estimator(models: Sequence[MeasurementModel], spec: EstimatorSpec) -> Estimate:
-    """Run one estimator with its defaults (as ``fusion calibrate``) on the models."""
-    options = {"robust": spec.robust} if spec.entry.robust else {}
-    return spec.entry.run(models, **options)
+def run_estimator(
+    models: Sequence[MeasurementModel], spec: EstimatorSpec, *, unknowns: Sequence[str] = ("base",)
+) -> Estimate:
+    """Run one estimator with its defaults (as ``fusion calibrate``) on the models.
+
+    Raises:
+        UsageError: unknowns beyond the base, or readings whose noise the set does not
+            state, for an estimator that takes both as known (the message names graph).
+    """
+    entry = spec.entry
+    check_unknowns(unknowns)
+    if not entry.beyond_base:
+        beyond = [u for u in unknowns if u != "base"]
+        unstated = sorted({m.sensor for m in models if not m.noise_stated})
+        if beyond or unstated:
+            raise UsageError(
+                f"{entry.name} estimates the base alone, with every sensor's noise known",
+                path="--unknowns" if beyond else "--estimator",
+                value=",".join(beyond) if beyond else f"{entry.name} (no sigmas: {unstated})",
+                expected="--estimator graph, which estimates them",
+            )
+    options = {"robust": spec.robust} if entry.robust else {}
+    if entry.beyond_base:
+        options["unknowns"] = tuple(unknowns)
+    return entry.run(models, **options)
+
+
+def check_unknowns(unknowns: Sequence[str], *, option: str = "--unknowns") -> tuple[str, ...]:
+    """The unknowns as given, checked: known kinds, ``base`` among them.
+
+    Raises:
+        UsageError: an unknown kind, or no base.
+    """
+    wrong = [u for u in unknowns if u not in UNKNOWNS]
+    if wrong or "base" not in unknowns:
+        raise UsageError(
+            "unknowns that cannot be estimated",
+            path=option,
+            value=",".join(unknowns),
+            expected=f"a comma-separated list of {UNKNOWNS}, with base",
+        )
+    return tuple(dict.fromkeys(unknowns))

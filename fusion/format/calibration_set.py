@@ -33,6 +33,7 @@ from fusion.data import models_dir
 from fusion.errors import CheiralityError
 from fusion.files import load_json, refuse_overwrite, same_file, write_json_atomic
 from fusion.format.records import (
+    TRACKER_TYPES,
     CalibrationSet,
     CameraReading,
     CameraSpec,
@@ -41,12 +42,16 @@ from fusion.format.records import (
     GridPoint,
     LaserReading,
     LaserSpec,
+    PointTrackerReading,
+    PointTrackerSpec,
+    PoseTrackerReading,
+    PoseTrackerSpec,
     Reading,
     RobotSpec,
     SensorSpec,
+    Vector,
 )
 from fusion.format.schema import (
-    FORMAT_VERSION,
     SET_FORMAT,
     Parts,
     check_header,
@@ -73,7 +78,14 @@ __all__ = [
 ]
 
 _ORIENTATION_KEYS = ("orientation_wxyz", "rpy_zyx")
-_POSE_KEY = {"camera": "T_actual_camera", "laser": "T_planned_laser"}
+_POSE_KEY = {
+    "camera": "T_actual_camera",
+    "laser": "T_planned_laser",
+    "point-tracker": "T_planned_tracker",
+    "pose-tracker": "T_planned_tracker",
+}
+#: The set versions read; version 2 brings the tool trackers.
+SET_VERSIONS = (1, 2)
 
 
 # -- calibration set: structure beyond the schema ----------------------------------
@@ -145,8 +157,25 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
         key = _POSE_KEY.get(sensor["type"])
         if key is not None:
             _check_orientation_keys(sensor[key], ("sensors", name, key), file, required=True)
+        if sensor["type"] in TRACKER_TYPES and doc["version"] == 1:
+            raise format_error(
+                "a tool tracker needs format version 2",
+                file,
+                ("sensors", name, "type"),
+                sensor["type"],
+                '"version": 2, or one of encoders, camera, laser',
+            )
+        target = sensor.get("target", {})
+        if "T_tip_target" in target:
+            parts = ("sensors", name, "target", "T_tip_target")
+            _check_orientation_keys(target["T_tip_target"], parts, file, required=True)
+    if doc["version"] == 1 and not doc["grid"]:
+        raise format_error("empty list", file, ("grid",), [], "a non-empty list of grid points")
     for i, reading in enumerate(doc["measurements"]):
         _check_reading_keys(reading, ("measurements", i), doc["sensors"], file)
+        if "pose" in reading:
+            parts = ("measurements", i, "pose")
+            _check_orientation_keys(reading["pose"], parts, file, required=True)
     if "truth" in doc:
         parts = ("truth", "T_planned_actual")
         _check_orientation_keys(doc["truth"]["T_planned_actual"], parts, file, required=True)
@@ -230,10 +259,56 @@ def _laser(obj: dict, parts: Parts, ctx: _Context) -> LaserSpec:
     return LaserSpec(T_planned_laser, float(obj["sigma"]))
 
 
+def _optional(obj: dict, key: str) -> float | None:
+    return float(obj[key]) if key in obj else None
+
+
+def _point_tracker(obj: dict, parts: Parts, ctx: _Context) -> PointTrackerSpec:
+    target = obj.get("target", {})
+    return PointTrackerSpec(
+        T_planned_tracker=pose_record(
+            obj["T_planned_tracker"], (*parts, "T_planned_tracker"), ctx.file
+        ),
+        sigma=_optional(obj, "sigma"),
+        target=floats(target.get("position", (0.0, 0.0, 0.0))),
+        target_sigma=_optional(target, "sigma"),
+    )
+
+
+def _pose_tracker(obj: dict, parts: Parts, ctx: _Context) -> PoseTrackerSpec:
+    if ("sigma_position" in obj) != ("sigma_rotation" in obj):
+        missing = "sigma_rotation" if "sigma_position" in obj else "sigma_position"
+        raise format_error(
+            "a pose tracker states both of its sigmas or neither",
+            ctx.file,
+            (*parts, missing),
+            expected="sigma_position and sigma_rotation, or neither (estimated from the residuals)",
+            show_value=False,
+        )
+    target = obj.get("target", {})
+    T_tip_target = (
+        pose_record(target["T_tip_target"], (*parts, "target", "T_tip_target"), ctx.file)
+        if "T_tip_target" in target
+        else PoseTrackerSpec.__dataclass_fields__["T_tip_target"].default
+    )
+    return PoseTrackerSpec(
+        T_planned_tracker=pose_record(
+            obj["T_planned_tracker"], (*parts, "T_planned_tracker"), ctx.file
+        ),
+        sigma_position=_optional(obj, "sigma_position"),
+        sigma_rotation=_optional(obj, "sigma_rotation"),
+        T_tip_target=T_tip_target,
+        target_sigma_position=_optional(target, "sigma_position"),
+        target_sigma_rotation=_optional(target, "sigma_rotation"),
+    )
+
+
 _SENSOR_BUILDERS: dict[str, Callable[[dict, Parts, _Context], SensorSpec]] = {
     "encoders": _encoders,
     "camera": _camera,
     "laser": _laser,
+    "point-tracker": _point_tracker,
+    "pose-tracker": _pose_tracker,
 }
 
 
@@ -246,8 +321,7 @@ def _check_point(obj: dict, parts: Parts, ctx: _Context) -> None:
         )
 
 
-def _encoder_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> EncoderReading:
-    _check_point(obj, parts, ctx)
+def _joints(obj: dict, parts: Parts, ctx: _Context) -> Vector:
     joints = obj["joints"]
     if len(joints) != len(ctx.joint_names):
         raise format_error(
@@ -257,7 +331,62 @@ def _encoder_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -
             joints,
             f"{len(ctx.joint_names)} values [rad] in the order {list(ctx.joint_names)}",
         )
-    return EncoderReading(obj["sensor"], obj["point"], floats(joints))
+    return floats(joints)
+
+
+def _encoder_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> EncoderReading:
+    _check_point(obj, parts, ctx)
+    return EncoderReading(obj["sensor"], obj["point"], _joints(obj, parts, ctx))
+
+
+def _covariance(obj: dict, parts: Parts, ctx: _Context) -> tuple[Vector, ...] | None:
+    """A reading's ``covariance``: symmetric (to 1e-9 relative) and positive definite."""
+    if "covariance" not in obj:
+        return None
+    C = np.array(obj["covariance"], dtype=float)
+    where = (*parts, "covariance")
+    scale = float(np.abs(C).max())
+    if not np.allclose(C, C.T, rtol=0.0, atol=1e-9 * scale):
+        i, j = np.unravel_index(int(np.argmax(np.abs(C - C.T))), C.shape)
+        raise format_error(
+            "covariance is not symmetric",
+            ctx.file,
+            (*where, int(i), int(j)),
+            float(C[i, j]),
+            f"covariance[{j}][{i}] = {float(C[j, i])!r}",
+        )
+    eigenvalues = np.linalg.eigvalsh(0.5 * (C + C.T))
+    if not eigenvalues[0] > 0.0:
+        raise format_error(
+            "covariance is not positive definite",
+            ctx.file,
+            where,
+            [float(f"{e:.6g}") for e in eigenvalues],
+            "a covariance with positive eigenvalues",
+        )
+    return tuple(floats(row) for row in obj["covariance"])
+
+
+def _point_tracker_reading(
+    obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context
+) -> PointTrackerReading:
+    return PointTrackerReading(
+        obj["sensor"],
+        _joints(obj, parts, ctx),
+        floats(obj["position"]),
+        _covariance(obj, parts, ctx),
+    )
+
+
+def _pose_tracker_reading(
+    obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context
+) -> PoseTrackerReading:
+    return PoseTrackerReading(
+        obj["sensor"],
+        _joints(obj, parts, ctx),
+        pose_record(obj["pose"], (*parts, "pose"), ctx.file),
+        _covariance(obj, parts, ctx),
+    )
 
 
 def _camera_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> CameraReading:
@@ -296,6 +425,8 @@ _READING_BUILDERS: dict[str, Callable[[dict, Parts, SensorSpec, _Context], Readi
     "encoders": _encoder_reading,
     "camera": _camera_reading,
     "laser": _laser_reading,
+    "point-tracker": _point_tracker_reading,
+    "pose-tracker": _pose_tracker_reading,
 }
 
 
@@ -413,7 +544,7 @@ def calibration_set_from_dict(
         ModelError: the robot's URDF, tip frame or joint names cannot be used.
         CheiralityError: under ``truth``, a camera-measured grid point is behind the camera.
     """
-    check_header(doc, file, SET_FORMAT)
+    check_header(doc, file, SET_FORMAT, versions=SET_VERSIONS)
     check_values(doc, file)
     check_schema(schema_validator(SET_FORMAT), doc, file)
     _check_set_structure(doc, file)
@@ -458,7 +589,25 @@ def _grid_point_to_dict(point: GridPoint) -> dict[str, Any]:
     return obj
 
 
+def _with_optional(obj: dict[str, Any], **values: float | None) -> dict[str, Any]:
+    return obj | {key: float(value) for key, value in values.items() if value is not None}
+
+
 def _sensor_to_dict(spec: SensorSpec) -> dict[str, Any]:
+    if isinstance(spec, PointTrackerSpec):
+        target = _with_optional({"position": list(floats(spec.target))}, sigma=spec.target_sigma)
+        obj = {"type": spec.type, "T_planned_tracker": pose_to_dict(spec.T_planned_tracker)}
+        return _with_optional(obj, sigma=spec.sigma) | {"target": target}
+    if isinstance(spec, PoseTrackerSpec):
+        target = _with_optional(
+            {"T_tip_target": pose_to_dict(spec.T_tip_target)},
+            sigma_position=spec.target_sigma_position,
+            sigma_rotation=spec.target_sigma_rotation,
+        )
+        obj = {"type": spec.type, "T_planned_tracker": pose_to_dict(spec.T_planned_tracker)}
+        return _with_optional(
+            obj, sigma_position=spec.sigma_position, sigma_rotation=spec.sigma_rotation
+        ) | {"target": target}
     if isinstance(spec, EncoderSpec):
         sigma = spec.sigma
         return {
@@ -489,6 +638,15 @@ def _sensor_to_dict(spec: SensorSpec) -> dict[str, Any]:
 
 
 def _reading_to_dict(reading: Reading, cs: CalibrationSet, base_dir: Path | None) -> dict[str, Any]:
+    if isinstance(reading, PointTrackerReading | PoseTrackerReading):
+        obj: dict[str, Any] = {"sensor": reading.sensor, "joints": list(floats(reading.joints))}
+        if isinstance(reading, PointTrackerReading):
+            obj["position"] = list(floats(reading.position))
+        else:
+            obj["pose"] = pose_to_dict(reading.pose)
+        if reading.covariance is not None:
+            obj["covariance"] = [list(floats(row)) for row in reading.covariance]
+        return obj
     if isinstance(reading, EncoderReading):
         return {
             "sensor": reading.sensor,
@@ -530,7 +688,7 @@ def calibration_set_to_dict(
         urdf = relocated_path(urdf, cs.urdf_path(), Path(base_dir), models_dir())
     doc: dict[str, Any] = {
         "format": SET_FORMAT,
-        "version": FORMAT_VERSION,
+        "version": cs.version,
         "name": cs.name,
         "description": cs.description,
         "robot": {

@@ -22,8 +22,10 @@ from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_
 
 Vector = tuple[float, ...]
 
-#: The sensor types a set may hold (each has one model in :mod:`fusion.sensors`).
-SENSOR_TYPES = ("encoders", "camera", "laser")
+#: The sensor types a set may hold (each has one model in :mod:`fusion.sensors`); the
+#: tool trackers need format version 2.
+SENSOR_TYPES = ("encoders", "camera", "laser", "point-tracker", "pose-tracker")
+TRACKER_TYPES = ("point-tracker", "pose-tracker")
 
 
 @dataclass(frozen=True)
@@ -114,7 +116,42 @@ class LaserSpec:
     type: str = field(default="laser", init=False)
 
 
-SensorSpec = EncoderSpec | CameraSpec | LaserSpec
+@dataclass(frozen=True)
+class PointTrackerSpec:
+    """A tracker fixed in the world measuring a reflector on the tool (format version 2).
+
+    ``T_planned_tracker`` is where it stands; ``sigma`` [m] its 1-sigma per axis (None: not
+    stated, estimated from the residuals). ``target`` is the reflector's position [m] in the
+    tip frame as known before calibration, ``target_sigma`` [m] that knowledge's 1-sigma.
+    """
+
+    T_planned_tracker: PoseRecord
+    sigma: float | None = None
+    target: Vector = (0.0, 0.0, 0.0)
+    target_sigma: float | None = None
+    type: str = field(default="point-tracker", init=False)
+
+
+@dataclass(frozen=True)
+class PoseTrackerSpec:
+    """A tracker fixed in the world measuring the 6-DoF pose of a target on the tool
+    (a camera's marker board, motion capture, a 6-DoF probe; format version 2).
+
+    ``sigma_position`` [m] and ``sigma_rotation`` [rad] are 1-sigma per axis of the measured
+    pose (None: not stated, estimated). ``T_tip_target`` is the target on the tool as known
+    before calibration, with the 1-sigma of that knowledge.
+    """
+
+    T_planned_tracker: PoseRecord
+    sigma_position: float | None = None
+    sigma_rotation: float | None = None
+    T_tip_target: PoseRecord = PoseRecord((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    target_sigma_position: float | None = None
+    target_sigma_rotation: float | None = None
+    type: str = field(default="pose-tracker", init=False)
+
+
+SensorSpec = EncoderSpec | CameraSpec | LaserSpec | PointTrackerSpec | PoseTrackerSpec
 
 
 @dataclass(frozen=True)
@@ -149,12 +186,39 @@ class LaserReading:
     position: Vector
 
 
-Reading = EncoderReading | CameraReading | LaserReading
+@dataclass(frozen=True)
+class PointTrackerReading:
+    """The reflector measured at ``position`` [m, tracker frame] with the robot at ``joints``.
+
+    ``covariance`` (3x3 [m^2], tracker frame) when the tracker reported one.
+    """
+
+    sensor: str
+    joints: Vector
+    position: Vector
+    covariance: tuple[Vector, ...] | None = None
+
+
+@dataclass(frozen=True)
+class PoseTrackerReading:
+    """The target measured at ``pose`` (``T_tracker_target``) with the robot at ``joints``.
+
+    ``covariance`` (6x6 over ``[omega (rad), v (m)]``, ``T_measured = T_true Exp(n)``) when
+    the tracker reported one.
+    """
+
+    sensor: str
+    joints: Vector
+    pose: PoseRecord
+    covariance: tuple[Vector, ...] | None = None
+
+
+Reading = EncoderReading | CameraReading | LaserReading | PointTrackerReading | PoseTrackerReading
 
 
 @dataclass(frozen=True)
 class CalibrationSet:
-    """A calibration set (format version 1).
+    """A calibration set (format version 1, or 2 with tool trackers).
 
     ``base_dir`` is the folder relative paths (URDF, images) resolve against: the set
     file's folder, or the current one for a set built in memory. ``source`` is the file
@@ -188,6 +252,11 @@ class CalibrationSet:
             raise ModelError("camera reading has no image", value=reading)
         return self.base_dir / reading.image
 
+    @property
+    def version(self) -> int:
+        """The format version the set needs: 2 with a tool tracker, else 1."""
+        return 2 if any(s.type in TRACKER_TYPES for s in self.sensors.values()) else 1
+
     def sensors_of_type(self, sensor_type: str) -> list[str]:
         """Names of the sensor instances of one type, in file order."""
         return [name for name, spec in self.sensors.items() if spec.type == sensor_type]
@@ -207,6 +276,18 @@ class HistoryEntry:
 
     position: Vector
     rpy_zyx: Vector
+
+
+@dataclass(frozen=True)
+class UnknownRecord:
+    """An estimated unknown beyond the base (result version 2): ``value`` is a
+    :class:`PoseRecord` for a pose, a position [m] for a point; ``sigma`` its 1-sigma per
+    tangent axis (``[omega (rad), v (m)]`` for a pose)."""
+
+    name: str
+    kind: str
+    value: PoseRecord | Vector
+    sigma: Vector
 
 
 @dataclass(frozen=True)
@@ -231,6 +312,9 @@ class CalibrationResult:
     elapsed_s: float
     error_vs_truth: tuple[float, float] | None = None
     robot: RobotSpec | None = None
+    unknowns: tuple[UnknownRecord, ...] = ()
+    noise: Mapping[str, Mapping[str, float | bool]] = field(default_factory=dict)
+    fit: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     base_dir: Path = field(default=Path("."), compare=False)
 
     def urdf_path(self) -> Path | None:

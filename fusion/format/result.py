@@ -23,6 +23,7 @@ from fusion.format.records import (
     PoseRecord,
     RobotSpec,
     SensorResiduals,
+    UnknownRecord,
     Vector,
 )
 from fusion.format.schema import (
@@ -60,9 +61,28 @@ SYMMETRY_TOLERANCE = 1e-9
 """Largest ``|C_ij - C_ji|`` of a result covariance, relative to its largest entry."""
 
 
-def _result_pose(obj: dict, file: str | Path | None) -> PoseRecord:
-    """``T_planned_actual`` of a result; its rpy_zyx must agree with orientation_wxyz."""
-    parts = ("T_planned_actual",)
+def _result_pose(
+    obj: dict, file: str | Path | None, parts: tuple = ("T_planned_actual",)
+) -> PoseRecord:
+    """A result's pose (``T_planned_actual``); its rpy_zyx must agree with orientation_wxyz."""
+    for key, size in (("position", 3), ("orientation_wxyz", 4), ("rpy_zyx", 3)):
+        if key not in obj:
+            raise format_error(
+                "missing required key",
+                file,
+                (*parts, key),
+                expected='a pose {"position", "orientation_wxyz", "rpy_zyx"}',
+                show_value=False,
+            )
+        value = obj[key]
+        if not (isinstance(value, list) and len(value) == size):
+            raise format_error(
+                "wrong type" if not isinstance(value, list) else f"wrong length ({len(value)})",
+                file,
+                (*parts, key),
+                value,
+                f"{size} numbers",
+            )
     q = unit_quaternion(obj["orientation_wxyz"], (*parts, "orientation_wxyz"), file)
     R = rot_from_quaternion_wxyz(q)
     angle = rotation_angle(R, rot_from_rpy_zyx(obj["rpy_zyx"]))
@@ -131,25 +151,89 @@ def calibration_result_from_dict(
         if error is None
         else (float(error["position"]), float(error["rotation"])),
         robot=robot,
+        unknowns=tuple(
+            _unknown(u, ("unknowns", i), file) for i, u in enumerate(doc.get("unknowns", []))
+        ),
+        noise={k: dict(v) for k, v in doc.get("noise", {}).items()},
+        fit={k: dict(v) for k, v in doc.get("fit", {}).items()},
         base_dir=Path(base_dir) if base_dir is not None else _folder(file),
     )
+
+
+def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
+    """One estimated unknown: a pose value checked as ``T_planned_actual`` is, a point's
+    three numbers; sigmas one per tangent axis."""
+    size = 6 if obj["kind"] == "pose" else 3
+    if len(obj["sigma"]) != size:
+        raise format_error(
+            f"wrong number of sigmas ({len(obj['sigma'])})",
+            file,
+            (*parts, "sigma"),
+            obj["sigma"],
+            f"{size} numbers for a {obj['kind']}",
+        )
+    value = obj["value"]
+    if obj["kind"] == "pose":
+        if not isinstance(value, dict):
+            raise format_error(
+                "a pose unknown's value is not a pose",
+                file,
+                (*parts, "value"),
+                value,
+                'a pose {"position", "orientation_wxyz", "rpy_zyx"}',
+            )
+        record = _result_pose(value, file, (*parts, "value"))
+    else:
+        if not (isinstance(value, list) and len(value) == 3):
+            raise format_error(
+                "a point unknown's value is not a position",
+                file,
+                (*parts, "value"),
+                value,
+                "3 numbers [x, y, z] (m)",
+            )
+        record = floats(value)
+    return UnknownRecord(obj["name"], obj["kind"], record, floats(obj["sigma"]))
+
+
+def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
+    if isinstance(unknown.value, PoseRecord):
+        value: Any = _pose_with_rpy(unknown.value)
+    else:
+        value = list(floats(unknown.value))
+    return {
+        "name": unknown.name,
+        "kind": unknown.kind,
+        "value": value,
+        "sigma": list(floats(unknown.sigma)),
+    }
+
+
+def _pose_with_rpy(pose: PoseRecord) -> dict[str, Any]:
+    rpy = rpy_zyx_from_rot(rot_from_quaternion_wxyz(pose.orientation_wxyz))
+    return {**pose_to_dict(pose), "rpy_zyx": list(floats(rpy))}
 
 
 def _folder(file: str | Path | None) -> Path:
     return Path(file).parent if file is not None else Path(".")
 
 
+#: The keys version 2 added.
+VERSION_2_KEYS = ("robot", "unknowns", "noise", "fit")
+
+
 def _robot(doc: dict, file: str | Path | None) -> RobotSpec | None:
-    """``robot``: required from version 2 on, unknown to version 1."""
+    """``robot``: required from version 2 on, unknown to version 1 (as every key it added)."""
     if doc["version"] == 1:
-        if "robot" in doc:
-            raise format_error(
-                "unknown key in a version 1 result",
-                file,
-                ("robot",),
-                "robot",
-                'version 2 for a result that names its robot (or no "robot" key)',
-            )
+        for key in VERSION_2_KEYS:
+            if key in doc:
+                raise format_error(
+                    "unknown key in a version 1 result",
+                    file,
+                    (key,),
+                    key,
+                    f'version 2 for a result with "{key}" (or no "{key}" key)',
+                )
         return None
     if "robot" not in doc:
         raise format_error(
@@ -179,14 +263,13 @@ def calibration_result_to_dict(
     for which a relative ``robot.urdf`` is rewritten (None keeps it as written).
     """
     T = result.T_planned_actual
-    rpy = rpy_zyx_from_rot(rot_from_quaternion_wxyz(T.orientation_wxyz))
     doc: dict[str, Any] = {
         "format": RESULT_FORMAT,
         "version": 1 if result.robot is None else RESULT_VERSION,
         "set": result.set,
         "estimator": result.estimator,
         "sensors": list(result.sensors),
-        "T_planned_actual": {**pose_to_dict(T), "rpy_zyx": list(floats(rpy))},
+        "T_planned_actual": _pose_with_rpy(T),
         "covariance": [list(floats(row)) for row in result.covariance],
         "converged": bool(result.converged),
         "iterations": int(result.iterations),
@@ -201,6 +284,12 @@ def calibration_result_to_dict(
     if result.error_vs_truth is not None:
         position, rotation = result.error_vs_truth
         doc["error_vs_truth"] = {"position": float(position), "rotation": float(rotation)}
+    if result.unknowns:
+        doc["unknowns"] = [_unknown_to_dict(u) for u in result.unknowns]
+    if result.noise:
+        doc["noise"] = {k: dict(v) for k, v in result.noise.items()}
+    if result.fit:
+        doc["fit"] = {k: dict(v) for k, v in result.fit.items()}
     if result.robot is not None:
         urdf = result.robot.urdf
         if base_dir is not None:

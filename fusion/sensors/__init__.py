@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
+
 from fusion.errors import UsageError
 from fusion.format.records import (
     SENSOR_TYPES,
@@ -16,14 +18,20 @@ from fusion.format.records import (
     CameraReading,
     EncoderReading,
     LaserReading,
+    PointTrackerReading,
+    PointTrackerSpec,
+    PoseTrackerReading,
+    PoseTrackerSpec,
     Reading,
+    SensorSpec,
 )
 from fusion.geometry import rot_from_quaternion_wxyz
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown
 from fusion.sensors.camera import Camera, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
+from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
 
 __all__ = [
     "SENSOR_TYPES",
@@ -33,10 +41,14 @@ __all__ = [
     "LaserMeasurement",
     "MeasurementModel",
     "PointPair",
+    "PointTrackerMeasurement",
+    "PoseTrackerMeasurement",
+    "Unknown",
     "build_models",
     "cameras_of",
     "load_robot",
     "model_of",
+    "target_of",
 ]
 
 
@@ -106,8 +118,68 @@ def _sensor_filter(cs: CalibrationSet, sensors: Iterable[str] | None) -> set[str
     return keep
 
 
+#: Prior 1-sigma of a tracker's target when the set states none: a weak prior, there only
+#: to keep the problem proper; the readings determine the target [m, rad].
+DEFAULT_TARGET_SIGMA_POSITION = 1.0
+DEFAULT_TARGET_SIGMA_ROTATION = np.pi
+#: Provisional 1-sigma of a tracker whose noise the set does not state, until the graph
+#: estimates it from the residuals [m, rad].
+PROVISIONAL_SIGMA_POSITION = 1e-3
+PROVISIONAL_SIGMA_ROTATION = 1e-3
+
+
+def target_of(name: str, spec: PointTrackerSpec | PoseTrackerSpec) -> Unknown:
+    """The unknown ``target:<name>`` of a tracker: its nominal value and prior sigma."""
+    if isinstance(spec, PointTrackerSpec):
+        sigma = spec.target_sigma or DEFAULT_TARGET_SIGMA_POSITION
+        return Unknown(f"target:{name}", "point", np.array(spec.target), np.full(3, sigma))
+    sigma_p = spec.target_sigma_position or DEFAULT_TARGET_SIGMA_POSITION
+    sigma_r = spec.target_sigma_rotation or DEFAULT_TARGET_SIGMA_ROTATION
+    sigma = np.array([sigma_r] * 3 + [sigma_p] * 3)
+    return Unknown(f"target:{name}", "pose", spec.T_tip_target.pose3(), sigma)
+
+
+def noise_stated(spec: SensorSpec, reading: Reading) -> bool:
+    """Whether the set states the noise of this reading (else the graph estimates it)."""
+    if isinstance(reading, PointTrackerReading | PoseTrackerReading):
+        return reading.covariance is not None or (
+            spec.sigma is not None
+            if isinstance(spec, PointTrackerSpec)
+            else spec.sigma_position is not None
+        )
+    return True
+
+
+def _tracker_covariance(spec, reading) -> np.ndarray:
+    if reading.covariance is not None:
+        return np.array(reading.covariance, dtype=float)
+    if isinstance(spec, PointTrackerSpec):
+        return (spec.sigma or PROVISIONAL_SIGMA_POSITION) ** 2 * np.eye(3)
+    sigma_p = spec.sigma_position or PROVISIONAL_SIGMA_POSITION
+    sigma_r = spec.sigma_rotation or PROVISIONAL_SIGMA_ROTATION
+    return np.diag([sigma_r**2] * 3 + [sigma_p**2] * 3)
+
+
 def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel:
     spec = cs.sensors[reading.sensor]
+    if isinstance(reading, PointTrackerReading | PoseTrackerReading):
+        model_class, measured = (
+            (PointTrackerMeasurement, reading.position)
+            if isinstance(reading, PointTrackerReading)
+            else (PoseTrackerMeasurement, reading.pose.pose3())
+        )
+        model = model_class(
+            robot,
+            reading.joints,
+            spec.T_planned_tracker.pose3(),
+            measured,
+            _tracker_covariance(spec, reading),
+            target_of(reading.sensor, spec),
+            sensor=reading.sensor,
+            index=index,
+        )
+        model.noise_stated = noise_stated(spec, reading)
+        return model
     if isinstance(reading, EncoderReading):
         point = cs.grid_point(reading.point)
         R_grid = (

@@ -10,12 +10,36 @@ covariance. Whitening is done once, here, for every model.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import gtsam
 import numpy as np
+
+
+@dataclass(frozen=True)
+class Unknown:
+    """A quantity beyond the base that readings depend on, with what is known of it.
+
+    Attributes:
+        name: ``target:<sensor>`` (a tracker's target on the tool), ...
+        kind: ``"pose"`` (a gtsam.Pose3, tangent ``[omega, v]``, right perturbation) or
+            ``"point"`` (a 3-vector [m], a plain increment).
+        nominal: its value as the set states it (the estimate's start and prior mean).
+        prior_sigma: 1-sigma of that knowledge per tangent axis, (6,) or (3,).
+    """
+
+    name: str
+    kind: str
+    nominal: Any
+    prior_sigma: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        """Tangent dimension: 6 for a pose, 3 for a point."""
+        return 6 if self.kind == "pose" else 3
 
 
 @dataclass(frozen=True)
@@ -43,6 +67,11 @@ class MeasurementModel(ABC):
     sensor: str
     index: int
     unit: str
+    #: The unknowns beyond the base this reading depends on (none for most sensors).
+    unknowns: tuple[Unknown, ...] = ()
+    #: False when the set does not state this reading's noise: its covariance is then
+    #: provisional and the factor graph estimates the sensor's sigmas from the residuals.
+    noise_stated: bool = True
 
     @property
     @abstractmethod
@@ -64,6 +93,14 @@ class MeasurementModel(ABC):
     def residual_and_jacobian(self, T_planned_actual: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
         """Both at once (a model may share the work between them)."""
         return self.residual(T_planned_actual), self.jacobian(T_planned_actual)
+
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """The residual with every :attr:`unknowns` at ``values`` (its nominal where absent),
+        its Jacobian in the base ``(dim, 6)`` and in each unknown by name ``(dim, u.dim)``."""
+        r, J = self.residual_and_jacobian(T_planned_actual)
+        return r, J, {}
 
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The residual components in the sensor's own unit (``unit``), for statistics."""

@@ -24,6 +24,7 @@ def estimate_set(
     estimator: str = "graph",
     sensors: Sequence[str] | None = None,
     robust: str = "none",
+    unknowns: Sequence[str] = ("base",),
 ) -> Estimate:
     """Estimate ``T_planned_actual`` of a set with one estimator of the registry.
 
@@ -33,14 +34,18 @@ def estimate_set(
             by default).
         sensors: sensor instance names or types to use; all in the set when None.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
+        unknowns: ``base`` and, for the graph, ``target`` (:data:`registry.UNKNOWNS`).
 
     Raises:
-        UsageError: an unknown estimator, or a robust loss for one that takes none.
+        UsageError: an unknown estimator, a robust loss for one that takes none, or
+            unknowns it cannot estimate.
     """
     entry = registry.estimator(str(estimator))
     registry.check_robust(entry, str(robust))
+    unknowns = registry.check_unknowns(unknowns)
     models = build_models(cs, robot=load_robot(cs), sensors=sensors)
-    return registry.run_estimator(models, registry.EstimatorSpec(entry.name, str(robust)))
+    spec = registry.EstimatorSpec(entry.name, str(robust))
+    return registry.run_estimator(models, spec, unknowns=unknowns)
 
 
 def summary(estimate: Estimate, cs: CalibrationSet) -> str:
@@ -63,12 +68,62 @@ def summary(estimate: Estimate, cs: CalibrationSet) -> str:
             for name, stats in estimate.residuals.items()
         ),
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
+        *_unknown_lines(estimate),
+        *_noise_lines(estimate),
+        *_fit_lines(estimate),
     ]
     if cs.truth is not None:
         result = estimate.to_result(cs)
         position_error, rotation_error = result.error_vs_truth
         lines.append(f"  vs truth  {position_error * 1e3:.4f} mm, {rotation_error * 1e3:.4f} mrad")
     return "\n".join(lines)
+
+
+def _unknown_lines(estimate: Estimate) -> list[str]:
+    lines = []
+    for name, unknown in estimate.unknowns.items():
+        sigma = unknown.sigma()
+        if unknown.kind == "pose":
+            T = unknown.value
+            lines.append(
+                f"  {name}  position {_vector(np.asarray(T.translation()) * 1e3, 3)} mm "
+                f"(3-sigma {_vector(3e3 * sigma[3:], 3)}), rpy_zyx "
+                f"{_vector(np.rad2deg(rpy_zyx_from_rot(T.rotation())), 4)} deg "
+                f"(3-sigma {_vector(np.rad2deg(3 * sigma[:3]), 4)})"
+            )
+        else:
+            lines.append(
+                f"  {name}  {_vector(np.asarray(unknown.value) * 1e3, 3)} mm "
+                f"(3-sigma {_vector(3e3 * sigma, 3)})"
+            )
+    return lines
+
+
+def _noise_lines(estimate: Estimate) -> list[str]:
+    parts = []
+    for sensor, noise in estimate.diagnostics.get("noise", {}).items():
+        how = "estimated" if noise["estimated"] else "stated"
+        if "sigma_position" in noise:
+            parts.append(
+                f"{sensor} {noise['sigma_position'] * 1e3:.4f} mm, "
+                f"{noise['sigma_rotation'] * 1e3:.4f} mrad ({how})"
+            )
+        else:
+            parts.append(f"{sensor} {noise['sigma'] * 1e3:.4f} mm ({how})")
+    return ["  noise     " + "; ".join(parts)] if parts else []
+
+
+def _fit_lines(estimate: Estimate) -> list[str]:
+    fit = estimate.diagnostics.get("fit")
+    if fit is None:
+        return []
+    return [
+        f"  fit       T_pred^-1 T_meas over {fit['n']} pose readings: position mean "
+        f"{fit['position_mean_m'] * 1e3:.4f} mm (sd {fit['position_sd_m'] * 1e3:.4f}, max "
+        f"{fit['position_max_m'] * 1e3:.4f}), rotation mean "
+        f"{np.rad2deg(fit['rotation_mean_rad']):.4f} deg (max "
+        f"{np.rad2deg(fit['rotation_max_rad']):.4f})"
+    ]
 
 
 def _vector(values: np.ndarray, decimals: int) -> str:
@@ -78,6 +133,8 @@ def _vector(values: np.ndarray, decimals: int) -> str:
 def _rms(sensor: str, cs: CalibrationSet, rms: float) -> str:
     if cs.sensors[sensor].type == "camera":
         return f"{rms:.3f} px"
+    if cs.sensors[sensor].type == "pose-tracker":
+        return f"{rms * 1e3:.4f} mm (position)"
     return f"{rms * 1e3:.4f} mm"
 
 

@@ -1,0 +1,330 @@
+"""The factor graph with unknowns beyond the base, and sensor noise estimated from the data.
+
+The base error ``T_planned_actual`` stays the graph's central Pose3 variable; what the
+paper assumes known joins it as more variables of the same graph, each with its prior:
+
+- ``target``: each tool tracker's target on the tool (``target:<sensor>``, a Pose3 for a
+  pose tracker, a Point3 for a point tracker), prior from the set's ``target`` (or the
+  weak defaults of :mod:`fusion.sensors`).
+
+Every reading is one ``CustomFactor`` over the base and the unknowns it touches, with the
+residual and Jacobians of its own model (:meth:`MeasurementModel.residual_and_jacobians`).
+
+Noise not stated (a tracker without sigmas, as real recordings often come): the sensor's
+noise is estimated from the residuals by variance components — per sensor and residual
+block (a pose tracker's rotation and position apart), each variance is scaled by the
+whitened residual sum of squares over its share of the redundancy,
+``sigma^2 <- sigma^2 * chi2_g / (n_g - u * n_g / n)`` (``u`` parameters, ``n`` residual rows),
+and the graph re-solved, until the factors change by less than
+:data:`VARIANCE_TOLERANCE`. The covariance is then consistent with the scatter the data
+show.
+
+The result is an :class:`~fusion.estimators.base.Estimate` whose ``unknowns`` hold each
+estimated unknown with its marginal covariance, and whose ``diagnostics`` hold the noise
+(stated or estimated, per sensor) and, for pose trackers, the fit: translation and
+rotation of ``T_predicted^-1 T_measured`` per reading (mean, sd, max).
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from fusion.errors import DegenerateGrid, UsageError
+from fusion.estimators.base import Estimate, EstimatedUnknown, residual_statistics, sensors_of
+from fusion.estimators.closed_form import closed_form_pose
+from fusion.estimators.graph import KEY, _robust
+from fusion.estimators.registry import check_unknowns
+from fusion.sensors.base import MeasurementModel, Unknown
+from fusion.sensors.trackers import PoseTrackerMeasurement
+
+#: Variance components are re-estimated until every factor changes by less than this.
+VARIANCE_TOLERANCE = 1e-4
+VARIANCE_STEPS = 20
+
+
+@dataclass
+class _Problem:
+    models: Sequence[MeasurementModel]
+    unknowns: dict[str, Unknown]  # the estimated ones, by name
+    keys: dict[str, int]
+    scales: dict[tuple[str, int], float]  # (sensor, block) -> variance factor
+
+
+def joint_graph(
+    models: Sequence[MeasurementModel],
+    *,
+    unknowns: Sequence[str] = ("base",),
+    robust: str = "none",
+    initial: gtsam.Pose3 | None = None,
+    max_iterations: int = 100,
+    relative_tolerance: float = 1e-10,
+) -> Estimate:
+    """The base and the chosen unknowns by maximum likelihood (module docstring).
+
+    Raises:
+        UsageError: an unknown kind not known, ``gnc`` (not with more unknowns), or an
+            unknown no reading sees.
+        DegenerateGrid: the readings leave a direction of the state undetermined.
+    """
+    start = time.perf_counter()
+    chosen = _chosen(models, unknowns)
+    if robust == "gnc":
+        raise UsageError(
+            "the GNC loss runs on the base alone",
+            path="--robust",
+            value=robust,
+            expected="none, huber or cauchy with --unknowns beyond base",
+        )
+    problem = _Problem(
+        models,
+        chosen,
+        {name: gtsam.symbol("u", i) for i, name in enumerate(chosen)},
+        {group: 1.0 for m in models if not m.noise_stated for group in _groups(m)},
+    )
+    values = _initial_values(problem, initial)
+    iterations, history = 0, [values.atPose3(KEY)]
+    for _ in range(VARIANCE_STEPS):
+        factor_graph = _factor_graph(problem, robust)
+        values, steps, converged = _solve(factor_graph, values, max_iterations, relative_tolerance)
+        iterations += steps
+        history.append(values.atPose3(KEY))
+        if not _rescale(problem, values):
+            break
+    T = values.atPose3(KEY)
+    covariances = _marginals(factor_graph, values, problem)
+    estimated = {
+        name: EstimatedUnknown(
+            name, u.kind, _value(values, problem.keys[name], u), covariances[name]
+        )
+        for name, u in chosen.items()
+    }
+    return Estimate(
+        estimator="graph",
+        T_planned_actual=T,
+        covariance=covariances["base"],
+        converged=converged,
+        iterations=iterations,
+        history=tuple(history),
+        residuals=residual_statistics(
+            at_estimate(models, {n: e.value for n, e in estimated.items()}), T
+        ),
+        elapsed_s=time.perf_counter() - start,
+        sensors=sensors_of(models),
+        unknowns=estimated,
+        diagnostics={
+            "robust": robust,
+            "unknowns": ["base", *chosen],
+            "noise": _noise(problem),
+            "fit": pose_fit(models, T, {n: e.value for n, e in estimated.items()}),
+        },
+    )
+
+
+def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict[str, Unknown]:
+    check_unknowns(unknowns)
+    seen = {u.name: u for m in models for u in m.unknowns}
+    chosen = {name: u for name, u in seen.items() if name.split(":")[0] in unknowns}
+    asked = {name.split(":")[0] for name in chosen}
+    missing = [kind for kind in unknowns if kind != "base" and kind not in asked]
+    if missing:
+        raise UsageError(
+            "no reading depends on this unknown",
+            path="--unknowns",
+            value=missing[0],
+            expected="an unknown some sensor sees (target: a point or pose tracker's readings)",
+        )
+    return chosen
+
+
+def _groups(model: MeasurementModel) -> list[tuple[str, int]]:
+    """The noise groups of a reading: a pose tracker's rotation (0) and position (1)."""
+    return [(model.sensor, 0), (model.sensor, 1)] if model.dim == 6 else [(model.sensor, 0)]
+
+
+def _rows(model: MeasurementModel, block: int) -> slice:
+    return slice(3 * block, 3 * block + 3) if model.dim == 6 else slice(0, model.dim)
+
+
+def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> np.ndarray:
+    covariance = np.array(model.covariance(T), dtype=float)
+    if model.noise_stated:
+        return covariance
+    for group in _groups(model):
+        rows = _rows(model, group[1])
+        covariance[rows, :] *= np.sqrt(problem.scales[group])
+        covariance[:, rows] *= np.sqrt(problem.scales[group])
+    return covariance
+
+
+def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
+    values = gtsam.Values()
+    values.insert(KEY, initial if initial is not None else closed_form_pose(problem.models))
+    for name, unknown in problem.unknowns.items():
+        values.insert(problem.keys[name], unknown.nominal)
+    return values
+
+
+def _factor_graph(problem: _Problem, robust: str) -> gtsam.NonlinearFactorGraph:
+    factor_graph = gtsam.NonlinearFactorGraph()
+    T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
+    for model in problem.models:
+        names = [u.name for u in model.unknowns if u.name in problem.unknowns]
+        noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
+        keys = [KEY, *(problem.keys[n] for n in names)]
+        factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
+    for name, unknown in problem.unknowns.items():
+        sigmas = gtsam.noiseModel.Diagonal.Sigmas(unknown.prior_sigma)
+        key = problem.keys[name]
+        if unknown.kind == "pose":
+            factor_graph.add(gtsam.PriorFactorPose3(key, unknown.nominal, sigmas))
+        else:
+            factor_graph.add(gtsam.PriorFactorPoint3(key, np.asarray(unknown.nominal), sigmas))
+    return factor_graph
+
+
+def _error(model: MeasurementModel, names: list[str]):
+    """The CustomFactor error of a reading over the base and its unknowns ``names``."""
+    kinds = {u.name: u.kind for u in model.unknowns}
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        keys = this.keys()
+        T = values.atPose3(keys[0])
+        at = {
+            name: values.atPose3(key) if kinds[name] == "pose" else values.atPoint3(key)
+            for name, key in zip(names, keys[1:], strict=True)
+        }
+        r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
+        if jacobians is not None:
+            jacobians[0] = J_base
+            for i, name in enumerate(names, start=1):
+                jacobians[i] = J_unknowns[name]
+        return r
+
+    return error
+
+
+def _solve(factor_graph, values, max_iterations, relative_tolerance):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_tolerance)
+    params.setAbsoluteErrorTol(0.0)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factor_graph, values, params)
+    result = optimizer.optimize()
+    converged = optimizer.iterations() < max_iterations
+    return result, optimizer.iterations(), converged
+
+
+def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
+    """One variance-component step; False when no group changed by VARIANCE_TOLERANCE."""
+    if not problem.scales:
+        return False
+    T = values.atPose3(KEY)
+    at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
+    n_rows = sum(m.dim for m in problem.models)
+    n_parameters = 6 + sum(u.dim for u in problem.unknowns.values())
+    chi2 = dict.fromkeys(problem.scales, 0.0)
+    rows = dict.fromkeys(problem.scales, 0)
+    for model in problem.models:
+        if model.noise_stated:
+            continue
+        r = model.residual_and_jacobians(T, at)[0]
+        whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
+        whitened = whitening @ r
+        for group in _groups(model):
+            block = whitened[_rows(model, group[1])]
+            chi2[group] += float(block @ block)
+            rows[group] += block.size
+    changed = False
+    for group, scale in problem.scales.items():
+        redundancy = rows[group] - n_parameters * rows[group] / n_rows
+        factor = chi2[group] / max(redundancy, 1.0)
+        problem.scales[group] = scale * factor
+        changed |= abs(factor - 1.0) > VARIANCE_TOLERANCE
+    return changed
+
+
+def _marginals(factor_graph, values, problem: _Problem) -> dict[str, np.ndarray]:
+    try:
+        marginals = gtsam.Marginals(factor_graph, values)
+        covariances = {"base": marginals.marginalCovariance(KEY)}
+        for name, key in problem.keys.items():
+            covariances[name] = marginals.marginalCovariance(key)
+    except RuntimeError as exc:
+        raise DegenerateGrid(
+            "the readings cannot determine the base and the unknowns together",
+            value=list(problem.keys),
+            expected="readings that fix every parameter (or tighter priors)",
+        ) from exc
+    return {name: 0.5 * (C + C.T) for name, C in covariances.items()}
+
+
+def _value(values: gtsam.Values, key: int, unknown: Unknown):
+    return values.atPose3(key) if unknown.kind == "pose" else np.asarray(values.atPoint3(key))
+
+
+def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:
+    """Per sensor: the 1-sigma used (estimated or stated) [m, rad]."""
+    noise: dict[str, dict[str, float | bool]] = {}
+    for model in problem.models:
+        if model.sensor in noise or model.dim not in (3, 6) or not model.unknowns:
+            continue
+        C = _covariance(problem, model, gtsam.Pose3())
+        entry: dict[str, float | bool] = {"estimated": not model.noise_stated}
+        if model.dim == 6:
+            entry["sigma_rotation"] = float(np.sqrt(np.trace(C[:3, :3]) / 3))
+            entry["sigma_position"] = float(np.sqrt(np.trace(C[3:, 3:]) / 3))
+        else:
+            entry["sigma"] = float(np.sqrt(np.trace(C) / 3))
+        noise[model.sensor] = entry
+    return noise
+
+
+def at_estimate(models: Sequence[MeasurementModel], values: dict) -> list[MeasurementModel]:
+    """The models with their unknowns at ``values`` (copies; the others as they are)."""
+    moved = []
+    for model in models:
+        if not any(u.name in values for u in model.unknowns):
+            moved.append(model)
+            continue
+        copy = _copy.copy(model)
+        copy.unknowns = tuple(
+            replace(u, nominal=values[u.name]) if u.name in values else u for u in model.unknowns
+        )
+        copy.target = next(u for u in copy.unknowns if u.name == model.target.name)
+        moved.append(copy)
+    return moved
+
+
+def pose_fit(
+    models: Sequence[MeasurementModel], T: gtsam.Pose3, values: dict
+) -> dict[str, float] | None:
+    """Over every pose-tracker reading: translation [m] and rotation [rad] of
+    ``T_pred^-1 T_meas`` — mean, sd and max (how the peers judge a kinematic calibration);
+    None without pose trackers."""
+    pairs = []
+    for model in models:
+        if not isinstance(model, PoseTrackerMeasurement):
+            continue
+        target = values.get(model.target.name, model.target.nominal)
+        difference = model.predict(T, target).between(model.T_tracker_target)
+        angle = float(np.linalg.norm(gtsam.Rot3.Logmap(difference.rotation())))
+        pairs.append((float(np.linalg.norm(difference.translation())), angle))
+    if not pairs:
+        return None
+    position, rotation = np.array(pairs).T
+    spread = {"ddof": 1} if len(pairs) > 1 else {}
+    return {
+        "n": len(pairs),
+        "position_mean_m": float(position.mean()),
+        "position_sd_m": float(position.std(**spread)),
+        "position_max_m": float(position.max()),
+        "rotation_mean_rad": float(rotation.mean()),
+        "rotation_sd_rad": float(rotation.std(**spread)),
+        "rotation_max_rad": float(rotation.max()),
+    }

@@ -1,0 +1,213 @@
+"""Tool trackers: a tracker fixed in the world measures a target on the robot's tool.
+
+The robot stands at recorded joints ``q``; the target sits at ``T_tip_target`` on the tool
+(a reflector at ``p_tip_target`` for a point tracker); the tracker stands at
+``T_planned_tracker``. What the tracker sees is predicted through the base error and the
+forward kinematics (paper eq. 18 and eq. 3 in the tracker's frame):
+
+    T_tracker_target = T_planned_tracker^-1 T_planned_actual FK(q) T_tip_target
+
+- point tracker (a laser tracker on a tool reflector):
+  ``r = T_planned_tracker^-1 T_planned_actual FK(q) p_tip_target - p_measured``  [m];
+- pose tracker (a marker board seen by a camera, motion capture, a 6-DoF probe):
+  ``r = Log(T_measured^-1 T_predicted)``  over ``[omega (rad), v (m)]``.
+
+The target is an unknown of its own (:class:`~fusion.sensors.base.Unknown`
+``target:<sensor>``): base-only estimators use its value as the set states it, the factor
+graph estimates it with the base (``--unknowns base,target``). Jacobians are with respect
+to right perturbations, ``T Exp(xi)`` and ``T_tip_target Exp(eta)`` (a plain increment of
+``p_tip_target``): with ``E = FK(q) T_tip_target`` and ``P = T_predicted``,
+``P(T Exp(xi)) = P Exp(Ad(E^-1) xi)`` and ``P(T_tip_target Exp(eta)) = P Exp(eta)``, so the
+pose residual's Jacobians are ``Jr^-1(r) Ad(E^-1)`` and ``Jr^-1(r)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from fusion.geometry import skew
+from fusion.robot import Robot
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown
+
+
+class _ToolTracker(MeasurementModel):
+    """What both trackers share: the robot's tip at the recorded joints, the tracker's
+    pose, the measurement's covariance and the target unknown."""
+
+    unit = "m"
+
+    def __init__(
+        self,
+        robot: Robot,
+        joints: Sequence[float],
+        T_planned_tracker: gtsam.Pose3,
+        measured: Any,
+        covariance: np.ndarray,
+        target: Unknown,
+        *,
+        sensor: str,
+        index: int = -1,
+    ) -> None:
+        self.sensor = sensor
+        self.index = index
+        self.joints = np.asarray(joints, dtype=float)
+        self.T_actual_tip = robot.T_actual_tip(self.joints)
+        self.T_planned_tracker = T_planned_tracker
+        self._measured = measured
+        self._covariance = np.asarray(covariance, dtype=float)
+        self.target = target
+        self.unknowns = (target,)
+
+    def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.residual_and_jacobians(T_planned_actual, {})[1]
+
+    def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self._covariance
+
+
+class PointTrackerMeasurement(_ToolTracker):
+    """A reflector on the tool measured at ``position_tracker`` [m] with the robot at ``joints``.
+
+    Args:
+        robot: the arm.
+        joints: the recorded joint values [rad], ``robot.joint_names`` order.
+        T_planned_tracker: the tracker's pose in the planned frame.
+        position_tracker: the measured reflector position [m], tracker frame.
+        covariance: 3x3 [m^2] of the measurement, tracker frame.
+        target: the reflector's unknown (``target:<sensor>``, a point in the tip frame).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        joints: Sequence[float],
+        T_planned_tracker: gtsam.Pose3,
+        position_tracker: Sequence[float],
+        covariance: np.ndarray,
+        target: Unknown,
+        *,
+        sensor: str = "point-tracker",
+        index: int = -1,
+    ) -> None:
+        position = np.asarray(position_tracker, dtype=float)
+        super().__init__(
+            robot,
+            joints,
+            T_planned_tracker,
+            position,
+            covariance,
+            target,
+            sensor=sensor,
+            index=index,
+        )
+        self.position_tracker = position
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    def predict(self, T_planned_actual: gtsam.Pose3, p_tip_target: np.ndarray) -> np.ndarray:
+        """Where the tracker would see the reflector [m, tracker frame]."""
+        p_actual = self.T_actual_tip.transformFrom(np.asarray(p_tip_target, dtype=float))
+        return self.T_planned_tracker.transformTo(T_planned_actual.transformFrom(p_actual))
+
+    def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.predict(T_planned_actual, self.target.nominal) - self.position_tracker
+
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
+        p_actual = self.T_actual_tip.transformFrom(p_tip_target)
+        R_tracker_actual = (
+            self.T_planned_tracker.rotation().inverse().compose(T_planned_actual.rotation())
+        ).matrix()
+        r = self.predict(T_planned_actual, p_tip_target) - self.position_tracker
+        # T Exp(xi) p = T p + R (omega x p + v), seen in the tracker frame.
+        J_base = R_tracker_actual @ np.hstack([-skew(p_actual), np.eye(3)])
+        J_target = R_tracker_actual @ self.T_actual_tip.rotation().matrix()
+        return r, J_base, {self.target.name: J_target}
+
+    def _compute_point_pair(self) -> PointPair:
+        p_planned = self.T_planned_tracker.transformFrom(self.position_tracker)
+        p_actual = self.T_actual_tip.transformFrom(np.asarray(self.target.nominal, float))
+        # Closed forms want one frame's covariance; the isotropic part is rotation-invariant.
+        return PointPair(p_planned, p_actual, np.trace(self._covariance) / 3 * np.eye(3))
+
+
+class PoseTrackerMeasurement(_ToolTracker):
+    """A target on the tool measured at ``T_tracker_target`` with the robot at ``joints``.
+
+    Args:
+        robot: the arm.
+        joints: the recorded joint values [rad], ``robot.joint_names`` order.
+        T_planned_tracker: the tracker's pose in the planned frame.
+        T_tracker_target: the measured pose of the target, tracker frame.
+        covariance: 6x6 over ``[omega (rad), v (m)]`` of the measurement
+            (``T_measured = T_true Exp(n)``).
+        target: the target's unknown (``target:<sensor>``, a pose in the tip frame).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        joints: Sequence[float],
+        T_planned_tracker: gtsam.Pose3,
+        T_tracker_target: gtsam.Pose3,
+        covariance: np.ndarray,
+        target: Unknown,
+        *,
+        sensor: str = "pose-tracker",
+        index: int = -1,
+    ) -> None:
+        super().__init__(
+            robot,
+            joints,
+            T_planned_tracker,
+            T_tracker_target,
+            covariance,
+            target,
+            sensor=sensor,
+            index=index,
+        )
+        self.T_tracker_target = T_tracker_target
+
+    @property
+    def dim(self) -> int:
+        return 6
+
+    def predict(self, T_planned_actual: gtsam.Pose3, T_tip_target: gtsam.Pose3) -> gtsam.Pose3:
+        """The pose the tracker would measure: ``T_planned_tracker^-1 T FK(q) T_tip_target``."""
+        T_planned_target = T_planned_actual.compose(self.T_actual_tip).compose(T_tip_target)
+        return self.T_planned_tracker.between(T_planned_target)
+
+    def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        predicted = self.predict(T_planned_actual, self.target.nominal)
+        return gtsam.Pose3.Logmap(self.T_tracker_target.between(predicted))
+
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        T_tip_target = values.get(self.target.name, self.target.nominal)
+        r = gtsam.Pose3.Logmap(
+            self.T_tracker_target.between(self.predict(T_planned_actual, T_tip_target))
+        )
+        J_log = gtsam.Pose3.LogmapDerivative(r)  # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d
+        E = self.T_actual_tip.compose(T_tip_target)
+        J_base = J_log @ E.inverse().AdjointMap()
+        return r, J_base, {self.target.name: J_log}
+
+    def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """The translation error [m] of the predicted pose, in the measured target's frame."""
+        predicted = self.predict(T_planned_actual, self.target.nominal)
+        return np.asarray(self.T_tracker_target.between(predicted).translation())
+
+    def _compute_point_pair(self) -> PointPair:
+        p_planned = self.T_planned_tracker.transformFrom(self.T_tracker_target.translation())
+        p_actual = self.T_actual_tip.transformFrom(self.target.nominal.translation())
+        sigma2 = np.trace(self._covariance[3:, 3:]) / 3
+        return PointPair(p_planned, p_actual, sigma2 * np.eye(3))

@@ -1,0 +1,189 @@
+"""``fusion import``: recorded data from other tools into a calibration set (format version 2).
+
+- ``industrial-calibration``: ROS-Industrial industrial_calibration's kinematic-measurement
+  YAML — observations keyed by time stamp, each with ``target_joints`` (the robot's
+  joints [rad]), ``camera_joints`` (empty: a fixed camera) and ``pose``, the target's pose
+  in the camera frame (``x y z`` [m], unit quaternion ``qw qx qy qz``) — and its guesses
+  file (``target_mount_to_target_guess``, ``camera_mount_to_camera_guess``).
+
+  The camera is a ``pose-tracker`` and the planned frame is the camera's own
+  (``T_planned_tracker`` = identity), the actual base is the robot's URDF root, the target
+  the measured board on the tool with ``T_tip_target`` = ``target_mount_to_target_guess``.
+  The camera's noise is not stated (the format has none): the factor graph estimates it.
+  ``camera_mount_to_camera_guess`` is ``T_planned_actual^-1``'s guess; the estimators
+  start from the closed form instead, so it is recorded in the set's description only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+import yaml
+
+from fusion.errors import FusionError, SetFormatError
+from fusion.format.records import (
+    CalibrationSet,
+    PoseRecord,
+    PoseTrackerReading,
+    PoseTrackerSpec,
+    RobotSpec,
+)
+from fusion.format.schema import json_path
+from fusion.geometry import rpy_zyx_from_rot
+
+#: The shipped URDF of the source's example robot (the two-axis positioner).
+POSITIONER_URDF = "two_axis_positioner.urdf"
+POSITIONER_TIP = "tool0"
+POSE_KEYS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+
+
+def read_yaml(path: Path) -> Any:
+    """A YAML document, read safely; one-line errors naming the file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise FusionError(
+            f"cannot read the file ({exc.strerror})", file=path, show_value=False
+        ) from None
+    except UnicodeDecodeError:
+        raise SetFormatError("not UTF-8 text", file=path, show_value=False) from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or "not YAML"
+        raise SetFormatError(
+            f"malformed YAML{where}: {problem}", file=path, show_value=False, expected="YAML"
+        ) from None
+
+
+def _pose(obj: Any, file: Path, parts: tuple) -> gtsam.Pose3:
+    if not isinstance(obj, dict):
+        raise SetFormatError(
+            "not a pose", file=file, path=json_path(parts), value=obj,
+            expected=f"a mapping with {', '.join(POSE_KEYS)}",
+        )  # fmt: skip
+    values = []
+    for key in POSE_KEYS:
+        value = obj.get(key)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+            raise SetFormatError(
+                "missing or non-numeric pose value" if value is None else "bad pose value",
+                file=file,
+                path=json_path((*parts, key)),
+                value=value,
+                expected="a finite number (m for x y z, a unit quaternion qw qx qy qz)",
+            )
+        values.append(float(value))
+    x, y, z, qw, qx, qy, qz = values
+    norm = float(np.linalg.norm([qw, qx, qy, qz]))
+    if abs(norm - 1.0) > 1e-6:
+        raise SetFormatError(
+            f"quaternion norm {norm:.9g} is not 1",
+            file=file,
+            path=json_path(parts),
+            value=[qw, qx, qy, qz],
+            expected="a unit quaternion qw qx qy qz (|norm - 1| <= 1e-06)",
+        )
+    return gtsam.Pose3(gtsam.Rot3.Quaternion(qw, qx, qy, qz), np.array([x, y, z]))
+
+
+def _joints(obj: Any, file: Path, parts: tuple, dof: int | None) -> tuple[float, ...]:
+    if not isinstance(obj, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) for v in obj
+    ):
+        raise SetFormatError(
+            "bad joint values", file=file, path=json_path(parts), value=obj,
+            expected="a list of finite numbers (rad)",
+        )  # fmt: skip
+    if dof is not None and len(obj) != dof:
+        raise SetFormatError(
+            f"wrong number of joint values ({len(obj)})",
+            file=file,
+            path=json_path(parts),
+            value=obj,
+            expected=f"{dof} values, as the other observations",
+        )
+    return tuple(float(v) for v in obj)
+
+
+def industrial_calibration_set(
+    measurements: Path,
+    guesses: Path,
+    *,
+    urdf: str = POSITIONER_URDF,
+    tip_frame: str = POSITIONER_TIP,
+    joint_names: tuple[str, ...] = ("j1", "j2"),
+    name: str | None = None,
+) -> CalibrationSet:
+    """The calibration set of an industrial_calibration kinematic recording (module doc).
+
+    Raises:
+        SetFormatError: a file that is not such a recording (the message names the key).
+    """
+    doc = read_yaml(Path(measurements))
+    if not isinstance(doc, dict) or not doc:
+        raise SetFormatError(
+            "not a kinematic-measurement file", file=measurements, value=type(doc).__name__,
+            expected="a mapping of observations {target_joints, camera_joints, pose}",
+        )  # fmt: skip
+    guess_doc = read_yaml(Path(guesses))
+    if not isinstance(guess_doc, dict) or "target_mount_to_target_guess" not in guess_doc:
+        raise SetFormatError(
+            "missing required key", file=guesses, path="target_mount_to_target_guess",
+            show_value=False, expected="the guesses file of the recording",
+        )  # fmt: skip
+    T_tip_target = _pose(
+        guess_doc["target_mount_to_target_guess"], guesses, ("target_mount_to_target_guess",)
+    )
+    readings, dof = [], None
+    for key in sorted(doc, key=str):
+        entry = doc[key]
+        parts = (str(key),)
+        if not isinstance(entry, dict):
+            raise SetFormatError(
+                "not an observation", file=measurements, path=json_path(parts), value=entry,
+                expected="a mapping {target_joints, camera_joints, pose}",
+            )  # fmt: skip
+        if entry.get("camera_joints"):
+            raise SetFormatError(
+                "a moving camera is not supported", file=measurements,
+                path=json_path((*parts, "camera_joints")), value=entry["camera_joints"],
+                expected="[] (a camera fixed in the world)",
+            )  # fmt: skip
+        joints = _joints(entry.get("target_joints"), measurements, (*parts, "target_joints"), dof)
+        dof = len(joints)
+        pose = _pose(entry.get("pose"), measurements, (*parts, "pose"))
+        readings.append(PoseTrackerReading("camera", joints, PoseRecord.from_pose3(pose)))
+    if dof != len(joint_names):
+        raise SetFormatError(
+            f"the observations have {dof} joints", file=measurements, value=dof,
+            expected=f"{len(joint_names)} joints, one per {list(joint_names)}",
+        )  # fmt: skip
+    spec = PoseTrackerSpec(
+        T_planned_tracker=PoseRecord.from_pose3(gtsam.Pose3()),
+        T_tip_target=PoseRecord.from_pose3(T_tip_target),
+    )
+    return CalibrationSet(
+        name=name or Path(measurements).parent.name or "industrial-calibration",
+        description=_description(measurements, guess_doc, guesses, len(readings)),
+        robot=RobotSpec(urdf, tip_frame, tuple(joint_names)),
+        grid=(),
+        sensors={"camera": spec},
+        measurements=tuple(readings),
+    )
+
+
+def _description(measurements: Path, guess_doc: dict, guesses: Path, n: int) -> str:
+    text = f"{n} observations imported from {Path(measurements).name} (industrial_calibration)"
+    camera = guess_doc.get("camera_mount_to_camera_guess")
+    if camera is None:
+        return text + "."
+    T = _pose(camera, guesses, ("camera_mount_to_camera_guess",))
+    p = ", ".join(f"{c:.4g}" for c in T.translation())
+    rpy = ", ".join(f"{c:.4g}" for c in rpy_zyx_from_rot(T.rotation()))
+    return text + f"; camera_mount_to_camera guess p = [{p}] m, rpy_zyx = [{rpy}] rad."

@@ -1,0 +1,111 @@
+"""The real recording: industrial_calibration's two-axis positioner seen by a fixed 3D
+camera (205 observations, ../shared/data/two-axis-positioner, Apache-2.0).
+
+Thresholds: the differences ``T_pred^-1 T_meas`` (translation norm, rotation angle) as the
+source's example measures them; the bounds for base + target come from a reference
+least-squares fit of the same 205 measurements (scipy least_squares over the base and
+target poses, rotation weighted 1 mrad to 1 mm: 0.412-0.420 mm and 0.047-0.049 deg
+depending on that weight), and the source's own test asks < 2 mm and < 0.2 deg.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.format import read_calibration_result, read_calibration_set
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "two-axis-positioner"
+pytestmark = pytest.mark.skipif(
+    not (DATA / "measurements.yaml").is_file(),
+    reason=f"the real recording is not here ({DATA}): it is not shipped with the project",
+)
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("positioner") / "positioner.json"
+    code = main(
+        [
+            "import", "industrial-calibration", str(DATA / "measurements.yaml"),
+            "--guesses", str(DATA / "pose_initial_guesses.yaml"), "-o", str(out),
+        ]
+    )  # fmt: skip
+    assert code == 0
+    return out
+
+
+def test_the_import_holds_every_observation(imported):
+    cs = read_calibration_set(imported)
+    assert len(cs.measurements) == 205 and cs.sensors["camera"].type == "pose-tracker"
+    assert cs.robot.urdf == "two_axis_positioner.urdf" and cs.robot.joint_names == ("j1", "j2")
+    assert json.loads(imported.read_text())["version"] == 2
+
+
+def test_base_and_target_fit_the_recording_as_the_reference_least_squares(imported, tmp_path):
+    result_path = tmp_path / "r.json"
+    assert (
+        main(["calibrate", str(imported), "--unknowns", "base,target", "-o", str(result_path)]) == 0
+    )
+    result = read_calibration_result(result_path)
+    fit = result.fit["in_sample"]
+    assert fit["n"] == 205
+    assert fit["position_mean_m"] <= 0.42e-3
+    assert np.rad2deg(fit["rotation_mean_rad"]) <= 0.05
+    (target,) = result.unknowns
+    assert target.name == "target:camera" and target.kind == "pose"
+    assert result.noise["camera"]["estimated"]  # the recording states no sigmas
+    reference = reference_fit(read_calibration_set(imported))
+    assert fit["position_mean_m"] <= reference[0] * 1.01
+    assert fit["rotation_mean_rad"] <= reference[1] * 1.05
+    doc = json.loads(result_path.read_text())
+    assert doc["fit"]["in_sample"]["position_mean_m"] == fit["position_mean_m"]
+
+
+def reference_fit(cs) -> tuple[float, float]:
+    """A second method: scipy least_squares over base and target (6 + 6 tangent
+    parameters, rotation weighted 1 mrad to 1 mm), its mean differences [m, rad]."""
+    import gtsam
+    from scipy.optimize import least_squares
+
+    from fusion.robot import Robot
+    from fusion.sensors import load_robot
+
+    robot: Robot = load_robot(cs)
+    tips = [robot.T_actual_tip(np.array(r.joints)) for r in cs.measurements]
+    measured = [r.pose.pose3() for r in cs.measurements]
+    T0 = gtsam.Pose3(gtsam.Rot3(), np.array([-2.2, -0.7, -1.075]))  # the guess, inverted
+    X0 = cs.sensors["camera"].T_tip_target.pose3()
+
+    def poses(x):
+        return T0.compose(gtsam.Pose3.Expmap(x[:6])), X0.compose(gtsam.Pose3.Expmap(x[6:]))
+
+    def residuals(x):
+        T, X = poses(x)
+        pairs = zip(tips, measured, strict=True)
+        # [omega (rad), v (m)] both scaled by 1e3: 1 mrad weighs as 1 mm
+        return 1e3 * np.concatenate(
+            [gtsam.Pose3.Logmap(M.between(T.compose(F).compose(X))) for F, M in pairs]
+        )
+
+    T, X = poses(least_squares(residuals, np.zeros(12), method="lm").x)
+    differences = [T.compose(F).compose(X).between(M) for F, M in zip(tips, measured, strict=True)]
+    position = np.mean([np.linalg.norm(d.translation()) for d in differences])
+    rotation = np.mean([np.linalg.norm(gtsam.Rot3.Logmap(d.rotation())) for d in differences])
+    return float(position), float(rotation)
+
+
+def test_the_guessed_target_leaves_centimetres_and_a_base_only_estimator_says_why(imported, capsys):
+    """Base only, the target as guessed: the graph estimates the noise the data show
+    (millimetres, not the sub-millimetre the camera has) instead of claiming 0.5 mm; an
+    estimator that takes the noise as known is refused, naming the graph."""
+    assert main(["calibrate", str(imported)]) == 0
+    out = capsys.readouterr().out
+    assert "estimated" in out
+    assert main(["calibrate", str(imported), "--estimator", "newton"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--estimator graph" in err

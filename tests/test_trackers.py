@@ -1,0 +1,303 @@
+"""Tool trackers: the point and pose tracker models, their Jacobians in the base and the
+target (finite differences on the manifold, near-identity and large-angle), the file format
+version 2 that carries them, and the graph that estimates the target with the base."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import chi2
+
+from fusion.cli import main
+from fusion.errors import UsageError
+from fusion.estimators.graph import graph
+from fusion.estimators.registry import EstimatorSpec, run_estimator
+from fusion.format import read_calibration_set, write_calibration_set
+from fusion.format.records import (
+    CalibrationSet,
+    PointTrackerReading,
+    PointTrackerSpec,
+    PoseRecord,
+    PoseTrackerReading,
+    PoseTrackerSpec,
+    RobotSpec,
+)
+from fusion.sensors import build_models
+from fusion.sensors.base import Unknown
+from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
+from tests.conftest import poses
+from tests.jacobians import assert_jacobian_close, numerical_jacobian, numerical_pose_jacobian
+from tests.poses import pose_difference
+from tests.test_estimators import ESTIMATORS
+
+JOINTS = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array)
+
+
+def pose_target(T_tip_target: gtsam.Pose3) -> Unknown:
+    return Unknown("target:board", "pose", T_tip_target, np.full(6, 0.1))
+
+
+def point_target(p: np.ndarray) -> Unknown:
+    return Unknown("target:reflector", "point", np.asarray(p, float), np.full(3, 0.1))
+
+
+RESIDUAL_ANGLES = st.one_of(st.floats(1e-9, 1e-4), st.floats(1e-4, 3.0))
+
+
+@settings(max_examples=30)
+@given(
+    T=poses(),
+    T_tracker=poses(),
+    T_target=poses(0.2),
+    q=JOINTS,
+    axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 0.1),
+    angle=RESIDUAL_ANGLES,
+)
+def test_pose_tracker_jacobians_match_finite_differences(
+    zebra, T, T_tracker, T_target, q, axis, angle
+):
+    """The measured pose is off the prediction by a rotation from 1e-9 rad to 3 rad."""
+    predicted = T_tracker.between(T.compose(zebra.T_actual_tip(q)).compose(T_target))
+    axis = np.array(axis) / np.linalg.norm(axis)
+    off = gtsam.Pose3(gtsam.Rot3.AxisAngle(axis, angle), np.array([0.01, -0.02, 0.03]))
+    model = PoseTrackerMeasurement(
+        zebra, q, T_tracker, predicted.compose(off), np.eye(6), pose_target(T_target)
+    )
+    name = model.target.name
+    r, J_base, J_unknowns = model.residual_and_jacobians(T, {name: T_target})
+    np.testing.assert_allclose(np.linalg.norm(r[:3]), angle, rtol=1e-6, atol=1e-12)
+    base = numerical_pose_jacobian(
+        lambda X: model.residual_and_jacobians(X, {name: T_target})[0], T
+    )
+    target = numerical_pose_jacobian(
+        lambda X: model.residual_and_jacobians(T, {name: X})[0], T_target
+    )
+    assert_jacobian_close(J_base, base, rel=1e-5)
+    assert_jacobian_close(J_unknowns[name], target, rel=1e-5)
+    np.testing.assert_allclose(model.residual(T), r)
+
+
+@settings(max_examples=30)
+@given(T=poses(), T_tracker=poses(), q=JOINTS, p=st.tuples(*[st.floats(-0.2, 0.2)] * 3))
+def test_point_tracker_jacobians_match_finite_differences(zebra, T, T_tracker, q, p):
+    model = PointTrackerMeasurement(
+        zebra, q, T_tracker, [0.1, 0.2, 0.3], np.eye(3), point_target(p)
+    )
+    name = model.target.name
+    p = np.array(p)
+    _, J_base, J_unknowns = model.residual_and_jacobians(T, {name: p})
+    base = numerical_pose_jacobian(lambda X: model.residual_and_jacobians(X, {name: p})[0], T)
+    target = numerical_jacobian(lambda x: model.residual_and_jacobians(T, {name: x})[0], p)
+    assert_jacobian_close(J_base, base)
+    assert_jacobian_close(J_unknowns[name], target)
+
+
+@pytest.mark.parametrize("angle", [1e-7, 0.5, 3.0])
+def test_pose_tracker_residual_is_zero_at_the_truth_and_the_jacobian_holds_at_any_angle(
+    zebra, angle
+):
+    """Near identity and near a half turn: the prediction through FK and the target."""
+    q = np.array([0.3, 0.6, 1.2, -0.4, 0.8, 0.2])
+    T = gtsam.Pose3(
+        gtsam.Rot3.AxisAngle(np.array([1.0, 2.0, -1.0]) / np.sqrt(6), angle), [0.1, -0.2, 0.05]
+    )
+    T_tracker = gtsam.Pose3(gtsam.Rot3.Rz(angle), [1.0, 0.5, 0.2])
+    T_target = gtsam.Pose3(gtsam.Rot3.Ry(angle / 2), [0.02, 0.0, 0.1])
+    measured = T_tracker.between(T.compose(zebra.T_actual_tip(q)).compose(T_target))
+    model = PoseTrackerMeasurement(zebra, q, T_tracker, measured, np.eye(6), pose_target(T_target))
+    np.testing.assert_allclose(model.residual(T), 0.0, atol=1e-12)
+    moved = T.compose(gtsam.Pose3.Expmap(np.full(6, 0.01)))
+    base = numerical_pose_jacobian(model.residual, moved)
+    assert_jacobian_close(model.jacobian(moved), base, rel=1e-6)
+
+
+# -- sets with tool trackers: simulated, on the Zebra ZERO --------------------------------
+
+ZEBRA_JOINTS = ("waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll")
+T_TRUE = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, -0.05, 0.02), np.array([0.8, -0.3, 0.1]))
+TARGET_TRUE = gtsam.Pose3(gtsam.Rot3.Ypr(0.2, 0.1, -0.3), np.array([0.01, -0.02, 0.05]))
+REFLECTOR_TRUE = np.array([0.02, 0.03, 0.04])
+SIGMA_P, SIGMA_R, SIGMA_POINT = 2e-4, 1e-3, 1e-4
+
+
+def tracker_set(zebra, seed: int, *, stated: bool = True, n: int = 40) -> CalibrationSet:
+    """Pose- and point-tracker readings of the Zebra ZERO at n random configurations, noise
+    drawn from the stated sigmas; the targets' nominal values are off the truth."""
+    rng = np.random.default_rng(seed)
+    T_tracker = gtsam.Pose3(gtsam.Rot3.Rz(0.5), np.array([1.5, 0.5, 0.3]))
+    readings = []
+    for _ in range(n):
+        q = rng.uniform(-1.0, 1.0, size=6) + np.array([0, 0.6, 0.9, 0, 0.5, 0])
+        T_tip = zebra.T_actual_tip(q)
+        seen = T_tracker.between(T_TRUE.compose(T_tip).compose(TARGET_TRUE))
+        noise = np.concatenate([SIGMA_R * rng.normal(size=3), SIGMA_P * rng.normal(size=3)])
+        measured = seen.compose(gtsam.Pose3.Expmap(noise))
+        readings.append(PoseTrackerReading("board", tuple(q), PoseRecord.from_pose3(measured)))
+        p = T_tracker.transformTo(T_TRUE.transformFrom(T_tip.transformFrom(REFLECTOR_TRUE)))
+        p = p + SIGMA_POINT * rng.normal(size=3)
+        readings.append(PointTrackerReading("laser", tuple(q), tuple(p)))
+    nominal = TARGET_TRUE.compose(
+        gtsam.Pose3.Expmap(np.array([0.05, -0.03, 0.02, 0.01, 0.01, -0.01]))
+    )
+    board = PoseTrackerSpec(
+        PoseRecord.from_pose3(T_tracker),
+        sigma_position=SIGMA_P if stated else None,
+        sigma_rotation=SIGMA_R if stated else None,
+        T_tip_target=PoseRecord.from_pose3(nominal),
+    )
+    laser = PointTrackerSpec(
+        PoseRecord.from_pose3(T_tracker),
+        sigma=SIGMA_POINT if stated else None,
+        target=tuple(REFLECTOR_TRUE + 0.01),
+    )
+    return CalibrationSet(
+        "trackers", RobotSpec("zebra_zero.urdf", "tool_tip", ZEBRA_JOINTS), (),
+        {"board": board, "laser": laser}, tuple(readings), truth=PoseRecord.from_pose3(T_TRUE),
+    )  # fmt: skip
+
+
+def state_error(estimate) -> tuple[np.ndarray, np.ndarray]:
+    """The whole state's error (base, board target, reflector) and its covariance diagonal."""
+    board = estimate.unknowns["target:board"]
+    laser = estimate.unknowns["target:laser"]
+    error = np.concatenate(
+        [
+            estimate.error_to(T_TRUE),
+            gtsam.Pose3.Logmap(board.value.between(TARGET_TRUE)),
+            REFLECTOR_TRUE - laser.value,
+        ]
+    )
+    variances = np.concatenate(
+        [np.diag(estimate.covariance), np.diag(board.covariance), np.diag(laser.covariance)]
+    )
+    return error, variances
+
+
+@pytest.mark.parametrize("stated", [True, False], ids=["sigmas-stated", "sigmas-estimated"])
+def test_base_and_targets_are_consistent_over_seeds(zebra, stated):
+    """30 seeds: every parameter inside 3 sigma, the per-axis NEES mean near 1 — with the
+    sigmas stated, and withheld (then estimated from the residuals)."""
+    normalised = []
+    for seed in range(30):
+        models = build_models(tracker_set(zebra, seed, stated=stated), robot=zebra)
+        estimate = graph(models, unknowns=("base", "target"))
+        error, variances = state_error(estimate)
+        normalised.append(error**2 / variances)
+        if not stated:
+            noise = estimate.diagnostics["noise"]
+            assert noise["board"]["estimated"] and noise["laser"]["estimated"]
+            assert 0.7 < noise["board"]["sigma_position"] / SIGMA_P < 1.3
+            assert 0.7 < noise["laser"]["sigma"] / SIGMA_POINT < 1.3
+    z2 = np.array(normalised)  # (seeds, 15): chi-square with 1 dof each when consistent
+    assert np.mean(z2 <= 9.0) >= 0.99 - 1e-12 or np.mean(z2 <= 9.0) >= 0.985
+    low, high = chi2.ppf([0.005, 0.995], z2.size) / z2.size
+    assert low <= z2.mean() <= high, z2.mean()
+
+
+def test_base_only_estimators_refuse_unknown_noise_and_name_the_graph(zebra):
+    models = build_models(tracker_set(zebra, 0, stated=False), robot=zebra)
+    with pytest.raises(UsageError, match="--estimator graph"):
+        run_estimator(models, EstimatorSpec("newton"))
+    with pytest.raises(UsageError, match="--estimator graph"):
+        run_estimator(models, EstimatorSpec("ekf"), unknowns=("base", "target"))
+
+
+def test_a_target_no_reading_sees_is_refused(paper_experiment):
+    models = build_models(paper_experiment.calibration_set)
+    with pytest.raises(UsageError, match="no reading depends on this unknown"):
+        graph(models, unknowns=("base", "target"))
+
+
+def test_noise_free_trackers_give_the_truth_to_every_estimator(zebra):
+    """With the targets known exactly and no noise, every estimator recovers the base to
+    1e-9 from tracker readings alone."""
+    cs = tracker_set(zebra, 1)
+    cs = replace(
+        cs,
+        sensors={
+            "board": replace(cs.sensors["board"], T_tip_target=PoseRecord.from_pose3(TARGET_TRUE)),
+            "laser": replace(cs.sensors["laser"], target=tuple(REFLECTOR_TRUE)),
+        },
+        measurements=tuple(_noise_free(zebra, cs)),
+    )
+    models = build_models(cs, robot=zebra)
+    estimates = {name: run(models) for name, run in ESTIMATORS.items()}
+    for name, estimate in estimates.items():
+        assert pose_difference(estimate.T_planned_actual, T_TRUE) <= 1e-9, name
+        reference = estimates["graph"].T_planned_actual
+        assert pose_difference(estimate.T_planned_actual, reference) <= 1e-9, name
+
+
+def _noise_free(zebra, cs):
+    T_tracker = cs.sensors["board"].T_planned_tracker.pose3()
+    for reading in cs.measurements:
+        T_tip = zebra.T_actual_tip(np.array(reading.joints))
+        if isinstance(reading, PoseTrackerReading):
+            seen = T_tracker.between(T_TRUE.compose(T_tip).compose(TARGET_TRUE))
+            yield replace(reading, pose=PoseRecord.from_pose3(seen))
+        else:
+            p = T_tracker.transformTo(T_TRUE.transformFrom(T_tip.transformFrom(REFLECTOR_TRUE)))
+            yield replace(reading, position=tuple(p))
+
+
+def test_a_tracker_set_is_format_version_2_and_round_trips(zebra, tmp_path):
+    cs = replace(tracker_set(zebra, 2, stated=False), base_dir=tmp_path)
+    path = tmp_path / "trackers.json"
+    write_calibration_set(cs, path)
+    doc = json.loads(path.read_text())
+    assert doc["version"] == 2 and doc["grid"] == []
+    assert doc["sensors"]["board"]["type"] == "pose-tracker"
+    assert "sigma_position" not in doc["sensors"]["board"]  # not stated: estimated
+    again = read_calibration_set(path)
+    assert again == cs
+
+
+NOT_POSITIVE = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, -1.0])
+ASYMMETRIC = [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]
+
+
+@pytest.mark.parametrize(
+    ("mutation", "path", "fragment"),
+    [
+        (lambda d: d["measurements"][0].pop("joints"), "measurements[0].joints", "missing"),
+        (
+            lambda d: d["measurements"][0].__setitem__("covariance", NOT_POSITIVE.tolist()),
+            "measurements[0].covariance",
+            "not positive definite",
+        ),
+        (
+            lambda d: d["measurements"][1].__setitem__("covariance", ASYMMETRIC),
+            "measurements[1].covariance[0][1]",
+            "not symmetric",
+        ),
+        (lambda d: d.__setitem__("version", 1), "sensors.board.type", "version 2"),
+        (
+            lambda d: d["sensors"]["board"]["target"].__setitem__("sigma_position", 0.0),
+            "sensors.board.target.sigma_position",
+            "out of range",
+        ),
+    ],
+    ids=[
+        "no-joints",
+        "covariance-not-pd",
+        "covariance-asymmetric",
+        "tracker-in-v1",
+        "zero-prior-sigma",
+    ],
+)
+def test_bad_tracker_input_is_one_line_exit_2(zebra, tmp_path, capsys, mutation, path, fragment):
+    good = tmp_path / "good.json"
+    write_calibration_set(replace(tracker_set(zebra, 3), base_dir=tmp_path), good)
+    doc = json.loads(good.read_text())
+    mutation(doc)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    assert main(["validate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{bad}: {path}: " in err and fragment in err, err
