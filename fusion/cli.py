@@ -70,6 +70,16 @@ def calibrate(
             "tracker's target on the tool; graph only)."
         ),
     ] = "base",
+    cross_validate: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="K-fold cross-validation (K >= 2): each fold's pose-tracker readings "
+            "predicted by the fit to the others; in the summary and the result's "
+            "fit.cross_validation. 0: none.",
+        ),
+    ] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the cross-validation folds.")] = 0,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -86,23 +96,37 @@ def calibrate(
     converged: false); 2 on bad input.
     """
     from fusion.format import read_calibration_set, write_calibration_result
-    from fusion.tools.calibrate import estimate_set, result_paths, summary
+    from fusion.tools.calibrate import (
+        cross_validate_set,
+        estimate_set,
+        result_paths,
+        summary,
+        with_cross_validation,
+    )
 
     chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
+    options = {
+        "estimator": estimator,
+        "sensors": chosen,
+        "robust": robust,
+        "unknowns": [u.strip() for u in unknowns.split(",") if u.strip()],
+    }
     targets = result_paths(sets, output)
     all_converged = True
     for path, target in zip(sets, targets, strict=True):
         cs = read_calibration_set(path)
-        estimate = estimate_set(
-            cs,
-            estimator=estimator,
-            sensors=chosen,
-            robust=robust,
-            unknowns=[u.strip() for u in unknowns.split(",") if u.strip()],
+        estimate = estimate_set(cs, **options)
+        cv = (
+            cross_validate_set(cs, folds=cross_validate, seed=seed, **options)
+            if cross_validate
+            else None
         )
-        typer.echo(summary(estimate, cs))
+        typer.echo(summary(estimate, cs, cv))
         if target is not None:
-            write_calibration_result(estimate.to_result(cs), target, input_sets=sets)
+            result = estimate.to_result(cs)
+            if cv is not None:
+                result = with_cross_validation(result, cv)
+            write_calibration_result(result, target, input_sets=sets)
             typer.echo(f"  wrote     {target}")
         all_converged &= estimate.converged
     if not all_converged:

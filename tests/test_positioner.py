@@ -109,3 +109,15 @@ def test_the_guessed_target_leaves_centimetres_and_a_base_only_estimator_says_wh
     assert main(["calibrate", str(imported), "--estimator", "newton"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--estimator graph" in err
+
+
+def test_five_fold_cross_validation_on_the_recording(imported, tmp_path, capsys):
+    result_path = tmp_path / "cv.json"
+    argv = ["calibrate", str(imported), "--unknowns", "base,target", "--cross-validate", "5"]
+    assert main([*argv, "-o", str(result_path)]) == 0
+    assert "cross-val 5 folds" in capsys.readouterr().out
+    cv = read_calibration_result(result_path).fit["cross_validation"]
+    assert cv["folds"] == 5 and cv["n"] == 205 and len(cv["per_fold"]) == 5
+    assert cv["position_mean_m"] <= 0.43e-3
+    in_sample = read_calibration_result(result_path).fit["in_sample"]
+    assert cv["position_mean_m"] >= in_sample["position_mean_m"]

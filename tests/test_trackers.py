@@ -18,6 +18,7 @@ from fusion.cli import main
 from fusion.errors import UsageError
 from fusion.estimators.graph import graph
 from fusion.estimators.registry import EstimatorSpec, run_estimator
+from fusion.evaluation.crossval import cross_validate, fold_of
 from fusion.format import read_calibration_set, write_calibration_set
 from fusion.format.records import (
     CalibrationSet,
@@ -301,3 +302,33 @@ def test_bad_tracker_input_is_one_line_exit_2(zebra, tmp_path, capsys, mutation,
     assert main(["validate", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"{bad}: {path}: " in err and fragment in err, err
+
+
+# -- cross-validation -------------------------------------------------------------------
+
+
+@given(n=st.integers(2, 300), folds=st.integers(2, 10), seed=st.integers(0, 2**32 - 1))
+def test_every_reading_is_in_exactly_one_fold_and_the_folds_are_even(n, folds, seed):
+    assignment = fold_of(n, folds, seed)
+    counts = np.bincount(assignment, minlength=folds)
+    assert assignment.shape == (n,) and counts.max() - counts.min() <= 1
+    assert np.array_equal(assignment, fold_of(n, folds, seed))
+
+
+def test_held_out_pose_errors_are_the_tracker_noise(zebra):
+    """The held-out translation of T_pred^-1 T_meas is the measurement noise plus a little
+    estimation error: its mean is near the Maxwell mean 2 sqrt(2/pi) sigma = 1.60 sigma."""
+    models = build_models(tracker_set(zebra, 7, n=60), robot=zebra)
+    cv = cross_validate(
+        models, EstimatorSpec("graph"), folds=5, seed=3, unknowns=("base", "target")
+    )
+    assert cv["n"] == 60 and len(cv["per_fold"]) == 5 and sum(f["n"] for f in cv["per_fold"]) == 60
+    assert 1.35 * SIGMA_P <= cv["position_mean_m"] <= 1.9 * SIGMA_P
+    in_sample = graph(models, unknowns=("base", "target")).diagnostics["fit"]
+    assert in_sample["position_mean_m"] < cv["position_mean_m"]  # held out is harder
+
+
+def test_cross_validation_needs_pose_readings_for_every_fold(paper_experiment):
+    models = build_models(paper_experiment.calibration_set)
+    with pytest.raises(UsageError, match="pose-tracker"):
+        cross_validate(models, EstimatorSpec("graph"), folds=5)

@@ -301,12 +301,11 @@ def at_estimate(models: Sequence[MeasurementModel], values: dict) -> list[Measur
     return moved
 
 
-def pose_fit(
+def pose_differences(
     models: Sequence[MeasurementModel], T: gtsam.Pose3, values: dict
-) -> dict[str, float] | None:
-    """Over every pose-tracker reading: translation [m] and rotation [rad] of
-    ``T_pred^-1 T_meas`` — mean, sd and max (how the peers judge a kinematic calibration);
-    None without pose trackers."""
+) -> list[tuple[float, float]]:
+    """Per pose-tracker reading: translation [m] and rotation angle [rad] of
+    ``T_pred^-1 T_meas`` with the base ``T`` and the unknowns at ``values``."""
     pairs = []
     for model in models:
         if not isinstance(model, PoseTrackerMeasurement):
@@ -315,9 +314,12 @@ def pose_fit(
         difference = model.predict(T, target).between(model.T_tracker_target)
         angle = float(np.linalg.norm(gtsam.Rot3.Logmap(difference.rotation())))
         pairs.append((float(np.linalg.norm(difference.translation())), angle))
-    if not pairs:
-        return None
-    position, rotation = np.array(pairs).T
+    return pairs
+
+
+def difference_statistics(pairs: Sequence[tuple[float, float]]) -> dict[str, float]:
+    """``n`` and the mean, sd and max of the translations [m] and rotations [rad]."""
+    position, rotation = np.array(pairs, dtype=float).reshape(-1, 2).T
     spread = {"ddof": 1} if len(pairs) > 1 else {}
     return {
         "n": len(pairs),
@@ -328,3 +330,13 @@ def pose_fit(
         "rotation_sd_rad": float(rotation.std(**spread)),
         "rotation_max_rad": float(rotation.max()),
     }
+
+
+def pose_fit(
+    models: Sequence[MeasurementModel], T: gtsam.Pose3, values: dict
+) -> dict[str, float] | None:
+    """Over every pose-tracker reading, :func:`difference_statistics` of
+    :func:`pose_differences` (how the peers judge a kinematic calibration); None without
+    pose trackers."""
+    pairs = pose_differences(models, T, values)
+    return difference_statistics(pairs) if pairs else None

@@ -6,6 +6,7 @@ The tool layer between the estimators and the ``fusion calibrate`` command.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ import numpy as np
 from fusion.errors import UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate
-from fusion.format.records import CalibrationSet
+from fusion.evaluation.crossval import cross_validate
+from fusion.format.records import CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 
@@ -48,8 +50,38 @@ def estimate_set(
     return registry.run_estimator(models, spec, unknowns=unknowns)
 
 
-def summary(estimate: Estimate, cs: CalibrationSet) -> str:
-    """A short human summary: mm, degrees, 3-sigma bounds, residual RMS, outliers."""
+def cross_validate_set(
+    cs: CalibrationSet,
+    *,
+    folds: int,
+    seed: int = 0,
+    estimator: str = "graph",
+    sensors: Sequence[str] | None = None,
+    robust: str = "none",
+    unknowns: Sequence[str] = ("base",),
+) -> dict:
+    """:func:`fusion.evaluation.crossval.cross_validate` of the calibration
+    :func:`estimate_set` makes with the same options."""
+    entry = registry.estimator(str(estimator))
+    registry.check_robust(entry, str(robust))
+    models = build_models(cs, robot=load_robot(cs), sensors=sensors)
+    return cross_validate(
+        models,
+        registry.EstimatorSpec(entry.name, str(robust)),
+        folds=folds,
+        seed=seed,
+        unknowns=registry.check_unknowns(unknowns),
+    )
+
+
+def with_cross_validation(result: CalibrationResult, cross_validation: dict) -> CalibrationResult:
+    """The result with ``fit.cross_validation``."""
+    return replace(result, fit={**result.fit, "cross_validation": cross_validation})
+
+
+def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | None = None) -> str:
+    """A short human summary: mm, degrees, 3-sigma bounds, residual RMS, outliers, the fit
+    to pose-tracker readings and, when given, its cross-validation."""
     T = estimate.T_planned_actual
     R = T.rotation().matrix()
     sigma_position = np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))
@@ -71,6 +103,7 @@ def summary(estimate: Estimate, cs: CalibrationSet) -> str:
         *_unknown_lines(estimate),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
+        *_cross_validation_lines(cross_validation),
     ]
     if cs.truth is not None:
         result = estimate.to_result(cs)
@@ -123,6 +156,18 @@ def _fit_lines(estimate: Estimate) -> list[str]:
         f"{fit['position_max_m'] * 1e3:.4f}), rotation mean "
         f"{np.rad2deg(fit['rotation_mean_rad']):.4f} deg (max "
         f"{np.rad2deg(fit['rotation_max_rad']):.4f})"
+    ]
+
+
+def _cross_validation_lines(cv: dict | None) -> list[str]:
+    if cv is None:
+        return []
+    folds = ", ".join(f"{f['position_mean_m'] * 1e3:.4f}" for f in cv["per_fold"])
+    return [
+        f"  cross-val {cv['folds']} folds (seed {cv['seed']}), held-out T_pred^-1 T_meas over "
+        f"{cv['n']} readings: position mean {cv['position_mean_m'] * 1e3:.4f} mm (sd "
+        f"{cv['position_sd_m'] * 1e3:.4f}, max {cv['position_max_m'] * 1e3:.4f}; folds "
+        f"{folds}), rotation mean {np.rad2deg(cv['rotation_mean_rad']):.4f} deg"
     ]
 
 
