@@ -19,6 +19,8 @@ from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.replan import Method
 
+#: What to do with directions the readings do not determine.
+Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
 #: The simulator's presets as a choice of the command line.
 Preset = StrEnum("Preset", {name: name for name in PRESETS})
 
@@ -70,6 +72,13 @@ def calibrate(
             "tracker's target on the tool; graph only)."
         ),
     ] = "base",
+    unobservable: Annotated[
+        Unobservable,
+        typer.Option(
+            help="Directions the readings do not determine: held by the priors and reported "
+            "(prior), the unknowns carrying them held at their priors (fix), or refused (error)."
+        ),
+    ] = Unobservable.prior,
     cross_validate: Annotated[
         int,
         typer.Option(
@@ -110,6 +119,7 @@ def calibrate(
         "sensors": chosen,
         "robust": robust,
         "unknowns": [u.strip() for u in unknowns.split(",") if u.strip()],
+        "unobservable": unobservable.value,
     }
     targets = result_paths(sets, output)
     all_converged = True

@@ -13,6 +13,7 @@ import pytest
 
 from fusion.cli import main
 from fusion.format import read_calibration_set
+from fusion.format.result import VERSION_2_KEYS
 from fusion.sensors import build_models
 
 DATA = Path(__file__).parent / "data"
@@ -382,7 +383,8 @@ def test_replan_from_a_result_uses_the_robot_it_names(tmp_path, capsys):
 def test_replan_refuses_a_version_1_result_naming_the_robot_field(tmp_path, capsys):
     result = scara_result(tmp_path, capsys)
     doc = json.loads(result.read_text())
-    del doc["robot"]
+    for key in VERSION_2_KEYS:  # what a version 1 writer would not have written
+        doc.pop(key, None)
     doc["version"] = 1
     result.write_text(json.dumps(doc))
     code, out, err = run(["replan", str(result), "--out", str(tmp_path / "o")], capsys)

@@ -245,3 +245,21 @@ def test_reported_residuals_match_the_models(paper_experiment):
 
 def test_zebra_home_is_used_by_the_presets():
     assert preset("paper-experiment").q_home == ZEBRA_ZERO_HOME
+
+
+def test_adequacy_passes_the_stated_noise_and_fails_a_sigma_stated_ten_times_too_small(
+    paper_experiment, capsys
+):
+    from fusion.tools.calibrate import estimate_set, summary
+
+    cs = paper_experiment.calibration_set
+    adequacy = estimate_set(cs).diagnostics["adequacy"]
+    assert set(adequacy) == {"encoders", "camera", "laser"}
+    assert all(test["consistent"] for test in adequacy.values()), adequacy
+    assert all(0.5 < test["chi2_ratio"] < 1.5 for test in adequacy.values())
+    laser = replace(cs.sensors["laser"], sigma=cs.sensors["laser"].sigma / 10)
+    optimistic = replace(cs, sensors={**cs.sensors, "laser": laser})
+    estimate = estimate_set(optimistic)
+    assert not estimate.diagnostics["adequacy"]["laser"]["consistent"]
+    assert estimate.diagnostics["adequacy"]["laser"]["chi2_ratio"] > 20
+    assert "ADEQUACY  laser" in summary(estimate, optimistic)

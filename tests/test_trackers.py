@@ -332,3 +332,45 @@ def test_cross_validation_needs_pose_readings_for_every_fold(paper_experiment):
     models = build_models(paper_experiment.calibration_set)
     with pytest.raises(UsageError, match="pose-tracker"):
         cross_validate(models, EstimatorSpec("graph"), folds=5)
+
+
+# -- identifiability and adequacy ----------------------------------------------------------
+
+
+def one_configuration(zebra, seed: int = 4):
+    """Every reading at the same joints: the base and the board target are seen only as
+    their product, so six directions are unobservable."""
+    cs = tracker_set(zebra, seed, n=12)
+    q = cs.measurements[0].joints
+    readings = tuple(
+        replace(r, joints=q) for r in cs.measurements if isinstance(r, PoseTrackerReading)
+    )
+    readings = tuple(_noise_free(zebra, replace(cs, measurements=readings)))
+    board_only = replace(cs, measurements=readings, sensors={"board": cs.sensors["board"]})
+    return build_models(board_only, robot=zebra)
+
+
+def test_unobservable_directions_are_named_in_parameter_terms(zebra):
+    estimate = graph(one_configuration(zebra), unknowns=("base", "target"))
+    found = estimate.diagnostics["identifiability"]
+    assert found["rank"] == 6 and len(found["unobservable"]) == 6
+    for direction in found["unobservable"]:
+        owners = {p.split(".")[0] for p in direction["parameters"]}
+        assert owners == {"base", "target:board"}, direction
+        assert "only a combination is determined" in direction["explanation"]
+
+
+def test_the_unobservable_policy_error_refuses_and_fix_holds_the_target(zebra):
+    models = one_configuration(zebra)
+    with pytest.raises(UsageError, match="cannot determine every parameter"):
+        graph(models, unknowns=("base", "target"), unobservable="error")
+    fixed = graph(models, unknowns=("base", "target"), unobservable="fix")
+    assert fixed.diagnostics["identifiability"]["held_at_prior"] == ["target:board"]
+    nominal = models[0].target.nominal
+    assert pose_difference(fixed.unknowns["target:board"].value, nominal) <= 1e-6
+
+
+def test_a_well_posed_design_is_full_rank_with_a_moderate_condition_number(zebra):
+    models = build_models(tracker_set(zebra, 5), robot=zebra)
+    found = graph(models, unknowns=("base", "target")).diagnostics["identifiability"]
+    assert found["rank"] == 15 and not found["unobservable"] and found["condition_number"] < 1e4

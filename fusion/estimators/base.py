@@ -119,8 +119,17 @@ class Estimate:
             unknowns=tuple(_unknown_record(u) for u in self.unknowns.values()),
             noise=self.diagnostics.get("noise", {}),
             fit={"in_sample": self.diagnostics["fit"]} if self.diagnostics.get("fit") else {},
+            identifiability=_finite(self.diagnostics.get("identifiability")),
+            adequacy=self.diagnostics.get("adequacy", {}),
             base_dir=cs.base_dir,
         )
+
+
+def _finite(identifiability: dict | None) -> dict | None:
+    """JSON has no infinity: an infinite condition number is written as null."""
+    if identifiability is None or np.isfinite(identifiability["condition_number"]):
+        return identifiability
+    return {**identifiability, "condition_number": None}
 
 
 def _unknown_record(unknown: EstimatedUnknown) -> UnknownRecord:
@@ -182,6 +191,33 @@ def residual_statistics(
 
 def _statistics(n: int, squares: np.ndarray) -> SensorResiduals:
     return SensorResiduals(n, float(np.sqrt(np.mean(squares))))
+
+
+def sensor_adequacy(
+    models: Sequence[MeasurementModel], T: gtsam.Pose3, exclude: Sequence[int] = ()
+) -> dict[str, dict]:
+    """Per sensor, the chi-square test of its whitened residuals at ``T`` over its share
+    of the degrees of freedom (:func:`fusion.estimators.identifiability.adequacy`)."""
+    from fusion.estimators.identifiability import adequacy
+
+    skip = set(exclude)
+    used = [m for m in models if m.index not in skip]
+    chi2_of: dict[str, float] = defaultdict(float)
+    rows_of: dict[str, int] = defaultdict(int)
+    for model in used:
+        r, _ = model.whitened(T)
+        chi2_of[model.sensor] += float(r @ r)
+        rows_of[model.sensor] += model.dim
+    n_rows = sum(rows_of.values())
+    return {
+        sensor: adequacy(
+            chi2_of[sensor],
+            rows_of[sensor],
+            6 * rows_of[sensor] / n_rows,
+            noise_estimated=False,
+        )
+        for sensor in chi2_of
+    }
 
 
 def fisher_information(models: Sequence[MeasurementModel], T: gtsam.Pose3) -> np.ndarray:

@@ -85,6 +85,7 @@ def graph(
     *,
     robust: str = "none",
     unknowns: Sequence[str] = ("base",),
+    unobservable: str = "prior",
     initial: gtsam.Pose3 | None = None,
     max_iterations: int = 100,
     relative_tolerance: float = 1e-10,
@@ -96,6 +97,8 @@ def graph(
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (truncated least squares).
         unknowns: what is estimated: ``base`` (always) and ``target`` (each tracker's
             target on the tool, :mod:`fusion.estimators.joint`).
+        unobservable: ``prior``, ``fix`` or ``error``: directions the readings do not
+            determine (with unknowns beyond the base; :func:`joint_graph`).
         initial: the starting pose; the closed-form estimate when None.
         max_iterations: Levenberg-Marquardt iterations per solve.
         relative_tolerance: LM's relative error decrease at which it stops.
@@ -111,6 +114,7 @@ def graph(
             models,
             unknowns=unknowns,
             robust=robust,
+            unobservable=unobservable,
             initial=initial,
             max_iterations=max_iterations,
             relative_tolerance=relative_tolerance,

@@ -39,6 +39,12 @@ from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate, EstimatedUnknown, residual_statistics, sensors_of
 from fusion.estimators.closed_form import closed_form_pose
 from fusion.estimators.graph import KEY, _robust
+from fusion.estimators.identifiability import (
+    adequacy,
+    correlations,
+    identifiability,
+    parameter_names,
+)
 from fusion.estimators.registry import check_unknowns
 from fusion.sensors.base import MeasurementModel, Unknown
 from fusion.sensors.trackers import PoseTrackerMeasurement
@@ -46,6 +52,10 @@ from fusion.sensors.trackers import PoseTrackerMeasurement
 #: Variance components are re-estimated until every factor changes by less than this.
 VARIANCE_TOLERANCE = 1e-4
 VARIANCE_STEPS = 20
+#: What ``--unobservable`` may say.
+UNOBSERVABLE_POLICIES = ("prior", "fix", "error")
+#: ``fix`` holds an unknown at its prior by shrinking the prior's sigma by this factor.
+FIXED_SIGMA = 1e-9
 
 
 @dataclass
@@ -61,15 +71,21 @@ def joint_graph(
     *,
     unknowns: Sequence[str] = ("base",),
     robust: str = "none",
+    unobservable: str = "prior",
     initial: gtsam.Pose3 | None = None,
     max_iterations: int = 100,
     relative_tolerance: float = 1e-10,
 ) -> Estimate:
     """The base and the chosen unknowns by maximum likelihood (module docstring).
 
+    ``unobservable``: what to do with directions the readings do not determine
+    (:mod:`fusion.estimators.identifiability`): ``prior`` (they are held by the unknowns'
+    priors, and reported), ``fix`` (each such unknown is held at its prior value: the
+    estimate then says nothing of it) or ``error`` (refused, naming them).
+
     Raises:
-        UsageError: an unknown kind not known, ``gnc`` (not with more unknowns), or an
-            unknown no reading sees.
+        UsageError: an unknown kind not known, ``gnc`` (not with more unknowns), an
+            unknown no reading sees, or an unobservable direction under ``error``.
         DegenerateGrid: the readings leave a direction of the state undetermined.
     """
     start = time.perf_counter()
@@ -87,17 +103,46 @@ def joint_graph(
         {name: gtsam.symbol("u", i) for i, name in enumerate(chosen)},
         {group: 1.0 for m in models if not m.noise_stated for group in _groups(m)},
     )
+    if unobservable not in UNOBSERVABLE_POLICIES:
+        raise UsageError(
+            "unknown policy",
+            path="--unobservable",
+            value=unobservable,
+            expected=f"one of {UNOBSERVABLE_POLICIES}",
+        )
     values = _initial_values(problem, initial)
-    iterations, history = 0, [values.atPose3(KEY)]
-    for _ in range(VARIANCE_STEPS):
-        factor_graph = _factor_graph(problem, robust)
-        values, steps, converged = _solve(factor_graph, values, max_iterations, relative_tolerance)
-        iterations += steps
-        history.append(values.atPose3(KEY))
-        if not _rescale(problem, values):
+    iterations, history, fixed = 0, [values.atPose3(KEY)], ()
+    while True:
+        for _ in range(VARIANCE_STEPS):
+            factor_graph = _factor_graph(problem, robust, fixed)
+            values, steps, converged = _solve(
+                factor_graph, values, max_iterations, relative_tolerance
+            )
+            iterations += steps
+            history.append(values.atPose3(KEY))
+            if not _rescale(problem, values):
+                break
+        analysis = _analyse(problem, values)
+        found = analysis["identifiability"]["unobservable"]
+        if not found or unobservable == "prior" or fixed:
+            break
+        if unobservable == "error":
+            raise UsageError(
+                "the readings cannot determine every parameter",
+                path="--unknowns",
+                value=[d["explanation"] for d in found],
+                expected="readings that separate them, fewer --unknowns, or "
+                "--unobservable prior|fix",
+            )
+        fixed = _to_fix(found, problem)
+        if not fixed:
             break
     T = values.atPose3(KEY)
-    covariances = _marginals(factor_graph, values, problem)
+    joint_covariance = _joint_covariance(factor_graph, values, problem)
+    covariances = _marginals(joint_covariance, problem)
+    names = analysis["identifiability"]["parameters"]
+    analysis["identifiability"]["correlations"] = correlations(joint_covariance, names)
+    analysis["identifiability"]["held_at_prior"] = list(fixed)
     estimated = {
         name: EstimatedUnknown(
             name, u.kind, _value(values, problem.keys[name], u), covariances[name]
@@ -122,6 +167,8 @@ def joint_graph(
             "unknowns": ["base", *chosen],
             "noise": _noise(problem),
             "fit": pose_fit(models, T, {n: e.value for n, e in estimated.items()}),
+            "identifiability": analysis["identifiability"],
+            "adequacy": analysis["adequacy"],
         },
     )
 
@@ -164,13 +211,83 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
 
 def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
     values = gtsam.Values()
-    values.insert(KEY, initial if initial is not None else closed_form_pose(problem.models))
+    values.insert(KEY, initial if initial is not None else _initial_base(problem.models))
     for name, unknown in problem.unknowns.items():
         values.insert(problem.keys[name], unknown.nominal)
     return values
 
 
-def _factor_graph(problem: _Problem, robust: str) -> gtsam.NonlinearFactorGraph:
+def _blocks(problem: _Problem) -> list[tuple[str, str]]:
+    return [("base", "pose"), *((name, u.kind) for name, u in problem.unknowns.items())]
+
+
+def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
+    """Identifiability of the whitened Jacobian and each sensor's chi-square, at ``values``."""
+    T = values.atPose3(KEY)
+    at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
+    offsets, column = {}, 6
+    for name, unknown in problem.unknowns.items():
+        offsets[name] = column
+        column += unknown.dim
+    blocks, chi2_of, rows_of, estimated_of = [], {}, {}, {}
+    for model in problem.models:
+        r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
+        L = np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3()))
+        J = np.zeros((model.dim, column))
+        J[:, :6] = J_base
+        for name, J_u in J_unknowns.items():
+            if name in offsets:
+                J[:, offsets[name] : offsets[name] + J_u.shape[1]] = J_u
+        whitened = np.linalg.solve(L, r)
+        blocks.append(np.linalg.solve(L, J))
+        chi2_of[model.sensor] = chi2_of.get(model.sensor, 0.0) + float(whitened @ whitened)
+        rows_of[model.sensor] = rows_of.get(model.sensor, 0) + model.dim
+        estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
+    n_rows = sum(rows_of.values())
+    return {
+        "identifiability": identifiability(np.vstack(blocks), parameter_names(_blocks(problem))),
+        "adequacy": {
+            sensor: adequacy(
+                chi2_of[sensor],
+                rows_of[sensor],
+                column * rows_of[sensor] / n_rows,
+                noise_estimated=estimated_of[sensor],
+            )
+            for sensor in chi2_of
+        },
+    }
+
+
+def _to_fix(directions: list[dict], problem: _Problem) -> tuple[str, ...]:
+    """For each unobservable direction, the unknown (not the base) that carries most of it."""
+    fixed = []
+    for direction in directions:
+        owners = [p.rsplit(".", 1)[0] for p in direction["parameters"]]
+        candidates = [o for o in owners if o in problem.unknowns and o not in fixed]
+        if candidates:
+            fixed.append(candidates[0])
+    return tuple(dict.fromkeys(fixed))
+
+
+def _initial_base(models: Sequence[MeasurementModel]) -> gtsam.Pose3:
+    """The closed form on the point pairs; where they do not span a plane (every reading at
+    one configuration), one pose-tracker reading, which gives the base by itself:
+    ``T = T_planned_tracker T_measured T_tip_target^-1 FK(q)^-1``."""
+    try:
+        return closed_form_pose(models)
+    except DegenerateGrid:
+        pose = next((m for m in models if isinstance(m, PoseTrackerMeasurement)), None)
+        if pose is None:
+            raise
+        T_planned_target = pose.T_planned_tracker.compose(pose.T_tracker_target)
+        return T_planned_target.compose(pose.target.nominal.inverse()).compose(
+            pose.T_actual_tip.inverse()
+        )
+
+
+def _factor_graph(
+    problem: _Problem, robust: str, fixed: Sequence[str] = ()
+) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
     T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
     for model in problem.models:
@@ -179,7 +296,8 @@ def _factor_graph(problem: _Problem, robust: str) -> gtsam.NonlinearFactorGraph:
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
     for name, unknown in problem.unknowns.items():
-        sigmas = gtsam.noiseModel.Diagonal.Sigmas(unknown.prior_sigma)
+        prior_sigma = unknown.prior_sigma * (FIXED_SIGMA if name in fixed else 1.0)
+        sigmas = gtsam.noiseModel.Diagonal.Sigmas(prior_sigma, False)  # never "constrained"
         key = problem.keys[name]
         if unknown.kind == "pose":
             factor_graph.add(gtsam.PriorFactorPose3(key, unknown.nominal, sigmas))
@@ -249,19 +367,35 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     return changed
 
 
-def _marginals(factor_graph, values, problem: _Problem) -> dict[str, np.ndarray]:
-    try:
-        marginals = gtsam.Marginals(factor_graph, values)
-        covariances = {"base": marginals.marginalCovariance(KEY)}
-        for name, key in problem.keys.items():
-            covariances[name] = marginals.marginalCovariance(key)
-    except RuntimeError as exc:
+def _joint_covariance(factor_graph, values, problem: _Problem) -> np.ndarray:
+    """The inverse of the linearised information over ``[base, unknowns...]`` (dense: the
+    state is small). GTSAM's ``Marginals`` refuses systems whose priors hold a direction a
+    million times looser than the data do (condition ~1e10), which is what a weak prior on
+    an unobservable direction is; the inverse itself is well defined."""
+    keys = [KEY, *problem.keys.values()]
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    information, _ = factor_graph.linearize(values).hessian(ordering)
+    information = 0.5 * (information + information.T)
+    eigenvalues = np.linalg.eigvalsh(information)
+    if not eigenvalues[0] > 1e-14 * eigenvalues[-1]:
         raise DegenerateGrid(
             "the readings cannot determine the base and the unknowns together",
             value=list(problem.keys),
             expected="readings that fix every parameter (or tighter priors)",
-        ) from exc
-    return {name: 0.5 * (C + C.T) for name, C in covariances.items()}
+        )
+    covariance = np.linalg.inv(information)
+    return 0.5 * (covariance + covariance.T)
+
+
+def _marginals(covariance: np.ndarray, problem: _Problem) -> dict[str, np.ndarray]:
+    """The base's and each unknown's blocks of the joint covariance."""
+    blocks, start = {"base": covariance[:6, :6]}, 6
+    for name, unknown in problem.unknowns.items():
+        blocks[name] = covariance[start : start + unknown.dim, start : start + unknown.dim]
+        start += unknown.dim
+    return blocks
 
 
 def _value(values: gtsam.Values, key: int, unknown: Unknown):

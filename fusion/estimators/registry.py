@@ -306,7 +306,11 @@ def check_subsets(subsets: Sequence[SensorSubset], sets: Sequence[CalibrationSet
 
 
 def run_estimator(
-    models: Sequence[MeasurementModel], spec: EstimatorSpec, *, unknowns: Sequence[str] = ("base",)
+    models: Sequence[MeasurementModel],
+    spec: EstimatorSpec,
+    *,
+    unknowns: Sequence[str] = ("base",),
+    unobservable: str = "prior",
 ) -> Estimate:
     """Run one estimator with its defaults (as ``fusion calibrate``) on the models.
 
@@ -329,6 +333,7 @@ def run_estimator(
     options = {"robust": spec.robust} if entry.robust else {}
     if entry.beyond_base:
         options["unknowns"] = tuple(unknowns)
+        options["unobservable"] = unobservable
     return entry.run(models, **options)
 
 

@@ -36,6 +36,7 @@ def cross_validate(
     folds: int,
     seed: int = 0,
     unknowns: Sequence[str] = ("base",),
+    unobservable: str = "prior",
 ) -> dict:
     """K-fold held-out prediction errors of the pose-tracker readings (module docstring).
 
@@ -59,7 +60,7 @@ def cross_validate(
     for fold in range(folds):
         train = [m for m, f in zip(models, assignment, strict=True) if f != fold]
         held_out = [m for m, f in zip(models, assignment, strict=True) if f == fold]
-        estimate = run_estimator(train, spec, unknowns=unknowns)
+        estimate = run_estimator(train, spec, unknowns=unknowns, unobservable=unobservable)
         values = {name: u.value for name, u in estimate.unknowns.items()}
         pairs = pose_differences(held_out, estimate.T_planned_actual, values)
         per_fold.append(difference_statistics(pairs))

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import gtsam
 
@@ -315,6 +316,8 @@ class CalibrationResult:
     unknowns: tuple[UnknownRecord, ...] = ()
     noise: Mapping[str, Mapping[str, float | bool]] = field(default_factory=dict)
     fit: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    identifiability: Mapping[str, Any] | None = None
+    adequacy: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     base_dir: Path = field(default=Path("."), compare=False)
 
     def urdf_path(self) -> Path | None:

@@ -156,6 +156,8 @@ def calibration_result_from_dict(
         ),
         noise={k: dict(v) for k, v in doc.get("noise", {}).items()},
         fit={k: dict(v) for k, v in doc.get("fit", {}).items()},
+        identifiability=doc.get("identifiability"),
+        adequacy={k: dict(v) for k, v in doc.get("adequacy", {}).items()},
         base_dir=Path(base_dir) if base_dir is not None else _folder(file),
     )
 
@@ -219,7 +221,7 @@ def _folder(file: str | Path | None) -> Path:
 
 
 #: The keys version 2 added.
-VERSION_2_KEYS = ("robot", "unknowns", "noise", "fit")
+VERSION_2_KEYS = ("robot", "unknowns", "noise", "fit", "identifiability", "adequacy")
 
 
 def _robot(doc: dict, file: str | Path | None) -> RobotSpec | None:
@@ -290,6 +292,10 @@ def calibration_result_to_dict(
         doc["noise"] = {k: dict(v) for k, v in result.noise.items()}
     if result.fit:
         doc["fit"] = {k: dict(v) for k, v in result.fit.items()}
+    if result.identifiability is not None:
+        doc["identifiability"] = result.identifiability
+    if result.adequacy:
+        doc["adequacy"] = {k: dict(v) for k, v in result.adequacy.items()}
     if result.robot is not None:
         urdf = result.robot.urdf
         if base_dir is not None:

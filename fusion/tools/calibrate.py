@@ -13,7 +13,7 @@ import numpy as np
 
 from fusion.errors import UsageError
 from fusion.estimators import registry
-from fusion.estimators.base import Estimate
+from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.evaluation.crossval import cross_validate
 from fusion.format.records import CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
@@ -27,6 +27,7 @@ def estimate_set(
     sensors: Sequence[str] | None = None,
     robust: str = "none",
     unknowns: Sequence[str] = ("base",),
+    unobservable: str = "prior",
 ) -> Estimate:
     """Estimate ``T_planned_actual`` of a set with one estimator of the registry.
 
@@ -37,6 +38,10 @@ def estimate_set(
         sensors: sensor instance names or types to use; all in the set when None.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
         unknowns: ``base`` and, for the graph, ``target`` (:data:`registry.UNKNOWNS`).
+        unobservable: ``prior``, ``fix`` or ``error`` for directions the readings do not
+            determine (:func:`fusion.estimators.joint.joint_graph`).
+
+    The estimate's ``diagnostics["adequacy"]`` holds each sensor's chi-square test.
 
     Raises:
         UsageError: an unknown estimator, a robust loss for one that takes none, or
@@ -47,7 +52,14 @@ def estimate_set(
     unknowns = registry.check_unknowns(unknowns)
     models = build_models(cs, robot=load_robot(cs), sensors=sensors)
     spec = registry.EstimatorSpec(entry.name, str(robust))
-    return registry.run_estimator(models, spec, unknowns=unknowns)
+    estimate = registry.run_estimator(
+        models, spec, unknowns=unknowns, unobservable=str(unobservable)
+    )
+    if "adequacy" in estimate.diagnostics:
+        return estimate
+    # Base-only estimators leave the test to us (it would cost their benchmarks a pass).
+    adequacy = sensor_adequacy(models, estimate.T_planned_actual, exclude=estimate.outliers)
+    return replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
 
 
 def cross_validate_set(
@@ -59,6 +71,7 @@ def cross_validate_set(
     sensors: Sequence[str] | None = None,
     robust: str = "none",
     unknowns: Sequence[str] = ("base",),
+    unobservable: str = "prior",
 ) -> dict:
     """:func:`fusion.evaluation.crossval.cross_validate` of the calibration
     :func:`estimate_set` makes with the same options."""
@@ -71,6 +84,7 @@ def cross_validate_set(
         folds=folds,
         seed=seed,
         unknowns=registry.check_unknowns(unknowns),
+        unobservable=str(unobservable),
     )
 
 
@@ -104,6 +118,8 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         *_noise_lines(estimate),
         *_fit_lines(estimate),
         *_cross_validation_lines(cross_validation),
+        *_identifiability_lines(estimate),
+        *_adequacy_lines(estimate, cs),
     ]
     if cs.truth is not None:
         result = estimate.to_result(cs)
@@ -157,6 +173,41 @@ def _fit_lines(estimate: Estimate) -> list[str]:
         f"{np.rad2deg(fit['rotation_mean_rad']):.4f} deg (max "
         f"{np.rad2deg(fit['rotation_max_rad']):.4f})"
     ]
+
+
+def _identifiability_lines(estimate: Estimate) -> list[str]:
+    found = estimate.diagnostics.get("identifiability")
+    if found is None:
+        return []
+    lines = [
+        f"  identify  rank {found['rank']} of {len(found['parameters'])}, condition number "
+        f"{found['condition_number']:.3g}"
+    ]
+    lines += [f"  WARNING   {d['explanation']}" for d in found["unobservable"] + found["weak"]]
+    if found.get("held_at_prior"):
+        lines.append(f"  held      at their priors: {', '.join(found['held_at_prior'])}")
+    return lines
+
+
+def _adequacy_lines(estimate: Estimate, cs: CalibrationSet) -> list[str]:
+    lines = []
+    for sensor, test in estimate.diagnostics.get("adequacy", {}).items():
+        if test["noise_estimated"]:
+            continue  # the ratio is 1 by construction: the test cannot judge
+        if not test["consistent"]:
+            lines.append(
+                f"  ADEQUACY  {sensor}: residuals {np.sqrt(test['chi2_ratio']):.1f}x the stated "
+                f"noise (chi2/dof {test['chi2_ratio']:.3g}): unmodelled error; "
+                f"{_remedy(cs, estimate)}"
+            )
+    return lines
+
+
+def _remedy(cs: CalibrationSet, estimate: Estimate) -> str:
+    trackers = [n for n, s in cs.sensors.items() if s.type in ("point-tracker", "pose-tracker")]
+    if trackers and not estimate.unknowns:
+        return "consider --unknowns base,target"
+    return "check the sensors' registration and the robot's kinematics, or their sigmas"
 
 
 def _cross_validation_lines(cv: dict | None) -> list[str]:
