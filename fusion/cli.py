@@ -69,7 +69,8 @@ def calibrate(
         str,
         typer.Option(
             help="Comma-separated unknowns to estimate: base (always), target (each tool "
-            "tracker's target on the tool; graph only)."
+            "tracker's target on the tool), joint-offsets (the encoders' zero offsets, from "
+            "tool-tracker readings); beyond base, the graph only."
         ),
     ] = "base",
     unobservable: Annotated[

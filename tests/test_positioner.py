@@ -121,3 +121,22 @@ def test_five_fold_cross_validation_on_the_recording(imported, tmp_path, capsys)
     assert cv["position_mean_m"] <= 0.43e-3
     in_sample = read_calibration_result(result_path).fit["in_sample"]
     assert cv["position_mean_m"] >= in_sample["position_mean_m"]
+
+
+def test_joint_offsets_are_named_inseparable_and_never_drift(imported, tmp_path, capsys):
+    """Offsets of j1 and j2 cannot be told from the base and target rotations: the report
+    names both with them, and their priors hold them near zero instead of the values an
+    unconstrained least-squares solve drifts to (about -0.6 rad)."""
+    result_path = tmp_path / "offsets.json"
+    argv = ["calibrate", str(imported), "--unknowns", "base,target,joint-offsets"]
+    assert main([*argv, "-o", str(result_path)]) == 0
+    out = capsys.readouterr().out
+    assert "WARNING" in out and "joint-offsets.j1" in out and "joint-offsets.j2" in out
+    result = read_calibration_result(result_path)
+    (subspace,) = result.identifiability["unobservable"]
+    assert {"joint-offsets.j1", "joint-offsets.j2"} <= set(subspace["parameters"])
+    assert any(p.startswith("base.omega") for p in subspace["parameters"])
+    assert any(p.startswith("target:camera.omega") for p in subspace["parameters"])
+    offsets = next(u for u in result.unknowns if u.name == "joint-offsets")
+    assert max(abs(v) for v in offsets.value) < 0.01
+    assert main([*argv, "--unobservable", "error"]) == 2

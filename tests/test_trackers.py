@@ -353,11 +353,12 @@ def one_configuration(zebra, seed: int = 4):
 def test_unobservable_directions_are_named_in_parameter_terms(zebra):
     estimate = graph(one_configuration(zebra), unknowns=("base", "target"))
     found = estimate.diagnostics["identifiability"]
-    assert found["rank"] == 6 and len(found["unobservable"]) == 6
-    for direction in found["unobservable"]:
-        owners = {p.split(".")[0] for p in direction["parameters"]}
-        assert owners == {"base", "target:board"}, direction
-        assert "only a combination is determined" in direction["explanation"]
+    assert found["rank"] == 6
+    (subspace,) = found["unobservable"]
+    assert subspace["dimension"] == 6
+    owners = {p.split(".")[0] for p in subspace["parameters"]}
+    assert owners == {"base", "target:board"}, subspace
+    assert "6 combinations of them are free" in subspace["explanation"]
 
 
 def test_the_unobservable_policy_error_refuses_and_fix_holds_the_target(zebra):
@@ -374,3 +375,71 @@ def test_a_well_posed_design_is_full_rank_with_a_moderate_condition_number(zebra
     models = build_models(tracker_set(zebra, 5), robot=zebra)
     found = graph(models, unknowns=("base", "target")).diagnostics["identifiability"]
     assert found["rank"] == 15 and not found["unobservable"] and found["condition_number"] < 1e4
+
+
+# -- joint offsets -------------------------------------------------------------------------
+
+
+def offsets_unknown(dof: int = 6) -> Unknown:
+    return Unknown("joint-offsets", "vector", np.zeros(dof), np.full(dof, 0.1))
+
+
+@settings(max_examples=20)
+@given(
+    T=poses(),
+    T_target=poses(0.2),
+    q=JOINTS,
+    o=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6),
+)
+def test_tracker_jacobians_in_the_joint_offsets_match_finite_differences(zebra, T, T_target, q, o):
+    o = np.array(o)
+    T_tracker = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, 0.2, 0.1]))
+    predicted = T_tracker.between(T.compose(zebra.T_actual_tip(q)).compose(T_target))
+    off = gtsam.Pose3(gtsam.Rot3.Rx(0.7), np.array([0.01, 0.0, -0.02]))
+    pose = PoseTrackerMeasurement(
+        zebra, q, T_tracker, predicted.compose(off), np.eye(6), pose_target(T_target)
+    )
+    point = PointTrackerMeasurement(
+        zebra, q, T_tracker, [0.1, 0.2, 0.3], np.eye(3), point_target([0.02, 0.0, 0.03])
+    )
+    for model in (pose, point):
+        model.with_joint_offsets(offsets_unknown())
+
+        def residual(x, model=model):
+            return model.residual_and_jacobians(T, {"joint-offsets": x})[0]
+
+        _, _, J = model.residual_and_jacobians(T, {"joint-offsets": o})
+        assert_jacobian_close(J["joint-offsets"], numerical_jacobian(residual, o), rel=1e-5)
+
+
+def test_offsets_the_readings_cannot_tell_from_the_base_are_named_and_held(zebra):
+    """A pose tracker on the Zebra ZERO: the waist offset turns the whole arm about the
+    waist axis, which a base yaw does too; the report names the pair and the prior holds
+    the offset near zero instead of letting it drift."""
+    cs = tracker_set(zebra, 6)
+    board_only = replace(
+        cs,
+        sensors={"board": cs.sensors["board"]},
+        measurements=tuple(r for r in cs.measurements if isinstance(r, PoseTrackerReading)),
+    )
+    models = build_models(board_only, robot=zebra)
+    estimate = graph(models, unknowns=("base", "target", "joint-offsets"))
+    found = estimate.diagnostics["identifiability"]
+    named = [d["parameters"] for d in found["unobservable"] + found["weak"]]
+    assert any(
+        "joint-offsets.waist" in p and any(n.startswith("base.") for n in p) for p in named
+    ), named
+    offsets = estimate.unknowns["joint-offsets"].value
+    assert abs(offsets[0]) < 0.05  # held by its 0.1 rad prior, not drifted
+
+
+def test_joint_offsets_need_every_joint_reading_to_take_them(zebra, paper_experiment):
+    cs = tracker_set(zebra, 8)
+    mixed = replace(
+        cs,
+        grid=paper_experiment.calibration_set.grid,
+        sensors={**cs.sensors, "encoders": paper_experiment.calibration_set.sensors["encoders"]},
+        measurements=cs.measurements + paper_experiment.calibration_set.measurements[:1],
+    )
+    with pytest.raises(UsageError, match="joint offsets"):
+        graph(build_models(mixed, robot=zebra), unknowns=("base", "joint-offsets"))

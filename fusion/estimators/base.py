@@ -42,6 +42,7 @@ class EstimatedUnknown:
     kind: str
     value: object
     covariance: np.ndarray
+    axes: tuple[str, ...] = ()
 
     def sigma(self) -> np.ndarray:
         """1-sigma per tangent axis."""
@@ -138,9 +139,8 @@ def _unknown_record(unknown: EstimatedUnknown) -> UnknownRecord:
         if unknown.kind == "pose"
         else tuple(float(c) for c in unknown.value)
     )
-    return UnknownRecord(
-        unknown.name, unknown.kind, value, tuple(float(s) for s in unknown.sigma())
-    )
+    sigma = tuple(float(s) for s in unknown.sigma())
+    return UnknownRecord(unknown.name, unknown.kind, value, sigma, unknown.axes)
 
 
 def _history_entry(T: gtsam.Pose3) -> HistoryEntry:

@@ -29,8 +29,8 @@ from scipy.stats import chi2
 UNOBSERVABLE = 1e-8
 #: Relative singular value below which a direction is weakly observable.
 WEAK = 1e-4
-#: A parameter "carries" a direction when its share of the unit vector is at least this.
-CARRIES = 0.2
+#: A parameter takes part in a subspace when its unit axis projects onto it by at least this.
+CARRIES = 0.1
 #: The adequacy test's probability: residuals beyond the 99 % chi-square quantile fail.
 ADEQUACY_PROBABILITY = 0.99
 
@@ -46,16 +46,23 @@ class Direction:
     weights: tuple[float, ...]
     singular_value: float
     kind: str  # "unobservable" or "weak"
+    dimension: int = 1
 
     @property
     def explanation(self) -> str:
+        terms = ", ".join(self.parameters)
         if len(self.parameters) == 1:
             what = f"{self.parameters[0]} is not determined by the readings"
-        else:
-            terms = " and ".join(self.parameters)
+        elif self.dimension == 1:
             what = f"{terms}: only a combination is determined (weights {_weights(self)})"
-        level = "unobservable" if self.kind == "unobservable" else "weakly observable"
-        return f"{what}; {level}, relative singular value {self.singular_value:.2g}"
+        else:
+            what = f"{terms}: only in combination — {self.dimension} combinations of them are free"
+        level = (
+            "unobservable (held by the priors)"
+            if self.kind == "unobservable"
+            else ("weakly observable")
+        )
+        return f"{what}; {level}, relative singular value up to {self.singular_value:.2g}"
 
     def to_dict(self) -> dict:
         return {
@@ -63,6 +70,7 @@ class Direction:
             "weights": [float(w) for w in self.weights],
             "relative_singular_value": float(self.singular_value),
             "kind": self.kind,
+            "dimension": self.dimension,
             "explanation": self.explanation,
         }
 
@@ -81,7 +89,13 @@ def parameter_names(blocks: Sequence[tuple[str, str]]) -> list[str]:
 
 
 def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
-    """Rank, condition number and the named (weakly) unobservable directions of ``J``.
+    """Rank, condition number and the named (weakly) unobservable subspaces of ``J``.
+
+    Each subspace (the right singular vectors below :data:`UNOBSERVABLE`, and those between
+    it and :data:`WEAK`) is named by the parameters that take part in it: those whose unit
+    vector projects onto it by at least :data:`CARRIES`. A one-dimensional subspace also
+    gives its weights; a larger one says how many combinations of its parameters are free
+    (any basis of it would be as right as another, so none is printed).
 
     Args:
         J_whitened: the readings' whitened Jacobian over the parameters, (rows, p).
@@ -89,32 +103,37 @@ def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
     """
     norms = np.linalg.norm(J_whitened, axis=0)
     scaled = J_whitened / np.where(norms > 0, norms, 1.0)
-    _, s, Vt = np.linalg.svd(scaled, full_matrices=False)
-    s_rel = s / s[0] if s[0] > 0 else np.zeros_like(s)
-    directions = []
-    for value, v in zip(s_rel, Vt, strict=True):
-        if value >= WEAK:
-            continue
-        order = np.argsort(-np.abs(v))
-        carried = [i for i in order if abs(v[i]) >= CARRIES]
-        sign = np.sign(v[carried[0]]) if carried else 1.0
-        directions.append(
-            Direction(
-                tuple(names[i] for i in carried),
-                tuple(float(sign * v[i]) for i in carried),
-                float(value),
-                "unobservable" if value < UNOBSERVABLE else "weak",
-            )
-        )
-    rank = int(np.sum(s_rel >= UNOBSERVABLE))
-    smallest = s_rel[-1] if len(s_rel) else 0.0
+    _, s, Vt = np.linalg.svd(scaled, full_matrices=True)
+    s_full = np.zeros(len(names))
+    s_full[: len(s)] = s
+    s_rel = s_full / s_full[0] if s_full[0] > 0 else np.zeros_like(s_full)
+    unobservable = _subspace(Vt[s_rel < UNOBSERVABLE], s_rel[s_rel < UNOBSERVABLE], names)
+    weak_mask = (s_rel >= UNOBSERVABLE) & (s_rel < WEAK)
+    weak = _subspace(Vt[weak_mask], s_rel[weak_mask], names, kind="weak")
+    smallest = s_rel[-1]
     return {
         "parameters": list(names),
-        "rank": rank,
+        "rank": int(np.sum(s_rel >= UNOBSERVABLE)),
         "condition_number": float(1.0 / smallest) if smallest > 0 else float("inf"),
-        "unobservable": [d.to_dict() for d in directions if d.kind == "unobservable"],
-        "weak": [d.to_dict() for d in directions if d.kind == "weak"],
+        "unobservable": [unobservable.to_dict()] if unobservable else [],
+        "weak": [weak.to_dict()] if weak else [],
     }
+
+
+def _subspace(
+    basis: np.ndarray, values: np.ndarray, names: Sequence[str], kind: str = "unobservable"
+) -> Direction | None:
+    if len(basis) == 0:
+        return None
+    participation = np.linalg.norm(basis, axis=0)  # |projection of each axis onto it|
+    order = [i for i in np.argsort(-participation) if participation[i] >= CARRIES]
+    if len(basis) == 1:
+        v = basis[0]
+        sign = np.sign(v[order[0]]) if order else 1.0
+        weights = tuple(float(sign * v[i]) for i in order)
+    else:
+        weights = ()
+    return Direction(tuple(names[i] for i in order), weights, float(values.max()), kind, len(basis))
 
 
 def correlations(covariance: np.ndarray, names: Sequence[str], limit: float = 0.9) -> list:

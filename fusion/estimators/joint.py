@@ -145,7 +145,7 @@ def joint_graph(
     analysis["identifiability"]["held_at_prior"] = list(fixed)
     estimated = {
         name: EstimatedUnknown(
-            name, u.kind, _value(values, problem.keys[name], u), covariances[name]
+            name, u.kind, _value(values, problem.keys[name], u), covariances[name], u.axes
         )
         for name, u in chosen.items()
     }
@@ -179,6 +179,14 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
     chosen = {name: u for name, u in seen.items() if name.split(":")[0] in unknowns}
     asked = {name.split(":")[0] for name in chosen}
     missing = [kind for kind in unknowns if kind != "base" and kind not in asked]
+    blind = [m for m in models if "joint-offsets" in chosen and _ignores_offsets(m)]
+    if blind:
+        raise UsageError(
+            "joint offsets are estimated from tool-tracker readings; these do not take them",
+            path="--unknowns",
+            value=sorted({m.sensor for m in blind}),
+            expected="a set whose joint readings are all tool-tracker ones, or no joint-offsets",
+        )
     if missing:
         raise UsageError(
             "no reading depends on this unknown",
@@ -187,6 +195,11 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
             expected="an unknown some sensor sees (target: a point or pose tracker's readings)",
         )
     return chosen
+
+
+def _ignores_offsets(model: MeasurementModel) -> bool:
+    """A reading taken at recorded joints whose model has no joint-offsets unknown."""
+    return hasattr(model, "joints") and all(u.name != "joint-offsets" for u in model.unknowns)
 
 
 def _groups(model: MeasurementModel) -> list[tuple[str, int]]:
@@ -217,8 +230,14 @@ def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Val
     return values
 
 
-def _blocks(problem: _Problem) -> list[tuple[str, str]]:
-    return [("base", "pose"), *((name, u.kind) for name, u in problem.unknowns.items())]
+def _names(problem: _Problem) -> list[str]:
+    names = parameter_names([("base", "pose")])
+    for name, unknown in problem.unknowns.items():
+        if unknown.kind == "vector":
+            names += [f"{name}.{axis}" for axis in unknown.axes]
+        else:
+            names += parameter_names([(name, unknown.kind)])
+    return names
 
 
 def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
@@ -245,7 +264,7 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
     n_rows = sum(rows_of.values())
     return {
-        "identifiability": identifiability(np.vstack(blocks), parameter_names(_blocks(problem))),
+        "identifiability": identifiability(np.vstack(blocks), _names(problem)),
         "adequacy": {
             sensor: adequacy(
                 chi2_of[sensor],
@@ -301,6 +320,8 @@ def _factor_graph(
         key = problem.keys[name]
         if unknown.kind == "pose":
             factor_graph.add(gtsam.PriorFactorPose3(key, unknown.nominal, sigmas))
+        elif unknown.kind == "vector":
+            factor_graph.add(gtsam.PriorFactorVector(key, np.asarray(unknown.nominal), sigmas))
         else:
             factor_graph.add(gtsam.PriorFactorPoint3(key, np.asarray(unknown.nominal), sigmas))
     return factor_graph
@@ -308,13 +329,13 @@ def _factor_graph(
 
 def _error(model: MeasurementModel, names: list[str]):
     """The CustomFactor error of a reading over the base and its unknowns ``names``."""
-    kinds = {u.name: u.kind for u in model.unknowns}
+    kinds = {u.name: u for u in model.unknowns}
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         keys = this.keys()
         T = values.atPose3(keys[0])
         at = {
-            name: values.atPose3(key) if kinds[name] == "pose" else values.atPoint3(key)
+            name: _value(values, key, kinds[name])
             for name, key in zip(names, keys[1:], strict=True)
         }
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
@@ -399,7 +420,11 @@ def _marginals(covariance: np.ndarray, problem: _Problem) -> dict[str, np.ndarra
 
 
 def _value(values: gtsam.Values, key: int, unknown: Unknown):
-    return values.atPose3(key) if unknown.kind == "pose" else np.asarray(values.atPoint3(key))
+    if unknown.kind == "pose":
+        return values.atPose3(key)
+    if unknown.kind == "vector":
+        return np.asarray(values.atVector(key))
+    return np.asarray(values.atPoint3(key))
 
 
 def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:

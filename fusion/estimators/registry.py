@@ -33,8 +33,9 @@ if TYPE_CHECKING:
 #: squares (:func:`fusion.estimators.graph.graph`).
 ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 #: What an estimator may estimate: the base always; ``target``, each tool tracker's target
-#: on the tool (the graph only, :mod:`fusion.estimators.joint`).
-UNKNOWNS = ("base", "target")
+#: on the tool; ``joint-offsets``, the encoders' zero offsets (the graph only,
+#: :mod:`fusion.estimators.joint`).
+UNKNOWNS = ("base", "target", "joint-offsets")
 
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"

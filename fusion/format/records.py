@@ -282,13 +282,15 @@ class HistoryEntry:
 @dataclass(frozen=True)
 class UnknownRecord:
     """An estimated unknown beyond the base (result version 2): ``value`` is a
-    :class:`PoseRecord` for a pose, a position [m] for a point; ``sigma`` its 1-sigma per
-    tangent axis (``[omega (rad), v (m)]`` for a pose)."""
+    :class:`PoseRecord` for a pose, a position [m] for a point, n numbers for a vector (the
+    joint offsets [rad], ``axes`` naming each); ``sigma`` its 1-sigma per tangent axis
+    (``[omega (rad), v (m)]`` for a pose)."""
 
     name: str
     kind: str
     value: PoseRecord | Vector
     sigma: Vector
+    axes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -165,14 +165,14 @@ def calibration_result_from_dict(
 def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
     """One estimated unknown: a pose value checked as ``T_planned_actual`` is, a point's
     three numbers; sigmas one per tangent axis."""
-    size = 6 if obj["kind"] == "pose" else 3
+    size = {"pose": 6, "point": 3}.get(obj["kind"], len(obj["value"]))
     if len(obj["sigma"]) != size:
         raise format_error(
             f"wrong number of sigmas ({len(obj['sigma'])})",
             file,
             (*parts, "sigma"),
             obj["sigma"],
-            f"{size} numbers for a {obj['kind']}",
+            f"{size} numbers for a {obj['kind']} (one per axis)",
         )
     value = obj["value"]
     if obj["kind"] == "pose":
@@ -186,16 +186,17 @@ def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
             )
         record = _result_pose(value, file, (*parts, "value"))
     else:
-        if not (isinstance(value, list) and len(value) == 3):
+        if not (isinstance(value, list) and len(value) == size):
             raise format_error(
-                "a point unknown's value is not a position",
+                f"a {obj['kind']} unknown's value is not {size} numbers",
                 file,
                 (*parts, "value"),
                 value,
-                "3 numbers [x, y, z] (m)",
+                "3 numbers [x, y, z] (m)" if obj["kind"] == "point" else "one number per axis",
             )
         record = floats(value)
-    return UnknownRecord(obj["name"], obj["kind"], record, floats(obj["sigma"]))
+    axes = tuple(obj.get("axes", ()))
+    return UnknownRecord(obj["name"], obj["kind"], record, floats(obj["sigma"]), axes)
 
 
 def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
@@ -203,12 +204,15 @@ def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
         value: Any = _pose_with_rpy(unknown.value)
     else:
         value = list(floats(unknown.value))
-    return {
+    doc = {
         "name": unknown.name,
         "kind": unknown.kind,
         "value": value,
         "sigma": list(floats(unknown.sigma)),
     }
+    if unknown.axes:
+        doc["axes"] = list(unknown.axes)
+    return doc
 
 
 def _pose_with_rpy(pose: PoseRecord) -> dict[str, Any]:

@@ -73,11 +73,26 @@ def build_models(
     keep = _sensor_filter(cs, sensors)
     robot = robot if robot is not None else load_robot(cs)
     cameras = cameras_of(cs)
+    offsets = joint_offsets_of(robot)
     models = []
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
-            models.append(model_of(cs, reading, index, robot=robot, cameras=cameras))
+            model = model_of(cs, reading, index, robot=robot, cameras=cameras)
+            if isinstance(model, PointTrackerMeasurement | PoseTrackerMeasurement):
+                model.with_joint_offsets(offsets)
+            models.append(model)
     return models
+
+
+def joint_offsets_of(robot: Robot) -> Unknown:
+    """The unknown ``joint-offsets``: each encoder's zero offset [rad], nominal zero."""
+    return Unknown(
+        "joint-offsets",
+        "vector",
+        np.zeros(robot.dof),
+        np.full(robot.dof, DEFAULT_JOINT_OFFSET_SIGMA),
+        axes=tuple(robot.joint_names),
+    )
 
 
 def cameras_of(cs: CalibrationSet) -> dict[str, Camera]:
@@ -122,6 +137,10 @@ def _sensor_filter(cs: CalibrationSet, sensors: Iterable[str] | None) -> set[str
 #: to keep the problem proper; the readings determine the target [m, rad].
 DEFAULT_TARGET_SIGMA_POSITION = 1.0
 DEFAULT_TARGET_SIGMA_ROTATION = np.pi
+#: Prior 1-sigma of each encoder's zero offset [rad] when estimated (--unknowns
+#: joint-offsets): loose enough for any mounted encoder, tight enough to hold an offset
+#: the readings cannot tell from the base (it then stays near zero and is reported).
+DEFAULT_JOINT_OFFSET_SIGMA = 0.1
 #: Provisional 1-sigma of a tracker whose noise the set does not state, until the graph
 #: estimates it from the residuals [m, rad].
 PROVISIONAL_SIGMA_POSITION = 1e-3

@@ -24,22 +24,26 @@ class Unknown:
     """A quantity beyond the base that readings depend on, with what is known of it.
 
     Attributes:
-        name: ``target:<sensor>`` (a tracker's target on the tool), ...
-        kind: ``"pose"`` (a gtsam.Pose3, tangent ``[omega, v]``, right perturbation) or
-            ``"point"`` (a 3-vector [m], a plain increment).
+        name: ``target:<sensor>`` (a tracker's target on the tool), ``joint-offsets``.
+        kind: ``"pose"`` (a gtsam.Pose3, tangent ``[omega, v]``, right perturbation),
+            ``"point"`` (a 3-vector [m], a plain increment) or ``"vector"`` (n numbers, a
+            plain increment: the encoders' zero offsets [rad] in ``robot.joint_names``
+            order).
         nominal: its value as the set states it (the estimate's start and prior mean).
-        prior_sigma: 1-sigma of that knowledge per tangent axis, (6,) or (3,).
+        prior_sigma: 1-sigma of that knowledge per tangent axis.
+        axes: a name per axis of a vector (the joint names), for reports.
     """
 
     name: str
     kind: str
     nominal: Any
     prior_sigma: np.ndarray
+    axes: tuple[str, ...] = ()
 
     @property
     def dim(self) -> int:
-        """Tangent dimension: 6 for a pose, 3 for a point."""
-        return 6 if self.kind == "pose" else 3
+        """Tangent dimension: 6 for a pose, 3 for a point, n for a vector."""
+        return len(self.prior_sigma)
 
 
 @dataclass(frozen=True)

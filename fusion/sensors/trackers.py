@@ -60,7 +60,23 @@ class _ToolTracker(MeasurementModel):
         self._measured = measured
         self._covariance = np.asarray(covariance, dtype=float)
         self.target = target
+        self._robot = robot
+        self.offsets: Unknown | None = None  # the encoders' zero offsets, when estimated
         self.unknowns = (target,)
+
+    def with_joint_offsets(self, offsets: Unknown) -> None:
+        """Make the encoders' zero offsets an unknown of this reading too."""
+        self.offsets = offsets
+        self.unknowns = (self.target, offsets)
+
+    def _tip(self, values: Mapping[str, Any]) -> tuple[gtsam.Pose3, np.ndarray | None]:
+        """FK at the joints corrected by the offsets in ``values``, and the tip-frame
+        Jacobian over ``[omega, v]`` (None when the offsets are not estimated)."""
+        if self.offsets is None or self.offsets.name not in values:
+            return self.T_actual_tip, None
+        q = self.joints + np.asarray(values[self.offsets.name], dtype=float)
+        J = self._robot.jacobian_tip(q)  # [v, omega] (Pinocchio's order)
+        return self._robot.T_actual_tip(q), np.vstack([J[3:], J[:3]])
 
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.residual_and_jacobians(T_planned_actual, {})[1]
@@ -122,15 +138,22 @@ class PointTrackerMeasurement(_ToolTracker):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
-        p_actual = self.T_actual_tip.transformFrom(p_tip_target)
+        T_tip, J_tip = self._tip(values)
+        p_actual = T_tip.transformFrom(p_tip_target)
         R_tracker_actual = (
             self.T_planned_tracker.rotation().inverse().compose(T_planned_actual.rotation())
         ).matrix()
-        r = self.predict(T_planned_actual, p_tip_target) - self.position_tracker
+        r = self.T_planned_tracker.transformTo(T_planned_actual.transformFrom(p_actual))
+        r = r - self.position_tracker
         # T Exp(xi) p = T p + R (omega x p + v), seen in the tracker frame.
         J_base = R_tracker_actual @ np.hstack([-skew(p_actual), np.eye(3)])
-        J_target = R_tracker_actual @ self.T_actual_tip.rotation().matrix()
-        return r, J_base, {self.target.name: J_target}
+        R_tracker_tip = R_tracker_actual @ T_tip.rotation().matrix()
+        jacobians = {self.target.name: R_tracker_tip}
+        if J_tip is not None:  # FK(q + o) = FK(q) Exp(J_tip do): the tip moves the reflector
+            jacobians[self.offsets.name] = R_tracker_tip @ (
+                -skew(p_tip_target) @ J_tip[:3] + J_tip[3:]
+            )
+        return r, J_base, jacobians
 
     def _compute_point_pair(self) -> PointPair:
         p_planned = self.T_planned_tracker.transformFrom(self.position_tracker)
@@ -193,13 +216,17 @@ class PoseTrackerMeasurement(_ToolTracker):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         T_tip_target = values.get(self.target.name, self.target.nominal)
-        r = gtsam.Pose3.Logmap(
-            self.T_tracker_target.between(self.predict(T_planned_actual, T_tip_target))
-        )
+        T_tip, J_tip = self._tip(values)
+        T_planned_target = T_planned_actual.compose(T_tip).compose(T_tip_target)
+        predicted = self.T_planned_tracker.between(T_planned_target)
+        r = gtsam.Pose3.Logmap(self.T_tracker_target.between(predicted))
         J_log = gtsam.Pose3.LogmapDerivative(r)  # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d
-        E = self.T_actual_tip.compose(T_tip_target)
+        E = T_tip.compose(T_tip_target)
         J_base = J_log @ E.inverse().AdjointMap()
-        return r, J_base, {self.target.name: J_log}
+        jacobians = {self.target.name: J_log}
+        if J_tip is not None:  # FK(q + o) = FK(q) Exp(J_tip do): P -> P Exp(Ad(X^-1) J_tip do)
+            jacobians[self.offsets.name] = J_log @ T_tip_target.inverse().AdjointMap() @ J_tip
+        return r, J_base, jacobians
 
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The translation error [m] of the predicted pose, in the measured target's frame."""

@@ -140,6 +140,12 @@ def _unknown_lines(estimate: Estimate) -> list[str]:
                 f"{_vector(np.rad2deg(rpy_zyx_from_rot(T.rotation())), 4)} deg "
                 f"(3-sigma {_vector(np.rad2deg(3 * sigma[:3]), 4)})"
             )
+        elif unknown.kind == "vector":
+            values = _vector(np.asarray(unknown.value) * 1e3, 3)
+            lines.append(
+                f"  {name}  {', '.join(unknown.axes)} {values} mrad "
+                f"(3-sigma {_vector(3e3 * sigma, 3)})"
+            )
         else:
             lines.append(
                 f"  {name}  {_vector(np.asarray(unknown.value) * 1e3, 3)} mm "
