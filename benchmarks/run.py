@@ -299,8 +299,13 @@ def positioner_rows():
 
     cs = industrial_calibration_set(data / "measurements.yaml", data / "pose_initial_guesses.yaml")
     models = build_models(cs)
-    solve = lambda: graph(models, unknowns=("base", "target"))  # noqa: E731
-    return [("positioner 205, graph base + target", _median(solve, 5), None)]
+    rows = []
+    for label, unknowns in (
+        ("positioner 205, graph base + target", ("base", "target")),
+        ("positioner 205, + joint origins", ("base", "target", "joint-origins")),
+    ):
+        rows.append((label, _median(lambda u=unknowns: graph(models, unknowns=u), 5), None))
+    return rows
 
 
 def _median(f, repeats: int) -> float:

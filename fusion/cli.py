@@ -69,8 +69,9 @@ def calibrate(
         str,
         typer.Option(
             help="Comma-separated unknowns to estimate: base (always), target (each tool "
-            "tracker's target on the tool), joint-offsets (the encoders' zero offsets, from "
-            "tool-tracker readings); beyond base, the graph only."
+            "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
+            "joint-origins (each joint's URDF origin, 6 parameters), both from tool-tracker "
+            "readings; beyond base, the graph only."
         ),
     ] = "base",
     unobservable: Annotated[

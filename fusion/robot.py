@@ -13,6 +13,7 @@ pose tangent.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -105,6 +106,51 @@ class Robot:
     def position_jacobian(self, q: Sequence[float]) -> np.ndarray:
         """3 x n position Jacobian J_p of the tip in the actual frame (paper eq. 19)."""
         return self.jacobian_actual(q)[:3]
+
+    def tip_with_corrections(
+        self, q: Sequence[float], origin_corrections: np.ndarray | None = None
+    ) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray]:
+        """FK with each joint's URDF origin corrected, and the tip's Jacobians.
+
+        ``origin_corrections`` (n, 6) in ``joint_names`` order: joint ``j``'s origin (its
+        placement in its parent, fixed joints before it folded in by Pinocchio) becomes
+        ``origin_j Exp(delta_j)``, ``delta_j = [omega, v]`` (GTSAM's tangent). Returns the tip
+        pose in the actual frame, the tip-frame Jacobian in ``q`` (6, n) and in the
+        corrections (6, 6n), both over the tip's tangent ``[omega, v]`` (right
+        perturbation): ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``.
+        """
+        corrections = np.zeros((self.dof, 6)) if origin_corrections is None else origin_corrections
+        model, data = self._corrected
+        for i, j in enumerate(self._joint_ids):
+            delta = corrections[i]
+            model.jointPlacements[j] = self.model.jointPlacements[j] * pin.exp6(
+                np.concatenate([delta[3:], delta[:3]])  # Pinocchio's motions are [v, omega]
+            )
+        q_pin = self._pin_q(q)
+        pin.framesForwardKinematics(model, data, q_pin)
+        M_tip = data.oMf[self._tip_id]
+        J = pin.computeFrameJacobian(model, data, q_pin, self._tip_id, pin.ReferenceFrame.LOCAL)
+        J_q = np.vstack([J[3:], J[:3]])[:, self._to_pin]
+        J_o = np.zeros((6, 6 * self.dof))
+        T_tip = pose_from_pin(M_tip)
+        for i, j in enumerate(self._joint_ids):
+            M_origin = data.oMi[model.parents[j]] * model.jointPlacements[j]
+            # origin Exp(d + dd) = origin Exp(d) Exp(Jr(d) dd), and a right perturbation of
+            # the origin moves the tip by tip Exp(Ad(T_origin_tip^-1) .)
+            T_origin_tip = pose_from_pin(M_origin.actInv(M_tip))
+            Jr = gtsam.Pose3.ExpmapDerivative(corrections[i])
+            J_o[:, 6 * i : 6 * i + 6] = T_origin_tip.inverse().AdjointMap() @ Jr
+        return T_tip, J_q, J_o
+
+    @functools.cached_property
+    def _corrected(self) -> tuple[pin.Model, pin.Data]:
+        model = self.model.copy()
+        return model, model.createData()
+
+    @functools.cached_property
+    def _joint_ids(self) -> list[int]:
+        """Pinocchio's joint id of each joint, in ``joint_names`` order."""
+        return [self.model.getJointId(name) for name in self.joint_names]
 
     def within_limits(self, q: Sequence[float], tol: float = 0.0) -> bool:
         """True when every joint is within its URDF limits (+- tol) [rad]."""

@@ -140,3 +140,23 @@ def test_joint_offsets_are_named_inseparable_and_never_drift(imported, tmp_path,
     offsets = next(u for u in result.unknowns if u.name == "joint-offsets")
     assert max(abs(v) for v in offsets.value) < 0.01
     assert main([*argv, "--unobservable", "error"]) == 2
+
+
+def test_joint_origin_corrections_explain_what_base_and_target_cannot(imported, capsys):
+    """Base + target + the joints' origin corrections: in sample <= 0.38 mm, five-fold
+    held out <= 0.39 mm and at least 8 % below base + target's held-out mean."""
+    means = {}
+    for unknowns in ("base,target", "base,target,joint-origins"):
+        argv = ["calibrate", str(imported), "--unknowns", unknowns, "--cross-validate", "5"]
+        assert main(argv) == 0
+        out = capsys.readouterr().out
+        means[unknowns] = (_mean_after(out, "  fit "), _mean_after(out, "  cross-val "))
+    in_sample, held_out = means["base,target,joint-origins"]
+    assert in_sample <= 0.38 and held_out <= 0.39
+    assert held_out <= 0.92 * means["base,target"][1]
+
+
+def _mean_after(out: str, prefix: str) -> float:
+    """The 'position mean X mm' figure on the summary line starting with ``prefix``."""
+    line = next(line for line in out.splitlines() if line.startswith(prefix))
+    return float(line.split("position mean ")[1].split(" mm")[0])

@@ -154,3 +154,23 @@ def test_ik_recovers_a_reachable_pose_and_position(zebra, q):
 def test_ik_out_of_reach_is_a_clear_error(zebra):
     with pytest.raises(UnreachableError, match="reach"):
         zebra.ik(np.array([1.5, 0.0, 0.2]), restarts=3)
+
+
+@pytest.mark.parametrize("scale", [1e-7, 0.3])
+def test_origin_corrections_and_joints_move_the_tip_as_their_jacobians_say(zebra, scale):
+    """FK with corrected joint origins: its Jacobians in q and in the corrections match
+    finite differences, near zero corrections and at large ones; none is the URDF's FK."""
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.0, 1.0, zebra.dof)
+    corrections = scale * rng.normal(size=(zebra.dof, 6))
+    T, J_q, J_o = zebra.tip_with_corrections(q, corrections)
+    assert zebra.tip_with_corrections(q)[0].equals(zebra.T_actual_tip(q), 1e-12)
+
+    def moved_by_corrections(x):
+        return gtsam.Pose3.Logmap(T.between(zebra.tip_with_corrections(q, x.reshape(-1, 6))[0]))
+
+    def moved_by_joints(x):
+        return gtsam.Pose3.Logmap(T.between(zebra.tip_with_corrections(x, corrections)[0]))
+
+    assert_jacobian_close(J_o, numerical_jacobian(moved_by_corrections, corrections.ravel()))
+    assert_jacobian_close(J_q, numerical_jacobian(moved_by_joints, q))

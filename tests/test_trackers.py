@@ -403,7 +403,7 @@ def test_tracker_jacobians_in_the_joint_offsets_match_finite_differences(zebra, 
         zebra, q, T_tracker, [0.1, 0.2, 0.3], np.eye(3), point_target([0.02, 0.0, 0.03])
     )
     for model in (pose, point):
-        model.with_joint_offsets(offsets_unknown())
+        model.with_kinematic_unknowns(offsets_unknown())
 
         def residual(x, model=model):
             return model.residual_and_jacobians(T, {"joint-offsets": x})[0]
@@ -441,5 +441,33 @@ def test_joint_offsets_need_every_joint_reading_to_take_them(zebra, paper_experi
         sensors={**cs.sensors, "encoders": paper_experiment.calibration_set.sensors["encoders"]},
         measurements=cs.measurements + paper_experiment.calibration_set.measurements[:1],
     )
-    with pytest.raises(UsageError, match="joint offsets"):
+    with pytest.raises(UsageError, match="joint-offsets are estimated from tool-tracker"):
         graph(build_models(mixed, robot=zebra), unknowns=("base", "joint-offsets"))
+
+
+@settings(max_examples=15)
+@given(T=poses(), T_target=poses(0.2), q=JOINTS, scale=st.sampled_from([1e-7, 0.2]))
+def test_tracker_jacobians_in_the_joint_origins_match_finite_differences(
+    zebra, T, T_target, q, scale
+):
+    origins = Unknown("joint-origins", "vector", np.zeros(36), np.full(36, 0.005))
+    corrections = scale * np.random.default_rng(0).normal(size=36)
+    T_tracker = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, 0.2, 0.1]))
+    predicted = T_tracker.between(T.compose(zebra.T_actual_tip(q)).compose(T_target))
+    measured = predicted.compose(gtsam.Pose3(gtsam.Rot3.Ry(0.4), np.array([0.0, 0.01, 0.0])))
+    models = (
+        PoseTrackerMeasurement(zebra, q, T_tracker, measured, np.eye(6), pose_target(T_target)),
+        PointTrackerMeasurement(
+            zebra, q, T_tracker, [0.1, 0.2, 0.3], np.eye(3), point_target([0.02, 0.0, 0.03])
+        ),
+    )
+    for model in models:
+        model.with_kinematic_unknowns(origins)
+
+        def residual(x, model=model):
+            return model.residual_and_jacobians(T, {"joint-origins": x})[0]
+
+        _, _, J = model.residual_and_jacobians(T, {"joint-origins": corrections})
+        assert_jacobian_close(
+            J["joint-origins"], numerical_jacobian(residual, corrections), rel=1e-5
+        )

@@ -179,10 +179,12 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
     chosen = {name: u for name, u in seen.items() if name.split(":")[0] in unknowns}
     asked = {name.split(":")[0] for name in chosen}
     missing = [kind for kind in unknowns if kind != "base" and kind not in asked]
-    blind = [m for m in models if "joint-offsets" in chosen and _ignores_offsets(m)]
+    kinematic = [k for k in ("joint-offsets", "joint-origins") if k in chosen]
+    blind = [m for m in models if kinematic and _ignores(m, kinematic)]
     if blind:
         raise UsageError(
-            "joint offsets are estimated from tool-tracker readings; these do not take them",
+            f"{' and '.join(kinematic)} are estimated from tool-tracker readings; these "
+            "do not take them",
             path="--unknowns",
             value=sorted({m.sensor for m in blind}),
             expected="a set whose joint readings are all tool-tracker ones, or no joint-offsets",
@@ -197,9 +199,10 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
     return chosen
 
 
-def _ignores_offsets(model: MeasurementModel) -> bool:
-    """A reading taken at recorded joints whose model has no joint-offsets unknown."""
-    return hasattr(model, "joints") and all(u.name != "joint-offsets" for u in model.unknowns)
+def _ignores(model: MeasurementModel, kinematic: Sequence[str]) -> bool:
+    """A reading taken at recorded joints whose model lacks one of these unknowns."""
+    names = {u.name for u in model.unknowns}
+    return hasattr(model, "joints") and not set(kinematic) <= names
 
 
 def _groups(model: MeasurementModel) -> list[tuple[str, int]]:
@@ -456,6 +459,7 @@ def at_estimate(models: Sequence[MeasurementModel], values: dict) -> list[Measur
             replace(u, nominal=values[u.name]) if u.name in values else u for u in model.unknowns
         )
         copy.target = next(u for u in copy.unknowns if u.name == model.target.name)
+        copy.T_actual_tip = model.tip_at(values)[0]  # the kinematics as estimated
         moved.append(copy)
     return moved
 
@@ -469,8 +473,7 @@ def pose_differences(
     for model in models:
         if not isinstance(model, PoseTrackerMeasurement):
             continue
-        target = values.get(model.target.name, model.target.nominal)
-        difference = model.predict(T, target).between(model.T_tracker_target)
+        difference = model.predicted(T, values).between(model.T_tracker_target)
         angle = float(np.linalg.norm(gtsam.Rot3.Logmap(difference.rotation())))
         pairs.append((float(np.linalg.norm(difference.translation())), angle))
     return pairs

@@ -73,15 +73,33 @@ def build_models(
     keep = _sensor_filter(cs, sensors)
     robot = robot if robot is not None else load_robot(cs)
     cameras = cameras_of(cs)
-    offsets = joint_offsets_of(robot)
+    kinematics = (joint_offsets_of(robot), joint_origins_of(robot))
     models = []
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
             model = model_of(cs, reading, index, robot=robot, cameras=cameras)
             if isinstance(model, PointTrackerMeasurement | PoseTrackerMeasurement):
-                model.with_joint_offsets(offsets)
+                model.with_kinematic_unknowns(*kinematics)
             models.append(model)
     return models
+
+
+def joint_origins_of(robot: Robot) -> Unknown:
+    """The unknown ``joint-origins``: per joint, a correction ``[omega, v]`` of its URDF
+    origin (``origin Exp(delta)``), nominal zero (:meth:`Robot.tip_with_corrections`)."""
+    per_joint = [DEFAULT_ORIGIN_SIGMA_ROTATION] * 3 + [DEFAULT_ORIGIN_SIGMA_POSITION] * 3
+    axes = tuple(
+        f"{joint}.{axis}"
+        for joint in robot.joint_names
+        for axis in ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
+    )
+    return Unknown(
+        "joint-origins",
+        "vector",
+        np.zeros(6 * robot.dof),
+        np.tile(per_joint, robot.dof),
+        axes=axes,
+    )
 
 
 def joint_offsets_of(robot: Robot) -> Unknown:
@@ -141,6 +159,10 @@ DEFAULT_TARGET_SIGMA_ROTATION = np.pi
 #: joint-offsets): loose enough for any mounted encoder, tight enough to hold an offset
 #: the readings cannot tell from the base (it then stays near zero and is reported).
 DEFAULT_JOINT_OFFSET_SIGMA = 0.1
+#: Prior 1-sigma of each joint origin's correction when estimated (--unknowns
+#: joint-origins) [rad, m]: a machined origin is off by millimetres, not centimetres.
+DEFAULT_ORIGIN_SIGMA_ROTATION = 0.005
+DEFAULT_ORIGIN_SIGMA_POSITION = 0.005
 #: Provisional 1-sigma of a tracker whose noise the set does not state, until the graph
 #: estimates it from the residuals [m, rad].
 PROVISIONAL_SIGMA_POSITION = 1e-3

@@ -61,22 +61,29 @@ class _ToolTracker(MeasurementModel):
         self._covariance = np.asarray(covariance, dtype=float)
         self.target = target
         self._robot = robot
-        self.offsets: Unknown | None = None  # the encoders' zero offsets, when estimated
         self.unknowns = (target,)
 
-    def with_joint_offsets(self, offsets: Unknown) -> None:
-        """Make the encoders' zero offsets an unknown of this reading too."""
-        self.offsets = offsets
-        self.unknowns = (self.target, offsets)
+    def with_kinematic_unknowns(self, *unknowns: Unknown) -> None:
+        """Make the robot's ``joint-offsets`` and ``joint-origins`` unknowns of this reading."""
+        self.unknowns = (self.target, *unknowns)
 
-    def _tip(self, values: Mapping[str, Any]) -> tuple[gtsam.Pose3, np.ndarray | None]:
-        """FK at the joints corrected by the offsets in ``values``, and the tip-frame
-        Jacobian over ``[omega, v]`` (None when the offsets are not estimated)."""
-        if self.offsets is None or self.offsets.name not in values:
-            return self.T_actual_tip, None
-        q = self.joints + np.asarray(values[self.offsets.name], dtype=float)
-        J = self._robot.jacobian_tip(q)  # [v, omega] (Pinocchio's order)
-        return self._robot.T_actual_tip(q), np.vstack([J[3:], J[:3]])
+    def tip_at(self, values: Mapping[str, Any]) -> tuple[gtsam.Pose3, dict[str, np.ndarray]]:
+        """FK at the joints with the encoders' offsets and the joints' origin corrections
+        in ``values``, and the tip-frame Jacobians over ``[omega, v]`` in those of them
+        estimated (by name)."""
+        offsets = values.get("joint-offsets")
+        origins = values.get("joint-origins")
+        if offsets is None and origins is None:
+            return self.T_actual_tip, {}
+        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+        T_tip, J_q, J_o = self._robot.tip_with_corrections(q, corrections)
+        jacobians = {}
+        if offsets is not None:
+            jacobians["joint-offsets"] = J_q
+        if origins is not None:
+            jacobians["joint-origins"] = J_o
+        return T_tip, jacobians
 
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.residual_and_jacobians(T_planned_actual, {})[1]
@@ -138,7 +145,7 @@ class PointTrackerMeasurement(_ToolTracker):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
-        T_tip, J_tip = self._tip(values)
+        T_tip, J_tips = self.tip_at(values)
         p_actual = T_tip.transformFrom(p_tip_target)
         R_tracker_actual = (
             self.T_planned_tracker.rotation().inverse().compose(T_planned_actual.rotation())
@@ -149,10 +156,8 @@ class PointTrackerMeasurement(_ToolTracker):
         J_base = R_tracker_actual @ np.hstack([-skew(p_actual), np.eye(3)])
         R_tracker_tip = R_tracker_actual @ T_tip.rotation().matrix()
         jacobians = {self.target.name: R_tracker_tip}
-        if J_tip is not None:  # FK(q + o) = FK(q) Exp(J_tip do): the tip moves the reflector
-            jacobians[self.offsets.name] = R_tracker_tip @ (
-                -skew(p_tip_target) @ J_tip[:3] + J_tip[3:]
-            )
+        for name, J_tip in J_tips.items():  # FK = FK Exp(J_tip d): the tip moves the reflector
+            jacobians[name] = R_tracker_tip @ (-skew(p_tip_target) @ J_tip[:3] + J_tip[3:])
         return r, J_base, jacobians
 
     def _compute_point_pair(self) -> PointPair:
@@ -208,6 +213,14 @@ class PoseTrackerMeasurement(_ToolTracker):
         T_planned_target = T_planned_actual.compose(self.T_actual_tip).compose(T_tip_target)
         return self.T_planned_tracker.between(T_planned_target)
 
+    def predicted(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> gtsam.Pose3:
+        """The pose the tracker would measure with every unknown at ``values`` (its
+        nominal where absent): the target, the joint offsets, the origin corrections."""
+        T_tip_target = values.get(self.target.name, self.target.nominal)
+        T_tip, _ = self.tip_at(values)
+        T_planned_target = T_planned_actual.compose(T_tip).compose(T_tip_target)
+        return self.T_planned_tracker.between(T_planned_target)
+
     def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         predicted = self.predict(T_planned_actual, self.target.nominal)
         return gtsam.Pose3.Logmap(self.T_tracker_target.between(predicted))
@@ -216,16 +229,16 @@ class PoseTrackerMeasurement(_ToolTracker):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         T_tip_target = values.get(self.target.name, self.target.nominal)
-        T_tip, J_tip = self._tip(values)
-        T_planned_target = T_planned_actual.compose(T_tip).compose(T_tip_target)
-        predicted = self.T_planned_tracker.between(T_planned_target)
+        T_tip, J_tips = self.tip_at(values)
+        predicted = self.predicted(T_planned_actual, values)
         r = gtsam.Pose3.Logmap(self.T_tracker_target.between(predicted))
         J_log = gtsam.Pose3.LogmapDerivative(r)  # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d
         E = T_tip.compose(T_tip_target)
         J_base = J_log @ E.inverse().AdjointMap()
         jacobians = {self.target.name: J_log}
-        if J_tip is not None:  # FK(q + o) = FK(q) Exp(J_tip do): P -> P Exp(Ad(X^-1) J_tip do)
-            jacobians[self.offsets.name] = J_log @ T_tip_target.inverse().AdjointMap() @ J_tip
+        Ad_target = T_tip_target.inverse().AdjointMap()
+        for name, J_tip in J_tips.items():  # FK = FK Exp(J_tip d): P -> P Exp(Ad(X^-1) J_tip d)
+            jacobians[name] = J_log @ Ad_target @ J_tip
         return r, J_base, jacobians
 
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
