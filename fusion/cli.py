@@ -471,6 +471,42 @@ def import_industrial_calibration(
     typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
 
 
+ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
+
+
+@app.command()
+def export(
+    result: Annotated[Path, typer.Argument(help="A calibration result (JSON, version 2).")],
+    urdf: Annotated[Path, typer.Option(help="The robot's URDF the result was computed with.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The file to write.")],
+    format: Annotated[
+        ExportFormat,
+        typer.Option(
+            help="urdf: the URDF with the base, joint corrections and targets folded in; "
+            "tf-yaml: the base and targets as static transforms."
+        ),
+    ] = ExportFormat.urdf,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+) -> None:
+    """Write a calibration back into the robot's description: the base error as a new
+    root 'planned', encoder offsets and origin corrections into the joints' <origin>,
+    each tracker's target as a fixed frame on the tip."""
+    from fusion.format import read_calibration_result
+    from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
+
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    calibration = read_calibration_result(result)
+    if format.value == "urdf":
+        text = export_urdf(calibration, urdf)
+    else:
+        text = export_tf_yaml(calibration, root_link(urdf))
+    write_export(text, output)
+    typer.echo(f"wrote {output}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (2 for bad input, one line on stderr)."""
     try:

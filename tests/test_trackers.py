@@ -10,16 +10,18 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2
 
 from fusion.cli import main
+from fusion.data import models_dir
 from fusion.errors import UsageError
 from fusion.estimators.graph import graph
 from fusion.estimators.registry import EstimatorSpec, run_estimator
 from fusion.evaluation.crossval import cross_validate, fold_of
-from fusion.format import read_calibration_set, write_calibration_set
+from fusion.format import read_calibration_set, write_calibration_result, write_calibration_set
 from fusion.format.records import (
     CalibrationSet,
     PointTrackerReading,
@@ -29,6 +31,7 @@ from fusion.format.records import (
     PoseTrackerSpec,
     RobotSpec,
 )
+from fusion.robot import Robot
 from fusion.sensors import build_models
 from fusion.sensors.base import Unknown
 from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
@@ -471,3 +474,56 @@ def test_tracker_jacobians_in_the_joint_origins_match_finite_differences(
         assert_jacobian_close(
             J["joint-origins"], numerical_jacobian(residual, corrections), rel=1e-5
         )
+
+
+# -- export ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("form", ["urdf", "tf-yaml"])
+def test_the_exported_description_predicts_what_the_calibrated_model_does(zebra, tmp_path, form):
+    """FK of the exported URDF (from the new 'planned' root to each target frame) at the
+    recorded joints equals the calibrated model's prediction to 1e-9: base, encoder
+    offsets, origin corrections and targets all folded in."""
+    cs = replace(tracker_set(zebra, 9), base_dir=tmp_path)
+    (tmp_path / "zebra_zero.urdf").write_text((models_dir() / "zebra_zero.urdf").read_text())
+    unknowns = ("base", "target", "joint-offsets", "joint-origins")
+    models = build_models(cs, robot=zebra)
+    estimate = graph(models, unknowns=unknowns)
+    result_path = tmp_path / "r.json"
+    write_calibration_result(estimate.to_result(cs), result_path)
+    out = tmp_path / f"calibrated.{'urdf' if form == 'urdf' else 'yaml'}"
+    argv = ["export", str(result_path), "--urdf", str(tmp_path / "zebra_zero.urdf"), "-o", str(out)]
+    assert main([*argv, "--format", form]) == 0
+    if form == "tf-yaml":
+        doc = yaml.safe_load(out.read_text())
+        base = doc["transforms"][0]
+        assert (base["parent"], base["child"]) == ("planned", "base_link")
+        p = base["translation"]
+        np.testing.assert_allclose(
+            [p["x"], p["y"], p["z"]], estimate.T_planned_actual.translation()
+        )
+        return
+    values = {name: u.value for name, u in estimate.unknowns.items()}
+    for sensor in ("board", "laser"):
+        exported = Robot(out, f"{sensor}_target", ZEBRA_JOINTS)
+        for model in [m for m in models if m.sensor == sensor][:5]:
+            T_planned_target = exported.T_actual_tip(model.joints)
+            if sensor == "board":
+                predicted = model.T_planned_tracker.compose(
+                    model.predicted(estimate.T_planned_actual, values)
+                )
+                assert pose_difference(T_planned_target, predicted) <= 1e-9
+            else:
+                r = model.residual_and_jacobians(estimate.T_planned_actual, values)[0]
+                seen = model.T_planned_tracker.transformFrom(r + model.position_tracker)
+                np.testing.assert_allclose(T_planned_target.translation(), seen, atol=1e-9)
+
+
+def test_export_refuses_a_result_without_a_robot(tmp_path, capsys):
+    from tests.test_io import example_result
+
+    result = tmp_path / "v1.json"
+    write_calibration_result(example_result(), result)  # no robot: version 1
+    argv = ["export", str(result), "--urdf", str(models_dir() / "zebra_zero.urdf")]
+    assert main([*argv, "-o", str(tmp_path / "x.urdf")]) == 2
+    assert "robot" in capsys.readouterr().err
