@@ -70,8 +70,8 @@ def calibrate(
         typer.Option(
             help="Comma-separated unknowns to estimate: base (always), target (each tool "
             "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
-            "joint-origins (each joint's URDF origin, 6 parameters), both from tool-tracker "
-            "readings; beyond base, the graph only."
+            "joint-origins (each joint's URDF origin, 6 parameters), both from the readings "
+            "at recorded joints; beyond base, the graph only."
         ),
     ] = "base",
     unobservable: Annotated[

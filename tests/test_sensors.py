@@ -214,3 +214,28 @@ def test_models_keep_frames_straight_with_a_translation_only_error(zebra):
     np.testing.assert_allclose(
         model.residual(pose([0.01, -0.02, 0.03])), [0.01, -0.02, 0.03], atol=1e-15
     )
+
+
+@pytest.mark.parametrize("orientation", [False, True])
+@pytest.mark.parametrize("scale", [1e-7, 0.2])
+def test_encoder_jacobians_in_the_joint_offsets_and_origins_match_finite_differences(
+    zebra, orientation, scale
+):
+    rng = np.random.default_rng(11)
+    q = random_q(zebra, rng)
+    T = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, -0.2, 0.1), np.array([0.1, -0.05, 0.02]))
+    R_grid = T.rotation().compose(zebra.T_actual_tip(q).rotation()) if orientation else None
+    model = EncoderMeasurement(zebra, q, [5e-4] * 6, rng.normal(size=3), R_grid, 1e-4)
+    values = {
+        "joint-offsets": scale * rng.normal(size=6),
+        "joint-origins": scale * rng.normal(size=36),
+    }
+    _, _, J = model.residual_and_jacobians(T, values)
+    for name in values:
+
+        def residual(x, name=name):
+            return model.residual_and_jacobians(T, {**values, name: x})[0]
+
+        assert_jacobian_close(J[name], numerical_jacobian(residual, values[name]), rel=1e-5)
+    zero = {"joint-offsets": np.zeros(6), "joint-origins": np.zeros(36)}
+    np.testing.assert_allclose(model.residual_and_jacobians(T, zero)[0], model.residual(T))

@@ -436,16 +436,22 @@ def test_offsets_the_readings_cannot_tell_from_the_base_are_named_and_held(zebra
     assert abs(offsets[0]) < 0.05  # held by its 0.1 rad prior, not drifted
 
 
-def test_joint_offsets_need_every_joint_reading_to_take_them(zebra, paper_experiment):
-    cs = tracker_set(zebra, 8)
-    mixed = replace(
-        cs,
-        grid=paper_experiment.calibration_set.grid,
-        sensors={**cs.sensors, "encoders": paper_experiment.calibration_set.sensors["encoders"]},
-        measurements=cs.measurements + paper_experiment.calibration_set.measurements[:1],
-    )
-    with pytest.raises(UsageError, match="joint-offsets are estimated from tool-tracker"):
-        graph(build_models(mixed, robot=zebra), unknowns=("base", "joint-offsets"))
+def test_encoders_alone_cannot_tell_the_waist_offset_from_base_yaw_and_the_laser_can(
+    paper_experiment,
+):
+    """The paper's §6.1 gap: a waist encoder offset turns the arm as a base yaw does, so
+    encoder touches alone determine only their sum; a laser on base reflectors sees the
+    base itself and separates them."""
+
+    def unobservable(sensors):
+        models = build_models(paper_experiment.calibration_set, sensors=sensors)
+        estimate = graph(models, unknowns=("base", "joint-offsets"))
+        found = estimate.diagnostics["identifiability"]
+        return {p for d in found["unobservable"] for p in d["parameters"]}
+
+    alone = unobservable(["encoders"])
+    assert {"joint-offsets.waist", "base.omega_z"} <= alone
+    assert "joint-offsets.waist" not in unobservable(["encoders", "laser"])
 
 
 @settings(max_examples=15)

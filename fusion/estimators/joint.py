@@ -27,10 +27,9 @@ rotation of ``T_predicted^-1 T_measured`` per reading (mean, sd, max).
 
 from __future__ import annotations
 
-import copy as _copy
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -179,16 +178,6 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
     chosen = {name: u for name, u in seen.items() if name.split(":")[0] in unknowns}
     asked = {name.split(":")[0] for name in chosen}
     missing = [kind for kind in unknowns if kind != "base" and kind not in asked]
-    kinematic = [k for k in ("joint-offsets", "joint-origins") if k in chosen]
-    blind = [m for m in models if kinematic and _ignores(m, kinematic)]
-    if blind:
-        raise UsageError(
-            f"{' and '.join(kinematic)} are estimated from tool-tracker readings; these "
-            "do not take them",
-            path="--unknowns",
-            value=sorted({m.sensor for m in blind}),
-            expected="a set whose joint readings are all tool-tracker ones, or no joint-offsets",
-        )
     if missing:
         raise UsageError(
             "no reading depends on this unknown",
@@ -197,12 +186,6 @@ def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict
             expected="an unknown some sensor sees (target: a point or pose tracker's readings)",
         )
     return chosen
-
-
-def _ignores(model: MeasurementModel, kinematic: Sequence[str]) -> bool:
-    """A reading taken at recorded joints whose model lacks one of these unknowns."""
-    names = {u.name for u in model.unknowns}
-    return hasattr(model, "joints") and not set(kinematic) <= names
 
 
 def _groups(model: MeasurementModel) -> list[tuple[str, int]]:
@@ -448,20 +431,8 @@ def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:
 
 
 def at_estimate(models: Sequence[MeasurementModel], values: dict) -> list[MeasurementModel]:
-    """The models with their unknowns at ``values`` (copies; the others as they are)."""
-    moved = []
-    for model in models:
-        if not any(u.name in values for u in model.unknowns):
-            moved.append(model)
-            continue
-        copy = _copy.copy(model)
-        copy.unknowns = tuple(
-            replace(u, nominal=values[u.name]) if u.name in values else u for u in model.unknowns
-        )
-        copy.target = next(u for u in copy.unknowns if u.name == model.target.name)
-        copy.T_actual_tip = model.tip_at(values)[0]  # the kinematics as estimated
-        moved.append(copy)
-    return moved
+    """The models with their unknowns at ``values`` (:meth:`MeasurementModel.at`)."""
+    return [model.at(values) for model in models]
 
 
 def pose_differences(

@@ -78,7 +78,9 @@ def build_models(
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
             model = model_of(cs, reading, index, robot=robot, cameras=cameras)
-            if isinstance(model, PointTrackerMeasurement | PoseTrackerMeasurement):
+            if isinstance(
+                model, PointTrackerMeasurement | PoseTrackerMeasurement | EncoderMeasurement
+            ):
                 model.with_kinematic_unknowns(*kinematics)
             models.append(model)
     return models

@@ -110,6 +110,11 @@ class MeasurementModel(ABC):
         """The residual components in the sensor's own unit (``unit``), for statistics."""
         return self.residual(T_planned_actual)
 
+    def at(self, values: Mapping[str, Any]) -> MeasurementModel:
+        """This reading with its unknowns at ``values`` as their nominal (a copy), so that
+        :meth:`residual` and the statistics see the estimate; itself when none is there."""
+        return self
+
     @classmethod
     def squared_unit_residuals(
         cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3

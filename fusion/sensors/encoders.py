@@ -17,14 +17,16 @@ plus the grid point's survey sigma.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import copy as _copy
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gtsam
 import numpy as np
 
 from fusion.geometry import skew
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair, point_pair_residuals
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown, point_pair_residuals
 
 
 class EncoderMeasurement(MeasurementModel):
@@ -67,6 +69,52 @@ class EncoderMeasurement(MeasurementModel):
         self._Sigma_q = np.diag(np.square(np.asarray(joint_sigmas, dtype=float)))
         self._J_position_actual = robot.position_jacobian(self.joints)
         self._J_omega_tip = robot.jacobian_tip(self.joints)[3:]
+        self._robot = robot
+
+    def at(self, values: Mapping[str, Any]) -> EncoderMeasurement:
+        if values.get("joint-offsets") is None and values.get("joint-origins") is None:
+            return self
+        offsets = values.get("joint-offsets")
+        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+        origins = values.get("joint-origins")
+        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+        T_tip = self._robot.tip_with_corrections(q, corrections)[0]
+        moved = _copy.copy(self)
+        moved.p_actual_tip = np.asarray(T_tip.translation())
+        moved.R_actual_tip = T_tip.rotation()
+        moved.__dict__.pop("_point_pair", None)  # the cached point pair was the nominal's
+        return moved
+
+    def with_kinematic_unknowns(self, *unknowns: Unknown) -> None:
+        """Make the robot's ``joint-offsets`` and ``joint-origins`` unknowns of this reading."""
+        self.unknowns = tuple(unknowns)
+
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """The residual at the encoders' offsets and the joints' origin corrections in
+        ``values`` (FK at ``q + offsets`` with corrected origins), with its Jacobians:
+        the tip moves by ``T_tip Exp(J dk)``, so the position by ``R R_tip J_v dk`` and the
+        orientation residual by ``Jr^-1(r_o) J_omega dk``."""
+        offsets = values.get("joint-offsets")
+        origins = values.get("joint-origins")
+        if offsets is None and origins is None:
+            r, J = self.residual_and_jacobian(T_planned_actual)
+            return r, J, {}
+        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+        T_tip, J_q, J_o = self._robot.tip_with_corrections(q, corrections)
+        r, J_base = self.at(values).residual_and_jacobian(T_planned_actual)
+        R_planned_tip = T_planned_actual.rotation().compose(T_tip.rotation()).matrix()
+        jacobians = {}
+        for name, J_tip in (("joint-offsets", J_q), ("joint-origins", J_o)):
+            if values.get(name) is None:
+                continue
+            J = [R_planned_tip @ J_tip[3:]]
+            if self.has_orientation:
+                J.append(gtsam.Rot3.LogmapDerivative(r[3:]) @ J_tip[:3])
+            jacobians[name] = np.vstack(J)
+        return r, J_base, jacobians
 
     @property
     def dim(self) -> int:

@@ -23,7 +23,9 @@ pose residual's Jacobians are ``Jr^-1(r) Ad(E^-1)`` and ``Jr^-1(r)``.
 
 from __future__ import annotations
 
+import copy as _copy
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import gtsam
@@ -62,6 +64,17 @@ class _ToolTracker(MeasurementModel):
         self.target = target
         self._robot = robot
         self.unknowns = (target,)
+
+    def at(self, values: Mapping[str, Any]) -> _ToolTracker:
+        if not any(u.name in values for u in self.unknowns):
+            return self
+        moved = _copy.copy(self)
+        moved.unknowns = tuple(
+            replace(u, nominal=values[u.name]) if u.name in values else u for u in self.unknowns
+        )
+        moved.target = moved.unknowns[0]
+        moved.T_actual_tip = self.tip_at(values)[0]  # the kinematics as estimated
+        return moved
 
     def with_kinematic_unknowns(self, *unknowns: Unknown) -> None:
         """Make the robot's ``joint-offsets`` and ``joint-origins`` unknowns of this reading."""
