@@ -21,6 +21,7 @@ from fusion.errors import UsageError
 from fusion.estimators.graph import graph
 from fusion.estimators.registry import EstimatorSpec, run_estimator
 from fusion.evaluation.crossval import cross_validate, fold_of
+from fusion.evaluation.synthesis import preset, simulate
 from fusion.format import read_calibration_set, write_calibration_result, write_calibration_set
 from fusion.format.records import (
     CalibrationSet,
@@ -533,3 +534,24 @@ def test_export_refuses_a_result_without_a_robot(tmp_path, capsys):
     argv = ["export", str(result), "--urdf", str(models_dir() / "zebra_zero.urdf")]
     assert main([*argv, "-o", str(tmp_path / "x.urdf")]) == 2
     assert "robot" in capsys.readouterr().err
+
+
+def test_the_paper_gap_base_only_finds_038_and_the_laser_finds_the_truth():
+    """Preset paper-experiment-kinematic: the yaw measured on site (pi/9) and a waist
+    offset of 0.031 rad. Base only from encoders: the paper's 0.38; with offsets and the
+    laser: pi/9 and the waist offset, each within 3 sigma."""
+    config = preset("paper-experiment-kinematic")
+    cs = simulate(config).calibration_set
+    yaw_true = cs.truth.pose3().rotation().ypr()[0]
+
+    def yaw_of(estimate):
+        return estimate.T_planned_actual.rotation().ypr()[0]
+
+    base_only = graph(build_models(cs, sensors=["encoders"]))
+    assert abs(yaw_of(base_only) - 0.38) < 0.002
+    both = graph(
+        build_models(cs, sensors=["encoders", "laser"]), unknowns=("base", "joint-offsets")
+    )
+    assert abs(yaw_of(both) - yaw_true) <= 3 * np.sqrt(both.covariance[2, 2])
+    offsets = both.unknowns["joint-offsets"]
+    assert abs(offsets.value[0] - config.joint_offsets[0]) <= 3 * offsets.sigma()[0]

@@ -137,6 +137,8 @@ class SimulationConfig:
     rotation of uniform axis and angle up to ``max_angle`` [rad] and a translation
     uniform in the cube of half-width ``max_translation`` [m]. ``noise_scale`` multiplies
     every noise draw (0 gives a noise-free set whose sigmas still say what the sensors are).
+    ``joint_offsets`` [rad], per joint: the encoders' true zero offsets (``q_true = q_read +
+    offset``), so the recorded joints are the true ones less them; None: exact encoders.
     """
 
     name: str = "simulated"
@@ -159,6 +161,7 @@ class SimulationConfig:
     outliers: Outliers = field(default_factory=Outliers)
     noise_scale: float = 1.0
     seed: int = 0
+    joint_offsets: tuple[float, ...] | None = None
 
 
 #: A home configuration of the Zebra ZERO with the tool pointing down over the grid.
@@ -183,6 +186,19 @@ def preset(name: str) -> SimulationConfig:
             camera_images=True,
             seed=2024,
         ),
+        "paper-experiment-kinematic": replace(
+            base,
+            name="paper-experiment-kinematic",
+            description="Paper §6.1 grid with the yaw measured on site (pi/9) and a waist "
+            "encoder offset of 0.031 rad (small ones on the other joints): a base-only "
+            "estimate finds the paper's 0.38 rad; encoders + laser separate the two.",
+            T_planned_actual=PoseRecord.from_pose3(
+                pose_from_rpy_zyx([-0.010, -0.060, 0.0], [np.pi / 9, 0.0, 0.0])
+            ),
+            joint_offsets=(0.031, 0.002, -0.0015, 0.001, -0.002, 0.0),
+            camera=None,
+            seed=2025,
+        ),
         "paper-simulation": replace(
             base,
             name="paper-simulation-n18",
@@ -202,7 +218,12 @@ def preset(name: str) -> SimulationConfig:
     return presets[name]
 
 
-PRESETS = ("paper-experiment", "paper-experiment-images", "paper-simulation")
+PRESETS = (
+    "paper-experiment",
+    "paper-experiment-images",
+    "paper-experiment-kinematic",
+    "paper-simulation",
+)
 
 
 @dataclass(frozen=True)
@@ -338,6 +359,8 @@ def _encoder_reading(config, robot, point_id, q_true, rng) -> tuple[EncoderReadi
     q, gross = encoder_noise(
         q_true, sigmas, rng, outliers=config.outliers, robot=robot, scale=config.noise_scale
     )
+    if config.joint_offsets is not None:  # the encoders read the true joints less their offset
+        q = q - np.asarray(config.joint_offsets, dtype=float)
     return EncoderReading("encoders", point_id, tuple(float(c) for c in q)), gross
 
 
