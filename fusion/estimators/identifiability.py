@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 #: Relative singular value below which a direction is unobservable (round-off level).
 UNOBSERVABLE = 1e-8
@@ -151,7 +151,8 @@ def correlations(covariance: np.ndarray, names: Sequence[str], limit: float = 0.
 def adequacy(chi2_sum: float, rows: int, parameter_share: float, *, noise_estimated: bool) -> dict:
     """The chi-square test of one sensor's whitened residuals (module docstring)."""
     dof = max(rows - parameter_share, 1.0)
-    limit = float(chi2.ppf(ADEQUACY_PROBABILITY, dof))
+    # chi2.ppf(p, dof), from scipy.special: scipy.stats takes half a second to import.
+    limit = float(chdtri(dof, 1.0 - ADEQUACY_PROBABILITY))
     return {
         "chi2": float(chi2_sum),
         "dof": float(dof),
