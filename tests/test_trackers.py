@@ -555,3 +555,16 @@ def test_the_paper_gap_base_only_finds_038_and_the_laser_finds_the_truth():
     assert abs(yaw_of(both) - yaw_true) <= 3 * np.sqrt(both.covariance[2, 2])
     offsets = both.unknowns["joint-offsets"]
     assert abs(offsets.value[0] - config.joint_offsets[0]) <= 3 * offsets.sigma()[0]
+
+
+def test_the_online_filter_refuses_readings_whose_noise_is_not_stated(zebra):
+    from fusion.errors import SetFormatError
+    from fusion.estimators.online import OnlineCalibrator
+
+    cs = tracker_set(zebra, 10, stated=False)
+    calibrator = OnlineCalibrator(cs)
+    with pytest.raises(SetFormatError, match="noise is not stated") as info:
+        calibrator.update(cs.measurements[0])
+    assert info.value.path == "sensors.board" and calibrator.readings_seen == 0
+    stated = OnlineCalibrator(tracker_set(zebra, 10))
+    assert stated.update(cs.measurements[0]).status == "buffered"

@@ -251,7 +251,19 @@ class OnlineCalibrator:
     # -- internals ----------------------------------------------------------------------
 
     def _model(self, reading: Reading, index: int) -> MeasurementModel:
-        return model_of(self.cs, reading, index, robot=self._robot, cameras=self._cameras)
+        model = model_of(self.cs, reading, index, robot=self._robot, cameras=self._cameras)
+        if not model.noise_stated:
+            # The filter weighs each reading by its covariance: a provisional one would make
+            # its estimate and its covariance mean nothing.
+            raise SetFormatError(
+                "the reading's noise is not stated: the online EKF needs it",
+                file=self.cs.source,
+                path=f"sensors.{reading.sensor}",
+                value=reading.sensor,
+                expected="the sensor's sigmas in the set, or the reading's covariance "
+                "(or fusion calibrate --estimator graph, which estimates them)",
+            )
+        return model
 
     def _start(self, start: InitialState) -> None:
         self._init = start
