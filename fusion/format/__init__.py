@@ -2,7 +2,7 @@
 
 - :mod:`fusion.format.records`: the immutable in-memory records (sets, readings, results);
 - :mod:`fusion.format.schema`: header, values, JSON Schema and JSON paths shared by readers;
-- :mod:`fusion.format.calibration_set`: calibration sets (version 1);
+- :mod:`fusion.format.calibration_set`: calibration sets (version 1; 2 adds the tool trackers);
 - :mod:`fusion.format.result`: calibration results (version 2 names the robot; 1 is read).
 
 The readers and writers are re-exported here: ``from fusion.format import

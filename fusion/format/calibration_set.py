@@ -1,4 +1,4 @@
-"""Read, validate and write calibration sets (file format version 1).
+"""Read, validate and write calibration sets (file format versions 1 and 2).
 
 The format is ``docs/calibration-set-format.md``; other people's tools read and write
 these files without our code, so this module follows it to the letter. Reading runs the
@@ -8,8 +8,9 @@ shared steps of :mod:`fusion.format.schema` (file, header, values, JSON Schema),
    fit the type of the sensor it names, a camera reading has ``pixel`` + ``area`` or
    ``image``;
 5. meaning: unit quaternions, unique grid ids, known grid points, joint counts (against
-   ``robot.joint_names``), pixels inside the image, images on disk, and under ``truth``
-   every camera-measured point in front of its camera.
+   ``robot.joint_names``), pixels inside the image, images on disk, under ``truth`` every
+   camera-measured point in front of its camera; in version 2, tool trackers only there,
+   and reading covariances symmetric positive definite.
 
 Whether the robot's URDF loads, and has the tip frame and joints named, is checked when
 the robot is built (:func:`fusion.sensors.load_robot`): a file is read without Pinocchio.

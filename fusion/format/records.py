@@ -1,4 +1,4 @@
-"""In-memory calibration sets and results (the file format's content, version 1).
+"""In-memory calibration sets and results (the file formats' content, versions 1 and 2).
 
 These immutable records hold exactly what ``shared/docs/calibration-set-format.md``
 defines, in SI units, as plain tuples of floats, so that reading and writing a
