@@ -27,6 +27,7 @@ from typing import IO, Any
 from fusion.errors import FusionError, OutputError, SetFormatError
 
 __all__ = [
+    "check_folder",
     "load_json",
     "parse_json",
     "refuse_overwrite",
@@ -101,6 +102,21 @@ def same_file(a: Path, b: Path) -> bool:
         return os.path.samefile(a, b)
     except OSError:
         return False
+
+
+def check_folder(path: Path, *, option: str, what: str) -> None:
+    """Refuse an output folder that exists as a file (before any work is done).
+
+    Raises:
+        OutputError: ``path`` exists and is not a folder; the message says ``what`` it is.
+    """
+    if path.exists() and not path.is_dir():
+        raise OutputError(
+            f"{what} is a file",
+            path=option,
+            value=str(path),
+            expected="a folder (created if missing)",
+        )
 
 
 def refuse_overwrite(path: Path, protected: Iterable[str | Path | None], what: str) -> None:

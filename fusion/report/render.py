@@ -31,7 +31,7 @@ import jinja2
 import numpy as np
 
 from fusion.errors import OutputError
-from fusion.files import write_bytes_atomic, write_json_atomic, write_text_atomic
+from fusion.files import check_folder, write_bytes_atomic, write_json_atomic, write_text_atomic
 from fusion.report.comparison import Comparison
 from fusion.report.figures import (
     convergence_figure,
@@ -501,13 +501,7 @@ def write_report(
             ``protected`` (the input sets), or a file cannot be written.
     """
     directory = Path(directory)
-    if directory.exists() and not directory.is_dir():
-        raise OutputError(
-            "the report folder is a file",
-            path="--report",
-            value=str(directory),
-            expected="a folder (created if missing)",
-        )
+    check_folder(directory, option="--report", what="the report folder")
     tables = build_tables(comparison.doc)
     figures = [*build_figures(comparison), *figures]
     targets = [directory / f.file for f in figures] + [directory / n for n in REPORT_FILES]

@@ -167,3 +167,24 @@ def point_pair_residuals(
     p_actual = np.array([p.p_actual for p in pairs])
     R = T_planned_actual.rotation().matrix()
     return p_actual @ R.T + T_planned_actual.translation() - p_planned
+
+
+def kinematics_at(
+    robot: Any, joints: np.ndarray, values: Mapping[str, Any]
+) -> tuple[gtsam.Pose3, dict[str, np.ndarray]] | None:
+    """The tip pose at ``joints`` with the robot's kinematic unknowns in ``values``
+    (``joint-offsets``: ``q + offsets``; ``joint-origins``: the corrected origins), and its
+    tip-frame Jacobians over ``[omega, v]`` in those of them given; None when neither is."""
+    offsets = values.get("joint-offsets")
+    origins = values.get("joint-origins")
+    if offsets is None and origins is None:
+        return None
+    q = joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+    corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+    T_tip, J_q, J_o = robot.tip_with_corrections(q, corrections)
+    jacobians = {}
+    if offsets is not None:
+        jacobians["joint-offsets"] = J_q
+    if origins is not None:
+        jacobians["joint-origins"] = J_o
+    return T_tip, jacobians

@@ -26,7 +26,13 @@ import numpy as np
 
 from fusion.geometry import skew
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair, Unknown, point_pair_residuals
+from fusion.sensors.base import (
+    MeasurementModel,
+    PointPair,
+    Unknown,
+    kinematics_at,
+    point_pair_residuals,
+)
 
 
 class EncoderMeasurement(MeasurementModel):
@@ -72,16 +78,13 @@ class EncoderMeasurement(MeasurementModel):
         self._robot = robot
 
     def at(self, values: Mapping[str, Any]) -> EncoderMeasurement:
-        if values.get("joint-offsets") is None and values.get("joint-origins") is None:
-            return self
-        offsets = values.get("joint-offsets")
-        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
-        origins = values.get("joint-origins")
-        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        T_tip = self._robot.tip_with_corrections(q, corrections)[0]
+        kinematics = kinematics_at(self._robot, self.joints, values)
+        return self if kinematics is None else self._with_tip(kinematics[0])
+
+    def _with_tip(self, T_actual_tip: gtsam.Pose3) -> EncoderMeasurement:
         moved = _copy.copy(self)
-        moved.p_actual_tip = np.asarray(T_tip.translation())
-        moved.R_actual_tip = T_tip.rotation()
+        moved.p_actual_tip = np.asarray(T_actual_tip.translation())
+        moved.R_actual_tip = T_actual_tip.rotation()
         moved.__dict__.pop("_point_pair", None)  # the cached point pair was the nominal's
         return moved
 
@@ -96,20 +99,15 @@ class EncoderMeasurement(MeasurementModel):
         ``values`` (FK at ``q + offsets`` with corrected origins), with its Jacobians:
         the tip moves by ``T_tip Exp(J dk)``, so the position by ``R R_tip J_v dk`` and the
         orientation residual by ``Jr^-1(r_o) J_omega dk``."""
-        offsets = values.get("joint-offsets")
-        origins = values.get("joint-origins")
-        if offsets is None and origins is None:
+        kinematics = kinematics_at(self._robot, self.joints, values)
+        if kinematics is None:
             r, J = self.residual_and_jacobian(T_planned_actual)
             return r, J, {}
-        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
-        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        T_tip, J_q, J_o = self._robot.tip_with_corrections(q, corrections)
-        r, J_base = self.at(values).residual_and_jacobian(T_planned_actual)
+        T_tip, J_tips = kinematics
+        r, J_base = self._with_tip(T_tip).residual_and_jacobian(T_planned_actual)
         R_planned_tip = T_planned_actual.rotation().compose(T_tip.rotation()).matrix()
         jacobians = {}
-        for name, J_tip in (("joint-offsets", J_q), ("joint-origins", J_o)):
-            if values.get(name) is None:
-                continue
+        for name, J_tip in J_tips.items():
             J = [R_planned_tip @ J_tip[3:]]
             if self.has_orientation:
                 J.append(gtsam.Rot3.LogmapDerivative(r[3:]) @ J_tip[:3])

@@ -33,7 +33,7 @@ import numpy as np
 
 from fusion.geometry import skew
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair, Unknown
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown, kinematics_at
 
 
 class _ToolTracker(MeasurementModel):
@@ -81,22 +81,9 @@ class _ToolTracker(MeasurementModel):
         self.unknowns = (self.target, *unknowns)
 
     def tip_at(self, values: Mapping[str, Any]) -> tuple[gtsam.Pose3, dict[str, np.ndarray]]:
-        """FK at the joints with the encoders' offsets and the joints' origin corrections
-        in ``values``, and the tip-frame Jacobians over ``[omega, v]`` in those of them
-        estimated (by name)."""
-        offsets = values.get("joint-offsets")
-        origins = values.get("joint-origins")
-        if offsets is None and origins is None:
-            return self.T_actual_tip, {}
-        q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
-        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        T_tip, J_q, J_o = self._robot.tip_with_corrections(q, corrections)
-        jacobians = {}
-        if offsets is not None:
-            jacobians["joint-offsets"] = J_q
-        if origins is not None:
-            jacobians["joint-origins"] = J_o
-        return T_tip, jacobians
+        """FK with the kinematic unknowns in ``values`` and the tip-frame Jacobians in them
+        (:func:`~fusion.sensors.base.kinematics_at`); the recorded FK without them."""
+        return kinematics_at(self._robot, self.joints, values) or (self.T_actual_tip, {})
 
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.residual_and_jacobians(T_planned_actual, {})[1]

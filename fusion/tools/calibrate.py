@@ -47,11 +47,7 @@ def estimate_set(
         UsageError: an unknown estimator, a robust loss for one that takes none, or
             unknowns it cannot estimate.
     """
-    entry = registry.estimator(str(estimator))
-    registry.check_robust(entry, str(robust))
-    unknowns = registry.check_unknowns(unknowns)
-    models = build_models(cs, robot=load_robot(cs), sensors=sensors)
-    spec = registry.EstimatorSpec(entry.name, str(robust))
+    models, spec, unknowns = _prepared(cs, estimator, sensors, robust, unknowns)
     estimate = registry.run_estimator(
         models, spec, unknowns=unknowns, unobservable=str(unobservable)
     )
@@ -75,17 +71,19 @@ def cross_validate_set(
 ) -> dict:
     """:func:`fusion.evaluation.crossval.cross_validate` of the calibration
     :func:`estimate_set` makes with the same options."""
+    models, spec, unknowns = _prepared(cs, estimator, sensors, robust, unknowns)
+    return cross_validate(
+        models, spec, folds=folds, seed=seed, unknowns=unknowns, unobservable=str(unobservable)
+    )
+
+
+def _prepared(cs, estimator, sensors, robust, unknowns):
+    """The options checked, and the set's models: what every calibration starts from."""
     entry = registry.estimator(str(estimator))
     registry.check_robust(entry, str(robust))
+    unknowns = registry.check_unknowns(unknowns)
     models = build_models(cs, robot=load_robot(cs), sensors=sensors)
-    return cross_validate(
-        models,
-        registry.EstimatorSpec(entry.name, str(robust)),
-        folds=folds,
-        seed=seed,
-        unknowns=registry.check_unknowns(unknowns),
-        unobservable=str(unobservable),
-    )
+    return models, registry.EstimatorSpec(entry.name, str(robust)), unknowns
 
 
 def with_cross_validation(result: CalibrationResult, cross_validation: dict) -> CalibrationResult:

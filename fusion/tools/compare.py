@@ -10,9 +10,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from fusion.errors import OutputError
 from fusion.estimators.registry import parse_estimators, parse_subsets
 from fusion.evaluation.synthesis import Outliers
+from fusion.files import check_folder
 from fusion.format import read_calibration_set
 from fusion.report import Comparison, compare_sets, write_report
 
@@ -38,13 +38,7 @@ def compare_files(
         OutputError: ``report`` is a file, or a report file would replace an input.
         UsageError: a bad estimator list, sensor subset or Monte Carlo option.
     """
-    if report.exists() and not report.is_dir():
-        raise OutputError(
-            "the report folder is a file",
-            path="--report",
-            value=str(report),
-            expected="a folder (created if missing)",
-        )
+    check_folder(report, option="--report", what="the report folder")
     specs = parse_estimators(estimators)
     subsets = parse_subsets(sensors)
     comparison = compare_sets(

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from fusion.errors import OutputError
+from fusion.files import check_folder
 
 if TYPE_CHECKING:
     from fusion.report import Comparison
@@ -86,13 +86,7 @@ def check_output(directory: Path) -> None:
     Raises:
         OutputError: ``directory`` exists and is not a folder.
     """
-    if directory.exists() and not directory.is_dir():
-        raise OutputError(
-            "the demo's output folder is a file",
-            path="--out",
-            value=str(directory),
-            expected="a folder (created if missing)",
-        )
+    check_folder(directory, option="--out", what="the demo's output folder")
 
 
 def run_demo(
