@@ -71,7 +71,8 @@ def calibrate(
             help="Comma-separated unknowns to estimate: base (always), target (each tool "
             "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
             "joint-origins (each joint's URDF origin, 6 parameters), both from the readings "
-            "at recorded joints; beyond base, the graph only."
+            "at recorded joints; sensors (where each camera, laser and tracker stands); "
+            "beyond base, the graph only."
         ),
     ] = "base",
     unobservable: Annotated[

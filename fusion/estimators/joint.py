@@ -5,7 +5,13 @@ paper assumes known joins it as more variables of the same graph, each with its 
 
 - ``target``: each tool tracker's target on the tool (``target:<sensor>``, a Pose3 for a
   pose tracker, a Point3 for a point tracker), prior from the set's ``target`` (or the
-  weak defaults of :mod:`fusion.sensors`).
+  weak defaults of :mod:`fusion.sensors`);
+- ``joint-offsets``, ``joint-origins``: the encoders' zero offsets (a Vector) and each
+  joint origin's 6-parameter correction (a Vector of 6 per joint), priors from the set's
+  ``robot.joint_offsets`` / ``robot.joint_origins`` (or the defaults);
+- ``sensors``: where each camera, laser and tracker stands (``registration:<sensor>``, a
+  Pose3: ``T_actual_camera``, ``T_planned_laser``, ``T_planned_tracker``), prior from the
+  sensor's ``registration`` (or the defaults).
 
 Every reading is one ``CustomFactor`` over the base and the unknowns it touches, with the
 residual and Jacobians of its own model (:meth:`MeasurementModel.residual_and_jacobians`).
@@ -46,7 +52,9 @@ from fusion.estimators.identifiability import (
 )
 from fusion.estimators.registry import check_unknowns
 from fusion.sensors.base import MeasurementModel, Unknown
-from fusion.sensors.trackers import PoseTrackerMeasurement
+from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
+
+_TRACKERS = (PointTrackerMeasurement, PoseTrackerMeasurement)
 
 #: Variance components are re-estimated until every factor changes by less than this.
 VARIANCE_TOLERANCE = 1e-4
@@ -141,6 +149,7 @@ def joint_graph(
     covariances = _marginals(joint_covariance, problem)
     names = analysis["identifiability"]["parameters"]
     analysis["identifiability"]["correlations"] = correlations(joint_covariance, names)
+    analysis["identifiability"]["covariance"] = joint_covariance.tolist()
     analysis["identifiability"]["held_at_prior"] = list(fixed)
     estimated = {
         name: EstimatedUnknown(
@@ -172,18 +181,39 @@ def joint_graph(
     )
 
 
+def information_at(
+    models: Sequence[MeasurementModel],
+    unknowns: Sequence[str],
+    T_planned_actual: gtsam.Pose3,
+    values: dict,
+) -> np.ndarray:
+    """The information (Fisher information of the readings plus the priors') over
+    ``[base, unknowns...]`` at the given point (``values`` by unknown name, the nominal
+    where absent), in the order of the estimate's parameters: its inverse is the Bayesian
+    Cramér-Rao bound there. The readings' noise is taken as stated."""
+    chosen = _chosen(models, unknowns)
+    problem = _Problem(models, chosen, {n: gtsam.symbol("u", i) for i, n in enumerate(chosen)}, {})
+    at = gtsam.Values()
+    at.insert(KEY, T_planned_actual)
+    for name, unknown in chosen.items():
+        value = values.get(name, unknown.nominal)
+        at.insert(problem.keys[name], value if unknown.kind == "pose" else np.asarray(value))
+    return _information(_factor_graph(problem, "none"), at, problem)
+
+
 def _chosen(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> dict[str, Unknown]:
     check_unknowns(unknowns)
     seen = {u.name: u for m in models for u in m.unknowns}
-    chosen = {name: u for name, u in seen.items() if name.split(":")[0] in unknowns}
-    asked = {name.split(":")[0] for name in chosen}
+    chosen = {name: u for name, u in seen.items() if u.option in unknowns}
+    asked = {u.option for u in chosen.values()}
     missing = [kind for kind in unknowns if kind != "base" and kind not in asked]
     if missing:
         raise UsageError(
             "no reading depends on this unknown",
             path="--unknowns",
             value=missing[0],
-            expected="an unknown some sensor sees (target: a point or pose tracker's readings)",
+            expected="an unknown some sensor sees (target: a point or pose tracker's readings; "
+            "sensors: a camera, laser or tracker's)",
         )
     return chosen
 
@@ -379,12 +409,7 @@ def _joint_covariance(factor_graph, values, problem: _Problem) -> np.ndarray:
     state is small). GTSAM's ``Marginals`` refuses systems whose priors hold a direction a
     million times looser than the data do (condition ~1e10), which is what a weak prior on
     an unobservable direction is; the inverse itself is well defined."""
-    keys = [KEY, *problem.keys.values()]
-    ordering = gtsam.Ordering()
-    for key in keys:
-        ordering.push_back(key)
-    information, _ = factor_graph.linearize(values).hessian(ordering)
-    information = 0.5 * (information + information.T)
+    information = _information(factor_graph, values, problem)
     eigenvalues = np.linalg.eigvalsh(information)
     if not eigenvalues[0] > 1e-14 * eigenvalues[-1]:
         raise DegenerateGrid(
@@ -394,6 +419,15 @@ def _joint_covariance(factor_graph, values, problem: _Problem) -> np.ndarray:
         )
     covariance = np.linalg.inv(information)
     return 0.5 * (covariance + covariance.T)
+
+
+def _information(factor_graph, values: gtsam.Values, problem: _Problem) -> np.ndarray:
+    """The linearised information ``J^T Sigma^-1 J`` over ``[base, unknowns...]``."""
+    ordering = gtsam.Ordering()
+    for key in [KEY, *problem.keys.values()]:
+        ordering.push_back(key)
+    information, _ = factor_graph.linearize(values).hessian(ordering)
+    return 0.5 * (information + information.T)
 
 
 def _marginals(covariance: np.ndarray, problem: _Problem) -> dict[str, np.ndarray]:
@@ -417,7 +451,7 @@ def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:
     """Per sensor: the 1-sigma used (estimated or stated) [m, rad]."""
     noise: dict[str, dict[str, float | bool]] = {}
     for model in problem.models:
-        if model.sensor in noise or model.dim not in (3, 6) or not model.unknowns:
+        if model.sensor in noise or not isinstance(model, _TRACKERS):
             continue
         C = _covariance(problem, model, gtsam.Pose3())
         entry: dict[str, float | bool] = {"estimated": not model.noise_stated}

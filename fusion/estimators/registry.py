@@ -35,7 +35,7 @@ ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 #: What an estimator may estimate: the base always; ``target``, each tool tracker's target
 #: on the tool; ``joint-offsets``, the encoders' zero offsets (the graph only,
 #: :mod:`fusion.estimators.joint`).
-UNKNOWNS = ("base", "target", "joint-offsets", "joint-origins")
+UNKNOWNS = ("base", "target", "joint-offsets", "joint-origins", "sensors")
 
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"

@@ -151,6 +151,16 @@ def _check_reading_keys(
         _check_camera_keys(reading, parts, file)
 
 
+def _needs_version_2(file: str | Path | None, parts: Parts) -> None:
+    raise format_error(
+        "a prior needs format version 2",
+        file,
+        parts,
+        expected='"version": 2, or no prior (the documented defaults)',
+        show_value=False,
+    )
+
+
 def _check_set_structure(doc: dict, file: str | Path | None) -> None:
     for i, point in enumerate(doc["grid"]):
         _check_orientation_keys(point, ("grid", i), file, required=False)
@@ -166,10 +176,15 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
                 sensor["type"],
                 '"version": 2, or one of encoders, camera, laser',
             )
+        if "registration" in sensor and doc["version"] == 1:
+            _needs_version_2(file, ("sensors", name, "registration"))
         target = sensor.get("target", {})
         if "T_tip_target" in target:
             parts = ("sensors", name, "target", "T_tip_target")
             _check_orientation_keys(target["T_tip_target"], parts, file, required=True)
+    for key in ("joint_offsets", "joint_origins"):
+        if key in doc["robot"] and doc["version"] == 1:
+            _needs_version_2(file, ("robot", key))
     if doc["version"] == 1 and not doc["grid"]:
         raise format_error("empty list", file, ("grid",), [], "a non-empty list of grid points")
     for i, reading in enumerate(doc["measurements"]):
@@ -195,10 +210,58 @@ class _Context:
     grid_ids: frozenset[str] = frozenset()
 
 
-def _robot(obj: dict) -> RobotSpec:
+def _robot(obj: dict, file: str | Path | None) -> RobotSpec:
     """``robot`` as written; whether the URDF loads is the robot model's question
     (:func:`fusion.sensors.load_robot`, run by ``fusion validate`` and every estimator)."""
-    return RobotSpec(obj["urdf"], obj["tip_frame"], tuple(obj["joint_names"]))
+    joint_names = tuple(obj["joint_names"])
+    offsets = obj.get("joint_offsets", {}).get("sigma")
+    if isinstance(offsets, list):
+        if len(offsets) != len(joint_names):
+            raise format_error(
+                f"wrong number of offset sigmas ({len(offsets)})",
+                file,
+                ("robot", "joint_offsets", "sigma"),
+                offsets,
+                f"one number, or {len(joint_names)} numbers (one per robot.joint_names)",
+            )
+        offsets = floats(offsets)
+    origins = obj.get("joint_origins", {})
+    return RobotSpec(
+        obj["urdf"],
+        obj["tip_frame"],
+        joint_names,
+        joint_offset_sigma=float(offsets) if isinstance(offsets, int | float) else offsets,
+        origin_sigma_position=_optional(origins, "sigma_position"),
+        origin_sigma_rotation=_optional(origins, "sigma_rotation"),
+    )
+
+
+def _robot_to_dict(robot: RobotSpec, urdf: str) -> dict[str, Any]:
+    obj: dict[str, Any] = {
+        "urdf": urdf,
+        "tip_frame": robot.tip_frame,
+        "joint_names": list(robot.joint_names),
+    }
+    sigma = robot.joint_offset_sigma
+    if sigma is not None:
+        obj["joint_offsets"] = {"sigma": list(floats(sigma)) if isinstance(sigma, tuple) else sigma}
+    if robot.origin_sigma_position is not None:
+        obj["joint_origins"] = {
+            "sigma_position": robot.origin_sigma_position,
+            "sigma_rotation": robot.origin_sigma_rotation,
+        }
+    return obj
+
+
+def _registration(obj: dict) -> dict[str, float]:
+    """A sensor's ``registration`` prior as spec fields (none when not stated)."""
+    if "registration" not in obj:
+        return {}
+    prior = obj["registration"]
+    return {
+        "registration_sigma_position": float(prior["sigma_position"]),
+        "registration_sigma_rotation": float(prior["sigma_rotation"]),
+    }
 
 
 def _grid(items: list[dict], ctx: _Context) -> tuple[GridPoint, ...]:
@@ -252,12 +315,13 @@ def _camera(obj: dict, parts: Parts, ctx: _Context) -> CameraSpec:
         sigma_pixel=float(obj["sigma_pixel"]),
         sigma_area=float(obj["sigma_area"]),
         distortion=floats(obj.get("distortion", (0.0,) * 5)),
+        **_registration(obj),
     )
 
 
 def _laser(obj: dict, parts: Parts, ctx: _Context) -> LaserSpec:
     T_planned_laser = pose_record(obj["T_planned_laser"], (*parts, "T_planned_laser"), ctx.file)
-    return LaserSpec(T_planned_laser, float(obj["sigma"]))
+    return LaserSpec(T_planned_laser, float(obj["sigma"]), **_registration(obj))
 
 
 def _optional(obj: dict, key: str) -> float | None:
@@ -273,6 +337,7 @@ def _point_tracker(obj: dict, parts: Parts, ctx: _Context) -> PointTrackerSpec:
         sigma=_optional(obj, "sigma"),
         target=floats(target.get("position", (0.0, 0.0, 0.0))),
         target_sigma=_optional(target, "sigma"),
+        **_registration(obj),
     )
 
 
@@ -301,6 +366,7 @@ def _pose_tracker(obj: dict, parts: Parts, ctx: _Context) -> PoseTrackerSpec:
         T_tip_target=T_tip_target,
         target_sigma_position=_optional(target, "sigma_position"),
         target_sigma_rotation=_optional(target, "sigma_rotation"),
+        **_registration(obj),
     )
 
 
@@ -497,7 +563,7 @@ def _check_cheirality(cs: CalibrationSet, file: str | Path | None) -> None:
 
 
 def _build_set(doc: dict, ctx: _Context) -> CalibrationSet:
-    robot = _robot(doc["robot"])
+    robot = _robot(doc["robot"], ctx.file)
     ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names)
     grid = _grid(doc["grid"], ctx)
     sensors = {
@@ -595,6 +661,16 @@ def _with_optional(obj: dict[str, Any], **values: float | None) -> dict[str, Any
 
 
 def _sensor_to_dict(spec: SensorSpec) -> dict[str, Any]:
+    obj = _sensor_fields_to_dict(spec)
+    if getattr(spec, "registration_sigma_position", None) is not None:
+        obj["registration"] = {
+            "sigma_position": float(spec.registration_sigma_position),
+            "sigma_rotation": float(spec.registration_sigma_rotation),
+        }
+    return obj
+
+
+def _sensor_fields_to_dict(spec: SensorSpec) -> dict[str, Any]:
     if isinstance(spec, PointTrackerSpec):
         target = _with_optional({"position": list(floats(spec.target))}, sigma=spec.target_sigma)
         obj = {"type": spec.type, "T_planned_tracker": pose_to_dict(spec.T_planned_tracker)}
@@ -692,11 +768,7 @@ def calibration_set_to_dict(
         "version": cs.version,
         "name": cs.name,
         "description": cs.description,
-        "robot": {
-            "urdf": urdf,
-            "tip_frame": cs.robot.tip_frame,
-            "joint_names": list(cs.robot.joint_names),
-        },
+        "robot": _robot_to_dict(cs.robot, urdf),
         "grid": [_grid_point_to_dict(point) for point in cs.grid],
         "sensors": {name: _sensor_to_dict(spec) for name, spec in cs.sensors.items()},
         "measurements": [

@@ -50,11 +50,26 @@ class PoseRecord:
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """``robot``: the URDF (as written in the file), its tip frame and the joint order."""
+    """``robot``: the URDF (as written in the file), its tip frame and the joint order.
+
+    Version 2 may state the priors of the kinematic unknowns (None: the documented
+    defaults): ``joint_offset_sigma`` [rad], one number or one per joint, the 1-sigma of
+    each encoder's zero offset; ``origin_sigma_position`` [m] and ``origin_sigma_rotation``
+    [rad], the 1-sigma per axis of each joint origin's correction. Both are centred on
+    the recorded joints and the URDF: a known correction belongs there.
+    """
 
     urdf: str
     tip_frame: str
     joint_names: tuple[str, ...]
+    joint_offset_sigma: float | Vector | None = None
+    origin_sigma_position: float | None = None
+    origin_sigma_rotation: float | None = None
+
+    @property
+    def states_priors(self) -> bool:
+        """Whether any version 2 prior is given."""
+        return (self.joint_offset_sigma, self.origin_sigma_position) != (None, None)
 
 
 @dataclass(frozen=True)
@@ -105,6 +120,8 @@ class CameraSpec:
     sigma_pixel: float
     sigma_area: float
     distortion: Vector = (0.0, 0.0, 0.0, 0.0, 0.0)
+    registration_sigma_position: float | None = None
+    registration_sigma_rotation: float | None = None
     type: str = field(default="camera", init=False)
 
 
@@ -114,6 +131,8 @@ class LaserSpec:
 
     T_planned_laser: PoseRecord
     sigma: float
+    registration_sigma_position: float | None = None
+    registration_sigma_rotation: float | None = None
     type: str = field(default="laser", init=False)
 
 
@@ -130,6 +149,8 @@ class PointTrackerSpec:
     sigma: float | None = None
     target: Vector = (0.0, 0.0, 0.0)
     target_sigma: float | None = None
+    registration_sigma_position: float | None = None
+    registration_sigma_rotation: float | None = None
     type: str = field(default="point-tracker", init=False)
 
 
@@ -149,8 +170,20 @@ class PoseTrackerSpec:
     T_tip_target: PoseRecord = PoseRecord((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
     target_sigma_position: float | None = None
     target_sigma_rotation: float | None = None
+    registration_sigma_position: float | None = None
+    registration_sigma_rotation: float | None = None
     type: str = field(default="pose-tracker", init=False)
 
+
+#: The sensors whose pose in the world (or on the base) can be an unknown
+#: (``--unknowns sensors``), with the field that states it. ``registration_sigma_*``
+#: (format version 2) is the 1-sigma of that statement per axis [m, rad].
+REGISTRATION_FIELDS = {
+    "camera": "T_actual_camera",
+    "laser": "T_planned_laser",
+    "point-tracker": "T_planned_tracker",
+    "pose-tracker": "T_planned_tracker",
+}
 
 SensorSpec = EncoderSpec | CameraSpec | LaserSpec | PointTrackerSpec | PoseTrackerSpec
 
@@ -255,8 +288,13 @@ class CalibrationSet:
 
     @property
     def version(self) -> int:
-        """The format version the set needs: 2 with a tool tracker, else 1."""
-        return 2 if any(s.type in TRACKER_TYPES for s in self.sensors.values()) else 1
+        """The format version the set needs: 2 with a tool tracker or a stated prior, else 1."""
+        trackers = any(s.type in TRACKER_TYPES for s in self.sensors.values())
+        registration = any(
+            getattr(s, "registration_sigma_position", None) is not None
+            for s in self.sensors.values()
+        )
+        return 2 if trackers or registration or self.robot.states_priors else 1
 
     def sensors_of_type(self, sensor_type: str) -> list[str]:
         """Names of the sensor instances of one type, in file order."""

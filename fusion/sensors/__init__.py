@@ -13,6 +13,7 @@ import numpy as np
 
 from fusion.errors import UsageError
 from fusion.format.records import (
+    REGISTRATION_FIELDS,
     SENSOR_TYPES,
     CalibrationSet,
     CameraReading,
@@ -23,17 +24,27 @@ from fusion.format.records import (
     PoseTrackerReading,
     PoseTrackerSpec,
     Reading,
+    RobotSpec,
     SensorSpec,
 )
 from fusion.geometry import rot_from_quaternion_wxyz
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair, Unknown
+from fusion.sensors.base import (
+    DEFAULT_REGISTRATION_SIGMA_POSITION,
+    DEFAULT_REGISTRATION_SIGMA_ROTATION,
+    MeasurementModel,
+    PointPair,
+    Unknown,
+    registration_unknown,
+)
 from fusion.sensors.camera import Camera, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
 from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
 
 __all__ = [
+    "DEFAULT_REGISTRATION_SIGMA_POSITION",
+    "DEFAULT_REGISTRATION_SIGMA_ROTATION",
     "SENSOR_TYPES",
     "Camera",
     "CameraMeasurement",
@@ -48,6 +59,7 @@ __all__ = [
     "cameras_of",
     "load_robot",
     "model_of",
+    "registration_of",
     "target_of",
 ]
 
@@ -73,7 +85,7 @@ def build_models(
     keep = _sensor_filter(cs, sensors)
     robot = robot if robot is not None else load_robot(cs)
     cameras = cameras_of(cs)
-    kinematics = (joint_offsets_of(robot), joint_origins_of(robot))
+    kinematics = (joint_offsets_of(robot, cs.robot), joint_origins_of(robot, cs.robot))
     models = []
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
@@ -86,10 +98,13 @@ def build_models(
     return models
 
 
-def joint_origins_of(robot: Robot) -> Unknown:
+def joint_origins_of(robot: Robot, spec: RobotSpec | None = None) -> Unknown:
     """The unknown ``joint-origins``: per joint, a correction ``[omega, v]`` of its URDF
-    origin (``origin Exp(delta)``), nominal zero (:meth:`Robot.tip_with_corrections`)."""
-    per_joint = [DEFAULT_ORIGIN_SIGMA_ROTATION] * 3 + [DEFAULT_ORIGIN_SIGMA_POSITION] * 3
+    origin (``origin Exp(delta)``), nominal zero (:meth:`Robot.tip_with_corrections`),
+    with the prior the set's ``robot.joint_origins`` states (else the defaults)."""
+    sigma_p = (spec and spec.origin_sigma_position) or DEFAULT_ORIGIN_SIGMA_POSITION
+    sigma_r = (spec and spec.origin_sigma_rotation) or DEFAULT_ORIGIN_SIGMA_ROTATION
+    per_joint = [sigma_r] * 3 + [sigma_p] * 3
     axes = tuple(
         f"{joint}.{axis}"
         for joint in robot.joint_names
@@ -104,14 +119,29 @@ def joint_origins_of(robot: Robot) -> Unknown:
     )
 
 
-def joint_offsets_of(robot: Robot) -> Unknown:
-    """The unknown ``joint-offsets``: each encoder's zero offset [rad], nominal zero."""
+def joint_offsets_of(robot: Robot, spec: RobotSpec | None = None) -> Unknown:
+    """The unknown ``joint-offsets``: each encoder's zero offset [rad], nominal zero, with
+    the prior the set's ``robot.joint_offsets`` states (else the default)."""
+    sigma = spec.joint_offset_sigma if spec is not None else None
     return Unknown(
         "joint-offsets",
         "vector",
         np.zeros(robot.dof),
-        np.full(robot.dof, DEFAULT_JOINT_OFFSET_SIGMA),
+        np.broadcast_to(
+            np.asarray(DEFAULT_JOINT_OFFSET_SIGMA if sigma is None else sigma, float), robot.dof
+        ).copy(),
         axes=tuple(robot.joint_names),
+    )
+
+
+def registration_of(name: str, spec: SensorSpec) -> Unknown:
+    """The unknown ``registration:<name>``: the sensor's pose as the set states it
+    (:data:`~fusion.format.records.REGISTRATION_FIELDS`) and its prior."""
+    return registration_unknown(
+        name,
+        getattr(spec, REGISTRATION_FIELDS[spec.type]).pose3(),
+        spec.registration_sigma_position,
+        spec.registration_sigma_rotation,
     )
 
 
@@ -220,6 +250,7 @@ def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel
             target_of(reading.sensor, spec),
             sensor=reading.sensor,
             index=index,
+            registration=registration_of(reading.sensor, spec),
         )
         model.noise_stated = noise_stated(spec, reading)
         return model
@@ -252,6 +283,7 @@ def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel
             sensor=reading.sensor,
             index=index,
             point_id=point.id,
+            registration=registration_of(reading.sensor, spec),
         )
     if isinstance(reading, LaserReading):
         return LaserMeasurement(
@@ -261,6 +293,7 @@ def _model(cs, robot, cameras, index: int, reading: Reading) -> MeasurementModel
             spec.sigma,
             sensor=reading.sensor,
             index=index,
+            registration=registration_of(reading.sensor, spec),
         )
     raise TypeError(f"unknown reading type {type(reading).__name__}")
 

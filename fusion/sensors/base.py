@@ -9,9 +9,10 @@ covariance. Whitening is done once, here, for every model.
 
 from __future__ import annotations
 
+import copy as _copy
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -24,7 +25,9 @@ class Unknown:
     """A quantity beyond the base that readings depend on, with what is known of it.
 
     Attributes:
-        name: ``target:<sensor>`` (a tracker's target on the tool), ``joint-offsets``.
+        name: ``target:<sensor>`` (a tracker's target on the tool), ``registration:<sensor>``
+            (where a sensor stands: ``T_planned_tracker``, ``T_planned_laser``,
+            ``T_actual_camera``), ``joint-offsets`` or ``joint-origins``.
         kind: ``"pose"`` (a gtsam.Pose3, tangent ``[omega, v]``, right perturbation),
             ``"point"`` (a 3-vector [m], a plain increment) or ``"vector"`` (n numbers, a
             plain increment: the encoders' zero offsets [rad] in ``robot.joint_names``
@@ -44,6 +47,32 @@ class Unknown:
     def dim(self) -> int:
         """Tangent dimension: 6 for a pose, 3 for a point, n for a vector."""
         return len(self.prior_sigma)
+
+    @property
+    def option(self) -> str:
+        """The ``--unknowns`` word that selects it (``registration:*`` is ``sensors``)."""
+        prefix = self.name.split(":")[0]
+        return "sensors" if prefix == "registration" else prefix
+
+
+#: Prior 1-sigma of a sensor's registration when the set states none [m, rad]: a sensor
+#: placed on site by hand and not surveyed; a surveyed one states its own.
+DEFAULT_REGISTRATION_SIGMA_POSITION = 0.05
+DEFAULT_REGISTRATION_SIGMA_ROTATION = 0.05
+
+
+def registration_unknown(
+    sensor: str,
+    T_sensor: gtsam.Pose3,
+    sigma_position: float | None = None,
+    sigma_rotation: float | None = None,
+) -> Unknown:
+    """The unknown ``registration:<sensor>``: the sensor's pose as stated, and its prior."""
+    sigma_p = sigma_position or DEFAULT_REGISTRATION_SIGMA_POSITION
+    sigma_r = sigma_rotation or DEFAULT_REGISTRATION_SIGMA_ROTATION
+    return Unknown(
+        f"registration:{sensor}", "pose", T_sensor, np.array([sigma_r] * 3 + [sigma_p] * 3)
+    )
 
 
 @dataclass(frozen=True)
@@ -114,6 +143,20 @@ class MeasurementModel(ABC):
         """This reading with its unknowns at ``values`` as their nominal (a copy), so that
         :meth:`residual` and the statistics see the estimate; itself when none is there."""
         return self
+
+    def _copy_at(self, values: Mapping[str, Any]) -> MeasurementModel:
+        """A copy whose unknowns take their value from ``values`` where given, with the
+        caches of the nominal model dropped (subclasses then move what depends on them)."""
+        moved = _copy.copy(self)
+        moved.unknowns = tuple(
+            replace(u, nominal=values[u.name]) if u.name in values else u for u in self.unknowns
+        )
+        for cached in ("_point_pair", "_batch"):
+            moved.__dict__.pop(cached, None)
+        return moved
+
+    def _unknown(self, prefix: str) -> Unknown | None:
+        return next((u for u in self.unknowns if u.name.startswith(prefix)), None)
 
     @classmethod
     def squared_unit_residuals(

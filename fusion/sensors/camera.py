@@ -11,13 +11,18 @@ with distortion (the paper's eq. 7-11 are its special case, see
 The residual is ``[u, v, z]`` predicted minus measured, in [px, px, m], with
 covariance ``diag(sigma_pixel^2, sigma_pixel^2, sigma_z^2)`` where
 ``sigma_z = z / (2 area) * sigma_area`` (eq. 16 linearised: dz = -z/(2A) dA).
+
+The mount ``T_actual_camera`` is an unknown of its own, ``registration:<sensor>``
+(``--unknowns sensors``): under ``T_actual_camera Exp(eta)`` the point in the optical frame
+moves by ``Exp(-eta) p_camera ~ p_camera + [p_camera]x omega - v``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import Any
 
 import cv2
 import gtsam
@@ -26,7 +31,7 @@ import numpy as np
 from fusion.errors import CheiralityError
 from fusion.format.records import CameraSpec, PoseRecord
 from fusion.geometry import pose, skew_rows
-from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown, registration_unknown
 
 _BACK_PROJECTION_NEWTON_STEPS = 5
 
@@ -217,8 +222,10 @@ class CameraMeasurement(MeasurementModel):
         sensor: str = "camera",
         index: int = -1,
         point_id: str = "",
+        registration: Unknown | None = None,
     ) -> None:
         self.sensor = sensor
+        self.unknowns = (registration or registration_unknown(sensor, camera.T_actual_camera),)
         self.index = index
         self.point_id = point_id
         self.camera = camera
@@ -259,6 +266,23 @@ class CameraMeasurement(MeasurementModel):
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self._batch.covariances(T_planned_actual)[0]
 
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        name = self.unknowns[0].name
+        if name not in values:
+            return *self.residual_and_jacobian(T_planned_actual), {}
+        batch = self.at(values)._batch
+        residuals, jacobians, registration = batch.residuals_and_all_jacobians(T_planned_actual)
+        return residuals[0], jacobians[0], {name: registration[0]}
+
+    def at(self, values: Mapping[str, Any]) -> CameraMeasurement:
+        if self.unknowns[0].name not in values:
+            return self
+        moved = self._copy_at(values)
+        moved.camera = replace(self.camera, T_actual_camera=moved.unknowns[0].nominal)
+        return moved
+
     def unit_residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """The pixel residual [px] (the depth part is in m)."""
         return self.residual(T_planned_actual)[:2]
@@ -293,6 +317,23 @@ class CameraMeasurement(MeasurementModel):
         return PointPair(
             self.p_planned_grid, self.camera.T_actual_camera.transformFrom(p_camera), cov
         )
+
+
+def _inverse_action_jacobians(points: np.ndarray) -> np.ndarray:
+    """d/d xi of ``Exp(xi)^-1 p`` at xi = 0 for each point: ``[[p]x, -I]``, (n, 3, 6)."""
+    jacobians = np.zeros((len(points), 3, 6))
+    jacobians[:, :, :3] = skew_rows(points)
+    jacobians[:, :, 3:] = -np.eye(3)
+    return jacobians
+
+
+def _measurement_jacobians(d_pixel: np.ndarray, d_p_camera: np.ndarray) -> np.ndarray:
+    """``[u, v, z]``'s Jacobians (n, 3, 6) from ``d p_camera`` (n, 3, 6): pixels through
+    the projection, depth the point's z."""
+    jacobians = np.empty(d_p_camera.shape)
+    jacobians[:, :2] = d_pixel @ d_p_camera
+    jacobians[:, 2] = d_p_camera[:, 2]
+    return jacobians
 
 
 class CameraBatch:
@@ -370,14 +411,19 @@ class CameraBatch:
         pixels, d_pixel = self._project(p_camera)
         residuals = self._residuals(p_camera, pixels)
         # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
-        d_p_actual = np.zeros((len(self), 3, 6))
-        d_p_actual[:, :, :3] = skew_rows(p_actual)
-        d_p_actual[:, :, 3:] = -np.eye(3)
-        d_p_camera = self._R_camera_actual @ d_p_actual
-        jacobians = np.empty((len(self), 3, 6))
-        jacobians[:, :2] = d_pixel @ d_p_camera
-        jacobians[:, 2] = d_p_camera[:, 2]
-        return residuals, jacobians
+        d_p_camera = self._R_camera_actual @ _inverse_action_jacobians(p_actual)
+        return residuals, _measurement_jacobians(d_pixel, d_p_camera)
+
+    def residuals_and_all_jacobians(
+        self, T_planned_actual: gtsam.Pose3
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals (n, 3), their Jacobians in the base (n, 3, 6) and in the camera's
+        mount ``T_actual_camera`` (n, 3, 6), both over ``[omega, v]``, right perturbations."""
+        residuals, jacobians = self.residuals_and_jacobians(T_planned_actual)
+        _, p_camera = self._points(T_planned_actual)
+        _, d_pixel = self._project(p_camera)
+        mount = _measurement_jacobians(d_pixel, _inverse_action_jacobians(p_camera))
+        return residuals, jacobians, mount
 
     def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Residual covariances (n, 3, 3): pixel and eq. (16) depth noise, plus survey."""

@@ -5,18 +5,28 @@ actual (base) frame and is measured at ``position`` in the laser's own frame:
 
     r = T_planned_laser^-1 T_planned_actual reflector - position      [m]
 
-(the "laser trackers" of the paper's multi-sensor fusion, end of §3.2).
+(the "laser trackers" of the paper's multi-sensor fusion, end of §3.2). Where the
+tracker stands is an unknown of its own, ``registration:<sensor>``
+(``--unknowns sensors``): under ``T_planned_laser Exp(eta)`` the prediction ``y`` moves by
+``Exp(-eta) y ~ y + [y]x omega - v``, so ``d r / d eta = [[y]x, -I]``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gtsam
 import numpy as np
 
 from fusion.geometry import skew
-from fusion.sensors.base import MeasurementModel, PointPair, point_pair_residuals
+from fusion.sensors.base import (
+    MeasurementModel,
+    PointPair,
+    Unknown,
+    point_pair_residuals,
+    registration_unknown,
+)
 
 
 class LaserMeasurement(MeasurementModel):
@@ -27,6 +37,8 @@ class LaserMeasurement(MeasurementModel):
         reflector_actual: the reflector [m] in the actual base frame.
         position_laser: where the tracker measured it [m], in the laser frame.
         sigma: 1-sigma per axis [m].
+        registration: the unknown ``registration:<sensor>`` (default: ``T_planned_laser``
+            with the documented default prior).
     """
 
     unit = "m"
@@ -40,8 +52,10 @@ class LaserMeasurement(MeasurementModel):
         *,
         sensor: str = "laser",
         index: int = -1,
+        registration: Unknown | None = None,
     ) -> None:
         self.sensor = sensor
+        self.unknowns = (registration or registration_unknown(sensor, T_planned_laser),)
         self.index = index
         self.T_planned_laser = T_planned_laser
         self.reflector_actual = np.asarray(reflector_actual, dtype=float)
@@ -59,6 +73,24 @@ class LaserMeasurement(MeasurementModel):
 
     def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return self.predict(T_planned_actual) - self.position_laser
+
+    def residual_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        name = self.unknowns[0].name
+        if name not in values:
+            return *self.residual_and_jacobian(T_planned_actual), {}
+        at = self.at(values)
+        r, J_base = at.residual_and_jacobian(T_planned_actual)
+        y = r + self.position_laser
+        return r, J_base, {name: np.hstack([skew(y), -np.eye(3)])}
+
+    def at(self, values: Mapping[str, Any]) -> LaserMeasurement:
+        if self.unknowns[0].name not in values:
+            return self
+        moved = self._copy_at(values)
+        moved.T_planned_laser = moved.unknowns[0].nominal
+        return moved
 
     def jacobian(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         # T Exp(xi) p = T p + R (omega x p + v), then rotated into the laser frame.

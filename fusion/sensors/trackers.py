@@ -19,13 +19,16 @@ to right perturbations, ``T Exp(xi)`` and ``T_tip_target Exp(eta)`` (a plain inc
 ``p_tip_target``): with ``E = FK(q) T_tip_target`` and ``P = T_predicted``,
 ``P(T Exp(xi)) = P Exp(Ad(E^-1) xi)`` and ``P(T_tip_target Exp(eta)) = P Exp(eta)``, so the
 pose residual's Jacobians are ``Jr^-1(r) Ad(E^-1)`` and ``Jr^-1(r)``.
+
+Where the tracker stands is an unknown too, ``registration:<sensor>`` (``--unknowns
+sensors``): under ``T_planned_tracker Exp(eta)`` the prediction becomes
+``Exp(-eta) P = P Exp(-Ad(P^-1) eta)`` (pose: Jacobian ``-Jr^-1(r) Ad(P^-1)``), a predicted
+point ``y`` becomes ``y + [y]x omega - v`` (Jacobian ``[[y]x, -I]``).
 """
 
 from __future__ import annotations
 
-import copy as _copy
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
 from typing import Any
 
 import gtsam
@@ -33,12 +36,18 @@ import numpy as np
 
 from fusion.geometry import skew
 from fusion.robot import Robot
-from fusion.sensors.base import MeasurementModel, PointPair, Unknown, kinematics_at
+from fusion.sensors.base import (
+    MeasurementModel,
+    PointPair,
+    Unknown,
+    kinematics_at,
+    registration_unknown,
+)
 
 
 class _ToolTracker(MeasurementModel):
     """What both trackers share: the robot's tip at the recorded joints, the tracker's
-    pose, the measurement's covariance and the target unknown."""
+    pose, the measurement's covariance, the target and registration unknowns."""
 
     unit = "m"
 
@@ -53,6 +62,7 @@ class _ToolTracker(MeasurementModel):
         *,
         sensor: str,
         index: int = -1,
+        registration: Unknown | None = None,
     ) -> None:
         self.sensor = sensor
         self.index = index
@@ -62,23 +72,26 @@ class _ToolTracker(MeasurementModel):
         self._measured = measured
         self._covariance = np.asarray(covariance, dtype=float)
         self.target = target
+        self.registration = registration or registration_unknown(sensor, T_planned_tracker)
         self._robot = robot
-        self.unknowns = (target,)
+        self.unknowns = (target, self.registration)
 
     def at(self, values: Mapping[str, Any]) -> _ToolTracker:
         if not any(u.name in values for u in self.unknowns):
             return self
-        moved = _copy.copy(self)
-        moved.unknowns = tuple(
-            replace(u, nominal=values[u.name]) if u.name in values else u for u in self.unknowns
-        )
-        moved.target = moved.unknowns[0]
+        moved = self._copy_at(values)
+        moved.target, moved.registration = moved.unknowns[:2]
+        moved.T_planned_tracker = moved.registration.nominal
         moved.T_actual_tip = self.tip_at(values)[0]  # the kinematics as estimated
         return moved
 
     def with_kinematic_unknowns(self, *unknowns: Unknown) -> None:
         """Make the robot's ``joint-offsets`` and ``joint-origins`` unknowns of this reading."""
-        self.unknowns = (self.target, *unknowns)
+        self.unknowns = (self.target, self.registration, *unknowns)
+
+    def tracker_at(self, values: Mapping[str, Any]) -> gtsam.Pose3:
+        """``T_planned_tracker`` with the registration in ``values`` (as stated without)."""
+        return values.get(self.registration.name, self.T_planned_tracker)
 
     def tip_at(self, values: Mapping[str, Any]) -> tuple[gtsam.Pose3, dict[str, np.ndarray]]:
         """FK with the kinematic unknowns in ``values`` and the tip-frame Jacobians in them
@@ -102,6 +115,8 @@ class PointTrackerMeasurement(_ToolTracker):
         position_tracker: the measured reflector position [m], tracker frame.
         covariance: 3x3 [m^2] of the measurement, tracker frame.
         target: the reflector's unknown (``target:<sensor>``, a point in the tip frame).
+        registration: the unknown ``registration:<sensor>`` (default: ``T_planned_tracker``
+            with the documented default prior).
     """
 
     def __init__(
@@ -115,6 +130,7 @@ class PointTrackerMeasurement(_ToolTracker):
         *,
         sensor: str = "point-tracker",
         index: int = -1,
+        registration: Unknown | None = None,
     ) -> None:
         position = np.asarray(position_tracker, dtype=float)
         super().__init__(
@@ -126,6 +142,7 @@ class PointTrackerMeasurement(_ToolTracker):
             target,
             sensor=sensor,
             index=index,
+            registration=registration,
         )
         self.position_tracker = position
 
@@ -146,16 +163,20 @@ class PointTrackerMeasurement(_ToolTracker):
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
         T_tip, J_tips = self.tip_at(values)
+        T_planned_tracker = self.tracker_at(values)
         p_actual = T_tip.transformFrom(p_tip_target)
         R_tracker_actual = (
-            self.T_planned_tracker.rotation().inverse().compose(T_planned_actual.rotation())
+            T_planned_tracker.rotation().inverse().compose(T_planned_actual.rotation())
         ).matrix()
-        r = self.T_planned_tracker.transformTo(T_planned_actual.transformFrom(p_actual))
-        r = r - self.position_tracker
+        y = T_planned_tracker.transformTo(T_planned_actual.transformFrom(p_actual))
+        r = y - self.position_tracker
         # T Exp(xi) p = T p + R (omega x p + v), seen in the tracker frame.
         J_base = R_tracker_actual @ np.hstack([-skew(p_actual), np.eye(3)])
         R_tracker_tip = R_tracker_actual @ T_tip.rotation().matrix()
-        jacobians = {self.target.name: R_tracker_tip}
+        jacobians = {
+            self.target.name: R_tracker_tip,
+            self.registration.name: np.hstack([skew(y), -np.eye(3)]),
+        }
         for name, J_tip in J_tips.items():  # FK = FK Exp(J_tip d): the tip moves the reflector
             jacobians[name] = R_tracker_tip @ (-skew(p_tip_target) @ J_tip[:3] + J_tip[3:])
         return r, J_base, jacobians
@@ -178,6 +199,7 @@ class PoseTrackerMeasurement(_ToolTracker):
         covariance: 6x6 over ``[omega (rad), v (m)]`` of the measurement
             (``T_measured = T_true Exp(n)``).
         target: the target's unknown (``target:<sensor>``, a pose in the tip frame).
+        registration: as for the point tracker.
     """
 
     def __init__(
@@ -191,6 +213,7 @@ class PoseTrackerMeasurement(_ToolTracker):
         *,
         sensor: str = "pose-tracker",
         index: int = -1,
+        registration: Unknown | None = None,
     ) -> None:
         super().__init__(
             robot,
@@ -201,6 +224,7 @@ class PoseTrackerMeasurement(_ToolTracker):
             target,
             sensor=sensor,
             index=index,
+            registration=registration,
         )
         self.T_tracker_target = T_tracker_target
 
@@ -219,7 +243,7 @@ class PoseTrackerMeasurement(_ToolTracker):
         T_tip_target = values.get(self.target.name, self.target.nominal)
         T_tip, _ = self.tip_at(values)
         T_planned_target = T_planned_actual.compose(T_tip).compose(T_tip_target)
-        return self.T_planned_tracker.between(T_planned_target)
+        return self.tracker_at(values).between(T_planned_target)
 
     def residual(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         predicted = self.predict(T_planned_actual, self.target.nominal)
@@ -235,7 +259,10 @@ class PoseTrackerMeasurement(_ToolTracker):
         J_log = gtsam.Pose3.LogmapDerivative(r)  # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d
         E = T_tip.compose(T_tip_target)
         J_base = J_log @ E.inverse().AdjointMap()
-        jacobians = {self.target.name: J_log}
+        jacobians = {
+            self.target.name: J_log,
+            self.registration.name: -J_log @ predicted.inverse().AdjointMap(),
+        }
         Ad_target = T_tip_target.inverse().AdjointMap()
         for name, J_tip in J_tips.items():  # FK = FK Exp(J_tip d): P -> P Exp(Ad(X^-1) J_tip d)
             jacobians[name] = J_log @ Ad_target @ J_tip

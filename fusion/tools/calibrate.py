@@ -37,7 +37,8 @@ def estimate_set(
             by default).
         sensors: sensor instance names or types to use; all in the set when None.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (the graph only).
-        unknowns: ``base`` and, for the graph, ``target`` (:data:`registry.UNKNOWNS`).
+        unknowns: ``base`` and, for the graph, ``target``, ``joint-offsets``,
+            ``joint-origins``, ``sensors`` (:data:`registry.UNKNOWNS`).
         unobservable: ``prior``, ``fix`` or ``error`` for directions the readings do not
             determine (:func:`fusion.estimators.joint.joint_graph`).
 

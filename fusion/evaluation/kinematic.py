@@ -1,0 +1,248 @@
+"""Simulated kinematic calibration: sets whose robot, targets and sensors are off their
+statements, and the Monte Carlo campaign that checks the factor graph's covariance.
+
+Real sites break what the paper assumes known. Here a *design* (a calibration set whose
+readings say where the robot stood and what each sensor saw, the values being
+placeholders) is re-measured under a *truth*: the base ``T_planned_actual`` and a value of
+every unknown the readings depend on (:class:`~fusion.sensors.base.Unknown`: each
+tracker's target, each sensor's registration, the encoders' zero offsets, each joint
+origin's correction). Readings are what the true world shows, plus noise drawn from the
+set's stated sigmas:
+
+- a point tracker: ``T_planned_tracker^-1 T FK_true(q_true) p_tip_target + n``;
+- a pose tracker: ``T_planned_tracker^-1 T FK_true(q_true) T_tip_target Exp(n)``;
+- a laser: ``T_planned_laser^-1 T reflector + n``;
+
+with ``q_true = q_recorded + offset`` (the recorded joints are what the encoders say) and
+``FK_true`` the forward kinematics with the true origin corrections.
+
+:func:`draw_truth` draws the unknowns from their priors (a Bayesian campaign: the priors
+the estimator uses are the spread of the truth), so the posterior covariance the graph
+reports is the right yardstick even where the readings leave a direction to the priors;
+:func:`kinematic_campaign` runs it seed by seed and compares each error with the reported
+covariance (NEES, 3-sigma coverage) and with the Bayesian Cramér-Rao bound (the inverse
+of the information, priors included, at the truth).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from fusion.errors import UsageError
+from fusion.estimators.joint import information_at, joint_graph
+from fusion.format.records import (
+    CalibrationSet,
+    LaserReading,
+    LaserSpec,
+    PointTrackerReading,
+    PointTrackerSpec,
+    PoseRecord,
+    PoseTrackerReading,
+    PoseTrackerSpec,
+    RobotSpec,
+    SensorSpec,
+)
+from fusion.robot import Robot
+from fusion.sensors import build_models
+from fusion.sensors.base import MeasurementModel, Unknown
+
+
+def unknowns_of(models: Sequence[MeasurementModel]) -> dict[str, Unknown]:
+    """Every unknown the readings depend on, by name, as the set states it."""
+    return {u.name: u for m in models for u in m.unknowns}
+
+
+def draw_truth(unknowns: Mapping[str, Unknown], rng: np.random.Generator) -> dict[str, Any]:
+    """A value of each unknown drawn from its prior: ``nominal Exp(sigma n)`` for a pose,
+    ``nominal + sigma n`` for a point or vector (``n`` standard normal)."""
+    truth: dict[str, Any] = {}
+    for name, unknown in unknowns.items():
+        step = unknown.prior_sigma * rng.normal(size=unknown.dim)
+        if unknown.kind == "pose":
+            truth[name] = unknown.nominal.compose(gtsam.Pose3.Expmap(step))
+        else:
+            truth[name] = np.asarray(unknown.nominal, dtype=float) + step
+    return truth
+
+
+def remeasure(
+    design: CalibrationSet,
+    robot: Robot,
+    T_planned_actual: gtsam.Pose3,
+    truth: Mapping[str, Any],
+    rng: np.random.Generator,
+) -> CalibrationSet:
+    """The design's readings as the true world shows them (module docstring), noise drawn
+    from the stated sigmas. ``truth`` holds the unknowns by name (those absent are as
+    stated). The set's ``truth`` is the base.
+
+    Raises:
+        UsageError: a reading type the simulation does not cover (encoders and cameras
+            need the robot to touch the grid under the true kinematics), or a tracker
+            whose noise the set does not state.
+    """
+    offsets = truth.get("joint-offsets")
+    origins = truth.get("joint-origins")
+    readings = []
+    for index, reading in enumerate(design.measurements):
+        spec = design.sensors[reading.sensor]
+        registration = truth.get(f"registration:{reading.sensor}")
+        if isinstance(reading, LaserReading):
+            T_laser = registration or spec.T_planned_laser.pose3()
+            seen = T_laser.transformTo(T_planned_actual.transformFrom(reading.reflector))
+            noisy = seen + spec.sigma * rng.normal(size=3)
+            readings.append(replace(reading, position=tuple(float(c) for c in noisy)))
+            continue
+        if not isinstance(reading, PointTrackerReading | PoseTrackerReading):
+            raise UsageError(
+                "the kinematic simulation re-measures tool trackers and lasers only",
+                path=f"measurements[{index}]",
+                value=reading.sensor,
+                expected="point-tracker, pose-tracker or laser readings",
+            )
+        q_recorded = np.asarray(reading.joints, dtype=float)
+        q_true = q_recorded + (0.0 if offsets is None else offsets)
+        corrections = None if origins is None else np.asarray(origins).reshape(-1, 6)
+        T_tip = robot.tip_with_corrections(q_true, corrections)[0]
+        T_tracker = registration or spec.T_planned_tracker.pose3()
+        target = truth.get(f"target:{reading.sensor}")
+        _check_noise(spec, reading)
+        T_planned_tip = T_planned_actual.compose(T_tip)
+        readings.append(_tracker_reading(reading, spec, T_tracker, T_planned_tip, target, rng))
+    return replace(
+        design, measurements=tuple(readings), truth=PoseRecord.from_pose3(T_planned_actual)
+    )
+
+
+def _tracker_reading(reading, spec, T_tracker, T_planned_tip, target, rng):
+    if isinstance(spec, PointTrackerSpec):
+        p_tip = np.asarray(spec.target if target is None else target, dtype=float)
+        seen = T_tracker.transformTo(T_planned_tip.transformFrom(p_tip))
+        noisy = seen + spec.sigma * rng.normal(size=3)
+        return replace(reading, position=tuple(float(c) for c in noisy))
+    T_tip_target = spec.T_tip_target.pose3() if target is None else target
+    seen = T_tracker.between(T_planned_tip.compose(T_tip_target))
+    sigma = np.array([spec.sigma_rotation] * 3 + [spec.sigma_position] * 3)
+    noisy = seen.compose(gtsam.Pose3.Expmap(sigma * rng.normal(size=6)))
+    return replace(reading, pose=PoseRecord.from_pose3(noisy))
+
+
+def _check_noise(spec, reading) -> None:
+    sigma = spec.sigma if isinstance(spec, PointTrackerSpec) else spec.sigma_position
+    if sigma is None or reading.covariance is not None:
+        raise UsageError(
+            "the simulation draws tracker noise from the sensor's stated sigma",
+            path=f"sensors.{reading.sensor}",
+            value=None,
+            expected="a tracker with its sigma(s), readings without covariance",
+        )
+
+
+# -- the campaign ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KinematicCampaign:
+    """Per seed, the estimate's error and reported sigma of every parameter.
+
+    ``errors[s, i]``: truth minus estimate of parameter ``parameters[i]`` in seed ``s``
+    (a pose's over its tangent, ``T_true = T_est Exp(e)``); ``sigmas`` the reported
+    1-sigma; ``nees[s]`` the whole state's ``e^T P^-1 e`` with the reported joint
+    covariance; ``crlb`` the Bayesian Cramér-Rao 1-sigma of each parameter (root of the
+    diagonal of the inverse information at the truth, priors included, averaged over
+    seeds); ``converged`` per seed.
+    """
+
+    parameters: tuple[str, ...]
+    errors: np.ndarray
+    sigmas: np.ndarray
+    nees: np.ndarray
+    crlb: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """Per parameter, the share of seeds whose error is within 3 reported sigmas."""
+        return np.mean(np.abs(self.errors) <= 3.0 * self.sigmas, axis=0)
+
+    @property
+    def rmse(self) -> np.ndarray:
+        """Per parameter, the root mean square error over the seeds."""
+        return np.sqrt(np.mean(np.square(self.errors), axis=0))
+
+
+def kinematic_campaign(
+    design: CalibrationSet,
+    robot: Robot,
+    T_planned_actual: gtsam.Pose3,
+    unknowns: Sequence[str],
+    seeds: Sequence[int],
+) -> KinematicCampaign:
+    """Re-measure ``design`` under a truth drawn from the priors for each seed, estimate
+    the base and ``unknowns`` with the graph, and collect the errors (module docstring)."""
+    nominal = unknowns_of(build_models(design, robot=robot))
+    errors, sigmas, nees, crlb, converged = [], [], [], [], []
+    parameters: tuple[str, ...] = ()
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        truth = draw_truth(nominal, rng)
+        models = build_models(remeasure(design, robot, T_planned_actual, truth, rng), robot=robot)
+        estimate = joint_graph(models, unknowns=unknowns)
+        found = estimate.diagnostics["identifiability"]
+        parameters = tuple(found["parameters"])
+        error = _state_error(estimate, T_planned_actual, truth)
+        covariance = np.array(found["covariance"])
+        errors.append(error)
+        sigmas.append(np.sqrt(np.diag(covariance)))
+        nees.append(float(error @ np.linalg.solve(covariance, error)))
+        information = information_at(models, unknowns, T_planned_actual, truth)
+        crlb.append(np.diag(np.linalg.inv(information)))
+        converged.append(estimate.converged)
+    return KinematicCampaign(
+        parameters,
+        np.array(errors),
+        np.array(sigmas),
+        np.array(nees),
+        np.sqrt(np.mean(crlb, axis=0)),
+        np.array(converged),
+    )
+
+
+def _state_error(estimate, T_true: gtsam.Pose3, truth: Mapping[str, Any]) -> np.ndarray:
+    parts = [gtsam.Pose3.Logmap(estimate.T_planned_actual.between(T_true))]
+    for name, unknown in estimate.unknowns.items():
+        if unknown.kind == "pose":
+            parts.append(gtsam.Pose3.Logmap(unknown.value.between(truth[name])))
+        else:
+            parts.append(np.asarray(truth[name]) - np.asarray(unknown.value))
+    return np.concatenate(parts)
+
+
+def design(
+    name: str,
+    robot: RobotSpec,
+    sensors: Mapping[str, SensorSpec],
+    configurations: np.ndarray,
+    reflectors: Sequence[Sequence[float]] = (),
+) -> CalibrationSet:
+    """A design to :func:`remeasure`: every tracker read at every configuration (recorded
+    joints [rad]), every laser at every reflector (actual frame [m]); the measured values
+    are placeholders. Format version 2, no grid."""
+    readings: list = []
+    for q in np.asarray(configurations, dtype=float):
+        for sensor, spec in sensors.items():
+            if isinstance(spec, PointTrackerSpec):
+                readings.append(PointTrackerReading(sensor, tuple(q), (0.0, 0.0, 0.0)))
+            elif isinstance(spec, PoseTrackerSpec):
+                readings.append(PoseTrackerReading(sensor, tuple(q), PoseRecord((0.0, 0.0, 0.0))))
+    for sensor, spec in sensors.items():
+        if isinstance(spec, LaserSpec):
+            readings += [
+                LaserReading(sensor, tuple(map(float, p)), (0.0, 0.0, 0.0)) for p in reflectors
+            ]
+    return CalibrationSet(name, robot, (), dict(sensors), tuple(readings))
