@@ -391,6 +391,23 @@ def compare(
         float | None,
         typer.Option(help="Inject gross errors into this fraction of the Monte Carlo readings."),
     ] = None,
+    unknowns: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated unknowns the recorded-set estimates estimate, as for "
+            "calibrate (base, target, joint-offsets, joint-origins, sensors); estimators "
+            "that estimate the base only are then reported unavailable. The Monte Carlo "
+            "estimates the base."
+        ),
+    ] = "base",
+    cross_validate: Annotated[
+        int,
+        typer.Option(
+            "--cross-validate",
+            help="K >= 2: cross-validate every estimate of a set with pose-tracker readings "
+            "over K folds (seeded by --seed); 0: none.",
+        ),
+    ] = 0,
     progress: Annotated[
         bool | None,
         typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
@@ -402,7 +419,8 @@ def compare(
     sensor, outliers, iterations, run time and, for sets with a truth, the error in mm
     and mrad; subsets that cannot determine the pose are reported as degenerate. With
     --trials, a Monte Carlo campaign per set with a truth gives RMSE, Cramér-Rao bound
-    and efficiency per axis, mean NEES with a chi-square verdict and failures. The
+    and efficiency per axis, mean NEES with a chi-square verdict and failures. With
+    --cross-validate K, each estimate's held-out accuracy on pose-tracker readings. The
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
     from fusion.report import text_summary
@@ -419,6 +437,8 @@ def compare(
         serial=serial,
         outliers=outliers,
         progress=progress,
+        unknowns=tuple(u.strip() for u in unknowns.split(",") if u.strip()),
+        cross_validate=cross_validate,
     )
     typer.echo(text_summary(comparison))
     typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")

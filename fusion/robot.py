@@ -25,6 +25,10 @@ from fusion.errors import FusionError, ModelError
 from fusion.geometry import pose_from_pin, pose_to_pin
 
 
+#: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
+CORRECTIONS_CACHE_SIZE = 4096
+
+
 class UnreachableError(FusionError):
     """No joint configuration within the limits reaches the asked tip pose."""
 
@@ -119,7 +123,31 @@ class Robot:
         corrections (6, 6n), both over the tip's tangent ``[omega, v]`` (right
         perturbation): ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``.
         """
-        corrections = np.zeros((self.dof, 6)) if origin_corrections is None else origin_corrections
+        q = np.asarray(q, dtype=float)
+        corrections = (
+            np.zeros((self.dof, 6))
+            if origin_corrections is None
+            else np.asarray(origin_corrections, dtype=float)
+        )
+        # A calibration asks again and again for the same configurations (an error then its
+        # linearisation at the same values; several trackers at one stand): remember them.
+        key = (q.tobytes(), corrections.tobytes())
+        found = self._corrections_cache.get(key)
+        if found is None:
+            found = self._tip_with_corrections(q, corrections)
+            if len(self._corrections_cache) >= CORRECTIONS_CACHE_SIZE:
+                self._corrections_cache.pop(next(iter(self._corrections_cache)))
+            self._corrections_cache[key] = found
+        T_tip, J_q, J_o = found
+        return T_tip, J_q.copy(), J_o.copy()
+
+    @functools.cached_property
+    def _corrections_cache(self) -> dict:
+        return {}
+
+    def _tip_with_corrections(
+        self, q: np.ndarray, corrections: np.ndarray
+    ) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray]:
         model, data = self._corrected
         for i, j in enumerate(self._joint_ids):
             delta = corrections[i]

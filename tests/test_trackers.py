@@ -36,6 +36,7 @@ from fusion.robot import Robot
 from fusion.sensors import build_models
 from fusion.sensors.base import Unknown
 from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
+from fusion.tools.calibrate import cross_validate_set
 from tests.conftest import poses
 from tests.jacobians import assert_jacobian_close, numerical_jacobian, numerical_pose_jacobian
 from tests.poses import pose_difference
@@ -568,3 +569,30 @@ def test_the_online_filter_refuses_readings_whose_noise_is_not_stated(zebra):
     assert info.value.path == "sensors.board" and calibrator.readings_seen == 0
     stated = OnlineCalibrator(tracker_set(zebra, 10))
     assert stated.update(cs.measurements[0]).status == "buffered"
+
+
+def test_compare_reports_the_cross_validation_calibrate_computes(zebra, tmp_path, capsys):
+    """``fusion compare --unknowns base,target --cross-validate 4``: the graph's held-out
+    statistics in results.json are those ``calibrate --cross-validate 4`` computes on the
+    same set and seed, the report shows the table, and the base-only estimators are
+    reported unavailable, naming the graph."""
+    path = tmp_path / "trackers.json"
+    write_calibration_set(replace(tracker_set(zebra, 8), base_dir=tmp_path), path)
+    report = tmp_path / "report"
+    argv = ["compare", str(path), "--report", str(report), "--estimators", "graph,newton"]
+    assert main([*argv, "--unknowns", "base,target", "--cross-validate", "4", "--seed", "3"]) == 0
+    doc = json.loads((report / "results.json").read_text())
+    graph_run, newton_run = doc["sets"][0]["runs"]
+    expected = cross_validate_set(
+        read_calibration_set(path), folds=4, seed=3, unknowns=("base", "target")
+    )
+    cv = graph_run["cross_validation"]
+    assert cv["folds"] == 4 and cv["n"] == expected["n"] == 40
+    assert cv["position_mean_m"] == pytest.approx(expected["position_mean_m"], rel=1e-12)
+    assert graph_run["fit"]["position_mean_m"] < cv["position_mean_m"]  # held out is harder
+    assert newton_run["status"] == "unavailable" and "graph" in newton_run["message"]
+    assert "cross-validation" in doc["tables"]
+    html = (report / "report.html").read_text()
+    assert 'id="cross-validation"' in html
+    assert f"{cv['position_mean_m'] * 1e3:.4g}"[:5] in html
+    assert "cross-validated (4 folds)" in capsys.readouterr().out

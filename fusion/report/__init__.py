@@ -29,7 +29,10 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
       "trials": N, "seed": S, "outliers_fraction": 0.0,
       "axes": ["omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z"],
       "nees_probability": 0.95,
-      "tables": ["estimates", "bounds", "residuals", "truth-errors", "montecarlo",
+      "unknowns": ["base", ...],       # what the recorded-set estimates estimated
+      "cross_validate": K,             # folds (0: no cross-validation)
+      "tables": ["estimates", "bounds", "residuals", "truth-errors", "cross-validation",
+                 "montecarlo",
                  "rmse", "crlb", "efficiency", "replanning"],  # the HTML table ids written
       "figures": [{"file": "set1-NAME-convergence.png", "title": "...",
                    "kind": "convergence" | "runtime" | "errors" | "ellipses"
@@ -50,7 +53,11 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
           "sigma3_rotation_rad": [3],  # 3 sigma on the body axes
           "residuals": {"camera": {"n": 50, "rms": 0.49, "unit": "px"}, ...},
           "outliers": [reading indices],
-          "error_vs_truth": {"position_m": m, "rotation_rad": rad, "tangent": [6]} | null
+          "error_vs_truth": {"position_m": m, "rotation_rad": rad, "tangent": [6]} | null,
+          "fit": null | {...},         # in sample over the pose-tracker readings, the
+                                       # fields of a result's fit.in_sample
+          "cross_validation": null | {...}  # --cross-validate: a result's
+                                       # fit.cross_validation (folds, seed, per_fold, ...)
         }],                            # fields after "message" are null unless ok/not-converged
         "montecarlo": null | {
           "trials": N, "seed": S, "runner": "serial" | "dask",
@@ -71,7 +78,8 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
           }]
         },
         "montecarlo_note": "no truth in the set: no Monte Carlo"
-                           | "no Monte Carlo requested for this set" | null
+                           | "no Monte Carlo requested for this set" | null,
+        "cross_validation_note": "... fewer than the K folds: no cross-validation" | null
       }],
       "replanning": [{                 # optional (fusion demo): replanned runs
         "label": "...", "set": "NAME", "source": "path/to/set.json",

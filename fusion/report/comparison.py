@@ -25,6 +25,7 @@ from fusion.estimators.registry import (
     check_subsets,
     run_estimator,
 )
+from fusion.evaluation.crossval import cross_validate
 from fusion.evaluation.montecarlo import (
     AXES,
     NEES_PROBABILITY,
@@ -39,11 +40,12 @@ from fusion.evaluation.montecarlo import (
     trial_runner,
 )
 from fusion.evaluation.synthesis import Outliers
-from fusion.format.records import CalibrationSet, PoseRecord
+from fusion.format.records import CalibrationSet, PoseRecord, PoseTrackerReading
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import MeasurementModel
+from fusion.sensors.trackers import PoseTrackerMeasurement
 
 RESULTS_FORMAT = "fusion-comparison"
 RESULTS_VERSION = 1
@@ -79,6 +81,8 @@ def compare_sets(
     progress: bool | None = None,
     runner: TrialRunner | None = None,
     monte_carlo_sets: Collection[int] | None = None,
+    unknowns: Sequence[str] = ("base",),
+    cross_validate: int = 0,
 ) -> Comparison:
     """Estimate each set with every estimator on every sensor subset; Monte Carlo if asked.
 
@@ -96,6 +100,12 @@ def compare_sets(
         runner: a runner to use instead of starting one (for callers that hold a cluster).
         monte_carlo_sets: the indices (into ``sets``) of the sets to run a campaign on;
             None: every set with a truth. A set with a truth left out is noted as such.
+        unknowns: what the recorded-set estimates estimate besides the base
+            (:data:`~fusion.estimators.registry.UNKNOWNS`); an estimator that cannot is
+            reported unavailable, saying so. The Monte Carlo estimates the base only.
+        cross_validate: K >= 2: each estimate of a set with pose-tracker readings is
+            cross-validated over K folds (seeded by ``seed``,
+            :func:`~fusion.evaluation.crossval.cross_validate`); 0: none.
 
     Raises:
         UsageError: bad options, or a sensor name no set knows.
@@ -114,10 +124,20 @@ def compare_sets(
     if not estimators:
         raise UsageError("no estimator given", path="--estimators", value=[], expected="one")
     check_subsets(subsets, sets)
+    if cross_validate < 0 or cross_validate == 1:
+        raise UsageError(
+            "bad number of folds",
+            path="--cross-validate",
+            value=cross_validate,
+            expected="0 (none) or 2 and more folds",
+        )
     combos = tuple((e, s) for s in subsets for e in estimators)
-    comparison = Comparison(_header(estimators, subsets, trials, seed, outliers), list(sets))
+    header = _header(estimators, subsets, trials, seed, outliers)
+    header |= {"unknowns": list(unknowns), "cross_validate": int(cross_validate)}
+    comparison = Comparison(header, list(sets))
+    options = _RunOptions(tuple(unknowns), int(cross_validate), int(seed))
     for i, cs in enumerate(sets):
-        comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i))
+        comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i, options))
     chosen = set(range(len(sets))) if monte_carlo_sets is None else set(monte_carlo_sets)
     if not chosen <= set(range(len(sets))):
         raise UsageError(
@@ -168,17 +188,27 @@ def _header(
 # -- single estimates -------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class _RunOptions:
+    """What every recorded-set estimate of a comparison shares."""
+
+    unknowns: tuple[str, ...] = ("base",)
+    folds: int = 0
+    seed: int = 0
+
+
 def _set_entry(
     cs: CalibrationSet,
     combos: Sequence[Combo],
     estimates: dict[tuple[int, str, str], Estimate],
     index: int,
+    options: _RunOptions = _RunOptions(),
 ) -> dict[str, Any]:
     robot = load_robot(cs)
     models_of: dict[SensorSubset, list] = {}
     runs = []
     for estimator, subset in combos:
-        run, estimate = _single_run(cs, estimator, subset, robot, models_of)
+        run, estimate = _single_run(cs, estimator, subset, robot, models_of, options)
         runs.append(run)
         if estimate is not None:
             estimates[(index, estimator.label, subset.label)] = estimate
@@ -190,7 +220,20 @@ def _set_entry(
         "runs": runs,
         "montecarlo": None,
         "montecarlo_note": None,
+        "cross_validation_note": _cross_validation_note(cs, options),
     }
+
+
+def _cross_validation_note(cs: CalibrationSet, options: _RunOptions) -> str | None:
+    if not options.folds:
+        return None
+    n_pose = sum(isinstance(r, PoseTrackerReading) for r in cs.measurements)
+    if n_pose < options.folds:
+        return (
+            f"{n_pose} pose-tracker readings, fewer than the {options.folds} folds: "
+            "no cross-validation (it predicts held-out pose-tracker readings)"
+        )
+    return None
 
 
 def _single_run(
@@ -199,6 +242,7 @@ def _single_run(
     subset: SensorSubset,
     robot: Robot,
     models_of: dict[SensorSubset, list[MeasurementModel]],
+    options: _RunOptions = _RunOptions(),
 ) -> tuple[dict[str, Any], Estimate | None]:
     """One estimate on the recorded set, as a results-document run (schema in
     :mod:`fusion.report`); the estimate too unless it could not be made."""
@@ -218,6 +262,8 @@ def _single_run(
         "residuals": {},
         "outliers": [],
         "error_vs_truth": None,
+        "fit": None,
+        "cross_validation": None,
     }
     missing = subset.missing(cs)
     if missing:
@@ -232,7 +278,12 @@ def _single_run(
     try:
         if subset not in models_of:
             models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
-        estimate = run_estimator(models_of[subset], estimator)
+        models = models_of[subset]
+        estimate = run_estimator(models, estimator, unknowns=options.unknowns)
+    except UsageError as exc:  # an estimator that cannot estimate these unknowns
+        run["status"] = "unavailable"
+        run["message"] = str(exc)
+        return run, None
     except DegenerateGrid as exc:
         run["status"] = "degenerate"
         run["message"] = str(exc)
@@ -260,6 +311,8 @@ def _single_run(
             for name, r in estimate.residuals.items()
         },
         outliers=[int(i) for i in estimate.outliers],
+        fit=(estimate.diagnostics.get("fit") or None),
+        cross_validation=_cross_validation(models, estimator, options),
     )
     if cs.truth is not None:
         T_true = cs.truth.pose3()
@@ -269,6 +322,17 @@ def _single_run(
             "tangent": _floats(estimate.error_to(T_true)),
         }
     return run, estimate
+
+
+def _cross_validation(
+    models: Sequence[MeasurementModel], estimator: EstimatorSpec, options: _RunOptions
+) -> dict[str, Any] | None:
+    n_pose = sum(isinstance(m, PoseTrackerMeasurement) for m in models)
+    if not options.folds or n_pose < options.folds:
+        return None
+    return cross_validate(
+        models, estimator, folds=options.folds, seed=options.seed, unknowns=options.unknowns
+    )
 
 
 def _unit(cs: CalibrationSet, sensor: str) -> str:

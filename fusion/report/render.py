@@ -172,9 +172,51 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
                 tuple(errors),
             )
         )
+    tables += _cross_validation_tables(doc)
     tables += _monte_carlo_tables(doc)
     tables += _replanning_tables(doc)
     return tables
+
+
+def _cross_validation_tables(doc: dict[str, Any]) -> list[Table]:
+    """Held-out accuracy per estimate (``fusion compare --cross-validate K``)."""
+    rows = []
+    for entry in doc["sets"]:
+        for run in entry["runs"]:
+            cv = run.get("cross_validation")
+            if cv is None:
+                continue
+            fit = run.get("fit") or {}
+            rows.append(
+                (
+                    *_key(entry, run),
+                    str(cv["folds"]),
+                    str(cv["n"]),
+                    number(fit.get("position_mean_m"), scale=1e3),
+                    number(cv["position_mean_m"], scale=1e3),
+                    number(cv["position_sd_m"], scale=1e3),
+                    number(cv["position_max_m"], scale=1e3),
+                    number(fit.get("rotation_mean_rad"), scale=180 / np.pi),
+                    number(cv["rotation_mean_rad"], scale=180 / np.pi),
+                    number(cv["rotation_max_rad"], scale=180 / np.pi),
+                )
+            )
+    if not rows:
+        return []
+    return [
+        Table(
+            "cross-validation",
+            "Cross-validation",
+            f"Each fold's pose-tracker readings predicted by the estimate fitted to the other "
+            f"folds (seed {doc['seed']}, unknowns {','.join(doc.get('unknowns', ['base']))}): "
+            "translation and rotation angle of T_pred^-1 T_meas over every held-out reading, "
+            "beside the same in sample.",
+            ("Set", "Estimator", "Sensors", "Folds", "Readings", "In-sample mean [mm]",
+             "Held-out mean [mm]", "Held-out sd [mm]", "Held-out max [mm]",
+             "In-sample mean [deg]", "Held-out mean [deg]", "Held-out max [deg]"),
+            tuple(rows),
+        )
+    ]  # fmt: skip
 
 
 def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
@@ -548,6 +590,15 @@ def text_summary(comparison: Comparison) -> str:
                 f"{head} {run['status']}, {run['iterations']} it, "
                 f"{run['elapsed_s'] * 1e3:.1f} ms{vs_truth}"
             )
+            cv = run.get("cross_validation")
+            if cv is not None:
+                lines.append(
+                    f"{' ' * len(head)} cross-validated ({cv['folds']} folds): held-out "
+                    f"position mean {cv['position_mean_m'] * 1e3:.4f} mm, rotation mean "
+                    f"{np.rad2deg(cv['rotation_mean_rad']):.4f} deg"
+                )
+        if entry.get("cross_validation_note"):
+            lines.append(f"  cross-validation: {entry['cross_validation_note']}")
         mc = entry["montecarlo"]
         if entry["montecarlo_note"]:
             lines.append(f"  Monte Carlo: {entry['montecarlo_note']}")

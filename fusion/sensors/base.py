@@ -50,9 +50,15 @@ class Unknown:
 
     @property
     def option(self) -> str:
-        """The ``--unknowns`` word that selects it (``registration:*`` is ``sensors``)."""
-        prefix = self.name.split(":")[0]
-        return "sensors" if prefix == "registration" else prefix
+        """The ``--unknowns`` word that selects it (:func:`unknown_option`)."""
+        return unknown_option(self.name)
+
+
+def unknown_option(name: str) -> str:
+    """The ``--unknowns`` word that selects the unknown ``name`` (``target:board`` is
+    ``target``, ``registration:laser`` is ``sensors``)."""
+    prefix = name.split(":")[0]
+    return "sensors" if prefix == "registration" else prefix
 
 
 #: Prior 1-sigma of a sensor's registration when the set states none [m, rad]: a sensor

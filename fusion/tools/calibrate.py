@@ -15,9 +15,10 @@ from fusion.errors import UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.evaluation.crossval import cross_validate
-from fusion.format.records import CalibrationResult, CalibrationSet
+from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
+from fusion.sensors.base import unknown_option
 
 
 def estimate_set(
@@ -209,9 +210,19 @@ def _adequacy_lines(estimate: Estimate, cs: CalibrationSet) -> list[str]:
 
 
 def _remedy(cs: CalibrationSet, estimate: Estimate) -> str:
-    trackers = [n for n, s in cs.sensors.items() if s.type in ("point-tracker", "pose-tracker")]
-    if trackers and not estimate.unknowns:
-        return "consider --unknowns base,target"
+    """The next unknown worth estimating: the tool target (with trackers), then the joint
+    origins (with readings at recorded joints), then where the sensors stand."""
+    estimated = [u for u in estimate.diagnostics.get("unknowns", ["base"]) if u != "base"]
+    kinds = list(dict.fromkeys(unknown_option(name) for name in estimated))
+    types = {spec.type for spec in cs.sensors.values()}
+    candidates = [
+        ("target", bool(types & {"point-tracker", "pose-tracker"})),
+        ("joint-origins", bool(types & {"encoders", "point-tracker", "pose-tracker"})),
+        ("sensors", bool(types & set(REGISTRATION_FIELDS))),
+    ]
+    for kind, applies in candidates:
+        if applies and kind not in kinds:
+            return f"consider --unknowns {','.join(['base', *kinds, kind])}"
     return "check the sensors' registration and the robot's kinematics, or their sigmas"
 
 

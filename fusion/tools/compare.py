@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from fusion.estimators.registry import parse_estimators, parse_subsets
+from fusion.estimators.registry import check_unknowns, parse_estimators, parse_subsets
 from fusion.evaluation.synthesis import Outliers
 from fusion.files import check_folder
 from fusion.format import read_calibration_set
@@ -29,6 +29,8 @@ def compare_files(
     serial: bool = False,
     outliers: float | None = None,
     progress: bool | None = None,
+    unknowns: Sequence[str] = ("base",),
+    cross_validate: int = 0,
 ) -> tuple[Comparison, list[Path]]:
     """Compare the sets at ``paths`` and write the report into ``report``.
 
@@ -51,5 +53,7 @@ def compare_files(
         serial=serial,
         outliers=Outliers(outliers) if outliers else None,
         progress=progress,
+        unknowns=check_unknowns(unknowns),
+        cross_validate=cross_validate,
     )
     return comparison, write_report(comparison, report, protected=paths)
