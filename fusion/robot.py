@@ -24,7 +24,6 @@ import pinocchio as pin
 from fusion.errors import FusionError, ModelError
 from fusion.geometry import pose_from_pin, pose_to_pin
 
-
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
 CORRECTIONS_CACHE_SIZE = 4096
 

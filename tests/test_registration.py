@@ -10,14 +10,17 @@ from dataclasses import replace
 
 import gtsam
 import numpy as np
+import pinocchio as pin
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fusion.cli import main
+from fusion.data import models_dir
 from fusion.estimators.joint import joint_graph
 from fusion.evaluation.synthesis import default_camera_spec
-from fusion.format import read_calibration_set, write_calibration_set
+from fusion.format import read_calibration_set, write_calibration_result, write_calibration_set
 from fusion.format.records import PoseRecord
 from fusion.sensors import build_models
 from fusion.sensors.camera import Camera, CameraMeasurement
@@ -25,7 +28,7 @@ from fusion.sensors.laser import LaserMeasurement
 from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
 from tests.conftest import poses
 from tests.jacobians import assert_jacobian_close, numerical_pose_jacobian
-from tests.poses import pose_distance
+from tests.poses import pose_difference, pose_distance
 from tests.test_trackers import JOINTS, point_target, pose_target
 
 
@@ -199,3 +202,38 @@ def test_a_misplaced_laser_is_flagged_then_estimated_with_the_base(paper_experim
     stated = next(m for m in models if m.sensor == "laser").unknowns[0].nominal
     assert pose_distance(laser.value, truth_laser)[0] < pose_distance(stated, truth_laser)[0] / 5
     assert estimate.diagnostics["adequacy"]["laser"]["consistent"]
+
+
+@pytest.mark.parametrize("form", ["urdf", "tf-yaml"])
+def test_estimated_sensor_poses_are_exported_as_fixed_frames(paper_experiment, tmp_path, form):
+    """The laser hangs from the planned frame, the camera from the robot's base: in the
+    exported URDF (Pinocchio's frame placements) and in the tf YAML, each at its estimate."""
+    cs = replace(misplaced_laser(paper_experiment.calibration_set), base_dir=tmp_path)
+    urdf = tmp_path / "zebra_zero.urdf"
+    urdf.write_text((models_dir() / "zebra_zero.urdf").read_text())
+    estimate = joint_graph(build_models(cs), unknowns=("base", "sensors"))
+    result = tmp_path / "r.json"
+    write_calibration_result(estimate.to_result(cs), result)
+    out = tmp_path / "out"
+    assert main(["export", str(result), "--urdf", str(urdf), "-o", str(out), "--format", form]) == 0
+    T = estimate.T_planned_actual
+    expected = {
+        "laser": ("planned", estimate.unknowns["registration:laser"].value),
+        "camera": ("base_link", estimate.unknowns["registration:camera"].value),
+    }
+    if form == "tf-yaml":
+        transforms = {t["child"]: t for t in yaml.safe_load(out.read_text())["transforms"]}
+        for sensor, (parent, pose) in expected.items():
+            t = transforms[sensor]
+            assert t["parent"] == parent
+            position = [t["translation"][k] for k in "xyz"]
+            np.testing.assert_allclose(position, pose.translation(), atol=1e-12)
+        return
+    model = pin.buildModelFromUrdf(str(out))
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, pin.neutral(model))
+    for sensor, (parent, pose) in expected.items():
+        in_planned = pose if parent == "planned" else T.compose(pose)
+        placement = data.oMf[model.getFrameId(sensor)]
+        found = gtsam.Pose3(gtsam.Rot3(placement.rotation), placement.translation)
+        assert pose_difference(found, in_planned) <= 1e-9

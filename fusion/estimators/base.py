@@ -43,6 +43,7 @@ class EstimatedUnknown:
     value: object
     covariance: np.ndarray
     axes: tuple[str, ...] = ()
+    frame: str = ""
 
     def sigma(self) -> np.ndarray:
         """1-sigma per tangent axis."""
@@ -140,7 +141,7 @@ def _unknown_record(unknown: EstimatedUnknown) -> UnknownRecord:
         else tuple(float(c) for c in unknown.value)
     )
     sigma = tuple(float(s) for s in unknown.sigma())
-    return UnknownRecord(unknown.name, unknown.kind, value, sigma, unknown.axes)
+    return UnknownRecord(unknown.name, unknown.kind, value, sigma, unknown.axes, unknown.frame)
 
 
 def _history_entry(T: gtsam.Pose3) -> HistoryEntry:

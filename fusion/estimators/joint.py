@@ -153,7 +153,7 @@ def joint_graph(
     analysis["identifiability"]["held_at_prior"] = list(fixed)
     estimated = {
         name: EstimatedUnknown(
-            name, u.kind, _value(values, problem.keys[name], u), covariances[name], u.axes
+            name, u.kind, _value(values, problem.keys[name], u), covariances[name], u.axes, u.frame
         )
         for name, u in chosen.items()
     }

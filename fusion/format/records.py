@@ -322,13 +322,15 @@ class UnknownRecord:
     """An estimated unknown beyond the base (result version 2): ``value`` is a
     :class:`PoseRecord` for a pose, a position [m] for a point, n numbers for a vector (the
     joint offsets [rad], ``axes`` naming each); ``sigma`` its 1-sigma per tangent axis
-    (``[omega (rad), v (m)]`` for a pose)."""
+    (``[omega (rad), v (m)]`` for a pose); ``frame`` the frame a pose or point is in
+    (``tip``, ``planned`` or ``actual``; empty for a vector)."""
 
     name: str
     kind: str
     value: PoseRecord | Vector
     sigma: Vector
     axes: tuple[str, ...] = ()
+    frame: str = ""
 
 
 @dataclass(frozen=True)

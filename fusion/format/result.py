@@ -196,7 +196,9 @@ def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
             )
         record = floats(value)
     axes = tuple(obj.get("axes", ()))
-    return UnknownRecord(obj["name"], obj["kind"], record, floats(obj["sigma"]), axes)
+    return UnknownRecord(
+        obj["name"], obj["kind"], record, floats(obj["sigma"]), axes, obj.get("frame", "")
+    )
 
 
 def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
@@ -212,6 +214,8 @@ def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
     }
     if unknown.axes:
         doc["axes"] = list(unknown.axes)
+    if unknown.frame:
+        doc["frame"] = unknown.frame
     return doc
 
 

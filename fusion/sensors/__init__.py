@@ -142,6 +142,7 @@ def registration_of(name: str, spec: SensorSpec) -> Unknown:
         getattr(spec, REGISTRATION_FIELDS[spec.type]).pose3(),
         spec.registration_sigma_position,
         spec.registration_sigma_rotation,
+        frame="actual" if spec.type == "camera" else "planned",
     )
 
 
@@ -205,11 +206,12 @@ def target_of(name: str, spec: PointTrackerSpec | PoseTrackerSpec) -> Unknown:
     """The unknown ``target:<name>`` of a tracker: its nominal value and prior sigma."""
     if isinstance(spec, PointTrackerSpec):
         sigma = spec.target_sigma or DEFAULT_TARGET_SIGMA_POSITION
-        return Unknown(f"target:{name}", "point", np.array(spec.target), np.full(3, sigma))
+        target = np.array(spec.target)
+        return Unknown(f"target:{name}", "point", target, np.full(3, sigma), frame="tip")
     sigma_p = spec.target_sigma_position or DEFAULT_TARGET_SIGMA_POSITION
     sigma_r = spec.target_sigma_rotation or DEFAULT_TARGET_SIGMA_ROTATION
     sigma = np.array([sigma_r] * 3 + [sigma_p] * 3)
-    return Unknown(f"target:{name}", "pose", spec.T_tip_target.pose3(), sigma)
+    return Unknown(f"target:{name}", "pose", spec.T_tip_target.pose3(), sigma, frame="tip")
 
 
 def noise_stated(spec: SensorSpec, reading: Reading) -> bool:

@@ -35,6 +35,8 @@ class Unknown:
         nominal: its value as the set states it (the estimate's start and prior mean).
         prior_sigma: 1-sigma of that knowledge per tangent axis.
         axes: a name per axis of a vector (the joint names), for reports.
+        frame: the frame a pose or point is expressed in: ``tip`` (a target),
+            ``planned`` (a laser's or tracker's registration), ``actual`` (a camera's).
     """
 
     name: str
@@ -42,6 +44,7 @@ class Unknown:
     nominal: Any
     prior_sigma: np.ndarray
     axes: tuple[str, ...] = ()
+    frame: str = ""
 
     @property
     def dim(self) -> int:
@@ -72,13 +75,15 @@ def registration_unknown(
     T_sensor: gtsam.Pose3,
     sigma_position: float | None = None,
     sigma_rotation: float | None = None,
+    *,
+    frame: str = "planned",
 ) -> Unknown:
-    """The unknown ``registration:<sensor>``: the sensor's pose as stated, and its prior."""
+    """The unknown ``registration:<sensor>``: the sensor's pose in ``frame`` (``planned``,
+    or ``actual`` for a camera on the base) as stated, and its prior."""
     sigma_p = sigma_position or DEFAULT_REGISTRATION_SIGMA_POSITION
     sigma_r = sigma_rotation or DEFAULT_REGISTRATION_SIGMA_ROTATION
-    return Unknown(
-        f"registration:{sensor}", "pose", T_sensor, np.array([sigma_r] * 3 + [sigma_p] * 3)
-    )
+    sigma = np.array([sigma_r] * 3 + [sigma_p] * 3)
+    return Unknown(f"registration:{sensor}", "pose", T_sensor, sigma, frame=frame)
 
 
 @dataclass(frozen=True)

@@ -225,7 +225,9 @@ class CameraMeasurement(MeasurementModel):
         registration: Unknown | None = None,
     ) -> None:
         self.sensor = sensor
-        self.unknowns = (registration or registration_unknown(sensor, camera.T_actual_camera),)
+        self.unknowns = (
+            registration or registration_unknown(sensor, camera.T_actual_camera, frame="actual"),
+        )
         self.index = index
         self.point_id = point_id
         self.camera = camera

@@ -6,9 +6,12 @@
   ``T_planned_actual``; each joint's origin correction and encoder offset folded into
   that joint's ``<origin>`` (``origin Exp(delta) Exp(axis offset)``; ``<calibration>``
   tags are ignored by robot_state_publisher, so they are not used); each tracker's
-  estimated target as a fixed frame ``<sensor>_target`` on the tip frame.
+  estimated target as a fixed frame ``<sensor>_target`` on the tip frame; each estimated
+  sensor registration (``--unknowns sensors``) as a fixed frame ``<sensor>`` on the
+  planned link (lasers, trackers) or on the robot's root link (a camera on the base).
 - ``tf-yaml``: the static transforms (parent, child, translation, quaternion ``x y z w``
-  as tf2 writes them) of the base and the targets, for a stack that keeps its URDF.
+  as tf2 writes them) of the base, the targets and the sensors, for a stack that keeps
+  its URDF.
 
 Round trip: FK of the exported URDF at the recorded joints equals the calibrated model's
 prediction (tested to 1e-9).
@@ -52,10 +55,18 @@ def export_urdf(result: CalibrationResult, urdf: Path, *, planned_link: str = PL
     joints = {j.get("name"): j for j in robot.findall("joint")}
     unknowns = {u.name: u for u in result.unknowns}
     _fold_joint_corrections(joints, unknowns, result.robot.joint_names, urdf)
+    old_root = root_link(urdf)
     _add_root(robot, planned_link, result.T_planned_actual.pose3(), urdf)
-    for name, unknown in unknowns.items():
-        if name.startswith("target:"):
-            _add_target(robot, result.robot.tip_frame, name.split(":", 1)[1], unknown, urdf)
+    taken = {link.get("name") for link in robot.findall("link")}
+    for parent, child, T in _fixed_frames(result, old_root, planned_link):
+        if child in taken:
+            raise ModelError(
+                "the URDF already has a link named as an estimated frame",
+                file=urdf,
+                value=child,
+                expected="a sensor name that is not a link of the robot",
+            )
+        _add_fixed_frame(robot, parent, child, T)
     ET.indent(tree)
     return ET.tostring(robot, encoding="unicode", xml_declaration=True) + "\n"
 
@@ -63,15 +74,30 @@ def export_urdf(result: CalibrationResult, urdf: Path, *, planned_link: str = PL
 def export_tf_yaml(
     result: CalibrationResult, root_link: str, *, planned_link: str = PLANNED_LINK
 ) -> str:
-    """The static transforms of the base and the targets as YAML (tf2's fields)."""
+    """The static transforms of the base, the targets and the sensors as YAML (tf2's
+    fields)."""
     transforms = [_transform(planned_link, root_link, result.T_planned_actual.pose3())]
-    tip = result.robot.tip_frame if result.robot is not None else "tip"
-    for unknown in result.unknowns:
-        if unknown.name.startswith("target:"):
-            transforms.append(
-                _transform(tip, f"{unknown.name.split(':', 1)[1]}_target", _target_pose(unknown))
-            )
+    transforms += [
+        _transform(parent, child, T)
+        for parent, child, T in _fixed_frames(result, root_link, planned_link)
+    ]
     return yaml.safe_dump({"transforms": transforms}, sort_keys=False)
+
+
+def _fixed_frames(
+    result: CalibrationResult, root: str, planned_link: str
+) -> list[tuple[str, str, gtsam.Pose3]]:
+    """``(parent, child, T_parent_child)`` of each estimated target and registration."""
+    tip = result.robot.tip_frame if result.robot is not None else "tip"
+    parents = {"tip": tip, "planned": planned_link, "actual": root}
+    frames = []
+    for unknown in result.unknowns:
+        kind, _, sensor = unknown.name.partition(":")
+        if kind == "target":
+            frames.append((parents[unknown.frame or "tip"], f"{sensor}_target", _pose(unknown)))
+        elif kind == "registration":
+            frames.append((parents[unknown.frame or "planned"], sensor, _pose(unknown)))
+    return frames
 
 
 def write_export(text: str, output: Path) -> None:
@@ -168,19 +194,18 @@ def _add_root(
     _set_origin(joint, T_planned_actual)
 
 
-def _target_pose(unknown: UnknownRecord) -> gtsam.Pose3:
+def _pose(unknown: UnknownRecord) -> gtsam.Pose3:
     if isinstance(unknown.value, PoseRecord):
         return unknown.value.pose3()
     return gtsam.Pose3(gtsam.Rot3(), np.asarray(unknown.value, dtype=float))
 
 
-def _add_target(robot: ET.Element, tip_frame: str, sensor: str, unknown, urdf: Path) -> None:
-    link = f"{sensor}_target"
+def _add_fixed_frame(robot: ET.Element, parent: str, link: str, T: gtsam.Pose3) -> None:
     ET.SubElement(robot, "link", name=link)
     joint = ET.SubElement(robot, "joint", name=f"{link}_joint", type="fixed")
-    ET.SubElement(joint, "parent", link=tip_frame)
+    ET.SubElement(joint, "parent", link=parent)
     ET.SubElement(joint, "child", link=link)
-    _set_origin(joint, _target_pose(unknown))
+    _set_origin(joint, T)
 
 
 def _transform(parent: str, child: str, T: gtsam.Pose3) -> dict:
