@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 
+from fusion.data import ROBOTS
 from fusion.errors import FusionError, OutputError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
@@ -23,6 +24,10 @@ from fusion.replan import Method
 Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
 #: The simulator's presets as a choice of the command line.
 Preset = StrEnum("Preset", {name: name for name in PRESETS})
+ROBOT_HELP = (
+    f"A packaged robot instead of a URDF: one of {', '.join(sorted(ROBOTS))} "
+    "(the example-robot-data package: pip install 'fusion[robots]')."
+)
 
 app = typer.Typer(
     name="fusion",
@@ -272,8 +277,11 @@ def demo(
 @app.command()
 def simulate(
     output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set file to write.")],
-    preset: Annotated[Preset | None, typer.Option(help="Start from a paper preset.")] = None,
+    preset: Annotated[
+        Preset | None, typer.Option(help="Start from a preset (the paper's, or a real robot's).")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the noise and misplacement.")] = None,
+    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
     urdf: Annotated[
         str | None, typer.Option(help="Robot URDF (next to -o, or in models/).")
     ] = None,
@@ -325,6 +333,7 @@ def simulate(
     options = SimulateOptions(
         preset=preset.value if preset is not None else None,
         seed=seed,
+        robot=robot,
         urdf=urdf,
         tip_frame=tip_frame,
         rows=rows,

@@ -14,7 +14,7 @@ pose tangent.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import gtsam
@@ -35,12 +35,18 @@ class UnreachableError(FusionError):
 class Robot:
     """A serial chain loaded from a URDF, with a tip frame and a joint order.
 
+    The chain is the URDF's joints from the root to the tip frame; every other moving joint
+    (a gripper's fingers, a second arm) is locked — at 0, or at the value ``locked`` gives —
+    through Pinocchio's reduced model, and listed in :attr:`locked_joints`. Meshes are
+    never loaded (``package://`` references need nothing on disk).
+
     Args:
         urdf_path: the URDF file.
         tip_frame: name of the frame whose pose is the tool tip (e.g. ``tool_tip``).
         joint_names: the joint order used at this API; Pinocchio's order when omitted.
-            Must name exactly the URDF's moving joints.
+            Must name exactly the chain's joints.
         source: where the request came from (a set file), for error messages.
+        locked: values [rad or m] for joints off the chain (default 0).
     """
 
     def __init__(
@@ -50,9 +56,13 @@ class Robot:
         joint_names: Sequence[str] | None = None,
         *,
         source: str | Path | None = None,
+        locked: Mapping[str, float] | None = None,
     ) -> None:
         self.urdf_path = Path(urdf_path)
-        self.model = _load_model(self.urdf_path, source)
+        full = _load_model(self.urdf_path, source)
+        self.all_joint_names: tuple[str, ...] = tuple(full.names[1:])
+        self.model, self.locked_joints = _chain_to(full, tip_frame, locked or {}, source)
+        _check_serial_chain(self.model, self.urdf_path, source)
         self.data = self.model.createData()
         self.tip_frame = tip_frame
         self._tip_id = _tip_frame_id(self.model, tip_frame, source)
@@ -298,8 +308,36 @@ def _load_model(urdf_path: Path, source) -> pin.Model:
             value=str(urdf_path),
             expected="a valid URDF",
         ) from exc
-    _check_serial_chain(model, urdf_path, source)
     return model
+
+
+def _chain_to(
+    model: pin.Model, tip_frame: str, locked: Mapping[str, float], source
+) -> tuple[pin.Model, dict[str, float]]:
+    """The model reduced to the joints that move ``tip_frame``, and the locked joints with
+    the values they are locked at."""
+    tip_id = _tip_frame_id(model, tip_frame, source)
+    chain = set(model.supports[model.frames[tip_id].parentJoint])
+    off_chain = [j for j in range(1, model.njoints) if j not in chain]
+    unknown = sorted(set(locked) - {model.names[j] for j in off_chain})
+    if unknown:
+        raise ModelError(
+            "a locked joint is not off the chain to the tip",
+            file=source,
+            path="robot.locked_joints",
+            value=unknown,
+            expected=f"joints of {[model.names[j] for j in off_chain]}",
+        )
+    if not off_chain:
+        return model, {}
+    q_reference = pin.neutral(model)
+    values = {}
+    for j in off_chain:
+        name = model.names[j]
+        values[name] = float(locked.get(name, 0.0))
+        if model.joints[j].nq == 1:
+            q_reference[model.joints[j].idx_q] = values[name]
+    return pin.buildReducedModel(model, off_chain, q_reference), values
 
 
 def _check_serial_chain(model: pin.Model, urdf_path: Path, source) -> None:

@@ -30,6 +30,7 @@ LAYERS = {
     "control_newton": 0,
     "format": 1,
     "sensors": 2,
+    "recordings": 2,
     "estimators": 3,
     "replan": 4,
     "evaluation": 4,

@@ -6,6 +6,7 @@ import xml.etree.ElementTree as ET
 
 import gtsam
 import numpy as np
+import pinocchio as pin
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -129,15 +130,43 @@ def test_missing_urdf_names_the_file(tmp_path):
         Robot(tmp_path / "nope.urdf", "tool_tip")
 
 
-def test_non_serial_urdf_is_rejected(tmp_path):
+def test_a_branch_off_the_chain_is_locked_and_fk_is_the_full_models(tmp_path):
+    """The forearm hung on the waist: the shoulder no longer moves the tip, so the chain is
+    waist, elbow, wrist... and the shoulder is locked (at 0, or at the value given); FK
+    equals the full URDF's with the shoulder there."""
     text = ZEBRA_URDF.read_text().replace(
         '<parent link="upper_arm"/>\n    <child link="forearm"/>',
         '<parent link="waist_link"/>\n    <child link="forearm"/>',
     )
     path = tmp_path / "branched.urdf"
     path.write_text(text)
+    full = pin.buildModelFromUrdf(str(path))
+    for shoulder in (0.0, 0.4):
+        robot = Robot(path, "tool_tip", locked={"shoulder": shoulder})
+        assert robot.locked_joints == {"shoulder": shoulder}
+        assert "shoulder" not in robot.joint_names and robot.dof == 5
+        q = np.array([0.3, -0.2, 0.5, 0.1, -0.4])
+        value = dict(zip(robot.joint_names, q, strict=True)) | {"shoulder": shoulder}
+        q_full = np.array([value[name] for name in full.names[1:]])
+        data = full.createData()
+        pin.framesForwardKinematics(full, data, q_full)
+        expected = data.oMf[full.getFrameId("tool_tip")]
+        np.testing.assert_allclose(robot.T_actual_tip(q).matrix(), expected.homogeneous, atol=1e-12)
+
+
+def test_a_chain_with_a_multi_axis_joint_is_rejected(tmp_path):
+    text = ZEBRA_URDF.read_text().replace(
+        'name="waist" type="revolute"', 'name="waist" type="floating"'
+    )
+    path = tmp_path / "floating.urdf"
+    path.write_text(text)
     with pytest.raises(ModelError, match="serial chain"):
         Robot(path, "tool_tip")
+
+
+def test_a_locked_joint_must_be_off_the_chain(zebra):
+    with pytest.raises(ModelError, match="locked"):
+        Robot(ZEBRA_URDF, "tool_tip", locked={"waist": 0.1})
 
 
 @given(q=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array))
@@ -174,3 +203,38 @@ def test_origin_corrections_and_joints_move_the_tip_as_their_jacobians_say(zebra
 
     assert_jacobian_close(J_o, numerical_jacobian(moved_by_corrections, corrections.ravel()))
     assert_jacobian_close(J_q, numerical_jacobian(moved_by_joints, q))
+
+
+# -- real robots from example-robot-data -------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_packaged_robots_load_by_name_with_the_branches_locked(name):
+    """``robot:ur5`` and ``robot:panda`` resolve to example-robot-data's URDFs; the Panda's
+    two finger joints (one a mimic) are off the chain to its TCP and are locked; no mesh
+    is needed. FK agrees with Pinocchio on the full model with the fingers at zero."""
+    pytest.importorskip("cmeel", reason="example-robot-data comes as a cmeel package")
+    from fusion.data import robot_urdf
+
+    path, tip = robot_urdf(name)
+    robot = Robot(path, tip)
+    full = pin.buildModelFromUrdf(str(path))
+    assert robot.dof == (7 if name == "panda" else 6)
+    expected_locked = {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
+    assert robot.locked_joints == (expected_locked if name == "panda" else {})
+    q = np.linspace(-0.5, 0.5, robot.dof)
+    q_full = np.zeros(full.nq)
+    q_full[: robot.dof] = q
+    data = full.createData()
+    pin.framesForwardKinematics(full, data, q_full)
+    np.testing.assert_allclose(
+        robot.T_actual_tip(q).matrix(), data.oMf[full.getFrameId(tip)].homogeneous, atol=1e-12
+    )
+
+
+def test_an_unknown_robot_name_is_one_line(tmp_path, capsys):
+    from fusion.cli import main
+
+    assert main(["simulate", "--robot", "r2d2", "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "r2d2" in err and "ur5" in err

@@ -163,3 +163,21 @@ def test_shipped_datasets_regenerate_from_their_seeds(name, tmp_path):
                     shipped.image_path(a)
                 ).astype(int)
                 assert np.abs(diff).max() <= 1
+
+
+@pytest.mark.parametrize("name", ["ur5-tracker", "panda-tracker"])
+def test_real_robot_tracker_presets_calibrate_base_and_reflector(name):
+    """A point tracker on a UR5 and on a Panda (fingers locked): base and reflector come
+    back within 3 sigma of the truth, the reflector's stated 5 mm error removed."""
+    from fusion.estimators.joint import joint_graph
+    from fusion.sensors import build_models
+
+    config = preset(name)
+    cs = simulate(config).calibration_set
+    estimate = joint_graph(build_models(cs), unknowns=("base", "target"))
+    error = gtsam.Pose3.Logmap(estimate.T_planned_actual.between(cs.truth.pose3()))
+    assert error @ np.linalg.solve(estimate.covariance, error) < 22.5  # chi2(6), 0.999
+    reflector = estimate.unknowns["target:tracker"]
+    miss = np.asarray(config.point_tracker.target) - reflector.value
+    assert miss @ np.linalg.solve(reflector.covariance, miss) < 16.3  # chi2(3), 0.999
+    assert np.linalg.norm(miss) < 1e-3

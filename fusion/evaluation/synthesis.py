@@ -12,6 +12,11 @@ Presets (paper §6):
 - ``paper-experiment-images``: the same with the camera readings as rendered images.
 - ``paper-simulation``: the N = 18 virtual grid of §6.2 (two levels of 3 x 3), same
   truth, grid orientations included (§5.2 needs poses), noise-free as in the paper.
+
+Real robots (the ``example-robot-data`` package, ``pip install 'fusion[robots]'``):
+- ``ur5-tracker``, ``panda-tracker``: no grid; a point tracker (a laser tracker on a tool
+  reflector) reads the arm at 40 configurations around a home pose; the reflector's stated
+  position is 5 mm off the truth (``--unknowns base,target`` estimates it).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from fusion.data import models_dir
+from fusion.data import ROBOT_SCHEME, ROBOTS
 from fusion.errors import UsageError
 from fusion.format.records import (
     CalibrationSet,
@@ -33,9 +38,12 @@ from fusion.format.records import (
     GridPoint,
     LaserReading,
     LaserSpec,
+    PointTrackerReading,
+    PointTrackerSpec,
     PoseRecord,
     Reading,
     RobotSpec,
+    resolve_urdf,
 )
 from fusion.geometry import R_TOOL_DOWN, pose, pose_from_rpy_zyx, quaternion_wxyz_from_rot
 from fusion.robot import Robot
@@ -84,6 +92,26 @@ class GridLayout:
             gtsam.Rot3.Rz(yaw).compose(gtsam.Rot3.Ry(tilt)).compose(R_TOOL_DOWN)
             for yaw, tilt in zip(yaws, tilts, strict=True)
         ]
+
+
+@dataclass(frozen=True)
+class PointTrackerSetup:
+    """A point tracker (sensor ``tracker``) at ``T_planned_tracker`` reading a reflector at
+    ``target`` [m, tip frame] at ``configurations`` random joint vectors, each joint uniform
+    within ``spread`` [rad] of the home configuration (and its limits). The set states the
+    reflector ``stated_error`` [m] off, with prior 1-sigma ``target_sigma`` [m]."""
+
+    T_planned_tracker: PoseRecord = field(
+        default_factory=lambda: PoseRecord.from_pose3(
+            gtsam.Pose3(gtsam.Rot3.Rz(np.pi), np.array([2.0, 0.3, 0.6]))
+        )
+    )
+    target: tuple[float, float, float] = (0.01, -0.02, 0.05)
+    stated_error: tuple[float, float, float] = (0.003, -0.003, 0.003)
+    target_sigma: float = 0.01
+    sigma: float = 5e-5
+    configurations: int = 40
+    spread: float = 0.6
 
 
 @dataclass(frozen=True)
@@ -147,7 +175,7 @@ class SimulationConfig:
     tip_frame: str = "tool_tip"
     joint_names: tuple[str, ...] | None = None
     q_home: tuple[float, ...] | None = None
-    grid: GridLayout = field(default_factory=GridLayout)
+    grid: GridLayout | None = field(default_factory=GridLayout)
     T_planned_actual: PoseRecord | None = None
     max_angle: float = np.pi
     max_translation: float = 0.5
@@ -162,6 +190,7 @@ class SimulationConfig:
     noise_scale: float = 1.0
     seed: int = 0
     joint_offsets: tuple[float, ...] | None = None
+    point_tracker: PointTrackerSetup | None = None
 
 
 #: A home configuration of the Zebra ZERO with the tool pointing down over the grid.
@@ -199,6 +228,12 @@ def preset(name: str) -> SimulationConfig:
             camera=None,
             seed=2025,
         ),
+        "ur5-tracker": _tracker_preset(
+            "ur5-tracker", "ur5", (0.0, -1.4, 1.6, -1.8, -1.57, 0.0), seed=5
+        ),
+        "panda-tracker": _tracker_preset(
+            "panda-tracker", "panda", (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8), seed=7
+        ),
         "paper-simulation": replace(
             base,
             name="paper-simulation-n18",
@@ -223,7 +258,30 @@ PRESETS = (
     "paper-experiment-images",
     "paper-experiment-kinematic",
     "paper-simulation",
+    "ur5-tracker",
+    "panda-tracker",
 )
+
+
+def _tracker_preset(name: str, robot: str, q_home: tuple[float, ...], seed: int):
+    """A packaged robot read by a point tracker only (module docstring)."""
+    return SimulationConfig(
+        name=name,
+        description=f"The {robot} of example-robot-data, read by a point tracker on a tool "
+        "reflector at 40 configurations; the reflector stated 5 mm off.",
+        urdf=f"{ROBOT_SCHEME}{robot}",
+        tip_frame=ROBOTS[robot][1],
+        q_home=q_home,
+        grid=None,
+        T_planned_actual=PoseRecord.from_pose3(
+            pose_from_rpy_zyx([0.04, -0.03, 0.01], [0.2, 0.01, -0.02])
+        ),
+        encoder_sigma=None,
+        camera=None,
+        laser=None,
+        point_tracker=PointTrackerSetup(),
+        seed=seed,
+    )
 
 
 @dataclass(frozen=True)
@@ -239,13 +297,15 @@ class SimulatedSet:
 def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> SimulatedSet:
     """Draw a calibration set from a config; deterministic for ``config.seed``."""
     rng = np.random.default_rng(config.seed)
-    urdf_path = _resolve_urdf(config.urdf, base_dir)
+    urdf_path = resolve_urdf(config.urdf, base_dir)
     robot = Robot(urdf_path, config.tip_frame, config.joint_names)
     T_planned_actual = _true_pose(config, rng)
-    grid, T_planned_targets = _grid(config, T_planned_actual, rng)
+    grid, T_planned_targets = _grid(config, T_planned_actual, rng) if config.grid else ([], [])
     readings, images, joints_true, outliers = _readings(
         config, robot, T_planned_actual, grid, T_planned_targets, rng
     )
+    if config.point_tracker is not None:
+        readings += _point_tracker_readings(config, robot, T_planned_actual, rng)
     sensors = _sensor_specs(config)
     cs = CalibrationSet(
         name=config.name,
@@ -260,9 +320,22 @@ def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> Simulat
     return SimulatedSet(cs, images, joints_true, tuple(outliers))
 
 
-def _resolve_urdf(urdf: str, base_dir: Path) -> Path:
-    local = base_dir / urdf
-    return local if local.is_file() else models_dir() / urdf
+def _point_tracker_readings(config, robot: Robot, T_planned_actual, rng) -> list[Reading]:
+    setup = config.point_tracker
+    T_tracker = setup.T_planned_tracker.pose3()
+    home = np.asarray(config.q_home if config.q_home is not None else np.zeros(robot.dof))
+    readings = []
+    for _ in range(setup.configurations):
+        q = np.clip(
+            home + rng.uniform(-setup.spread, setup.spread, robot.dof), robot.lower, robot.upper
+        )
+        p_actual = robot.T_actual_tip(q).transformFrom(np.asarray(setup.target))
+        seen = T_tracker.transformTo(T_planned_actual.transformFrom(p_actual))
+        noisy = seen + setup.sigma * config.noise_scale * rng.normal(size=3)
+        readings.append(
+            PointTrackerReading("tracker", tuple(map(float, q)), tuple(map(float, noisy)))
+        )
+    return readings
 
 
 def _true_pose(config: SimulationConfig, rng: np.random.Generator) -> gtsam.Pose3:
@@ -309,6 +382,15 @@ def _sensor_specs(config: SimulationConfig) -> dict:
         sensors["camera"] = config.camera
     if config.laser is not None:
         sensors["laser"] = LaserSpec(config.laser.T_planned_laser, config.laser.sigma)
+    if config.point_tracker is not None:
+        setup = config.point_tracker
+        stated = np.asarray(setup.target) + np.asarray(setup.stated_error)
+        sensors["tracker"] = PointTrackerSpec(
+            setup.T_planned_tracker,
+            sigma=setup.sigma,
+            target=tuple(map(float, stated)),
+            target_sigma=setup.target_sigma,
+        )
     return sensors
 
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion.data import models_dir
+from fusion.data import ROBOT_SCHEME, models_dir
 from fusion.errors import CheiralityError
 from fusion.files import load_json, refuse_overwrite, same_file, write_json_atomic
 from fusion.format.records import (
@@ -153,7 +153,7 @@ def _check_reading_keys(
 
 def _needs_version_2(file: str | Path | None, parts: Parts) -> None:
     raise format_error(
-        "a prior needs format version 2",
+        "a prior or a locked joint needs format version 2",
         file,
         parts,
         expected='"version": 2, or no prior (the documented defaults)',
@@ -182,7 +182,7 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
         if "T_tip_target" in target:
             parts = ("sensors", name, "target", "T_tip_target")
             _check_orientation_keys(target["T_tip_target"], parts, file, required=True)
-    for key in ("joint_offsets", "joint_origins"):
+    for key in ("joint_offsets", "joint_origins", "locked_joints"):
         if key in doc["robot"] and doc["version"] == 1:
             _needs_version_2(file, ("robot", key))
     if doc["version"] == 1 and not doc["grid"]:
@@ -233,6 +233,7 @@ def _robot(obj: dict, file: str | Path | None) -> RobotSpec:
         joint_offset_sigma=float(offsets) if isinstance(offsets, int | float) else offsets,
         origin_sigma_position=_optional(origins, "sigma_position"),
         origin_sigma_rotation=_optional(origins, "sigma_rotation"),
+        locked_joints=tuple((k, float(v)) for k, v in obj.get("locked_joints", {}).items()),
     )
 
 
@@ -245,6 +246,8 @@ def _robot_to_dict(robot: RobotSpec, urdf: str) -> dict[str, Any]:
     sigma = robot.joint_offset_sigma
     if sigma is not None:
         obj["joint_offsets"] = {"sigma": list(floats(sigma)) if isinstance(sigma, tuple) else sigma}
+    if robot.locked_joints:
+        obj["locked_joints"] = dict(robot.locked_joints)
     if robot.origin_sigma_position is not None:
         obj["joint_origins"] = {
             "sigma_position": robot.origin_sigma_position,
@@ -632,9 +635,10 @@ def relocated_path(written: str, target: Path, new_base: Path, fallback: Path | 
     """How to write a relative path in a file in ``new_base`` so it resolves to ``target``.
 
     The string is kept when it already resolves to the same file from ``new_base``
-    (or, failing that, from ``fallback``: the package models/ folder for URDFs).
+    (or, failing that, from ``fallback``: the package models/ folder for URDFs), and
+    when it names a packaged robot (``robot:<name>``).
     """
-    if Path(written).is_absolute():
+    if Path(written).is_absolute() or written.startswith(ROBOT_SCHEME):
         return written
     candidate = new_base / written
     if fallback is not None and not candidate.is_file():

@@ -17,7 +17,7 @@ from typing import Any
 
 import gtsam
 
-from fusion.data import models_dir
+from fusion.data import ROBOT_SCHEME, RobotNotFound, models_dir, robot_urdf
 from fusion.errors import ModelError
 from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_wxyz
 
@@ -57,6 +57,8 @@ class RobotSpec:
     each encoder's zero offset; ``origin_sigma_position`` [m] and ``origin_sigma_rotation``
     [rad], the 1-sigma per axis of each joint origin's correction. Both are centred on
     the recorded joints and the URDF: a known correction belongs there.
+    ``locked_joints``: ``(name, value)`` of joints off the chain to the tip, locked at
+    ``value`` [rad or m] (the others off the chain at 0).
     """
 
     urdf: str
@@ -65,11 +67,13 @@ class RobotSpec:
     joint_offset_sigma: float | Vector | None = None
     origin_sigma_position: float | None = None
     origin_sigma_rotation: float | None = None
+    locked_joints: tuple[tuple[str, float], ...] = ()
 
     @property
     def states_priors(self) -> bool:
-        """Whether any version 2 prior is given."""
-        return (self.joint_offset_sigma, self.origin_sigma_position) != (None, None)
+        """Whether any version 2 field (a prior, a locked joint) is given."""
+        priors = (self.joint_offset_sigma, self.origin_sigma_position) != (None, None)
+        return priors or bool(self.locked_joints)
 
 
 @dataclass(frozen=True)
@@ -368,7 +372,13 @@ class CalibrationResult:
 
 
 def resolve_urdf(urdf: str, base_dir: Path) -> Path:
-    """A URDF path as files write it: relative to ``base_dir``, else in the package models/."""
+    """A URDF path as files write it: relative to ``base_dir``, else in the package models/;
+    ``robot:<name>`` a packaged robot (:data:`fusion.data.ROBOTS`)."""
+    if urdf.startswith(ROBOT_SCHEME):
+        try:
+            return robot_urdf(urdf[len(ROBOT_SCHEME) :])[0]
+        except RobotNotFound as exc:
+            raise ModelError(str(exc), path="robot.urdf", value=urdf) from None
     local = base_dir / urdf
     if local.is_file():
         return local

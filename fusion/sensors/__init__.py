@@ -66,7 +66,13 @@ __all__ = [
 
 def load_robot(cs: CalibrationSet) -> Robot:
     """The set's robot: ``robot.urdf`` with its tip frame and joint order."""
-    return Robot(cs.urdf_path(), cs.robot.tip_frame, cs.robot.joint_names, source=cs.source)
+    return Robot(
+        cs.urdf_path(),
+        cs.robot.tip_frame,
+        cs.robot.joint_names,
+        source=cs.source,
+        locked=dict(cs.robot.locked_joints),
+    )
 
 
 def build_models(

@@ -114,6 +114,7 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
             for name, stats in estimate.residuals.items()
         ),
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
+        *_locked_lines(cs),
         *_unknown_lines(estimate),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
@@ -126,6 +127,15 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         position_error, rotation_error = result.error_vs_truth
         lines.append(f"  vs truth  {position_error * 1e3:.4f} mm, {rotation_error * 1e3:.4f} mrad")
     return "\n".join(lines)
+
+
+def _locked_lines(cs: CalibrationSet) -> list[str]:
+    """The joints off the chain to the tip, and what they are locked at."""
+    locked = load_robot(cs).locked_joints
+    if not locked:
+        return []
+    values = ", ".join(f"{name} = {value:g}" for name, value in locked.items())
+    return [f"  locked    {values} (off the chain to {cs.robot.tip_frame})"]
 
 
 def _unknown_lines(estimate: Estimate) -> list[str]:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
 from fusion.errors import OutputError, UsageError
 from fusion.evaluation import synthesis as sim
 from fusion.format.records import CalibrationSet, PoseRecord
@@ -26,6 +27,7 @@ class SimulateOptions:
 
     preset: str | None = None
     seed: int | None = None
+    robot: str | None = None
     urdf: str | None = None
     tip_frame: str | None = None
     rows: int | None = None
@@ -55,9 +57,12 @@ def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
         config = sim.preset(options.preset)
     else:
         config = sim.SimulationConfig(q_home=sim.ZEBRA_ZERO_HOME)
+    grid_options = (options.rows, options.cols, options.spacing, options.centre, options.levels)
     grid = config.grid
+    if grid is None and not any(o is not None for o in grid_options):
+        return _with_sensors(_changed(config, options, None), options.sensors)
     grid = replace(
-        grid,
+        grid or sim.GridLayout(),
         rows=options.rows or grid.rows,
         cols=options.cols or grid.cols,
         spacing=(options.spacing, options.spacing) if options.spacing is not None else grid.spacing,
@@ -66,11 +71,21 @@ def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
         relative_to="actual" if options.grid_in_actual else grid.relative_to,
         orientations=grid.orientations if options.orientations is None else options.orientations,
     )
+    return _with_sensors(_changed(config, options, grid), options.sensors)
+
+
+def _changed(
+    config: sim.SimulationConfig, options: SimulateOptions, grid: sim.GridLayout | None
+) -> sim.SimulationConfig:
+    urdf, tip_frame = options.urdf, options.tip_frame
+    if options.robot is not None:
+        urdf = f"{ROBOT_SCHEME}{options.robot}"
+        tip_frame = tip_frame or _robot_tip(options.robot)
     changes = {
         "grid": grid,
         "seed": options.seed,
-        "urdf": options.urdf,
-        "tip_frame": options.tip_frame,
+        "urdf": urdf,
+        "tip_frame": tip_frame,
         "max_angle": options.max_angle,
         "max_translation": options.max_translation,
         "camera_images": options.images,
@@ -78,7 +93,7 @@ def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
         "noise_scale": options.noise_scale,
         "outliers": sim.Outliers(options.outliers) if options.outliers is not None else None,
     }
-    if options.urdf is not None and options.urdf != config.urdf:
+    if urdf is not None and urdf != config.urdf:
         changes["q_home"] = None  # the Zebra ZERO's home pose means nothing to another arm
         changes["joint_names"] = None
     pose_values = _csv_floats(options.misplacement, 6, "--misplacement")
@@ -88,8 +103,14 @@ def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
         )
     elif options.preset is None:
         changes["T_planned_actual"] = None
-    config = replace(config, **{k: v for k, v in changes.items() if v is not None})
-    return _with_sensors(config, options.sensors)
+    return replace(config, **{k: v for k, v in changes.items() if v is not None})
+
+
+def _robot_tip(name: str) -> str:
+    try:
+        return robot_urdf(name)[1]
+    except RobotNotFound as exc:
+        raise UsageError(str(exc), path="--robot", value=name) from None
 
 
 def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False) -> CalibrationSet:

@@ -1,0 +1,302 @@
+"""ROS 1 bags, ROS 2 bags (sqlite3 and MCAP) as calibration readings, with ``rosbags``
+(no ROS install needed).
+
+Messages read (by the topics the user names):
+
+- ``sensor_msgs/msg/JointState``: the joint track, matched by joint *name* whatever the
+  message's order;
+- ``geometry_msgs/msg/PointStamped``: a point tracker's reading (a reflector on the tool);
+- ``geometry_msgs/msg/PoseStamped`` and ``PoseWithCovarianceStamped``: a pose tracker's
+  reading (a target on the tool); the covariance becomes the reading's, converted from
+  ROS's ``[x, y, z, rot_x, rot_y, rot_z]`` in the header frame (``p' = p + dp``,
+  ``R' = Exp(dtheta) R``) to the set's ``[omega, v]`` right perturbation:
+  ``omega = R^T dtheta``, ``v = R^T dp``;
+- ``std_msgs/msg/String`` on ``/robot_description``: the URDF, when none is given.
+
+Stamps are the messages' ``header.stamp`` (the clocks that took them, not the recorder's).
+A tracker's frame is its first message's ``header.frame_id``; readings in another frame
+are dropped ("unknown frame"). Every reading is paired with the joints by
+:mod:`fusion.recordings.pairing`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fusion.errors import FusionError, UsageError
+from fusion.recordings.pairing import (
+    UNKNOWN_FRAME,
+    JointTrack,
+    Pairing,
+    PairingRules,
+    pair_static,
+)
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+POINT = "geometry_msgs/msg/PointStamped"
+POSES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
+STRING = "std_msgs/msg/String"
+ROBOT_DESCRIPTION = "/robot_description"
+
+
+class BagError(FusionError):
+    """A recording that cannot be read, or lacks what was asked of it."""
+
+
+@dataclass(frozen=True)
+class TrackerReading:
+    """One paired reading: ``joints`` (the window's mean, robot order), the measured
+    ``position`` [m] or ``pose`` (position, quaternion ``wxyz``), its ``covariance`` (None:
+    not reported), and the stamp [s]."""
+
+    stamp: float
+    joints: np.ndarray
+    position: np.ndarray
+    orientation_wxyz: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+
+
+@dataclass
+class Recording:
+    """What a recording gave: per tracker topic, its kind (``point`` or ``pose``), frame and
+    paired readings; the pairing statistics; the URDF text when the bag carried one."""
+
+    readings: dict[str, list[TrackerReading]] = field(default_factory=dict)
+    kinds: dict[str, str] = field(default_factory=dict)
+    frames: dict[str, str] = field(default_factory=dict)
+    pairing: dict[str, Pairing] = field(default_factory=dict)
+    robot_description: str | None = None
+
+
+def open_reader(paths: Sequence[Path]):
+    """An opened ``AnyReader`` of the bag(s); one line naming the bag when it cannot be."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+
+    paths = [Path(p) for p in paths]
+    for path in paths:
+        if not path.exists():
+            raise BagError("no such recording", file=path, show_value=False)
+    try:
+        reader = AnyReader(paths)
+        reader.open()
+    except (AnyReaderError, Reader1Error, Reader2Error, OSError, ValueError, KeyError) as exc:
+        raise BagError(
+            f"cannot read the recording ({exc})",
+            file=paths[0],
+            show_value=False,
+            expected="a ROS 1 bag, or a ROS 2 bag folder (sqlite3 or MCAP)",
+        ) from None
+    return reader
+
+
+def topics_of(reader) -> dict[str, str]:
+    """Topic -> message type."""
+    return {topic: info.msgtype for topic, info in reader.topics.items()}
+
+
+def read_recording(
+    paths: Sequence[Path],
+    joint_names: Sequence[str] | None,
+    *,
+    joint_topic: str,
+    trackers: dict[str, str],
+    rules: PairingRules,
+    want_description: bool = False,
+) -> Recording:
+    """Read the joint track and the tracker topics (``{topic: "point" | "pose"}``) and pair
+    them. ``joint_names``: the robot's chain joints (None: taken from the bag's URDF, then
+    checked by the caller).
+
+    Raises:
+        BagError: the bag cannot be read, lacks a topic (the message lists those it has and
+            their types), a topic has the wrong type, or the joints do not match.
+    """
+    with open_reader(paths) as reader:
+        available = topics_of(reader)
+        wanted = {joint_topic: (JOINT_STATE,)}
+        wanted |= {t: (POINT,) if kind == "point" else POSES for t, kind in trackers.items()}
+        _check_topics(paths[0], available, wanted)
+        recording = Recording(kinds=dict(trackers))
+        if want_description:
+            recording.robot_description = _robot_description(reader, available, paths[0])
+        raw_joints = _read_joint_states(reader, joint_topic)
+        stamped = {topic: _read_tracker(reader, topic) for topic in trackers}
+    names = joint_names
+    if names is None:
+        return recording  # the caller loads the bag's URDF and calls again with names
+    track = _joint_track(raw_joints, names, paths[0], joint_topic)
+    for topic, (frame, messages) in stamped.items():
+        pairing = Pairing()
+        in_frame = [m for m in messages if m[1] == frame]
+        pairing.dropped[UNKNOWN_FRAME] += len(messages) - len(in_frame)
+        stamps = np.array([m[0] for m in in_frame])
+        pair_static(stamps, track, rules, pairing)
+        recording.frames[topic] = frame
+        recording.pairing[topic] = pairing
+        recording.readings[topic] = [
+            TrackerReading(in_frame[i][0], joints, *in_frame[i][2:])
+            for i, joints in zip(pairing.kept, pairing.joints, strict=True)
+        ]
+    return recording
+
+
+def _check_topics(bag: Path, available: dict[str, str], wanted: dict[str, tuple[str, ...]]):
+    listing = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
+    for topic, types in wanted.items():
+        if topic not in available:
+            raise BagError(
+                "no such topic in the recording",
+                file=bag,
+                value=topic,
+                expected=f"one of its topics: {listing}",
+            )
+        if available[topic] not in types:
+            raise BagError(
+                f"topic {topic} carries {available[topic]}",
+                file=bag,
+                value=topic,
+                expected=" or ".join(types),
+            )
+
+
+def _robot_description(reader, available: dict[str, str], bag: Path) -> str:
+    if available.get(ROBOT_DESCRIPTION) != STRING:
+        raise BagError(
+            "no URDF given and none in the recording",
+            file=bag,
+            value=ROBOT_DESCRIPTION,
+            expected=f"--urdf, --robot or a {STRING} on {ROBOT_DESCRIPTION}",
+        )
+    connections = [c for c in reader.connections if c.topic == ROBOT_DESCRIPTION]
+    for connection, _, raw in reader.messages(connections=connections):
+        return reader.deserialize(raw, connection.msgtype).data
+    raise BagError("the robot description topic is empty", file=bag, value=ROBOT_DESCRIPTION)
+
+
+def _stamp(header) -> float:
+    return header.stamp.sec + 1e-9 * header.stamp.nanosec
+
+
+def _read_joint_states(reader, topic: str) -> list:
+    connections = [c for c in reader.connections if c.topic == topic]
+    states = []
+    for connection, _, raw in reader.messages(connections=connections):
+        message = reader.deserialize(raw, connection.msgtype)
+        states.append(
+            (
+                _stamp(message.header),
+                tuple(message.name),
+                np.asarray(message.position, dtype=float),
+                np.asarray(message.velocity, dtype=float),
+            )
+        )
+    return states
+
+
+def _joint_track(states: list, names: Sequence[str], bag: Path, topic: str) -> JointTrack:
+    """The states in the robot's joint order, sorted by stamp."""
+    if not states:
+        raise BagError("no joint states in the recording", file=bag, value=topic)
+    seen = states[0][1]
+    missing = [n for n in names if n not in seen]
+    if missing:
+        raise BagError(
+            "the joint states and the robot's joints differ",
+            file=bag,
+            value=f"{topic} has {list(seen)}",
+            expected=f"the robot's joints {list(names)} (missing {missing})",
+        )
+    orders: dict[tuple, np.ndarray] = {}
+    times, positions, velocities, with_velocity = [], [], [], True
+    for stamp, message_names, position, velocity in states:
+        order = orders.get(message_names)
+        if order is None:
+            lacking = [n for n in names if n not in message_names]
+            if lacking:
+                raise BagError(
+                    f"a joint state lacks joints {lacking}",
+                    file=bag,
+                    value=list(message_names),
+                    expected=f"every message to name {list(names)}",
+                )
+            order = orders[message_names] = np.array([message_names.index(n) for n in names])
+        times.append(stamp)
+        positions.append(position[order])
+        has = velocity.size == len(message_names)
+        with_velocity &= has
+        velocities.append(velocity[order] if has else np.zeros(len(names)))
+    sort = np.argsort(times, kind="stable")
+    return JointTrack(
+        np.asarray(times)[sort],
+        np.asarray(positions)[sort],
+        np.asarray(velocities)[sort] if with_velocity else None,
+    )
+
+
+def bag_joint_names(paths: Sequence[Path], topic: str) -> tuple[str, ...]:
+    """The joint names of the first joint state on ``topic``."""
+    with open_reader(paths) as reader:
+        _check_topics(paths[0], topics_of(reader), {topic: (JOINT_STATE,)})
+        connections = [c for c in reader.connections if c.topic == topic]
+        for connection, _, raw in reader.messages(connections=connections):
+            return tuple(reader.deserialize(raw, connection.msgtype).name)
+    raise BagError("no joint states in the recording", file=paths[0], value=topic)
+
+
+def _read_tracker(reader, topic: str) -> tuple[str, list]:
+    """The tracker's frame (its first message's) and its messages as
+    ``(stamp, frame_id, position, orientation_wxyz | None, covariance | None)``."""
+    connections = [c for c in reader.connections if c.topic == topic]
+    messages = []
+    for connection, _, raw in reader.messages(connections=connections):
+        message = reader.deserialize(raw, connection.msgtype)
+        messages.append(_tracker_message(message, connection.msgtype))
+    frame = messages[0][1] if messages else ""
+    return frame, messages
+
+
+def _tracker_message(message, msgtype: str) -> tuple:
+    stamp, frame = _stamp(message.header), message.header.frame_id
+    if msgtype == POINT:
+        p = message.point
+        return stamp, frame, np.array([p.x, p.y, p.z]), None, None
+    pose = message.pose.pose if msgtype.endswith("WithCovarianceStamped") else message.pose
+    q = pose.orientation
+    wxyz = np.array([q.w, q.x, q.y, q.z])
+    wxyz /= np.linalg.norm(wxyz)
+    position = np.array([pose.position.x, pose.position.y, pose.position.z])
+    covariance = None
+    if msgtype.endswith("WithCovarianceStamped"):
+        covariance = ros_covariance_to_tangent(np.asarray(message.pose.covariance), wxyz)
+    return stamp, frame, position, wxyz, covariance
+
+
+def ros_covariance_to_tangent(covariance_ros: np.ndarray, wxyz: np.ndarray) -> np.ndarray:
+    """A ROS pose covariance (36 numbers, ``[x, y, z, rot_x, rot_y, rot_z]`` in the header
+    frame) as the set's 6x6 over ``[omega, v]``, right perturbation (module docstring)."""
+    from fusion.geometry import rot_from_quaternion_wxyz
+
+    R = rot_from_quaternion_wxyz(wxyz).matrix()
+    J = np.zeros((6, 6))
+    J[:3, 3:] = R.T  # omega from the rotation part
+    J[3:, :3] = R.T  # v from the position part
+    C = J @ np.asarray(covariance_ros, dtype=float).reshape(6, 6) @ J.T
+    return 0.5 * (C + C.T)
+
+
+def check_joint_names(bag_names: Sequence[str], urdf_names: Sequence[str], bag: Path) -> None:
+    """The bag's joints are the URDF's (both lists in the message when not)."""
+    extra = [n for n in bag_names if n not in urdf_names]
+    if extra:
+        raise UsageError(
+            f"the recording's joints {extra} are not in the URDF",
+            file=bag,
+            value=list(bag_names),
+            expected=f"the URDF's joints {list(urdf_names)}",
+        )
