@@ -501,6 +501,83 @@ def import_industrial_calibration(
     typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
 
 
+@import_app.command("rosbag")
+def import_rosbag(
+    bags: Annotated[
+        list[Path],
+        typer.Argument(help="ROS 1 .bag files, or one ROS 2 bag folder (sqlite3 or MCAP)."),
+    ],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
+    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
+    joint_topic: Annotated[
+        str, typer.Option(help="sensor_msgs/msg/JointState topic.")
+    ] = "/joint_states",
+    point_tracker: Annotated[
+        str | None,
+        typer.Option(help="geometry_msgs/msg/PointStamped topic of a point tracker."),
+    ] = None,
+    pose_tracker: Annotated[
+        str | None,
+        typer.Option(
+            help="geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped topic of a pose "
+            "tracker (the covariance becomes the reading's)."
+        ),
+    ] = None,
+    urdf: Annotated[
+        Path | None,
+        typer.Option(help="The robot's URDF (default: the bag's /robot_description)."),
+    ] = None,
+    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
+    tracker_frame_pose: Annotated[
+        str | None,
+        typer.Option(
+            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad, "
+            "R = Rz(phi) Ry(theta) Rx(psi)]; default: the planned frame is the tracker's."
+        ),
+    ] = None,
+    static_window: Annotated[
+        float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
+    ] = 0.5,
+    max_joint_speed: Annotated[
+        float, typer.Option(min=0.0, help="Fastest joint speed still counted as still [rad/s].")
+    ] = 0.01,
+    sync_tolerance: Annotated[
+        float,
+        typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
+    ] = 0.05,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+) -> None:
+    """A ROS recording: tracker readings taken while the robot stood still, paired with the
+    mean joints over the window around each (by joint name, whatever the message order).
+    Prints, and writes into the set's description, how many readings were paired and how
+    many were dropped for each reason."""
+    from fusion.format import write_calibration_set
+    from fusion.recordings.pairing import PairingRules
+    from fusion.tools.imports import rosbag_set
+    from fusion.tools.simulate import parse_pose
+
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    cs, lines = rosbag_set(
+        bags,
+        output,
+        tip_frame=tip,
+        joint_topic=joint_topic,
+        point_tracker=point_tracker,
+        pose_tracker=pose_tracker,
+        urdf=urdf,
+        robot=robot,
+        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
+        rules=PairingRules(static_window, max_joint_speed, sync_tolerance),
+    )
+    write_calibration_set(cs, output)
+    for line in lines:
+        typer.echo(line)
+    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings")
+
+
 ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
 
 

@@ -21,7 +21,8 @@ are dropped ("unknown frame"). Every reading is paired with the joints by
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,17 +64,18 @@ class TrackerReading:
 @dataclass
 class Recording:
     """What a recording gave: per tracker topic, its kind (``point`` or ``pose``), frame and
-    paired readings; the pairing statistics; the URDF text when the bag carried one."""
+    paired readings, and the pairing statistics."""
 
     readings: dict[str, list[TrackerReading]] = field(default_factory=dict)
     kinds: dict[str, str] = field(default_factory=dict)
     frames: dict[str, str] = field(default_factory=dict)
     pairing: dict[str, Pairing] = field(default_factory=dict)
-    robot_description: str | None = None
 
 
-def open_reader(paths: Sequence[Path]):
-    """An opened ``AnyReader`` of the bag(s); one line naming the bag when it cannot be."""
+@contextmanager
+def open_reader(paths: Sequence[Path]) -> Iterator:
+    """An opened ``AnyReader`` of the bag(s), closed after; one line naming the bag when it
+    cannot be read."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.rosbag1 import ReaderError as Reader1Error
     from rosbags.rosbag2 import ReaderError as Reader2Error
@@ -92,7 +94,10 @@ def open_reader(paths: Sequence[Path]):
             show_value=False,
             expected="a ROS 1 bag, or a ROS 2 bag folder (sqlite3 or MCAP)",
         ) from None
-    return reader
+    try:
+        yield reader
+    finally:
+        reader.close()
 
 
 def topics_of(reader) -> dict[str, str]:
@@ -102,16 +107,14 @@ def topics_of(reader) -> dict[str, str]:
 
 def read_recording(
     paths: Sequence[Path],
-    joint_names: Sequence[str] | None,
+    joint_names: Sequence[str],
     *,
     joint_topic: str,
     trackers: dict[str, str],
     rules: PairingRules,
-    want_description: bool = False,
 ) -> Recording:
     """Read the joint track and the tracker topics (``{topic: "point" | "pose"}``) and pair
-    them. ``joint_names``: the robot's chain joints (None: taken from the bag's URDF, then
-    checked by the caller).
+    them; ``joint_names`` are the robot's chain joints.
 
     Raises:
         BagError: the bag cannot be read, lacks a topic (the message lists those it has and
@@ -123,14 +126,9 @@ def read_recording(
         wanted |= {t: (POINT,) if kind == "point" else POSES for t, kind in trackers.items()}
         _check_topics(paths[0], available, wanted)
         recording = Recording(kinds=dict(trackers))
-        if want_description:
-            recording.robot_description = _robot_description(reader, available, paths[0])
         raw_joints = _read_joint_states(reader, joint_topic)
         stamped = {topic: _read_tracker(reader, topic) for topic in trackers}
-    names = joint_names
-    if names is None:
-        return recording  # the caller loads the bag's URDF and calls again with names
-    track = _joint_track(raw_joints, names, paths[0], joint_topic)
+    track = _joint_track(raw_joints, joint_names, paths[0], joint_topic)
     for topic, (frame, messages) in stamped.items():
         pairing = Pairing()
         in_frame = [m for m in messages if m[1] == frame]
@@ -163,6 +161,12 @@ def _check_topics(bag: Path, available: dict[str, str], wanted: dict[str, tuple[
                 value=topic,
                 expected=" or ".join(types),
             )
+
+
+def bag_robot_description(paths: Sequence[Path]) -> str:
+    """The URDF a recording carries on ``/robot_description``."""
+    with open_reader(paths) as reader:
+        return _robot_description(reader, topics_of(reader), Path(paths[0]))
 
 
 def _robot_description(reader, available: dict[str, str], bag: Path) -> str:

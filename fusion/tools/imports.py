@@ -1,5 +1,9 @@
 """``fusion import``: recorded data from other tools into a calibration set (format version 2).
 
+- ``rosbag``: ROS 1 / ROS 2 (sqlite3, MCAP) recordings of joint states and tool trackers
+  (:mod:`fusion.recordings`), tracker readings paired with the joints where the robot
+  stood still.
+
 - ``industrial-calibration``: ROS-Industrial industrial_calibration's kinematic-measurement
   YAML — observations keyed by time stamp, each with ``target_joints`` (the robot's
   joints [rad]), ``camera_joints`` (empty: a fixed camera) and ``pose``, the target's pose
@@ -16,6 +20,8 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +29,13 @@ import gtsam
 import numpy as np
 import yaml
 
-from fusion.errors import FusionError, SetFormatError
+from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
+from fusion.errors import FusionError, SetFormatError, UsageError
+from fusion.files import write_text_atomic
 from fusion.format.records import (
     CalibrationSet,
+    PointTrackerReading,
+    PointTrackerSpec,
     PoseRecord,
     PoseTrackerReading,
     PoseTrackerSpec,
@@ -33,6 +43,14 @@ from fusion.format.records import (
 )
 from fusion.format.schema import json_path
 from fusion.geometry import rpy_zyx_from_rot
+from fusion.recordings.pairing import PairingRules
+from fusion.recordings.rosbag import (
+    bag_joint_names,
+    bag_robot_description,
+    check_joint_names,
+    read_recording,
+)
+from fusion.robot import Robot
 
 #: The shipped URDF of the source's example robot (the two-axis positioner).
 POSITIONER_URDF = "two_axis_positioner.urdf"
@@ -187,3 +205,124 @@ def _description(measurements: Path, guess_doc: dict, guesses: Path, n: int) -> 
     p = ", ".join(f"{c:.4g}" for c in T.translation())
     rpy = ", ".join(f"{c:.4g}" for c in rpy_zyx_from_rot(T.rotation()))
     return text + f"; camera_mount_to_camera guess p = [{p}] m, rpy_zyx = [{rpy}] rad."
+
+
+# -- ROS recordings -----------------------------------------------------------------------
+
+
+def rosbag_set(
+    bags: Sequence[Path],
+    output: Path,
+    *,
+    tip_frame: str,
+    joint_topic: str,
+    point_tracker: str | None = None,
+    pose_tracker: str | None = None,
+    urdf: Path | None = None,
+    robot: str | None = None,
+    tracker_frame_pose: gtsam.Pose3 | None = None,
+    rules: PairingRules | None = None,
+) -> tuple[CalibrationSet, list[str]]:
+    """A calibration set (version 2) from ROS recordings (:mod:`fusion.recordings.rosbag`),
+    to be written at ``output``, and the lines to print: per tracker, how many readings
+    were paired and why the others were dropped; the locked joints.
+
+    The robot: ``robot`` (a packaged one), else ``urdf``, else the recording's
+    ``/robot_description``, written next to ``output`` as ``<name>.urdf``. The planned
+    frame is the tracker's own unless ``tracker_frame_pose`` places the tracker in it.
+
+    Raises:
+        UsageError: no tracker topic, a robot named twice, nothing paired.
+        BagError: the recording cannot be read or lacks what is asked (see there).
+        ModelError: the URDF cannot be used.
+    """
+    trackers = {t: k for t, k in ((point_tracker, "point"), (pose_tracker, "pose")) if t}
+    if not trackers:
+        raise UsageError(
+            "no tracker topic given",
+            path="--point-tracker",
+            show_value=False,
+            expected="--point-tracker TOPIC and/or --pose-tracker TOPIC",
+        )
+    urdf_path, urdf_text = _recording_urdf(bags, output, urdf, robot)
+    chain = Robot(urdf_path, tip_frame, source=bags[0])
+    check_joint_names(bag_joint_names(bags, joint_topic), chain.all_joint_names, bags[0])
+    recording = read_recording(
+        bags,
+        chain.joint_names,
+        joint_topic=joint_topic,
+        trackers=trackers,
+        rules=rules or PairingRules(),
+    )
+    T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
+    sensors, readings, lines = {}, [], []
+    for topic, kind in trackers.items():
+        name = topic.strip("/").replace("/", "_") or "tracker"
+        sensors[name] = (
+            PointTrackerSpec(T_planned_tracker)
+            if kind == "point"
+            else PoseTrackerSpec(T_planned_tracker)
+        )
+        readings += [_tracker_record(name, kind, r) for r in recording.readings[topic]]
+        lines.append(
+            recording.pairing[topic].describe(
+                f"{kind}-tracker ({topic}, frame {recording.frames[topic]!r})"
+            )
+        )
+    if not readings:
+        raise UsageError(
+            "no tracker reading was taken while the robot stood still",
+            file=bags[0],
+            value="; ".join(lines),
+            expected="static poses in the recording, or a larger --max-joint-speed or "
+            "--sync-tolerance, or a shorter --static-window",
+        )
+    if chain.locked_joints:
+        lines.append(
+            "locked off the chain to "
+            f"{tip_frame}: {', '.join(f'{n} = {v:g}' for n, v in chain.locked_joints.items())}"
+        )
+    cs = CalibrationSet(
+        name=output.stem,
+        description=f"Imported from {', '.join(str(b) for b in bags)}. " + "; ".join(lines),
+        robot=RobotSpec(urdf_text, tip_frame, chain.joint_names),
+        grid=(),
+        sensors=sensors,
+        measurements=tuple(readings),
+        base_dir=output.parent,
+    )
+    return cs, lines
+
+
+def _recording_urdf(bags, output: Path, urdf: Path | None, robot: str | None):
+    """The URDF file to load and how the set names it."""
+    if robot is not None and urdf is not None:
+        raise UsageError(
+            "the robot is named twice", path="--robot", value=robot, expected="--robot or --urdf"
+        )
+    if robot is not None:
+        try:
+            return robot_urdf(robot)[0], f"{ROBOT_SCHEME}{robot}"
+        except RobotNotFound as exc:
+            raise UsageError(str(exc), path="--robot", value=robot) from None
+    if urdf is not None:
+        return urdf, os.path.relpath(urdf.resolve(), output.parent.resolve())
+    written = output.with_suffix(".urdf")
+    write_text_atomic(bag_robot_description(bags), written)
+    return written, written.name
+
+
+def _tracker_record(sensor: str, kind: str, reading) -> PointTrackerReading | PoseTrackerReading:
+    joints = tuple(float(q) for q in reading.joints)
+    if kind == "point":
+        return PointTrackerReading(sensor, joints, tuple(float(c) for c in reading.position))
+    covariance = (
+        None
+        if reading.covariance is None
+        else tuple(tuple(float(c) for c in row) for row in reading.covariance)
+    )
+    pose = PoseRecord(
+        tuple(float(c) for c in reading.position),
+        tuple(float(c) for c in reading.orientation_wxyz),
+    )
+    return PoseTrackerReading(sensor, joints, pose, covariance)

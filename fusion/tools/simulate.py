@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import gtsam
 import numpy as np
 
 from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
@@ -128,6 +129,12 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
     simulated = sim.simulate(config, base_dir=output.parent)
     sim.write_simulated_set(simulated, output)
     return simulated.calibration_set
+
+
+def parse_pose(text: str | None, option: str) -> gtsam.Pose3 | None:
+    """``"x,y,z,phi,theta,psi"`` [m, rad, R = Rz(phi) Ry(theta) Rx(psi)] as a pose."""
+    values = _csv_floats(text, 6, option)
+    return None if values is None else pose_from_rpy_zyx(values[:3], values[3:])
 
 
 def _csv_floats(text: str | None, n: int | None, option: str) -> tuple[float, ...] | None:

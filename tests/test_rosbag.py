@@ -1,0 +1,210 @@
+"""ROS recordings in: bags written with the ``rosbags`` writers (ROS 2 sqlite3, ROS 2 MCAP,
+ROS 1) of a simulated UR5 moving between 40 static poses, read by a point tracker whose
+clock runs 20 ms ahead, with readings taken while moving, a gap in the joint states and
+messages in a foreign frame (:mod:`fusion.recordings.synthetic`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fusion.cli import main
+from fusion.estimators.joint import joint_graph
+from fusion.format import read_calibration_set
+from fusion.recordings.pairing import MOVING, NO_JOINTS, UNKNOWN_FRAME, PairingRules
+from fusion.recordings.rosbag import read_recording, ros_covariance_to_tangent
+from fusion.recordings.synthetic import STORAGES, ur5_plan, write_recording
+from fusion.robot import Robot
+from fusion.sensors import build_models
+from fusion.tools.imports import rosbag_set
+from tests.jacobians import numerical_jacobian
+
+pytest.importorskip("cmeel", reason="the UR5 comes from example-robot-data (the robots extra)")
+
+
+@pytest.fixture(scope="module")
+def ur5() -> Robot:
+    from fusion.data import robot_urdf
+
+    return Robot(*robot_urdf("ur5"))
+
+
+@pytest.fixture(scope="module")
+def recorded(ur5, tmp_path_factory):
+    """One run written in each storage, and its plan."""
+    folder = tmp_path_factory.mktemp("bags")
+    plan = ur5_plan(ur5, seed=3, joint_gap=(5.0, 5.6), joint_rate=250.0, tracker_rate=30.0)
+    bags = {
+        storage: write_recording(
+            plan, ur5, folder / ("run.bag" if storage == "ros1" else f"run_{storage}"), storage
+        )
+        for storage in STORAGES
+    }
+    return plan, bags, folder
+
+
+def imported(bag: Path, folder: Path, **options):
+    return rosbag_set(
+        [bag],
+        folder / f"{bag.stem}.json",
+        tip_frame="tool0",
+        joint_topic="/joint_states",
+        point_tracker="/tracker/point",
+        robot="ur5",
+        **options,
+    )
+
+
+def test_every_storage_gives_the_same_set(recorded):
+    plan, bags, folder = recorded
+    sets = {storage: imported(bag, folder)[0] for storage, bag in bags.items()}
+    first = sets["sqlite3"]
+    for cs in sets.values():
+        assert cs.measurements == first.measurements and cs.sensors == first.sensors
+    assert len(first.measurements) > 5 * len(plan.poses)
+
+
+def test_only_the_static_readings_are_kept_with_the_joints_they_were_taken_at(recorded, ur5):
+    """A kept reading was taken (on the true clock) while the robot stood still, and its
+    joints are that pose's to the encoders' noise; every reading whose window lies well
+    inside a dwell (and clear of the joint-state gap) is kept; the drop reasons count what
+    the recording holds."""
+    plan, bags, _ = recorded
+    rules = PairingRules()
+    recording = read_recording(
+        [bags["mcap"]],
+        ur5.joint_names,
+        joint_topic="/joint_states",
+        trackers={"/tracker/point": "point"},
+        rules=rules,
+    )
+    _, dwells = plan.schedule()
+    true_times = np.arange(0.0, dwells[-1][1], 1.0 / plan.tracker_rate)
+    foreign = [
+        k
+        for k in range(len(true_times))
+        if k % plan.other_frame_every == plan.other_frame_every - 1
+    ]
+    margin = rules.static_window / 2 + rules.sync_tolerance + plan.clock_offset + 0.01
+    must, may = set(), set()
+    for k, t in enumerate(true_times):
+        if k in foreign:
+            continue
+        for start, end in dwells:
+            if start <= t <= end:
+                may.add(k)
+                clear = t + margin < plan.joint_gap[0] or t - margin > plan.joint_gap[1]
+                if start + margin <= t <= end - margin and clear:
+                    must.add(k)
+    readings = recording.readings["/tracker/point"]
+    kept = {round((r.stamp - plan.epoch - plan.clock_offset) * plan.tracker_rate) for r in readings}
+    assert len(must) > 200 and must <= kept <= may
+    pairing = recording.pairing["/tracker/point"]
+    assert pairing.dropped[UNKNOWN_FRAME] == len(foreign)
+    assert pairing.dropped[NO_JOINTS] > 0 and pairing.dropped[MOVING] > 0
+    assert len(readings) + sum(pairing.dropped.values()) == len(true_times)
+    for r in readings:
+        k = round((r.stamp - plan.epoch - plan.clock_offset) * plan.tracker_rate)
+        q_true, _ = plan.joints_at(np.array([true_times[k]]))
+        assert np.abs(q_true[0] - r.joints).max() < 1e-5  # the mean over the window
+
+
+def test_the_counts_are_printed_and_written_into_the_set(recorded, tmp_path, capsys):
+    _, bags, _ = recorded
+    out = tmp_path / "set.json"
+    argv = ["import", "rosbag", str(bags["sqlite3"]), "--robot", "ur5", "--tip", "tool0"]
+    assert main([*argv, "--point-tracker", "/tracker/point", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    cs = read_calibration_set(out)
+    for reason in (MOVING, NO_JOINTS, UNKNOWN_FRAME):
+        assert reason in printed and reason in cs.description
+    assert cs.robot.urdf == "robot:ur5" and cs.version == 2
+
+
+def test_calibrating_the_import_recovers_the_truth_over_50_seeds(ur5, tmp_path):
+    """``--unknowns base,target`` on the imported recording (the tracker's noise not
+    stated: estimated): the base error's NEES over 50 recordings is inside the chi-square
+    95 % interval, and each target is inside its 3 sigma."""
+    nees, target_inside = [], 0
+    for seed in range(50):
+        plan = ur5_plan(ur5, seed=100 + seed, joint_rate=100.0, tracker_rate=10.0)
+        bag = write_recording(plan, ur5, tmp_path / f"run{seed}", "sqlite3")
+        cs, _ = imported(bag, tmp_path)
+        estimate = joint_graph(build_models(cs, robot=ur5), unknowns=("base", "target"))
+        error = gtsam.Pose3.Logmap(estimate.T_planned_actual.between(plan.T_planned_actual))
+        nees.append(error @ np.linalg.solve(estimate.covariance, error))
+        target = estimate.unknowns["target:tracker_point"]
+        miss = plan.target - target.value
+        target_inside += bool(np.all(np.abs(miss) <= 3 * target.sigma()))
+    low, high = chi2.ppf([0.025, 0.975], 6 * 50) / 50
+    assert low <= np.mean(nees) <= high, np.mean(nees)
+    assert target_inside >= 48
+
+
+# -- what goes wrong, said in one line -------------------------------------------------------
+
+
+def test_a_missing_topic_lists_the_topics_the_bag_has(recorded, tmp_path, capsys):
+    _, bags, _ = recorded
+    argv = ["import", "rosbag", str(bags["ros1"]), "--robot", "ur5", "--tip", "tool0"]
+    assert main([*argv, "--point-tracker", "/laser/point", "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "/laser/point" in err
+    assert "/joint_states (sensor_msgs/msg/JointState)" in err
+    assert "/tracker/point (geometry_msgs/msg/PointStamped)" in err
+
+
+def test_an_unreadable_bag_is_one_line_naming_it(tmp_path, capsys):
+    bad = tmp_path / "broken.bag"
+    bad.write_bytes(b"not a bag at all")
+    argv = ["import", "rosbag", str(bad), "--robot", "ur5", "--tip", "tool0"]
+    assert main([*argv, "--point-tracker", "/p", "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(bad) in err and "cannot read" in err
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_joints_the_urdf_lacks_give_both_name_lists(recorded, tmp_path, capsys):
+    _, bags, _ = recorded
+    argv = ["import", "rosbag", str(bags["mcap"]), "--robot", "panda", "--tip", "panda_hand_tcp"]
+    assert main([*argv, "--point-tracker", "/tracker/point", "-o", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "shoulder_pan_joint" in err and "panda_joint1" in err
+
+
+def test_the_urdf_can_come_from_the_recording(ur5, tmp_path):
+    plan = ur5_plan(ur5, n_poses=12, seed=9)
+    bag = write_recording(
+        plan, ur5, tmp_path / "described", "mcap", robot_description=ur5.urdf_path.read_text()
+    )
+    out = tmp_path / "from_bag.json"
+    cs, _ = rosbag_set(
+        [bag], out, tip_frame="tool0", joint_topic="/joint_states", point_tracker="/tracker/point"
+    )
+    assert cs.robot.urdf == "from_bag.urdf" and (tmp_path / "from_bag.urdf").is_file()
+    assert cs.urdf_path().read_text() == ur5.urdf_path.read_text()
+
+
+def test_a_ros_pose_covariance_becomes_the_right_perturbation_covariance():
+    """To first order a ROS perturbation (dp, dtheta: p + dp, Exp(dtheta) R) is the right
+    perturbation n = Log(T^-1 T'); the conversion is its Jacobian (finite differences)."""
+    R = gtsam.Rot3.Ypr(0.7, -0.3, 1.1)
+    T = gtsam.Pose3(R, np.array([0.3, -0.2, 1.4]))
+
+    def tangent(d):
+        moved = gtsam.Pose3(gtsam.Rot3.Expmap(d[3:]).compose(R), T.translation() + d[:3])
+        return gtsam.Pose3.Logmap(T.between(moved))
+
+    J = numerical_jacobian(tangent, np.zeros(6))
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    covariance_ros = A @ A.T
+    wxyz = R.toQuaternion()
+    converted = ros_covariance_to_tangent(
+        covariance_ros.ravel(), np.array([wxyz.w(), wxyz.x(), wxyz.y(), wxyz.z()])
+    )
+    np.testing.assert_allclose(converted, J @ covariance_ros @ J.T, atol=1e-8)
