@@ -578,6 +578,63 @@ def import_rosbag(
     typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings")
 
 
+CsvFormat = StrEnum("CsvFormat", {"tracker_joints": "tracker-joints"})
+LengthUnit = StrEnum("LengthUnit", {"m": "m", "mm": "mm"})
+AngleUnit = StrEnum("AngleUnit", {"rad": "rad", "deg": "deg"})
+
+
+@import_app.command("csv")
+def import_csv(
+    table: Annotated[Path, typer.Argument(help="The CSV file (a header row names the columns).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
+    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
+    length_unit: Annotated[
+        LengthUnit, typer.Option(help="Unit of x, y, z, sigmas and prismatic joints.")
+    ],
+    angle_unit: Annotated[AngleUnit, typer.Option(help="Unit of the joints and sigma_rotation.")],
+    format: Annotated[
+        CsvFormat,
+        typer.Option(
+            help="tracker-joints: columns time, one per joint (the URDF's names), x y z, "
+            "optional qw qx qy qz (a pose tracker), optional sigma or sigma_position and "
+            "sigma_rotation."
+        ),
+    ] = CsvFormat.tracker_joints,
+    urdf: Annotated[Path | None, typer.Option(help="The robot's URDF.")] = None,
+    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
+    tracker_frame_pose: Annotated[
+        str | None,
+        typer.Option(
+            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad]; "
+            "default: the planned frame is the tracker's."
+        ),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+) -> None:
+    """A tracker export: one reading per row, with the joints the robot stood at; units as
+    the options state them, never guessed."""
+    from fusion.format import write_calibration_set
+    from fusion.tools.imports import csv_set
+    from fusion.tools.simulate import parse_pose
+
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    cs = csv_set(
+        table,
+        output,
+        tip_frame=tip,
+        length_unit=str(length_unit),
+        angle_unit=str(angle_unit),
+        urdf=urdf,
+        robot=robot,
+        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
+    )
+    write_calibration_set(cs, output)
+    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings ({format})")
+
+
 ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
 
 
@@ -629,7 +686,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # click's usage errors arrive here in non-standalone mode
         if isinstance(exc, _click_exceptions()):
-            print(f"fusion: error: {exc.format_message()}", file=sys.stderr)
+            # one line, always: click lays choices out over several
+            print(f"fusion: error: {' '.join(exc.format_message().split())}", file=sys.stderr)
             return EXIT_BAD_INPUT
         raise
     return code if isinstance(code, int) else 0

@@ -76,6 +76,14 @@ class Robot:
         self._full_turn = (self.upper - self.lower) >= 2 * np.pi - 1e-9
 
     @property
+    def prismatic(self) -> np.ndarray:
+        """Per joint (``joint_names`` order), whether it slides (its value in m, not rad)."""
+        kinds = [self.model.joints[j].shortname() for j in range(1, self.model.njoints)]
+        return self._from_pin(
+            np.array(["Prismatic" in k or k.startswith("JointModelP") for k in kinds])
+        )
+
+    @property
     def dof(self) -> int:
         """Number of joints."""
         return len(self.joint_names)

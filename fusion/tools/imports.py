@@ -45,11 +45,13 @@ from fusion.format.schema import json_path
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.recordings.pairing import PairingRules
 from fusion.recordings.rosbag import (
+    TrackerReading,
     bag_joint_names,
     bag_robot_description,
     check_joint_names,
     read_recording,
 )
+from fusion.recordings.tables import read_tracker_csv
 from fusion.robot import Robot
 
 #: The shipped URDF of the source's example robot (the two-axis positioner).
@@ -294,7 +296,7 @@ def rosbag_set(
     return cs, lines
 
 
-def _recording_urdf(bags, output: Path, urdf: Path | None, robot: str | None):
+def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None):
     """The URDF file to load and how the set names it."""
     if robot is not None and urdf is not None:
         raise UsageError(
@@ -308,21 +310,85 @@ def _recording_urdf(bags, output: Path, urdf: Path | None, robot: str | None):
     if urdf is not None:
         return urdf, os.path.relpath(urdf.resolve(), output.parent.resolve())
     written = output.with_suffix(".urdf")
-    write_text_atomic(bag_robot_description(bags), written)
+    write_text_atomic(bag_robot_description(sources), written)
     return written, written.name
 
 
 def _tracker_record(sensor: str, kind: str, reading) -> PointTrackerReading | PoseTrackerReading:
     joints = tuple(float(q) for q in reading.joints)
-    if kind == "point":
-        return PointTrackerReading(sensor, joints, tuple(float(c) for c in reading.position))
     covariance = (
         None
         if reading.covariance is None
         else tuple(tuple(float(c) for c in row) for row in reading.covariance)
     )
+    if kind == "point":
+        position = tuple(float(c) for c in reading.position)
+        return PointTrackerReading(sensor, joints, position, covariance)
     pose = PoseRecord(
         tuple(float(c) for c in reading.position),
         tuple(float(c) for c in reading.orientation_wxyz),
     )
     return PoseTrackerReading(sensor, joints, pose, covariance)
+
+
+# -- tracker exports (CSV) -------------------------------------------------------------------
+
+
+def csv_set(
+    table: Path,
+    output: Path,
+    *,
+    tip_frame: str,
+    length_unit: str,
+    angle_unit: str,
+    urdf: Path | None = None,
+    robot: str | None = None,
+    tracker_frame_pose: gtsam.Pose3 | None = None,
+) -> CalibrationSet:
+    """A calibration set (version 2) from a tracker export (:mod:`fusion.recordings.tables`):
+    one tracker, ``tracker``, whose frame is the planned one unless ``tracker_frame_pose``
+    places it.
+
+    Raises:
+        UsageError: no robot named, or named twice.
+        SetFormatError: the file does not have the columns or numbers it should.
+    """
+    if robot is None and urdf is None:
+        raise UsageError(
+            "no robot given", path="--urdf", show_value=False, expected="--urdf or --robot"
+        )
+    urdf_path, urdf_text = _recording_urdf([table], output, urdf, robot)
+    chain = Robot(urdf_path, tip_frame, source=table)
+    kind, rows = read_tracker_csv(
+        table, chain.joint_names, chain.prismatic, length_unit=length_unit, angle_unit=angle_unit
+    )
+    T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
+    spec = (
+        PointTrackerSpec(T_planned_tracker)
+        if kind == "point"
+        else PoseTrackerSpec(T_planned_tracker)
+    )
+    readings = tuple(
+        _tracker_record(
+            "tracker",
+            kind,
+            TrackerReading(
+                row["time"] or 0.0,
+                row["joints"],
+                row["position"],
+                row["orientation_wxyz"],
+                row["covariance"],
+            ),
+        )
+        for row in rows
+    )
+    return CalibrationSet(
+        name=output.stem,
+        description=f"Imported from {table} ({len(rows)} {kind}-tracker rows, lengths in "
+        f"{length_unit}, angles in {angle_unit}).",
+        robot=RobotSpec(urdf_text, tip_frame, chain.joint_names),
+        grid=(),
+        sensors={"tracker": spec},
+        measurements=readings,
+        base_dir=output.parent,
+    )
