@@ -181,3 +181,31 @@ def test_real_robot_tracker_presets_calibrate_base_and_reflector(name):
     miss = np.asarray(config.point_tracker.target) - reflector.value
     assert miss @ np.linalg.solve(reflector.covariance, miss) < 16.3  # chi2(3), 0.999
     assert np.linalg.norm(miss) < 1e-3
+
+
+@pytest.mark.parametrize("robot", ["ur5", "panda"])
+def test_the_default_camera_is_placed_to_see_any_robots_grid(robot, tmp_path):
+    """``fusion simulate --urdf ur5_robot.urdf --tip-frame tool0`` used to write nothing
+    ("pixel outside the image": the default camera is placed for the Zebra ZERO). Now the
+    camera moves above the grid: every pixel is inside the image, the set validates, and
+    the fused estimate is within 3 sigma of the truth."""
+    from fusion.cli import main
+    from fusion.data import robot_urdf
+    from fusion.format import read_calibration_set
+
+    urdf, tip = robot_urdf(robot)
+    out = tmp_path / f"{robot}.json"
+    assert main(["simulate", "--urdf", str(urdf), "--tip-frame", tip, "-o", str(out)]) == 0
+    assert main(["validate", str(out)]) == 0
+    cs = read_calibration_set(out)
+    camera = cs.sensors["camera"]
+    width, height = camera.image_size
+    pixels = np.array([r.pixel for r in cs.measurements if r.sensor == "camera"])
+    assert len(pixels) == len(cs.grid) and (pixels > 0).all()
+    assert (pixels[:, 0] < width).all() and (pixels[:, 1] < height).all()
+    from fusion.estimators.graph import graph
+    from fusion.sensors import build_models
+
+    estimate = graph(build_models(cs))
+    error = gtsam.Pose3.Logmap(estimate.T_planned_actual.between(cs.truth.pose3()))
+    assert error @ np.linalg.solve(estimate.covariance, error) < 22.5

@@ -301,6 +301,11 @@ def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> Simulat
     robot = Robot(urdf_path, config.tip_frame, config.joint_names)
     T_planned_actual = _true_pose(config, rng)
     grid, T_planned_targets = _grid(config, T_planned_actual, rng) if config.grid else ([], [])
+    if config.camera is not None:
+        p_actual = [T_planned_actual.transformTo(T.translation()) for T in T_planned_targets]
+        config = replace(
+            config, camera=camera_seeing(config.camera, p_actual, [g.id for g in grid])
+        )
     readings, images, joints_true, outliers = _readings(
         config, robot, T_planned_actual, grid, T_planned_targets, rng
     )
@@ -318,6 +323,68 @@ def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> Simulat
         base_dir=base_dir,
     )
     return SimulatedSet(cs, images, joints_true, tuple(outliers))
+
+
+#: A placed camera keeps this share of the image around the grid as margin on each side.
+CAMERA_MARGIN = 0.15
+
+
+def camera_seeing(spec: CameraSpec, p_actual: list[np.ndarray], ids: list[str]) -> CameraSpec:
+    """The camera as given when it sees every grid point (in front of it, inside the image
+    with a margin); else the same camera moved above the grid's centre, looking down from
+    the height at which the grid fills the image less the margins, its area reference
+    taken at that depth. A robot whose grid the default camera misses (any arm but the
+    Zebra ZERO's) gets a camera that sees it.
+
+    Raises:
+        UsageError: the points cannot all be seen from above (naming them and where to
+            move them).
+    """
+    if not p_actual or _unseen(spec, p_actual, ids) == []:
+        return spec
+    points = np.array(p_actual)
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    R = spec.T_actual_camera.pose3().rotation()
+    if R.matrix()[2, 2] > -0.99:  # not looking down: look down, image x along base y
+        R = gtsam.Rot3.Rz(np.pi / 2).compose(gtsam.Rot3.Rx(np.pi))
+    # in the camera's image plane, the half-extent the grid needs, per image axis
+    offsets = (points - centre) @ R.matrix()
+    half_u = np.abs(offsets[:, 0]).max() / (spec.cx / spec.fx * (1 - 2 * CAMERA_MARGIN))
+    half_v = np.abs(offsets[:, 1]).max() / (spec.cy / spec.fy * (1 - 2 * CAMERA_MARGIN))
+    depth = max(half_u, half_v, 0.3) + float(np.abs(offsets[:, 2]).max())
+    position = centre - depth * R.matrix()[:, 2]
+    placed = replace(
+        spec,
+        T_actual_camera=PoseRecord.from_pose3(gtsam.Pose3(R, position)),
+        depth_ref=float(depth),
+    )
+    unseen = _unseen(placed, p_actual, ids)
+    if unseen:
+        raise UsageError(
+            "the camera cannot see every grid point",
+            path="grid",
+            value=unseen[:10],
+            expected=f"grid points under the camera at {np.round(position, 3).tolist()} m "
+            "(actual frame): move them closer to the grid's centre or drop the camera",
+        )
+    return placed
+
+
+def _unseen(spec: CameraSpec, p_actual: list[np.ndarray], ids: list[str]) -> list[str]:
+    """The grid points outside the image (or behind the camera), with a margin."""
+    camera = Camera.from_spec(spec)
+    width, height = spec.image_size
+    unseen = []
+    for point_id, p in zip(ids, p_actual, strict=True):
+        p_camera = camera.T_actual_camera.transformTo(p)
+        if p_camera[2] <= 0:
+            unseen.append(point_id)
+            continue
+        u, v = camera.project(p_camera)[0]
+        margin_u, margin_v = 0.05 * width, 0.05 * height
+        if not (margin_u <= u <= width - margin_u and margin_v <= v <= height - margin_v):
+            unseen.append(point_id)
+    return unseen
 
 
 def _point_tracker_readings(config, robot: Robot, T_planned_actual, rng) -> list[Reading]:

@@ -94,9 +94,7 @@ def _changed(
         "noise_scale": options.noise_scale,
         "outliers": sim.Outliers(options.outliers) if options.outliers is not None else None,
     }
-    if urdf is not None and urdf != config.urdf:
-        changes["q_home"] = None  # the Zebra ZERO's home pose means nothing to another arm
-        changes["joint_names"] = None
+
     pose_values = _csv_floats(options.misplacement, 6, "--misplacement")
     if pose_values is not None:
         changes["T_planned_actual"] = PoseRecord.from_pose3(
@@ -104,7 +102,11 @@ def _changed(
         )
     elif options.preset is None:
         changes["T_planned_actual"] = None
-    return replace(config, **{k: v for k, v in changes.items() if v is not None})
+    other_arm = urdf is not None and urdf != config.urdf
+    config = replace(config, **{k: v for k, v in changes.items() if v is not None})
+    if other_arm:  # the preset's home pose and joint order mean nothing to another arm
+        config = replace(config, q_home=None, joint_names=None)
+    return config
 
 
 def _robot_tip(name: str) -> str:
