@@ -170,18 +170,60 @@ def stream(
         Path | None,
         typer.Option("-o", "--output", help="Calibration result written at end of input."),
     ] = None,
+    bag: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Replay a ROS recording instead of stdin (ROS 1 .bag files, or a ROS 2 bag "
+            "folder): its tracker readings paired as by 'fusion import rosbag'."
+        ),
+    ] = None,
+    joint_topic: Annotated[
+        str, typer.Option(help="With --bag: the JointState topic.")
+    ] = "/joint_states",
+    point_tracker: Annotated[
+        str | None, typer.Option(help="With --bag: a PointStamped tracker topic.")
+    ] = None,
+    pose_tracker: Annotated[
+        str | None, typer.Option(help="With --bag: a PoseStamped tracker topic.")
+    ] = None,
+    static_window: Annotated[
+        float, typer.Option(min=0.0, help="With --bag: still-standing window [s].")
+    ] = 0.5,
+    max_joint_speed: Annotated[
+        float, typer.Option(min=0.0, help="With --bag: fastest 'still' joint speed [rad/s].")
+    ] = 0.01,
+    sync_tolerance: Annotated[
+        float, typer.Option(min=0.0, help="With --bag: largest stamp gap to a joint state [s].")
+    ] = 0.05,
 ) -> None:
-    """Online EKF: read measurement JSON lines from stdin, write one estimate line each.
+    """Online EKF: read measurement JSON lines from stdin (or a recording, --bag), write
+    one estimate line each.
 
     Each input line is a measurement object of the calibration-set format, optionally
     with a time stamp "t" [s]. Each output line (flushed at once) has the line number,
     status (buffered, initialised, fused, rejected), NIS, and the estimate: position [m],
     rpy_zyx [rad] and the covariance diagonal over [omega, v]. A bad line gives one error
     line on stderr and changes nothing. At end of input the result is written to -o.
+    With --bag, the recording's tracker readings (taken where the robot stood still) are
+    the lines, in stamp order, for the set's tracker of each topic's kind.
     """
-    from fusion.tools.stream import stream_set
+    from fusion.recordings.pairing import PairingRules
+    from fusion.tools.stream import BagSource, stream_set
 
-    stream_set(set_path, sys.stdin, sys.stdout, sys.stderr, state=state, gate=gate, output=output)
+    source = None
+    if bag:
+        rules = PairingRules(static_window, max_joint_speed, sync_tolerance)
+        source = BagSource(tuple(bag), joint_topic, point_tracker, pose_tracker, rules)
+    stream_set(
+        set_path,
+        None if source else sys.stdin,
+        sys.stdout,
+        sys.stderr,
+        state=state,
+        gate=gate,
+        output=output,
+        bag=source,
+    )
 
 
 @app.command()

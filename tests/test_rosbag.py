@@ -5,6 +5,8 @@ messages in a foreign frame (:mod:`fusion.recordings.synthetic`)."""
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -14,7 +16,7 @@ from scipy.stats import chi2
 
 from fusion.cli import main
 from fusion.estimators.joint import joint_graph
-from fusion.format import read_calibration_set
+from fusion.format import read_calibration_result, read_calibration_set, write_calibration_set
 from fusion.recordings.pairing import MOVING, NO_JOINTS, UNKNOWN_FRAME, PairingRules
 from fusion.recordings.rosbag import read_recording, ros_covariance_to_tangent
 from fusion.recordings.synthetic import STORAGES, ur5_plan, write_recording
@@ -208,3 +210,30 @@ def test_a_ros_pose_covariance_becomes_the_right_perturbation_covariance():
         covariance_ros.ravel(), np.array([wxyz.w(), wxyz.x(), wxyz.y(), wxyz.z()])
     )
     np.testing.assert_allclose(converted, J @ covariance_ros @ J.T, atol=1e-8)
+
+
+def test_streaming_a_recording_ends_at_the_batch_ekf_on_its_import(recorded, tmp_path, capsys):
+    """``fusion stream --set SET --bag BAG``: the online EKF fed the recording's paired
+    readings ends where the batch EKF on the imported set does (the tracker's noise and
+    reflector stated in the set, as the EKF needs)."""
+    from fusion.estimators.ekf import ekf
+
+    plan, bags, _ = recorded
+    cs, _ = imported(bags["ros1"], tmp_path)
+    stated = replace(
+        cs.sensors["tracker_point"], sigma=plan.tracker_noise, target=tuple(plan.target)
+    )
+    cs = replace(cs, sensors={"tracker_point": stated})
+    set_path = tmp_path / "site.json"
+    write_calibration_set(cs, set_path)
+    result = tmp_path / "online.json"
+    argv = ["stream", "--set", str(set_path), "--bag", str(bags["ros1"])]
+    assert main([*argv, "--point-tracker", "/tracker/point", "-o", str(result)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(lines) == len(cs.measurements)
+    batch = ekf(build_models(read_calibration_set(set_path)))
+    online = read_calibration_result(result)
+    T = online.T_planned_actual.pose3()
+    assert gtsam.Pose3.Logmap(T.between(batch.T_planned_actual)) == pytest.approx(
+        np.zeros(6), abs=1e-9
+    )

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.errors import FusionError, UsageError
+from fusion.format.records import PointTrackerReading, PoseRecord, PoseTrackerReading
 from fusion.recordings.pairing import (
     UNKNOWN_FRAME,
     JointTrack,
@@ -59,6 +60,20 @@ class TrackerReading:
     position: np.ndarray
     orientation_wxyz: np.ndarray | None = None
     covariance: np.ndarray | None = None
+
+    def to_record(self, sensor: str, kind: str) -> PointTrackerReading | PoseTrackerReading:
+        """The reading as a set's reading of ``sensor`` (``kind`` ``point`` or ``pose``)."""
+        joints = tuple(float(q) for q in self.joints)
+        covariance = (
+            None
+            if self.covariance is None
+            else tuple(tuple(float(c) for c in row) for row in self.covariance)
+        )
+        position = tuple(float(c) for c in self.position)
+        if kind == "point":
+            return PointTrackerReading(sensor, joints, position, covariance)
+        pose = PoseRecord(position, tuple(float(c) for c in self.orientation_wxyz))
+        return PoseTrackerReading(sensor, joints, pose, covariance)
 
 
 @dataclass

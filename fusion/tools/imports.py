@@ -34,7 +34,6 @@ from fusion.errors import FusionError, SetFormatError, UsageError
 from fusion.files import write_text_atomic
 from fusion.format.records import (
     CalibrationSet,
-    PointTrackerReading,
     PointTrackerSpec,
     PoseRecord,
     PoseTrackerReading,
@@ -265,7 +264,7 @@ def rosbag_set(
             if kind == "point"
             else PoseTrackerSpec(T_planned_tracker)
         )
-        readings += [_tracker_record(name, kind, r) for r in recording.readings[topic]]
+        readings += [r.to_record(name, kind) for r in recording.readings[topic]]
         lines.append(
             recording.pairing[topic].describe(
                 f"{kind}-tracker ({topic}, frame {recording.frames[topic]!r})"
@@ -314,23 +313,6 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
     return written, written.name
 
 
-def _tracker_record(sensor: str, kind: str, reading) -> PointTrackerReading | PoseTrackerReading:
-    joints = tuple(float(q) for q in reading.joints)
-    covariance = (
-        None
-        if reading.covariance is None
-        else tuple(tuple(float(c) for c in row) for row in reading.covariance)
-    )
-    if kind == "point":
-        position = tuple(float(c) for c in reading.position)
-        return PointTrackerReading(sensor, joints, position, covariance)
-    pose = PoseRecord(
-        tuple(float(c) for c in reading.position),
-        tuple(float(c) for c in reading.orientation_wxyz),
-    )
-    return PoseTrackerReading(sensor, joints, pose, covariance)
-
-
 # -- tracker exports (CSV) -------------------------------------------------------------------
 
 
@@ -369,17 +351,13 @@ def csv_set(
         else PoseTrackerSpec(T_planned_tracker)
     )
     readings = tuple(
-        _tracker_record(
-            "tracker",
-            kind,
-            TrackerReading(
-                row["time"] or 0.0,
-                row["joints"],
-                row["position"],
-                row["orientation_wxyz"],
-                row["covariance"],
-            ),
-        )
+        TrackerReading(
+            row["time"] or 0.0,
+            row["joints"],
+            row["position"],
+            row["orientation_wxyz"],
+            row["covariance"],
+        ).to_record("tracker", kind)
         for row in rows
     )
     return CalibrationSet(

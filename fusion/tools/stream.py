@@ -16,30 +16,42 @@ leaves the filter as it was; the stream goes on.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
+from fusion.errors import UsageError
 from fusion.estimators.base import Estimate
 from fusion.estimators.online import LineResult, OnlineCalibrator
 from fusion.format import read_calibration_set, write_calibration_result
+from fusion.format.calibration_set import reading_to_dict
+from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
+from fusion.recordings.pairing import PairingRules
+from fusion.recordings.rosbag import read_recording
+from fusion.sensors import load_robot
 
 
 def stream_set(
     set_path: Path,
-    lines: IO[str],
+    lines: IO[str] | None,
     out: IO[str],
     err: IO[str],
     *,
     state: Path | None = None,
     gate: float = 0.999,
     output: Path | None = None,
+    bag: BagSource | None = None,
 ) -> Estimate:
     """``fusion stream``: the set's calibrator (resumed from ``state`` when that exists)
-    fed every line; the result written to ``output`` at end of input."""
+    fed every line (of ``lines``, or the readings of a recording, :func:`bag_lines`); the
+    result written to ``output`` at end of input."""
     cs = read_calibration_set(set_path)
+    if bag is not None:
+        lines = bag_lines(cs, bag)
     if state is not None and state.exists():
         calibrator = OnlineCalibrator.load(state, cs)
     else:
@@ -48,6 +60,70 @@ def stream_set(
     if output is not None:
         write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
     return estimate
+
+
+@dataclass(frozen=True)
+class BagSource:
+    """A recording to replay: the bag(s), the topics and the pairing rules of
+    ``fusion import rosbag`` (:mod:`fusion.recordings`)."""
+
+    paths: tuple[Path, ...]
+    joint_topic: str = "/joint_states"
+    point_tracker: str | None = None
+    pose_tracker: str | None = None
+    rules: PairingRules = field(default_factory=PairingRules)
+
+
+def bag_lines(cs: CalibrationSet, bag: BagSource) -> Iterator[str]:
+    """The recording's paired tracker readings as stream lines, in stamp order, each for
+    the set's tracker of its kind (the one of that type, or the one named as ``fusion
+    import rosbag`` names the topic), stamped ``t`` with its header stamp [s].
+
+    Raises:
+        UsageError: no tracker topic, or no sensor of the set to give a topic's readings to.
+        BagError: the recording cannot be read or lacks what is asked.
+    """
+    trackers = {t: k for t, k in ((bag.point_tracker, "point"), (bag.pose_tracker, "pose")) if t}
+    if not trackers:
+        raise UsageError(
+            "no tracker topic given",
+            path="--point-tracker",
+            show_value=False,
+            expected="--point-tracker TOPIC and/or --pose-tracker TOPIC with --bag",
+        )
+    sensors = {topic: _sensor_for(cs, kind, topic) for topic, kind in trackers.items()}
+    recording = read_recording(
+        list(bag.paths),
+        load_robot(cs).joint_names,
+        joint_topic=bag.joint_topic,
+        trackers=trackers,
+        rules=bag.rules,
+    )
+    stamped = [
+        (reading.stamp, topic, reading)
+        for topic, readings in recording.readings.items()
+        for reading in readings
+    ]
+    for stamp, topic, reading in sorted(stamped, key=lambda item: item[0]):
+        record = reading.to_record(sensors[topic], trackers[topic])
+        yield json.dumps(reading_to_dict(record) | {"t": stamp}) + "\n"
+
+
+def _sensor_for(cs: CalibrationSet, kind: str, topic: str) -> str:
+    sensor_type = f"{kind}-tracker"
+    names = cs.sensors_of_type(sensor_type)
+    if len(names) == 1:
+        return names[0]
+    named = topic.strip("/").replace("/", "_")
+    if named in names:
+        return named
+    raise UsageError(
+        f"no {sensor_type} of the set takes the readings of {topic}",
+        file=cs.source,
+        path="sensors",
+        value=names,
+        expected=f"one {sensor_type}, or one named {named!r}",
+    )
 
 
 def run_stream(
