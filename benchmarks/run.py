@@ -330,6 +330,7 @@ def main() -> None:
         rows(),
         estimator_rows(),
         positioner_rows(),
+        recording_rows(),
         replan_rows(),
         velocity_rows(),
         online_rows(),
@@ -352,3 +353,39 @@ def _fmt(seconds: float) -> str:
 
 if __name__ == "__main__":
     main()
+
+
+def recording_rows():
+    """Importing a ROS recording of 10^5 joint states (a UR5 run, sqlite3 and MCAP)."""
+    import tempfile
+
+    try:
+        from fusion.data import robot_urdf
+
+        urdf, tip = robot_urdf("ur5")
+    except LookupError:
+        return []
+    from fusion.recordings.synthetic import ur5_plan, write_recording
+    from fusion.tools.imports import rosbag_set
+
+    robot = Robot(urdf, tip)
+    plan = ur5_plan(robot, dwell=3.5, joint_rate=500.0, tracker_rate=20.0)
+    n_joint_states = int(plan.schedule()[1][-1][1] * plan.joint_rate)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for storage in ("sqlite3", "mcap"):
+            bag = write_recording(plan, robot, Path(folder) / storage, storage)
+
+            def run(bag=bag):
+                return rosbag_set(
+                    [bag],
+                    Path(folder) / "set.json",
+                    tip_frame=tip,
+                    joint_topic="/joint_states",
+                    point_tracker="/tracker/point",
+                    robot="ur5",
+                )
+
+            label = f"import rosbag {storage}, {n_joint_states // 1000}k joint states"
+            rows.append((label, _median(run, 3), None))
+    return rows
