@@ -15,7 +15,7 @@ from typing import Annotated
 import typer
 
 from fusion.data import ROBOTS
-from fusion.errors import FusionError, OutputError
+from fusion.errors import FusionError, OutputError, UsageError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.replan import Method
@@ -515,6 +515,7 @@ def import_industrial_calibration(
     urdf: Annotated[
         str, typer.Option(help="The robot's URDF (next to -o, or in models/).")
     ] = "two_axis_positioner.urdf",
+    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
     tip_frame: Annotated[str, typer.Option(help="The frame the target is mounted on.")] = "tool0",
     joints: Annotated[
         str, typer.Option(help="Comma-separated joint names, in target_joints order.")
@@ -534,7 +535,7 @@ def import_industrial_calibration(
     cs = industrial_calibration_set(
         measurements,
         guesses,
-        urdf=urdf,
+        urdf=f"robot:{robot}" if robot else urdf,
         tip_frame=tip_frame,
         joint_names=tuple(j.strip() for j in joints.split(",") if j.strip()),
         name=output.stem,
@@ -683,20 +684,26 @@ ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
 @app.command()
 def export(
     result: Annotated[Path, typer.Argument(help="A calibration result (JSON, version 2).")],
-    urdf: Annotated[Path, typer.Option(help="The robot's URDF the result was computed with.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="The file to write.")],
+    urdf: Annotated[
+        Path | None,
+        typer.Option(help="The robot's URDF to rewrite (default: the one the result names)."),
+    ] = None,
+    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
     format: Annotated[
         ExportFormat,
         typer.Option(
-            help="urdf: the URDF with the base, joint corrections and targets folded in; "
-            "tf-yaml: the base and targets as static transforms."
+            help="urdf: the URDF with the base, joint corrections, targets and sensor poses "
+            "folded in; tf-yaml: the base, targets and sensors as static transforms."
         ),
     ] = ExportFormat.urdf,
     force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
 ) -> None:
     """Write a calibration back into the robot's description: the base error as a new
     root 'planned', encoder offsets and origin corrections into the joints' <origin>,
-    each tracker's target as a fixed frame on the tip."""
+    each tracker's target as a fixed frame on the tip, each estimated sensor pose as a
+    fixed frame."""
+    from fusion.data import RobotNotFound, robot_urdf
     from fusion.format import read_calibration_result
     from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
 
@@ -705,6 +712,20 @@ def export(
             "output exists", path="-o", value=str(output), expected="a new file, or --force"
         )
     calibration = read_calibration_result(result)
+    if robot is not None:
+        try:
+            urdf = robot_urdf(robot)[0]
+        except RobotNotFound as exc:
+            raise UsageError(str(exc), path="--robot", value=robot) from None
+    if urdf is None:
+        if calibration.robot is None:
+            raise UsageError(
+                "the result names no robot (format version 1)",
+                path="--urdf",
+                show_value=False,
+                expected="--urdf IN.urdf or --robot NAME",
+            )
+        urdf = calibration.urdf_path()
     if format.value == "urdf":
         text = export_urdf(calibration, urdf)
     else:
