@@ -578,6 +578,29 @@ def import_rosbag(
             "R = Rz(phi) Ry(theta) Rx(psi)]; default: the planned frame is the tracker's."
         ),
     ] = None,
+    laser: Annotated[
+        str | None,
+        typer.Option(
+            help="geometry_msgs/msg/PointStamped topic of a laser tracker on base reflectors "
+            "(needs --reflectors and --laser-sigma)."
+        ),
+    ] = None,
+    reflectors: Annotated[
+        Path | None,
+        typer.Option(
+            help="YAML: reflector name -> [x, y, z] [m] on the robot's base (actual frame)."
+        ),
+    ] = None,
+    laser_sigma: Annotated[
+        float | None, typer.Option(min=0.0, help="The laser's 1-sigma per axis [m].")
+    ] = None,
+    laser_pose: Annotated[
+        str | None,
+        typer.Option(
+            help="The laser's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad] "
+            "(needed with a tracker; without one the planned frame is the laser's)."
+        ),
+    ] = None,
     static_window: Annotated[
         float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
     ] = 0.5,
@@ -596,12 +619,28 @@ def import_rosbag(
     many were dropped for each reason."""
     from fusion.format import write_calibration_set
     from fusion.recordings.pairing import PairingRules
-    from fusion.tools.imports import rosbag_set
+    from fusion.tools.imports import LaserImport, read_reflectors, rosbag_set
     from fusion.tools.simulate import parse_pose
 
     if output.exists() and not force:
         raise OutputError(
             "output exists", path="-o", value=str(output), expected="a new file, or --force"
+        )
+    laser_import = None
+    if laser is not None:
+        if reflectors is None or not laser_sigma:
+            raise UsageError(
+                "a laser needs its reflectors and its sigma",
+                path="--reflectors" if reflectors is None else "--laser-sigma",
+                show_value=False,
+                expected="--reflectors FILE and --laser-sigma M (> 0) with --laser",
+            )
+        laser_import = LaserImport(
+            laser,
+            read_reflectors(reflectors),
+            laser_sigma,
+            parse_pose(laser_pose, "--laser-pose"),
+            reflectors,
         )
     cs, lines = rosbag_set(
         bags,
@@ -614,6 +653,7 @@ def import_rosbag(
         robot=robot,
         tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
         rules=PairingRules(static_window, max_joint_speed, sync_tolerance),
+        laser=laser_import,
     )
     write_calibration_set(cs, output)
     for line in lines:

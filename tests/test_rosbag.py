@@ -237,3 +237,50 @@ def test_streaming_a_recording_ends_at_the_batch_ekf_on_its_import(recorded, tmp
     assert gtsam.Pose3.Logmap(T.between(batch.T_planned_actual)) == pytest.approx(
         np.zeros(6), abs=1e-9
     )
+
+
+# -- a laser tracker on base reflectors ------------------------------------------------------
+
+
+def test_laser_points_are_matched_to_their_reflectors_and_fix_the_base(ur5, tmp_path):
+    """The laser publishes bare points; the import finds which reflector each is by the
+    reflectors' distances, and the set's laser readings then name the right ones: with
+    the tracker, base and target come back within 3 sigma."""
+    from fusion.recordings.synthetic import LaserPlan
+
+    plan = ur5_plan(ur5, n_poses=20, seed=11)
+    T_planned_laser = gtsam.Pose3(gtsam.Rot3.Rz(2.5), np.array([-1.0, 1.5, 0.3]))
+    laser = LaserPlan(T_planned_laser)
+    bag = write_recording(plan, ur5, tmp_path / "laser_run", "sqlite3", laser=laser)
+    reflectors = tmp_path / "reflectors.yaml"
+    reflectors.write_text(
+        "\n".join(f"r{i}: [{x}, {y}, {z}]" for i, (x, y, z) in enumerate(laser.reflectors)) + "\n"
+    )
+    out = tmp_path / "laser.json"
+    pose = ",".join(repr(float(c)) for c in [*T_planned_laser.translation(), 2.5, 0.0, 0.0])
+    argv = ["import", "rosbag", str(bag), "--robot", "ur5", "--tip", "tool0", "-o", str(out)]
+    argv += ["--point-tracker", "/tracker/point", "--laser", "/laser/point"]
+    argv += ["--reflectors", str(reflectors), "--laser-sigma", "5e-5", "--laser-pose", pose]
+    assert main(argv) == 0
+    cs = read_calibration_set(out)
+    lasers = [r for r in cs.measurements if r.sensor == "laser_point"]
+    assert len(lasers) > 50
+    for reading in lasers:  # the reflector the laser really saw, seen where it is
+        seen = T_planned_laser.transformTo(plan.T_planned_actual.transformFrom(reading.reflector))
+        assert np.linalg.norm(seen - reading.position) < 5e-4
+    estimate = joint_graph(build_models(cs, robot=ur5), unknowns=("base", "target"))
+    error = gtsam.Pose3.Logmap(estimate.T_planned_actual.between(plan.T_planned_actual))
+    assert error @ np.linalg.solve(estimate.covariance, error) < 22.5
+
+
+def test_a_symmetric_reflector_layout_is_refused():
+    from fusion.errors import UsageError
+    from fusion.recordings.reflectors import identify
+
+    square = {
+        f"r{i}": np.array(p)
+        for i, p in enumerate([[0, 0, 0], [0.2, 0, 0], [0.2, 0.2, 0], [0, 0.2, 0]])
+    }
+    points = np.array(list(square.values())) + np.array([1.0, 2.0, 0.5])
+    with pytest.raises(UsageError, match="symmetric"):
+        identify(points, square)

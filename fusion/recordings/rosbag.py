@@ -82,6 +82,7 @@ class Recording:
     paired readings, and the pairing statistics."""
 
     readings: dict[str, list[TrackerReading]] = field(default_factory=dict)
+    laser_points: dict[str, np.ndarray] = field(default_factory=dict)  # (n, 3), its frame
     kinds: dict[str, str] = field(default_factory=dict)
     frames: dict[str, str] = field(default_factory=dict)
     pairing: dict[str, Pairing] = field(default_factory=dict)
@@ -127,9 +128,12 @@ def read_recording(
     joint_topic: str,
     trackers: dict[str, str],
     rules: PairingRules,
+    laser: str | None = None,
 ) -> Recording:
     """Read the joint track and the tracker topics (``{topic: "point" | "pose"}``) and pair
-    them; ``joint_names`` are the robot's chain joints.
+    them; ``joint_names`` are the robot's chain joints. A ``laser`` topic (points of base
+    reflectors, PointStamped) needs no pairing: the base does not move; its points in its
+    frame are kept (others dropped as "unknown frame").
 
     Raises:
         BagError: the bag cannot be read, lacks a topic (the message lists those it has and
@@ -139,10 +143,19 @@ def read_recording(
         available = topics_of(reader)
         wanted = {joint_topic: (JOINT_STATE,)}
         wanted |= {t: (POINT,) if kind == "point" else POSES for t, kind in trackers.items()}
+        wanted |= {laser: (POINT,)} if laser else {}
         _check_topics(paths[0], available, wanted)
         recording = Recording(kinds=dict(trackers))
         raw_joints = _read_joint_states(reader, joint_topic)
         stamped = {topic: _read_tracker(reader, topic) for topic in trackers}
+        if laser:
+            frame, messages = _read_tracker(reader, laser)
+            in_frame = [m for m in messages if m[1] == frame]
+            recording.laser_points[laser] = np.array([m[2] for m in in_frame]).reshape(-1, 3)
+            recording.frames[laser] = frame
+            pairing = Pairing(kept=list(range(len(in_frame))))
+            pairing.dropped[UNKNOWN_FRAME] += len(messages) - len(in_frame)
+            recording.pairing[laser] = pairing
     track = _joint_track(raw_joints, joint_names, paths[0], joint_topic)
     for topic, (frame, messages) in stamped.items():
         pairing = Pairing()

@@ -74,6 +74,22 @@ class RecordingPlan:
         return q, v
 
 
+@dataclass(frozen=True)
+class LaserPlan:
+    """A laser tracker at ``T_planned_laser`` measuring base ``reflectors`` [m, actual
+    frame] in turn at ``rate`` [Hz], with noise ``sigma`` [m]."""
+
+    T_planned_laser: gtsam.Pose3
+    reflectors: tuple[tuple[float, float, float], ...] = (
+        (0.12, 0.12, 0.02),
+        (0.12, -0.12, 0.02),
+        (-0.12, 0.12, 0.06),
+        (-0.12, -0.16, 0.10),
+    )
+    rate: float = 5.0
+    sigma: float = 5e-5
+
+
 def ur5_plan(robot: Robot, n_poses: int = 40, seed: int = 0, **options) -> RecordingPlan:
     """A UR5 run: poses drawn around a home configuration; the truth drawn from ``seed``."""
     rng = np.random.default_rng(seed)
@@ -96,9 +112,11 @@ def write_recording(
     storage: str,
     *,
     robot_description: str | None = None,
+    laser: LaserPlan | None = None,
 ) -> Path:
     """The run as a bag at ``path`` (a folder for ROS 2, a ``.bag`` file for ROS 1), with
-    the URDF text on ``/robot_description`` when given."""
+    the URDF text on ``/robot_description`` when given, and a laser tracker on base
+    reflectors on ``/laser/point`` when ``laser`` is given."""
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = storage == "ros1"
@@ -132,6 +150,14 @@ def write_recording(
         )
         stamp = plan.epoch + t + plan.clock_offset  # the tracker's clock runs ahead
         messages.append((stamp, "/tracker/point", _point(typestore, stamp, frame, p, ros1)))
+    if laser is not None:
+        times = np.arange(0.0, end, 1.0 / laser.rate)
+        for k, t in enumerate(times):
+            reflector = np.asarray(laser.reflectors[k % len(laser.reflectors)])
+            seen = laser.T_planned_laser.transformTo(plan.T_planned_actual.transformFrom(reflector))
+            seen = seen + laser.sigma * rng.normal(size=3)
+            stamp = plan.epoch + t
+            messages.append((stamp, "/laser/point", _point(typestore, stamp, "laser", seen, ros1)))
     if robot_description is not None:
         String = typestore.types["std_msgs/msg/String"]
         message = ("std_msgs/msg/String", String(data=robot_description))

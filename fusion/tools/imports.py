@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,8 @@ from fusion.errors import FusionError, SetFormatError, UsageError
 from fusion.files import write_text_atomic
 from fusion.format.records import (
     CalibrationSet,
+    LaserReading,
+    LaserSpec,
     PointTrackerSpec,
     PoseRecord,
     PoseTrackerReading,
@@ -43,6 +46,7 @@ from fusion.format.records import (
 from fusion.format.schema import json_path
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.recordings.pairing import PairingRules
+from fusion.recordings.reflectors import identify
 from fusion.recordings.rosbag import (
     TrackerReading,
     bag_joint_names,
@@ -223,6 +227,7 @@ def rosbag_set(
     robot: str | None = None,
     tracker_frame_pose: gtsam.Pose3 | None = None,
     rules: PairingRules | None = None,
+    laser: LaserImport | None = None,
 ) -> tuple[CalibrationSet, list[str]]:
     """A calibration set (version 2) from ROS recordings (:mod:`fusion.recordings.rosbag`),
     to be written at ``output``, and the lines to print: per tracker, how many readings
@@ -231,6 +236,8 @@ def rosbag_set(
     The robot: ``robot`` (a packaged one), else ``urdf``, else the recording's
     ``/robot_description``, written next to ``output`` as ``<name>.urdf``. The planned
     frame is the tracker's own unless ``tracker_frame_pose`` places the tracker in it.
+    A ``laser`` on base reflectors adds a laser sensor (its readings' reflectors found by
+    :mod:`fusion.recordings.reflectors`).
 
     Raises:
         UsageError: no tracker topic, a robot named twice, nothing paired.
@@ -238,12 +245,19 @@ def rosbag_set(
         ModelError: the URDF cannot be used.
     """
     trackers = {t: k for t, k in ((point_tracker, "point"), (pose_tracker, "pose")) if t}
-    if not trackers:
+    if not trackers and laser is None:
         raise UsageError(
             "no tracker topic given",
             path="--point-tracker",
             show_value=False,
-            expected="--point-tracker TOPIC and/or --pose-tracker TOPIC",
+            expected="--point-tracker TOPIC, --pose-tracker TOPIC and/or --laser TOPIC",
+        )
+    if laser is not None and trackers and laser.T_planned_laser is None:
+        raise UsageError(
+            "with a tracker, the laser's place in the planned frame must be given",
+            path="--laser-pose",
+            show_value=False,
+            expected="--laser-pose x,y,z,phi,theta,psi (the planned frame is the tracker's)",
         )
     urdf_path, urdf_text = _recording_urdf(bags, output, urdf, robot)
     chain = Robot(urdf_path, tip_frame, source=bags[0])
@@ -254,6 +268,7 @@ def rosbag_set(
         joint_topic=joint_topic,
         trackers=trackers,
         rules=rules or PairingRules(),
+        laser=laser.topic if laser else None,
     )
     T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
     sensors, readings, lines = {}, [], []
@@ -268,6 +283,15 @@ def rosbag_set(
         lines.append(
             recording.pairing[topic].describe(
                 f"{kind}-tracker ({topic}, frame {recording.frames[topic]!r})"
+            )
+        )
+    if laser is not None:
+        name, spec, laser_readings = _laser_import(laser, recording, bags[0])
+        sensors[name] = spec
+        readings += laser_readings
+        lines.append(
+            recording.pairing[laser.topic].describe(
+                f"laser ({laser.topic}, frame {recording.frames[laser.topic]!r})"
             )
         )
     if not readings:
@@ -293,6 +317,54 @@ def rosbag_set(
         base_dir=output.parent,
     )
     return cs, lines
+
+
+@dataclass(frozen=True)
+class LaserImport:
+    """A laser tracker on base reflectors in a recording: its PointStamped ``topic``, the
+    ``reflectors`` [m, actual frame] by name, its 1-sigma ``sigma`` [m] (the set format
+    needs one; a recording has none) and its pose in the planned frame (None: the planned
+    frame is the laser's)."""
+
+    topic: str
+    reflectors: dict[str, np.ndarray]
+    sigma: float
+    T_planned_laser: gtsam.Pose3 | None = None
+    source: Path | None = None
+
+
+def read_reflectors(path: Path) -> dict[str, np.ndarray]:
+    """``name: [x, y, z]`` [m, actual frame] from a YAML (or JSON) file."""
+    doc = read_yaml(path)
+    if not isinstance(doc, dict) or not doc:
+        raise SetFormatError(
+            "not a mapping of reflectors", file=path, show_value=False,
+            expected="name: [x, y, z] (m, actual frame) per reflector",
+        )  # fmt: skip
+    reflectors = {}
+    for name, position in doc.items():
+        value = np.asarray(position, dtype=float) if isinstance(position, list) else None
+        if value is None or value.shape != (3,) or not np.all(np.isfinite(value)):
+            raise SetFormatError(
+                "not a position", file=path, path=str(name), value=position,
+                expected="[x, y, z] in metres",
+            )  # fmt: skip
+        reflectors[str(name)] = value
+    return reflectors
+
+
+def _laser_import(laser: LaserImport, recording, bag: Path):
+    points = recording.laser_points[laser.topic]
+    names = identify(points, laser.reflectors, source=laser.source or bag)
+    name = laser.topic.strip("/").replace("/", "_") or "laser"
+    T = PoseRecord.from_pose3(laser.T_planned_laser or gtsam.Pose3())
+    readings = [
+        LaserReading(
+            name, tuple(float(c) for c in laser.reflectors[reflector]), tuple(map(float, p))
+        )
+        for reflector, p in zip(names, points, strict=True)
+    ]
+    return name, LaserSpec(T, laser.sigma), readings
 
 
 def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None):
