@@ -7,6 +7,7 @@ is noisy: read the medians and ratios, never assert on them in tests.
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
 from collections.abc import Callable
@@ -183,6 +184,7 @@ def estimator_rows():
             "scipy least_squares (lm)",
             median_seconds(lambda: scipy_least_squares(models, T0)),
         ),
+        ("graph_n50_fused", "scipy_n50_fused"),
     )
     _, pairs = point_pairs(models)
     a, b, c = stack_pairs(pairs)
@@ -209,7 +211,12 @@ def estimator_rows():
             filt.predict()
             filt.update(model)
 
-        yield f"ekf predict + update ({sensor})", median_seconds(step), None
+        yield (
+            f"ekf predict + update ({sensor})",
+            median_seconds(step),
+            None,
+            (f"ekf_update_{sensor}",),
+        )
     yield "ekf, whole N=50 run (incl. initialisation)", median_seconds(lambda: ekf(models)), None
     for n_side in (45, 100):
         config = replace(
@@ -227,6 +234,7 @@ def estimator_rows():
                 "scipy least_squares (lm)",
                 median_seconds(lambda big=big, T0=T0: scipy_least_squares(big, T0), repeat=3),
             ),
+            (f"graph_n{n_points}", f"scipy_n{n_points}"),
         )
     yield "fusion calibrate, cold process, N=50", _cold_calibrate(), None
     yield from stream_rows()
@@ -300,11 +308,16 @@ def positioner_rows():
     cs = industrial_calibration_set(data / "measurements.yaml", data / "pose_initial_guesses.yaml")
     models = build_models(cs)
     rows = []
-    for label, unknowns in (
-        ("positioner 205, graph base + target", ("base", "target")),
-        ("positioner 205, + joint origins", ("base", "target", "joint-origins")),
+    for label, unknowns, key in (
+        ("positioner 205, graph base + target", ("base", "target"), "positioner_205_target"),
+        (
+            "positioner 205, + joint origins",
+            ("base", "target", "joint-origins"),
+            "kinematic_positioner_205",
+        ),
     ):
-        rows.append((label, _median(lambda u=unknowns: graph(models, unknowns=u), 5), None))
+        seconds = _median(lambda u=unknowns: graph(models, unknowns=u), 5)
+        rows.append((label, seconds, None, (key,)))
     return rows
 
 
@@ -317,7 +330,13 @@ def _median(f, repeats: int) -> float:
     return statistics.median(samples)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    """Print the table; with ``--json PATH`` also write it as JSON (:func:`json_rows`)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, help="also write the rows as JSON to this file")
+    options = parser.parse_args(argv)
     print(f"{'operation':42s} {'median':>12s}   {'baseline':28s} {'median':>12s} {'ratio':>7s}")
     print("-" * 107)
     from itertools import chain
@@ -331,16 +350,44 @@ def main() -> None:
         estimator_rows(),
         positioner_rows(),
         recording_rows(),
+        fleet_rows(),
         replan_rows(),
         velocity_rows(),
         online_rows(),
     ]
-    for name, ours, baseline in chain(*sections):
+    table = []
+    for name, ours, baseline, *keys in chain(*sections):
         line = f"{name:42s} {_fmt(ours):>12s}"
         if baseline:
             label, theirs = baseline
             line += f"   {label:28s} {_fmt(theirs):>12s} {theirs / ours:6.1f}x"
         print(line, flush=True)
+        table.append((name, ours, baseline, keys[0] if keys else ()))
+    if options.json is not None:
+        options.json.write_text(json.dumps(json_rows(table), indent=2) + "\n")
+
+
+def json_rows(table) -> list[dict]:
+    """One object per measurement: ``key`` (stable, e.g. ``graph_n50_fused``; others a
+    slug of the operation), ``operation``, ``median_s``; a row with a baseline also gives
+    the baseline its own object and ``ratio`` (baseline / ours) and ``baseline_key``."""
+    rows = []
+    for name, ours, baseline, keys in table:
+        key = keys[0] if keys else _slug(name)
+        row = {"key": key, "operation": name, "median_s": ours}
+        if baseline:
+            label, theirs = baseline
+            base_key = keys[1] if len(keys) > 1 else f"{key}_baseline"
+            row |= {"baseline_key": base_key, "ratio": theirs / ours}
+            rows.append(row)
+            rows.append({"key": base_key, "operation": label, "median_s": theirs})
+        else:
+            rows.append(row)
+    return rows
+
+
+def _slug(name: str) -> str:
+    return "_".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
 
 
 def _fmt(seconds: float) -> str:
@@ -389,3 +436,36 @@ def recording_rows():
             label = f"import rosbag {storage}, {n_joint_states // 1000}k joint states"
             rows.append((label, _median(run, 3), None))
     return rows
+
+
+def fleet_rows():
+    """200 sets calibrated on a running local Dask cluster of 2 processes (started before
+    the clock, as ``--scheduler`` finds it), against one after the other in this process."""
+    import tempfile
+
+    from dask.distributed import LocalCluster
+
+    from fusion.evaluation.synthesis import write_simulated_set
+    from fusion.tools.calibrate import calibrate_files
+
+    with tempfile.TemporaryDirectory() as folder:
+        paths = []
+        for seed in range(200):
+            config = replace(preset("paper-experiment"), seed=seed, name=f"site{seed}")
+            simulated = simulate(config, base_dir=Path(folder))
+            paths.append(write_simulated_set(simulated, Path(folder) / f"site{seed}.json"))
+        options = {"estimator": "graph", "sensors": None, "robust": "none",
+                   "unknowns": ["base"], "unobservable": "prior"}  # fmt: skip
+        serial = _median(lambda: list(calibrate_files(paths, options, workers=1)), 1)
+        with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+            address = cluster.scheduler_address
+            list(calibrate_files(paths[:4], options, scheduler=address))  # warm the workers
+            fleet = _median(lambda: list(calibrate_files(paths, options, scheduler=address)), 1)
+    return [
+        (
+            "calibrate 200 sets, Dask 2 workers",
+            fleet,
+            ("one after the other", serial),
+            ("fleet_200_dask", "fleet_200_serial"),
+        )
+    ]

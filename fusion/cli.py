@@ -97,6 +97,18 @@ def calibrate(
         ),
     ] = 0,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the cross-validation folds.")] = 0,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Several sets: calibrate them on a local Dask cluster of this many processes "
+            "(default: one per core, at most one per set; 1: one after the other here).",
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="Several sets: a running Dask scheduler (tcp://host:port) to use."),
+    ] = None,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -112,14 +124,8 @@ def calibrate(
     Exit code 3 when an estimator did not converge (its result is still written, with
     converged: false); 2 on bad input.
     """
-    from fusion.format import read_calibration_set, write_calibration_result
-    from fusion.tools.calibrate import (
-        cross_validate_set,
-        estimate_set,
-        result_paths,
-        summary,
-        with_cross_validation,
-    )
+    from fusion.format import write_calibration_result
+    from fusion.tools.calibrate import calibrate_files, result_paths
 
     chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
     options = {
@@ -131,22 +137,15 @@ def calibrate(
     }
     targets = result_paths(sets, output)
     all_converged = True
-    for path, target in zip(sets, targets, strict=True):
-        cs = read_calibration_set(path)
-        estimate = estimate_set(cs, **options)
-        cv = (
-            cross_validate_set(cs, folds=cross_validate, seed=seed, **options)
-            if cross_validate
-            else None
-        )
-        typer.echo(summary(estimate, cs, cv))
+    for done in calibrate_files(
+        sets, options, folds=cross_validate, seed=seed, workers=workers, scheduler=scheduler
+    ):
+        typer.echo(done.summary)
+        target = targets[done.index]
         if target is not None:
-            result = estimate.to_result(cs)
-            if cv is not None:
-                result = with_cross_validation(result, cv)
-            write_calibration_result(result, target, input_sets=sets)
+            write_calibration_result(done.result, target, input_sets=sets)
             typer.echo(f"  wrote     {target}")
-        all_converged &= estimate.converged
+        all_converged &= done.converged
     if not all_converged:
         raise typer.Exit(EXIT_NOT_CONVERGED)
 

@@ -54,6 +54,17 @@ class FusionError(Exception):
             text += f"; expected {expected}"
         super().__init__(text)
 
+    def __reduce__(self):
+        # As it is, not rebuilt from its message: errors cross to and from Dask workers.
+        return (_restore, (type(self), str(self), dict(self.__dict__)))
+
+
+def _restore(cls: type, text: str, state: dict) -> FusionError:
+    error = cls.__new__(cls)
+    Exception.__init__(error, text)
+    error.__dict__.update(state)
+    return error
+
 
 class SetFormatError(FusionError):
     """A calibration set or result does not follow the file format (version 1)."""

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -399,3 +400,38 @@ def test_replan_summary_names_the_simulated_robot(tmp_path, capsys):
     assert code == 0, err
     robot = json.loads((out / "summary.json").read_text())["robot"]
     assert Path(robot["urdf"]).name == "zebra_zero.urdf" and robot["tip_frame"] == "tool_tip"
+
+
+def test_a_fleet_on_dask_gives_the_serial_results_exactly(tmp_path, capsys):
+    """``fusion calibrate SETS... --workers 2`` (a local Dask cluster) writes, for every set,
+    the result the one-after-the-other run writes (elapsed time apart); a bad set among
+    them is one line naming it, as in a serial run."""
+    import pickle
+
+    from fusion.errors import SetFormatError
+    from fusion.evaluation.synthesis import preset, simulate, write_simulated_set
+
+    sets = []
+    for seed in range(4):
+        config = replace(preset("paper-experiment"), seed=seed, name=f"site{seed}")
+        sets.append(
+            write_simulated_set(simulate(config, base_dir=tmp_path), tmp_path / f"site{seed}.json")
+        )
+    docs = {}
+    for workers in ("1", "2"):
+        out = tmp_path / f"results{workers}"
+        assert main(["calibrate", *map(str, sets), "--workers", workers, "-o", str(out)]) == 0
+        docs[workers] = {
+            p.name: {k: v for k, v in json.loads(p.read_text()).items() if k != "elapsed_s"}
+            for p in out.iterdir()
+        }
+    assert len(docs["2"]) == 4 and docs["1"] == docs["2"]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "calibration-set", "version": 1}')
+    capsys.readouterr()
+    assert main(["calibrate", str(sets[0]), str(bad), "--workers", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(bad) in err
+    # errors cross process boundaries as they are
+    error = SetFormatError("bad", file="f.json", path="grid", value=3, expected="a list")
+    assert str(pickle.loads(pickle.dumps(error))) == str(error)

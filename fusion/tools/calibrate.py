@@ -5,8 +5,9 @@ The tool layer between the estimators and the ``fusion calibrate`` command.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import replace
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from fusion.errors import UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.evaluation.crossval import cross_validate
+from fusion.format import read_calibration_set
 from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
@@ -287,3 +289,69 @@ def result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
             expected="sets with distinct file names",
         )
     return [output / f"{stem}.result.json" for stem in stems]
+
+
+# -- fleets: many sets at once ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Calibrated:
+    """One set's calibration as the command reports it: its summary, its result (with the
+    cross-validation when asked) and whether the estimator converged."""
+
+    index: int
+    summary: str
+    result: CalibrationResult
+    converged: bool
+
+
+def calibrate_file(index: int, path: Path, options: dict, folds: int = 0, seed: int = 0):
+    """Read, calibrate (and cross-validate) one set file: what a worker does."""
+    cs = read_calibration_set(path)
+    estimate = estimate_set(cs, **options)
+    cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None
+    result = estimate.to_result(cs)
+    if cv is not None:
+        result = with_cross_validation(result, cv)
+    return Calibrated(index, summary(estimate, cs, cv), result, estimate.converged)
+
+
+def calibrate_files(
+    paths: Sequence[Path],
+    options: dict,
+    *,
+    folds: int = 0,
+    seed: int = 0,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool | None = None,
+) -> Iterator[Calibrated]:
+    """Each set calibrated, yielded as it finishes: in this process for one set, one core
+    or ``workers=1``; else on Dask — ``scheduler`` (a running cluster) or a local cluster
+    of ``workers`` processes (default: one per core, at most one per set). The results do
+    not depend on where they were computed. A progress bar on stderr when it is a
+    terminal (``progress`` None)."""
+    from fusion.evaluation.montecarlo import default_workers, trial_runner
+
+    n_workers = workers or min(default_workers(), len(paths))
+    if scheduler is None and (len(paths) < 2 or n_workers < 2):
+        for i, path in enumerate(paths):
+            yield calibrate_file(i, path, options, folds, seed)
+        return
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    show = sys.stderr.isatty() if progress is None else progress
+    with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
+        client = runner.client
+        futures = [
+            client.submit(calibrate_file, i, path, options, folds, seed, pure=False)
+            for i, path in enumerate(paths)
+        ]
+        with tqdm(total=len(paths), disable=not show, file=sys.stderr, unit="set") as bar:
+            try:
+                for _, calibrated in as_completed(futures, with_results=True):
+                    bar.update()
+                    yield calibrated
+            finally:
+                client.cancel(futures)
