@@ -37,10 +37,10 @@ inverse Fisher information is the covariance of the maximum-likelihood pose, and
 is not that when a camera's depth is worse than its pixels or an encoder reading also
 measures the tool's orientation.)
 
-Cost. Per update, the models' residual, Jacobian and covariance (about 13 us for an
-encoder or laser reading, 55 us for a camera one) plus about 28 us of filter, 21 us of
-which is filterpy's own ``update`` (its ``scipy.linalg.inv`` of S, copies of z, x and
-P); a predict adds about 5 us.
+Cost. Per update, the models' residual, Jacobian and covariance (about 9 us for an
+encoder reading, 12 us for a laser one, 26 us for a camera one) plus the filter: the
+update factors S by Cholesky (filterpy's own ``update`` inverts it with
+``scipy.linalg.inv`` and copies z, x and P: 21 us); a predict adds about 5 us.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ import gtsam
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.stats import chi2
 
 from fusion.errors import DegenerateGrid, UsageError
@@ -125,6 +126,43 @@ class InitialState:
     well_conditioned: bool = True
 
 
+class _CholeskyEKF(ExtendedKalmanFilter):
+    """filterpy's EKF (its state, ``P``, ``Q`` and predict), with an update for the
+    error state's linear measurement that factors ``S`` by Cholesky instead of inverting
+    it (filterpy's ``update`` calls ``scipy.linalg.inv`` and copies z, x and P each time),
+    and hands back the posterior for the gate to accept or drop.
+
+    The gain is filterpy's, ``K = P H^T S^-1``; with that optimal gain the posterior is
+    ``P - K (P H^T)^T`` (the Joseph form filterpy uses equals it but for round-off).
+    The random walk's predict is ``P + Q``: ``F`` is the identity and ``dx`` is zero.
+    """
+
+    def predict(self, u=None) -> None:
+        """``P <- P + Q`` (filterpy's ``u`` is unused: there is no control input)."""
+        self.P = self.P + self.Q
+
+    def linear_update(
+        self, innovation: np.ndarray, H: np.ndarray, R: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(dx, P_posterior, NIS)`` for innovation ``y`` (dim,), Jacobian ``H`` (dim, 6)
+        and noise ``R`` at ``dx = 0``; ``P`` itself is not changed."""
+        P = self.P
+        PHT = P @ H.T
+        S = H @ PHT + R
+        # LAPACK directly: numpy's linalg wrappers cost more than the 3x3 work itself.
+        factor, info = dpotrf(S, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError("innovation covariance not positive definite")
+        right = np.empty((len(innovation), 7))
+        right[:, 0] = innovation
+        right[:, 1:] = PHT.T
+        solved, _ = dpotrs(factor, right, lower=1)  # S^-1 [y, (P H^T)^T]
+        nis = float(innovation @ solved[:, 0])
+        K = solved[:, 1:].T
+        P_posterior = P - K @ PHT.T
+        return K @ innovation, 0.5 * (P_posterior + P_posterior.T), nis
+
+
 class PoseErrorStateEKF:
     """Error-state EKF on Pose3 with filterpy's ``ExtendedKalmanFilter`` as the engine.
 
@@ -153,7 +191,7 @@ class PoseErrorStateEKF:
         self._gates: dict[int, float] = {}
         sigma = _check_process_sigma(process_sigma)
         # dim_z only sizes filterpy's defaults: every update passes its own R and z.
-        kf = ExtendedKalmanFilter(dim_x=6, dim_z=3)
+        kf = _CholeskyEKF(dim_x=6, dim_z=3)
         kf.x = np.zeros((6, 1))
         kf.P = _check_covariance(P_initial, "P_initial").copy()
         kf.Q = np.diag(np.square(sigma)) if sigma is not None else np.zeros((6, 6))
@@ -198,21 +236,17 @@ class PoseErrorStateEKF:
         """
         T = self._T
         r, H = model.residual_and_jacobian(T)
-        r = r.reshape(-1, 1)
         R = model.covariance(T)
         dim = r.shape[0]
         kf = self._kf
-        P_prior = kf.P.copy()
         # The linearised measurement of the error state: h(dx) = r(T) + H dx and z = 0,
         # so the innovation is y = -r(T) (the residual is predicted minus measured).
-        kf.update(np.zeros((dim, 1)), HJacobian=lambda _dx: H, Hx=lambda dx: r + H @ dx, R=R)
-        nis = float((kf.y.T @ kf.SI @ kf.y)[0, 0])
+        dx, P_posterior, nis = kf.linear_update(-r, H, R)
         accepted = nis <= self.gate(dim)
         if accepted:
-            self._T = retract(T, kf.x[:, 0])
-        else:
-            kf.P = P_prior
-        kf.x = np.zeros((6, 1))  # reset, no reset Jacobian (as gtsam's EKF)
+            self._T = retract(T, dx)
+            kf.P = P_posterior
+        # dx is reset (kf.x stays zero), no reset Jacobian (as gtsam's EKF)
         return UpdateRecord(model.index, nis, accepted, dim)
 
 

@@ -266,7 +266,15 @@ class CameraMeasurement(MeasurementModel):
         return residuals[0], jacobians[0]
 
     def covariance(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        if self.survey_sigma == 0:  # then it does not depend on the pose: computed once
+            return self._fixed_covariance
         return self._batch.covariances(T_planned_actual)[0]
+
+    @cached_property
+    def _fixed_covariance(self) -> np.ndarray:
+        covariance = self._batch.covariances(gtsam.Pose3())[0]
+        covariance.setflags(write=False)
+        return covariance
 
     def residual_and_jacobians(
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
@@ -321,20 +329,19 @@ class CameraMeasurement(MeasurementModel):
         )
 
 
-def _inverse_action_jacobians(points: np.ndarray) -> np.ndarray:
-    """d/d xi of ``Exp(xi)^-1 p`` at xi = 0 for each point: ``[[p]x, -I]``, (n, 3, 6)."""
-    jacobians = np.zeros((len(points), 3, 6))
-    jacobians[:, :, :3] = skew_rows(points)
-    jacobians[:, :, 3:] = -np.eye(3)
-    return jacobians
+def _measurement_rows(d_pixel: np.ndarray) -> np.ndarray:
+    """``[d pixel; e_z]`` (n, 3, 3): how ``[u, v, z]`` moves with the point in the camera."""
+    rows = np.empty((len(d_pixel), 3, 3))
+    rows[:, :2] = d_pixel
+    rows[:, 2] = (0.0, 0.0, 1.0)
+    return rows
 
 
-def _measurement_jacobians(d_pixel: np.ndarray, d_p_camera: np.ndarray) -> np.ndarray:
-    """``[u, v, z]``'s Jacobians (n, 3, 6) from ``d p_camera`` (n, 3, 6): pixels through
-    the projection, depth the point's z."""
-    jacobians = np.empty(d_p_camera.shape)
-    jacobians[:, :2] = d_pixel @ d_p_camera
-    jacobians[:, 2] = d_p_camera[:, 2]
+def _inverse_action(B: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``B [[p]x, -I]`` (n, 3, 6), the Jacobian of ``B Exp(xi)^-1 p`` at xi = 0."""
+    jacobians = np.empty((len(B), 3, 6))
+    np.matmul(B, skew_rows(points), out=jacobians[:, :, :3])
+    np.negative(B, out=jacobians[:, :, 3:])
     return jacobians
 
 
@@ -412,9 +419,10 @@ class CameraBatch:
         p_actual, p_camera = self._points(T_planned_actual)
         pixels, d_pixel = self._project(p_camera)
         residuals = self._residuals(p_camera, pixels)
-        # (T Exp(xi))^-1 p = p - (omega x p + v): d/domega = [p]x, d/dv = -I.
-        d_p_camera = self._R_camera_actual @ _inverse_action_jacobians(p_actual)
-        return residuals, _measurement_jacobians(d_pixel, d_p_camera)
+        # (T Exp(xi))^-1 p = p - (omega x p + v): d p_actual / d xi = [[p]x, -I], then
+        # into the camera (R_camera_actual) and through [u, v, z] (A = [d pixel; e_z]).
+        B = _measurement_rows(d_pixel) @ self._R_camera_actual
+        return residuals, _inverse_action(B, p_actual)
 
     def residuals_and_all_jacobians(
         self, T_planned_actual: gtsam.Pose3
@@ -424,8 +432,7 @@ class CameraBatch:
         residuals, jacobians = self.residuals_and_jacobians(T_planned_actual)
         _, p_camera = self._points(T_planned_actual)
         _, d_pixel = self._project(p_camera)
-        mount = _measurement_jacobians(d_pixel, _inverse_action_jacobians(p_camera))
-        return residuals, jacobians, mount
+        return residuals, jacobians, _inverse_action(_measurement_rows(d_pixel), p_camera)
 
     def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Residual covariances (n, 3, 3): pixel and eq. (16) depth noise, plus survey."""
