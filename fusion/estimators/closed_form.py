@@ -119,10 +119,10 @@ def stack_pairs(pairs: Sequence[PointPair]) -> tuple[np.ndarray, np.ndarray, np.
     """``(p_planned (N,3), p_actual (N,3), covariance_actual (N,3,3))`` of the pairs."""
     if not pairs:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return (
-        np.array([p.p_planned for p in pairs]),
-        np.array([p.p_actual for p in pairs]),
-        np.array([p.covariance_actual for p in pairs]),
+    return (  # concatenate: np.array inspects each small array, this copies them
+        np.concatenate([p.p_planned for p in pairs]).reshape(-1, 3),
+        np.concatenate([p.p_actual for p in pairs]).reshape(-1, 3),
+        np.concatenate([p.covariance_actual for p in pairs]).reshape(-1, 3, 3),
     )
 
 

@@ -40,7 +40,7 @@ from fusion.estimators.base import (
 )
 from fusion.estimators.closed_form import closed_form_pose
 from fusion.estimators.registry import ROBUST_LOSSES
-from fusion.geometry import rotation_angle
+from fusion.geometry import rotation_angle, skew_rows
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.camera import CameraBatch, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
@@ -165,22 +165,27 @@ def graph(
 def _factors(
     models: Sequence[MeasurementModel], T: gtsam.Pose3, robust: str, weights=None
 ) -> _Factors:
-    """One factor per reading, in the readings' order (cameras batched when no robust
-    loss); noise evaluated at T.
+    """One factor per reading, in the readings' order; without a robust loss the point
+    readings (encoders, lasers) are one batched factor and each camera's readings another
+    (a robust loss weighs each reading, so it keeps one factor each). Noise evaluated at T.
 
     ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
     """
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
-    points = [i for i, m in enumerate(models) if _is_point_factor(m) and weights[i] > 0]
-    sqrt_information = dict(
-        zip(points, _point_sqrt_information(models, points, T, weights), strict=True)
-    )
+    stack = _PointStack.of(models, weights)
+    sqrt_information = _point_sqrt_information(stack, T, weights)
     factors, cameras = _Factors(), {}
+    per_reading: dict[int, np.ndarray] = {}
+    if robust == "none" and stack.indices:
+        factors.add(*_point_batch_factor(models, stack, sqrt_information))
+    else:
+        per_reading = dict(zip(stack.indices, sqrt_information, strict=True))
+    in_batch = set(stack.indices) if robust == "none" else set()
     for i, model in enumerate(models):
-        if weights[i] <= 0:
+        if weights[i] <= 0 or i in in_batch:
             continue
-        if i in sqrt_information:
-            noise = _robust(gtsam.noiseModel.Gaussian.SqrtInformation(sqrt_information[i]), robust)
+        if i in per_reading:
+            noise = _robust(gtsam.noiseModel.Gaussian.SqrtInformation(per_reading[i]), robust)
             pair = model.point_pair()
             factor = gtsam.GPSFactorArm(KEY, pair.p_planned, pair.p_actual, noise)
         elif isinstance(model, CameraMeasurement) and robust == "none":
@@ -202,18 +207,42 @@ def _is_point_factor(model: MeasurementModel) -> bool:
     return isinstance(model, LaserMeasurement)
 
 
-def _point_sqrt_information(models, points: list[int], T: gtsam.Pose3, weights) -> np.ndarray:
+@dataclass(frozen=True)
+class _PointStack:
+    """The point readings (``GPSFactorArm``'s error; weight > 0) and their pairs, stacked
+    once per solve: ``indices`` into the models, ``p_planned``, ``p_actual`` (n, 3) and
+    ``covariance_actual`` (n, 3, 3)."""
+
+    indices: list[int]
+    p_planned: np.ndarray
+    p_actual: np.ndarray
+    covariance_actual: np.ndarray
+
+    @classmethod
+    def of(cls, models: Sequence[MeasurementModel], weights: np.ndarray) -> _PointStack:
+        indices = [i for i, m in enumerate(models) if weights[i] > 0 and _is_point_factor(m)]
+        pairs = [models[i].point_pair() for i in indices]
+        if not pairs:
+            return cls([], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        return cls(
+            indices,
+            np.concatenate([p.p_planned for p in pairs]).reshape(-1, 3),
+            np.concatenate([p.p_actual for p in pairs]).reshape(-1, 3),
+            np.concatenate([p.covariance_actual for p in pairs]).reshape(-1, 3, 3),
+        )
+
+
+def _point_sqrt_information(stack: _PointStack, T: gtsam.Pose3, weights) -> np.ndarray:
     """Upper-triangular square-root information (n, 3, 3) of the point factors, vectorised.
 
     The planned-frame covariance of ``T p_actual - p_planned`` is ``R Sigma_actual R^T``:
     the encoder model's covariance (:meth:`EncoderMeasurement.covariance`), and the laser's
     isotropic one, which rotation leaves as it is.
     """
-    if not points:
+    if not stack.indices:
         return np.zeros((0, 3, 3))
     R = T.rotation().matrix()
-    Sigma_actual = np.array([models[i].point_pair().covariance_actual for i in points])
-    Sigma_planned = R @ Sigma_actual @ R.T / weights[points][:, None, None]
+    Sigma_planned = R @ stack.covariance_actual @ R.T / weights[stack.indices][:, None, None]
     information = np.linalg.inv(Sigma_planned)
     # chol(information) = L with L L^T = information; R_sqrt = L^T has R^T R = information.
     return np.linalg.cholesky(information).transpose(0, 2, 1)
@@ -243,6 +272,28 @@ def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gts
         return model.residual(pose)
 
     return gtsam.CustomFactor(noise, [KEY], error)
+
+
+def _point_batch_factor(models, stack: _PointStack, L: np.ndarray):
+    """The point readings as one whitened factor: ``L (T p_actual - p_planned)`` per
+    reading (``GPSFactorArm``'s error), vectorised; Jacobian ``L R [-[p_actual]x, I]``."""
+    p_planned, p_actual = stack.p_planned, stack.p_actual
+    minus_skew = -skew_rows(p_actual)
+    n = len(stack.indices)
+
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(KEY)
+        R = pose.rotation().matrix()
+        residuals = p_actual @ R.T + pose.translation() - p_planned
+        if jacobians is not None:
+            J = np.empty((n, 3, 6))
+            J[:, :, :3] = R @ minus_skew
+            J[:, :, 3:] = R
+            jacobians[0] = (L @ J).reshape(3 * n, 6)
+        return (L @ residuals[:, :, None]).reshape(3 * n)
+
+    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * n), [KEY], error)
+    return factor, tuple(models[i].index for i in stack.indices), 3 * n
 
 
 def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3):
