@@ -205,10 +205,16 @@ def _robot_description(reader, available: dict[str, str], bag: Path) -> str:
             value=ROBOT_DESCRIPTION,
             expected=f"--urdf, --robot or a {STRING} on {ROBOT_DESCRIPTION}",
         )
-    connections = [c for c in reader.connections if c.topic == ROBOT_DESCRIPTION]
-    for connection, _, raw in reader.messages(connections=connections):
-        return reader.deserialize(raw, connection.msgtype).data
+    for message in _messages(reader, ROBOT_DESCRIPTION):
+        return message.data
     raise BagError("the robot description topic is empty", file=bag, value=ROBOT_DESCRIPTION)
+
+
+def _messages(reader, topic: str) -> Iterator:
+    """The topic's messages, deserialised, in time order."""
+    connections = [c for c in reader.connections if c.topic == topic]
+    for connection, _, raw in reader.messages(connections=connections):
+        yield reader.deserialize(raw, connection.msgtype)
 
 
 def _stamp(header) -> float:
@@ -216,10 +222,8 @@ def _stamp(header) -> float:
 
 
 def _read_joint_states(reader, topic: str) -> list:
-    connections = [c for c in reader.connections if c.topic == topic]
     states = []
-    for connection, _, raw in reader.messages(connections=connections):
-        message = reader.deserialize(raw, connection.msgtype)
+    for message in _messages(reader, topic):
         states.append(
             (
                 _stamp(message.header),
@@ -275,20 +279,16 @@ def bag_joint_names(paths: Sequence[Path], topic: str) -> tuple[str, ...]:
     """The joint names of the first joint state on ``topic``."""
     with open_reader(paths) as reader:
         _check_topics(paths[0], topics_of(reader), {topic: (JOINT_STATE,)})
-        connections = [c for c in reader.connections if c.topic == topic]
-        for connection, _, raw in reader.messages(connections=connections):
-            return tuple(reader.deserialize(raw, connection.msgtype).name)
+        for message in _messages(reader, topic):
+            return tuple(message.name)
     raise BagError("no joint states in the recording", file=paths[0], value=topic)
 
 
 def _read_tracker(reader, topic: str) -> tuple[str, list]:
     """The tracker's frame (its first message's) and its messages as
     ``(stamp, frame_id, position, orientation_wxyz | None, covariance | None)``."""
-    connections = [c for c in reader.connections if c.topic == topic]
-    messages = []
-    for connection, _, raw in reader.messages(connections=connections):
-        message = reader.deserialize(raw, connection.msgtype)
-        messages.append(_tracker_message(message, connection.msgtype))
+    msgtype = next(c.msgtype for c in reader.connections if c.topic == topic)
+    messages = [_tracker_message(message, msgtype) for message in _messages(reader, topic)]
     frame = messages[0][1] if messages else ""
     return frame, messages
 
