@@ -343,8 +343,11 @@ def _chain_to(
     for j in off_chain:
         name = model.names[j]
         values[name] = float(locked.get(name, 0.0))
+        i = model.joints[j].idx_q
         if model.joints[j].nq == 1:
-            q_reference[model.joints[j].idx_q] = values[name]
+            q_reference[i] = values[name]
+        elif model.joints[j].nq == 2:  # a continuous joint: (cos, sin) of its angle
+            q_reference[i : i + 2] = np.cos(values[name]), np.sin(values[name])
     return pin.buildReducedModel(model, off_chain, q_reference), values
 
 

@@ -127,3 +127,17 @@ def test_a_bad_cell_names_the_line_and_the_column(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "line 4, column shoulder" in err and "n/a" in err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_an_excel_bom_is_read_and_a_header_alone_says_no_rows(tmp_path, capsys):
+    table = tmp_path / "t.csv"
+    write_table(table, rows_of(1), mm=False, deg=False, pose=False)
+    table.write_bytes(b"\xef\xbb\xbf" + table.read_bytes())  # Excel's UTF-8 mark
+    argv = ["import", "csv", str(table), "--urdf", str(ZEBRA_URDF), "--tip", "tool_tip"]
+    units = ["--length-unit", "m", "--angle-unit", "rad"]
+    assert main([*argv, *units, "-o", str(tmp_path / "ok.json")]) == 0
+    header_only = tmp_path / "h.csv"
+    header_only.write_text(table.read_text(encoding="utf-8-sig").splitlines()[0] + "\n")
+    argv[2] = str(header_only)
+    assert main([*argv, *units, "-o", str(tmp_path / "x.json")]) == 2
+    assert "no rows" in capsys.readouterr().err

@@ -230,9 +230,9 @@ class PoseErrorStateEKF:
     def update(self, model: MeasurementModel) -> UpdateRecord:
         """Fuse one reading at the current nominal; the gate may reject it.
 
-        filterpy computes ``S^-1`` for the gain anyway, so the gate reads the NIS from
-        its ``y`` and ``SI`` after the update and, for a rejected reading, restores ``P``
-        (``dx`` is reset either way): the state is then as before the call.
+        The update (:meth:`_CholeskyEKF.linear_update`) gives the NIS from the same
+        factor of ``S`` as the gain, and a posterior the gate keeps or drops: a rejected
+        reading leaves the state as it was (``dx`` is reset either way).
         """
         T = self._T
         r, H = model.residual_and_jacobian(T)

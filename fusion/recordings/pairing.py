@@ -7,12 +7,15 @@ kept when, over the window ``[t - W/2, t + W/2]`` (``--static-window W``):
 
 - joint states exist within ``--sync-tolerance`` of ``t`` and of both ends of the window
   (else: "no joint state within tolerance");
-- every joint's speed stays below ``--max-joint-speed`` at every joint state of the window
-  (else: "robot moving"). The speed is the message's own ``velocity`` where it has one (a
-  real driver's), else the finite difference of consecutive positions (noisy encoders then
-  need a larger threshold).
+- every joint's speed stays below ``--max-joint-speed`` at every joint state of the window,
+  and no joint travels more than that speed times the window across it (else: "robot
+  moving"). The speed is the message's own ``velocity`` where it has one (a real
+  driver's), else the finite difference of consecutive positions (noisy encoders then
+  need a larger threshold); the travel bound catches a driver that reports zeros;
+- the reading is finite (else: "non-finite reading": a tracker that lost its target).
 
-Its joints are the mean over the window (the encoders' noise averaged down).
+Its joints are the mean over the window (the encoders' noise averaged down); joint states
+with the same stamp count once.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ import numpy as np
 MOVING = "robot moving"
 NO_JOINTS = "no joint state within tolerance"
 UNKNOWN_FRAME = "unknown frame"
-DROP_REASONS = (MOVING, NO_JOINTS, UNKNOWN_FRAME)
+NOT_FINITE = "non-finite reading"
+DROP_REASONS = (MOVING, NO_JOINTS, UNKNOWN_FRAME, NOT_FINITE)
 
 
 @dataclass(frozen=True)
@@ -48,9 +52,9 @@ class JointTrack:
     velocities: np.ndarray | None = None
 
     def speeds(self) -> np.ndarray:
-        """Per state, the largest joint speed [rad/s]."""
+        """Per state, the largest joint speed [rad/s] (infinite where not finite)."""
         if self.velocities is not None:
-            return np.abs(self.velocities).max(axis=1)
+            return np.nan_to_num(np.abs(self.velocities).max(axis=1), nan=np.inf)
         if len(self.times) < 2:
             return np.zeros(len(self.times))
         rates = (
@@ -83,6 +87,7 @@ def pair_static(
 ) -> Pairing:
     """Pair readings stamped ``stamps`` [s] with the track (module docstring)."""
     pairing = pairing if pairing is not None else Pairing()
+    track = _unique_stamps(track)
     speeds = track.speeds()
     half = rules.static_window / 2
     for index, t in enumerate(np.asarray(stamps, dtype=float)):
@@ -93,13 +98,27 @@ def pair_static(
         if not _covered(times, t, half, rules.sync_tolerance):
             pairing.dropped[NO_JOINTS] += 1
             continue
-        if np.any(speeds[window] > rules.max_joint_speed):
+        positions = track.positions[window]
+        travel = np.ptp(positions, axis=0).max() if len(positions) > 1 else 0.0
+        limit = rules.max_joint_speed * max(rules.static_window, 2 * rules.sync_tolerance)
+        if np.any(speeds[window] > rules.max_joint_speed) or not travel <= limit:
             pairing.dropped[MOVING] += 1
             continue
         inside = (times >= t - half) & (times <= t + half)
+        if not inside.any():  # a window shorter than the joint states' spacing
+            inside = np.abs(times - t) <= rules.sync_tolerance
         pairing.kept.append(index)
-        pairing.joints.append(track.positions[window][inside].mean(axis=0))
+        pairing.joints.append(positions[inside].mean(axis=0))
     return pairing
+
+
+def _unique_stamps(track: JointTrack) -> JointTrack:
+    """The track with repeated stamps (overlapping bags, republished states) once."""
+    times, first = np.unique(track.times, return_index=True)
+    if len(times) == len(track.times):
+        return track
+    velocities = None if track.velocities is None else track.velocities[first]
+    return JointTrack(times, track.positions[first], velocities)
 
 
 def _covered(times: np.ndarray, t: float, half: float, tolerance: float) -> bool:

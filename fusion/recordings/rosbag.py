@@ -31,6 +31,7 @@ import numpy as np
 from fusion.errors import FusionError, UsageError
 from fusion.format.records import PointTrackerReading, PoseRecord, PoseTrackerReading
 from fusion.recordings.pairing import (
+    NOT_FINITE,
     UNKNOWN_FRAME,
     JointTrack,
     Pairing,
@@ -161,6 +162,9 @@ def read_recording(
         pairing = Pairing()
         in_frame = [m for m in messages if m[1] == frame]
         pairing.dropped[UNKNOWN_FRAME] += len(messages) - len(in_frame)
+        finite = [m for m in in_frame if _finite(m)]
+        pairing.dropped[NOT_FINITE] += len(in_frame) - len(finite)
+        in_frame = finite
         stamps = np.array([m[0] for m in in_frame])
         pair_static(stamps, track, rules, pairing)
         recording.frames[topic] = frame
@@ -262,6 +266,13 @@ def _joint_track(states: list, names: Sequence[str], bag: Path, topic: str) -> J
                     expected=f"every message to name {list(names)}",
                 )
             order = orders[message_names] = np.array([message_names.index(n) for n in names])
+        if position.size != len(message_names):
+            raise BagError(
+                f"a joint state has {position.size} positions for {len(message_names)} names",
+                file=bag,
+                value=f"{topic} at {stamp:.9f} s",
+                expected="one position per joint name",
+            )
         times.append(stamp)
         positions.append(position[order])
         has = velocity.size == len(message_names)
@@ -305,8 +316,26 @@ def _tracker_message(message, msgtype: str) -> tuple:
     position = np.array([pose.position.x, pose.position.y, pose.position.z])
     covariance = None
     if msgtype.endswith("WithCovarianceStamped"):
-        covariance = ros_covariance_to_tangent(np.asarray(message.pose.covariance), wxyz)
+        covariance = _reported_covariance(np.asarray(message.pose.covariance, float), wxyz)
     return stamp, frame, position, wxyz, covariance
+
+
+def _finite(message: tuple) -> bool:
+    """A tracker message with finite numbers (a lost target is NaN, a zero quaternion)."""
+    _, _, position, wxyz, covariance = message
+    parts = [position, *(x for x in (wxyz, covariance) if x is not None)]
+    return all(np.all(np.isfinite(x)) for x in parts)
+
+
+def _reported_covariance(covariance_ros: np.ndarray, wxyz: np.ndarray) -> np.ndarray | None:
+    """The reading's covariance, or None where the publisher reports none: all zeros
+    (many do), a negative diagonal (ROS's "unknown"), or not positive definite; the
+    tracker's noise is then estimated from the residuals."""
+    C = covariance_ros.reshape(6, 6)
+    if not np.all(np.isfinite(C)) or not np.any(C) or np.any(np.diag(C) <= 0):
+        return None
+    tangent = ros_covariance_to_tangent(C.ravel(), wxyz)
+    return tangent if np.all(np.linalg.eigvalsh(tangent) > 0) else None
 
 
 def ros_covariance_to_tangent(covariance_ros: np.ndarray, wxyz: np.ndarray) -> np.ndarray:

@@ -51,9 +51,10 @@ def read_tracker_csv(
     """
     length, angle = LENGTH_UNITS[length_unit], ANGLE_UNITS[angle_unit]
     try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            table = list(csv.DictReader(handle))
-            header = list(table[0]) if table else []
+        with path.open(newline="", encoding="utf-8-sig") as handle:  # a BOM (Excel) too
+            reader = csv.DictReader(handle)
+            table = list(reader)
+            header = list(reader.fieldnames or [])
     except (OSError, UnicodeDecodeError) as exc:
         raise SetFormatError(f"cannot read the file ({exc})", file=path, show_value=False) from None
     kind = "pose" if any(c in header for c in ORIENTATION) else "point"
@@ -66,6 +67,10 @@ def read_tracker_csv(
             path="header",
             value=missing,
             expected=f"columns {required} (joints named as the URDF's), found {header}",
+        )
+    if not table:
+        raise SetFormatError(
+            "no rows", file=path, path="line 2", show_value=False, expected="one row per reading"
         )
     joint_scale = np.where(np.asarray(prismatic, dtype=bool), length, angle)
     rows = []

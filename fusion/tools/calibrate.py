@@ -345,7 +345,8 @@ def calibrate_files(
     with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
         client = runner.client
         futures = [
-            client.submit(calibrate_file, i, path, options, folds, seed, pure=False)
+            # absolute: a remote scheduler's workers start elsewhere
+            client.submit(calibrate_file, i, Path(path).resolve(), options, folds, seed, pure=False)
             for i, path in enumerate(paths)
         ]
         with tqdm(total=len(paths), disable=not show, file=sys.stderr, unit="set") as bar:

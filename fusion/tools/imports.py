@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
-from fusion.errors import FusionError, SetFormatError, UsageError
+from fusion.errors import FusionError, OutputError, SetFormatError, UsageError
 from fusion.files import write_text_atomic
 from fusion.format.records import (
     CalibrationSet,
@@ -381,7 +381,15 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
     if urdf is not None:
         return urdf, os.path.relpath(urdf.resolve(), output.parent.resolve())
     written = output.with_suffix(".urdf")
-    write_text_atomic(bag_robot_description(sources), written)
+    text = bag_robot_description(sources)
+    if written.exists() and written.read_text(encoding="utf-8", errors="replace") != text:
+        raise OutputError(
+            "the recording's URDF would overwrite another file",
+            path="-o",
+            value=str(written),
+            expected="a new output name, or --urdf with that file",
+        )
+    write_text_atomic(text, written)
     return written, written.name
 
 
