@@ -398,10 +398,6 @@ def _fmt(seconds: float) -> str:
     return f"{seconds:.2f} s"
 
 
-if __name__ == "__main__":
-    main()
-
-
 def recording_rows():
     """Importing a ROS recording of 10^5 joint states (a UR5 run, sqlite3 and MCAP)."""
     import tempfile
@@ -469,3 +465,7 @@ def fleet_rows():
             ("fleet_200_dask", "fleet_200_serial"),
         )
     ]
+
+
+if __name__ == "__main__":
+    main()

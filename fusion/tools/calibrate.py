@@ -5,6 +5,7 @@ The tool layer between the estimators and the ``fusion calibrate`` command.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -331,15 +332,16 @@ def calibrate_files(
     of ``workers`` processes (default: one per core, at most one per set). The results do
     not depend on where they were computed. A progress bar on stderr when it is a
     terminal (``progress`` None)."""
-    from fusion.evaluation.montecarlo import default_workers, trial_runner
-
-    n_workers = workers or min(default_workers(), len(paths))
+    n_workers = workers or min(os.cpu_count() or 1, len(paths))
     if scheduler is None and (len(paths) < 2 or n_workers < 2):
         for i, path in enumerate(paths):
             yield calibrate_file(i, path, options, folds, seed)
         return
+    # Dask, tqdm and the Monte Carlo module (scipy.stats) cost a cold start ~0.5 s
     from dask.distributed import as_completed
     from tqdm import tqdm
+
+    from fusion.evaluation.montecarlo import trial_runner
 
     show = sys.stderr.isatty() if progress is None else progress
     with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
