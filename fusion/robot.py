@@ -22,7 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
-from fusion.geometry import pose_from_pin, pose_to_pin
+from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
 CORRECTIONS_CACHE_SIZE = 4096
@@ -158,6 +158,91 @@ class Robot:
         T_tip, J_q, J_o = found
         return T_tip, J_q.copy(), J_o.copy()
 
+    def tips_with_corrections(
+        self, Q: np.ndarray, origin_corrections: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`tip_with_corrections` for many configurations at once, in numpy.
+
+        ``Q`` (N, dof) in ``joint_names`` order. Returns the tip rotations (N, 3, 3) and
+        positions (N, 3) in the actual frame, and the tip-frame Jacobians in ``q``
+        (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]``.
+
+        The chain is walked joint by joint, vectorised over the configurations:
+        ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
+        """
+        Q = np.asarray(Q, dtype=float).reshape(-1, self.dof)
+        corrections = (
+            np.zeros((self.dof, 6))
+            if origin_corrections is None
+            else np.asarray(origin_corrections, float)
+        )
+        n = len(Q)
+        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        p = np.zeros((n, 3))
+        after_motion, origins = [], []
+        for k, (placement, axis, revolute) in enumerate(self._chain_geometry):
+            api = self._from_pin_index[k]
+            D = placement @ gtsam.Pose3.Expmap(corrections[api]).matrix()
+            p = p + R @ D[:3, 3]
+            R = R @ D[:3, :3]
+            origins.append((R, p))
+            q = Q[:, api]
+            if revolute:
+                R = R @ _rotations_about(axis, q)
+            else:
+                p = p + (R @ axis) * q[:, None]
+            after_motion.append((R, p))
+        F = self._tip_placement
+        R_tip, p_tip = R @ F[:3, :3], p + R @ F[:3, 3]
+        R_tip_T = R_tip.transpose(0, 2, 1)
+        J_q = np.empty((n, 6, self.dof))
+        J_o = np.empty((n, 6, 6 * self.dof))
+        for k, (_, axis, revolute) in enumerate(self._chain_geometry):
+            api = self._from_pin_index[k]
+            R_k, p_k = after_motion[k]
+            R_x, p_x = R_tip_T @ R_k, (R_tip_T @ (p_k - p_tip)[:, :, None])[:, :, 0]
+            axis_tip = R_x @ axis  # the joint's axis seen in the tip frame
+            if revolute:
+                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, np.cross(p_x, axis_tip)
+            else:
+                J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
+            R_o, p_o = origins[k]
+            R_c, p_c = R_tip_T @ R_o, (R_tip_T @ (p_o - p_tip)[:, :, None])[:, :, 0]
+            Ad = np.zeros((n, 6, 6))
+            Ad[:, :3, :3] = Ad[:, 3:, 3:] = R_c
+            Ad[:, 3:, :3] = skew_rows(p_c) @ R_c
+            J_o[:, :, 6 * api : 6 * api + 6] = Ad @ gtsam.Pose3.ExpmapDerivative(corrections[api])
+        return R_tip, p_tip, J_q, J_o
+
+    @functools.cached_property
+    def _chain_geometry(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+        """Per joint in the chain (Pinocchio's order): its URDF origin (4x4, in its parent
+        joint's frame), its axis and whether it turns (else it slides), read off
+        Pinocchio's motion subspace at the neutral configuration."""
+        data = self.model.createData()
+        pin.forwardKinematics(self.model, data, pin.neutral(self.model))
+        geometry = []
+        for j in range(1, self.model.njoints):
+            S = np.asarray(data.joints[j].S).reshape(6)  # Pinocchio's [v, omega]
+            revolute = np.linalg.norm(S[3:]) > 0.5
+            axis = S[3:] if revolute else S[:3]
+            geometry.append((self.model.jointPlacements[j].homogeneous, axis, revolute))
+        return geometry
+
+    @functools.cached_property
+    def _tip_placement(self) -> np.ndarray:
+        frame = self.model.frames[self._tip_id]
+        if frame.parentJoint != self.model.njoints - 1:
+            raise ModelError("the tip frame is not on the chain's last joint", value=self.tip_frame)
+        return frame.placement.homogeneous
+
+    @functools.cached_property
+    def _from_pin_index(self) -> list[int]:
+        """For each joint in Pinocchio's order, its index in ``joint_names``."""
+        inverse = np.empty(self.dof, dtype=int)
+        inverse[self._to_pin] = np.arange(self.dof)
+        return [int(i) for i in inverse]
+
     @functools.cached_property
     def _corrections_cache(self) -> dict:
         return {}
@@ -284,6 +369,13 @@ class Robot:
                 dq = _damped_step(np.where(blocked, 0.0, J), err, damping)
             q = self._into_limits(q + dq)
         return q, err_norm
+
+
+def _rotations_about(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotations (N, 3, 3) by ``angles`` about the unit ``axis``."""
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
 
 
 def _damped_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:

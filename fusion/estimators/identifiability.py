@@ -103,7 +103,8 @@ def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
     """
     norms = np.linalg.norm(J_whitened, axis=0)
     scaled = J_whitened / np.where(norms > 0, norms, 1.0)
-    _, s, Vt = np.linalg.svd(scaled, full_matrices=True)
+    # Only V is needed: the full U of a tall Jacobian (rows x rows) is most of the cost.
+    _, s, Vt = np.linalg.svd(scaled, full_matrices=scaled.shape[0] < scaled.shape[1])
     s_full = np.zeros(len(names))
     s_full[: len(s)] = s
     s_rel = s_full / s_full[0] if s_full[0] > 0 else np.zeros_like(s_full)

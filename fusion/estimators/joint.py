@@ -52,7 +52,11 @@ from fusion.estimators.identifiability import (
 )
 from fusion.estimators.registry import check_unknowns
 from fusion.sensors.base import MeasurementModel, Unknown
-from fusion.sensors.trackers import PointTrackerMeasurement, PoseTrackerMeasurement
+from fusion.sensors.trackers import (
+    PointTrackerMeasurement,
+    PoseTrackerBlock,
+    PoseTrackerMeasurement,
+)
 
 _TRACKERS = (PointTrackerMeasurement, PoseTrackerMeasurement)
 
@@ -325,11 +329,17 @@ def _factor_graph(
 ) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
     T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
+    blocks: dict[tuple, list[PoseTrackerMeasurement]] = {}
     for model in problem.models:
         names = [u.name for u in model.unknowns if u.name in problem.unknowns]
+        if robust == "none" and isinstance(model, PoseTrackerMeasurement):
+            blocks.setdefault((model.sensor, tuple(names)), []).append(model)
+            continue
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
+    for (_, names), members in blocks.items():
+        factor_graph.add(_block_factor(problem, PoseTrackerBlock(members), list(names)))
     for name, unknown in problem.unknowns.items():
         prior_sigma = unknown.prior_sigma * (FIXED_SIGMA if name in fixed else 1.0)
         sigmas = gtsam.noiseModel.Diagonal.Sigmas(prior_sigma, False)  # never "constrained"
@@ -341,6 +351,34 @@ def _factor_graph(
         else:
             factor_graph.add(gtsam.PriorFactorPoint3(key, np.asarray(unknown.nominal), sigmas))
     return factor_graph
+
+
+def _block_factor(problem: _Problem, block: PoseTrackerBlock, names: list[str]):
+    """All readings of one pose tracker as one whitened factor (a robust loss weighs each
+    reading, so it keeps one factor each): the same error as their single factors."""
+    T0 = gtsam.Pose3()
+    covariances = np.array([_covariance(problem, m, T0) for m in block.models])
+    W = np.linalg.inv(np.linalg.cholesky(covariances))
+    kinds = {u.name: u for u in block.models[0].unknowns}
+    rows = 6 * len(block)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        keys = this.keys()
+        T = values.atPose3(keys[0])
+        at = {
+            name: _value(values, key, kinds[name])
+            for name, key in zip(names, keys[1:], strict=True)
+        }
+        r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
+        if jacobians is not None:
+            jacobians[0] = (W @ J_base).reshape(rows, 6)
+            for i, name in enumerate(names, start=1):
+                J = J_unknowns[name]
+                jacobians[i] = (W @ J).reshape(rows, J.shape[2])
+        return (W @ r[:, :, None]).reshape(rows)
+
+    keys = [KEY, *(problem.keys[n] for n in names)]
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
 
 
 def _error(model: MeasurementModel, names: list[str]):
@@ -385,8 +423,11 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     n_parameters = 6 + sum(u.dim for u in problem.unknowns.values())
     chi2 = dict.fromkeys(problem.scales, 0.0)
     rows = dict.fromkeys(problem.scales, 0)
-    for model in problem.models:
-        if model.noise_stated:
+    unstated = [m for m in problem.models if not m.noise_stated]
+    pose_trackers: dict[str, list[PoseTrackerMeasurement]] = {}
+    for model in unstated:
+        if isinstance(model, PoseTrackerMeasurement):  # evaluated together, below
+            pose_trackers.setdefault(model.sensor, []).append(model)
             continue
         r = model.residual_and_jacobians(T, at)[0]
         whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
@@ -395,6 +436,13 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
             block = whitened[_rows(model, group[1])]
             chi2[group] += float(block @ block)
             rows[group] += block.size
+    for sensor, members in pose_trackers.items():
+        r = PoseTrackerBlock(members).residuals_and_jacobians(T, at)[0]
+        covariances = np.array([_covariance(problem, m, gtsam.Pose3()) for m in members])
+        whitened = (np.linalg.inv(np.linalg.cholesky(covariances)) @ r[:, :, None])[:, :, 0]
+        for group, part in (((sensor, 0), whitened[:, :3]), ((sensor, 1), whitened[:, 3:])):
+            chi2[group] += float(np.sum(part * part))
+            rows[group] += part.size
     changed = False
     for group, scale in problem.scales.items():
         redundancy = rows[group] - n_parameters * rows[group] / n_rows

@@ -278,3 +278,67 @@ class PoseTrackerMeasurement(_ToolTracker):
         p_actual = self.T_actual_tip.transformFrom(self.target.nominal.translation())
         sigma2 = np.trace(self._covariance[3:, 3:]) / 3
         return PointPair(p_planned, p_actual, sigma2 * np.eye(3))
+
+
+class PoseTrackerBlock:
+    """The readings of one pose tracker evaluated together (the factor graph's block): the
+    same residuals and Jacobians as each :class:`PoseTrackerMeasurement`, with the forward
+    kinematics of every reading in one numpy pass (:meth:`Robot.tips_with_corrections`)
+    and the Jacobian products vectorised. Shapes: N readings, residual 6 each."""
+
+    def __init__(self, models: Sequence[PoseTrackerMeasurement]) -> None:
+        first = models[0]
+        self.models = list(models)
+        self.robot = first._robot
+        self.target, self.registration = first.target, first.registration
+        self.joints = np.array([m.joints for m in models])
+        self.measured = [m.T_tracker_target for m in models]
+        self.T_planned_tracker = first.T_planned_tracker
+        self._nominal_tips = [m.T_actual_tip for m in models]
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def residuals_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Residuals (N, 6), Jacobians in the base (N, 6, 6) and in each unknown in
+        ``values`` that the readings depend on (N, 6, dim), as the single models give."""
+        X = values.get(self.target.name, self.target.nominal)
+        T_tracker = values.get(self.registration.name, self.T_planned_tracker)
+        tips, J_tips = self._tips(values)
+        A = T_tracker.inverse().compose(T_planned_actual)
+        n = len(self)
+        r = np.empty((n, 6))
+        J_log, Ad_E, Ad_P = np.empty((n, 6, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 6))
+        for i, (tip, measured) in enumerate(zip(tips, self.measured, strict=True)):
+            E = tip.compose(X)
+            P = A.compose(E)
+            r[i] = gtsam.Pose3.Logmap(measured.between(P))
+            J_log[i] = gtsam.Pose3.LogmapDerivative(r[i])
+            Ad_E[i] = E.inverse().AdjointMap()
+            Ad_P[i] = P.inverse().AdjointMap()
+        jacobians = {}
+        if self.target.name in values:
+            jacobians[self.target.name] = J_log
+        if self.registration.name in values:
+            jacobians[self.registration.name] = -J_log @ Ad_P
+        J_target_frame = J_log @ X.inverse().AdjointMap()
+        for name, J_tip in J_tips.items():
+            jacobians[name] = J_target_frame @ J_tip
+        return r, J_log @ Ad_E, jacobians
+
+    def _tips(self, values: Mapping[str, Any]):
+        offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
+        if offsets is None and origins is None:
+            return self._nominal_tips, {}
+        Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections)
+        tips = [gtsam.Pose3(gtsam.Rot3(R_i), p_i) for R_i, p_i in zip(R, p, strict=True)]
+        J_tips = {}
+        if offsets is not None:
+            J_tips["joint-offsets"] = J_q
+        if origins is not None:
+            J_tips["joint-origins"] = J_o
+        return tips, J_tips
