@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -238,3 +239,28 @@ def test_an_unknown_robot_name_is_one_line(tmp_path, capsys):
     assert main(["simulate", "--robot", "r2d2", "-o", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "r2d2" in err and "ur5" in err
+
+
+@pytest.mark.parametrize(
+    ("urdf", "tip"),
+    [
+        (ZEBRA_URDF, "tool_tip"),
+        (ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0"),
+        (Path(__file__).parent / "data" / "scara6.urdf", "probe_tip"),  # a prismatic joint
+    ],
+)
+@pytest.mark.parametrize("scale", [1e-7, 0.3])
+def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
+    """The numpy pass over many configurations gives Pinocchio's pose and Jacobians of
+    each, near zero corrections and at large ones."""
+    robot = Robot(urdf, tip)
+    rng = np.random.default_rng(3)
+    Q = np.clip(rng.uniform(-1.5, 1.5, (7, robot.dof)), robot.lower, robot.upper)
+    corrections = scale * rng.normal(size=(robot.dof, 6))
+    R, p, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+    for i, q in enumerate(Q):
+        T, jq, jo = robot.tip_with_corrections(q, corrections)
+        np.testing.assert_allclose(R[i], T.rotation().matrix(), atol=1e-12)
+        np.testing.assert_allclose(p[i], T.translation(), atol=1e-12)
+        np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
+        np.testing.assert_allclose(J_o[i], jo, atol=1e-12)

@@ -596,3 +596,41 @@ def test_compare_reports_the_cross_validation_calibrate_computes(zebra, tmp_path
     assert 'id="cross-validation"' in html
     assert f"{cv['position_mean_m'] * 1e3:.4g}"[:5] in html
     assert "cross-validated (4 folds)" in capsys.readouterr().out
+
+
+@settings(max_examples=15)
+@given(T=poses(), T_target=poses(0.2), T_tracker=poses(2.0), seed=st.integers(0, 2**16))
+def test_a_pose_tracker_block_gives_each_readings_residual_and_jacobians(
+    zebra, T, T_target, T_tracker, seed
+):
+    """The vectorised block (the factor graph's) equals the single models, for the base
+    and every unknown: target, registration, joint offsets and origin corrections."""
+    from fusion.sensors import joint_offsets_of, joint_origins_of
+    from fusion.sensors.trackers import PoseTrackerBlock
+
+    rng = np.random.default_rng(seed)
+    kinematics = (joint_offsets_of(zebra), joint_origins_of(zebra))
+    models = []
+    for _ in range(5):
+        q = rng.uniform(-1, 1, 6)
+        measured = gtsam.Pose3.Expmap(rng.normal(scale=0.3, size=6))
+        model = PoseTrackerMeasurement(
+            zebra, q, T_tracker, measured, np.eye(6), pose_target(T_target)
+        )
+        model.with_kinematic_unknowns(*kinematics)
+        models.append(model)
+    values = {
+        "target:board": T_target.compose(gtsam.Pose3.Expmap(rng.normal(scale=0.05, size=6))),
+        models[0].registration.name: T_tracker.compose(
+            gtsam.Pose3.Expmap(rng.normal(scale=0.05, size=6))
+        ),
+        "joint-offsets": rng.normal(scale=0.02, size=6),
+        "joint-origins": rng.normal(scale=0.01, size=36),
+    }
+    r, J_base, J_unknowns = PoseTrackerBlock(models).residuals_and_jacobians(T, values)
+    for i, model in enumerate(models):
+        ri, Ji, Jui = model.residual_and_jacobians(T, values)
+        np.testing.assert_allclose(r[i], ri, atol=1e-12)
+        np.testing.assert_allclose(J_base[i], Ji, atol=1e-10)
+        for name, J in Jui.items():
+            np.testing.assert_allclose(J_unknowns[name][i], J, atol=1e-10)
