@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fusion.recordings.pairing import (
@@ -32,6 +32,7 @@ def track(still_until: float, speed: float, *, velocities: bool, noise: float = 
 
 
 @settings(max_examples=25)
+@example(stamp=3.875, velocities=False, window=0.5)  # its window runs past the last state
 @given(
     stamp=st.floats(0.1, 3.9),
     velocities=st.booleans(),
@@ -49,7 +50,9 @@ def test_a_reading_is_kept_only_where_the_robot_stood_still(stamp, velocities, w
         assert np.all(np.isfinite(pairing.joints[0]))
         np.testing.assert_allclose(pairing.joints[0], q_true[0], atol=1e-4)
     if stamp > 2.0 + 0.02:
-        assert pairing.kept == [] and pairing.dropped[MOVING] == 1
+        assert pairing.kept == []
+        if stamp + margin < data.times[-1]:  # else: past the joint states' end
+            assert pairing.dropped[MOVING] == 1
 
 
 def test_repeated_stamps_count_once_and_do_not_look_like_motion():
