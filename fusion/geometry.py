@@ -113,3 +113,84 @@ def adjoint_v_omega(T: gtsam.Pose3) -> np.ndarray:
     ``[omega, v]``; the paper and Pinocchio's Jacobians use ``[v, omega]``.
     """
     return np.asarray(pose_to_pin(T).action)
+
+
+# -- many poses at once (the factor graph's blocks) -------------------------------------------
+
+#: Below these rotation angles [rad] the series forms (to the 4th order, error below 1e-14
+#: there) are used: the closed forms cancel (the Jacobian's sooner).
+_SERIES_ANGLE = 0.01
+_SERIES_ANGLE_JACOBIAN = 0.05
+#: Beyond this angle [rad] a rotation's log is left to GTSAM (its axis needs care near pi).
+_NEAR_PI = 3.0
+
+
+def pose_logs(H: np.ndarray) -> np.ndarray:
+    """``Pose3.Logmap`` of many 4x4 poses (N, 4, 4): ``[omega, v]`` (N, 6), where
+    ``omega = Log(R)`` and ``v = V(omega)^-1 t`` (the exact SE(3) log, GTSAM's)."""
+    H = np.asarray(H, dtype=float)
+    R, t = H[:, :3, :3], H[:, :3, 3]
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    small = theta < _SERIES_ANGLE
+    safe = np.where(small, 1.0, theta)
+    t2 = theta**2
+    scale = np.where(small, 0.5 + t2 / 12.0 + 7.0 * t2**2 / 720.0, safe / (2.0 * np.sin(safe)))
+    omega = scale[:, None] * vee
+    K = skew_rows(omega)
+    # V^-1 = I - K/2 + c K^2, c = (1 - theta sin / (2 (1 - cos))) / theta^2
+    c = np.where(
+        small,
+        1.0 / 12.0 + t2 / 720.0 + t2**2 / 30240.0,
+        (1.0 - safe * np.sin(safe) / (2.0 * (1.0 - np.cos(safe)))) / safe**2,
+    )
+    V_inv = np.eye(3) - 0.5 * K + c[:, None, None] * (K @ K)
+    logs = np.concatenate([omega, (V_inv @ t[:, :, None])[:, :, 0]], axis=1)
+    for i in np.flatnonzero(theta > _NEAR_PI):
+        logs[i] = gtsam.Pose3.Logmap(gtsam.Pose3(H[i]))
+    return logs
+
+
+def pose_log_derivatives(xi: np.ndarray) -> np.ndarray:
+    """``Pose3.LogmapDerivative`` of many tangents (N, 6): the inverse of the right
+    Jacobian ``[[J_w, 0], [Q, J_w]]`` (GTSAM's ``ExpmapDerivative``, its Q)."""
+    xi = np.asarray(xi, dtype=float)
+    W, V = skew_rows(xi[:, :3]), skew_rows(xi[:, 3:])
+    phi = np.linalg.norm(xi[:, :3], axis=1)
+    small = phi < _SERIES_ANGLE_JACOBIAN
+    p = np.where(small, 1.0, phi)
+    s, c = np.sin(p), np.cos(p)
+    f2 = phi**2
+    a = np.where(small, 0.5 - f2 / 24.0 + f2**2 / 720.0, (1.0 - c) / p**2)
+    b = np.where(small, 1.0 / 6.0 - f2 / 120.0 + f2**2 / 5040.0, (p - s) / p**3)
+    q1 = b
+    q2 = np.where(small, -1.0 / 24.0 + f2 / 720.0 - f2**2 / 40320.0, (1.0 - p**2 / 2.0 - c) / p**4)
+    q3 = np.where(
+        small,
+        1.0 / 120.0 - f2 / 2520.0 + f2**2 / 120960.0,
+        -0.5 * ((1.0 - p**2 / 2.0 - c) / p**4 - 3.0 * (p - s - p**3 / 6.0) / p**5),
+    )
+    WW = W @ W
+    WV, VW, WVW = W @ V, V @ W, W @ V @ W
+    J_w = np.eye(3) - a[:, None, None] * W + b[:, None, None] * WW
+    Q = (
+        -0.5 * V
+        + q1[:, None, None] * (WV + VW - WVW)
+        + q2[:, None, None] * (WW @ V + V @ WW - 3.0 * WVW)
+        + q3[:, None, None] * (WVW @ W + WW @ V @ W)
+    )
+    J = np.zeros((len(xi), 6, 6))
+    J[:, :3, :3] = J[:, 3:, 3:] = J_w
+    J[:, 3:, :3] = Q
+    return np.linalg.inv(J)
+
+
+def inverse_adjoints(H: np.ndarray) -> np.ndarray:
+    """``Ad(T^-1)`` (N, 6, 6) over ``[omega, v]`` of many 4x4 poses ``T`` (N, 4, 4)."""
+    R_T = np.transpose(H[:, :3, :3], (0, 2, 1))
+    p = -(R_T @ H[:, :3, 3:])[:, :, 0]
+    Ad = np.zeros((len(H), 6, 6))
+    Ad[:, :3, :3] = Ad[:, 3:, 3:] = R_T
+    Ad[:, 3:, :3] = skew_rows(p) @ R_T
+    return Ad

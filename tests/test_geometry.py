@@ -97,3 +97,23 @@ def test_adjoint_maps_body_twists_to_spatial_twists(T):
 def test_paper_example_pose():
     T = pose_from_rpy_zyx([-0.0118, -0.0577, 0.0026], [0.38, 0, 0])
     np.testing.assert_allclose(T.rotation().matrix(), _rz(0.38), atol=1e-15)
+
+
+@given(T=poses(2.0))
+def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
+    """``pose_logs``, ``pose_log_derivatives`` and ``inverse_adjoints`` (the factor graph's
+    blocks) equal GTSAM's one by one, near identity, generic and beyond 170 degrees."""
+    from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs
+
+    H = np.array([T.matrix(), T.inverse().matrix()])
+    logs = pose_logs(H)
+    for i, pose in enumerate((T, T.inverse())):
+        np.testing.assert_allclose(logs[i], gtsam.Pose3.Logmap(pose), atol=1e-11)
+        np.testing.assert_allclose(
+            pose_log_derivatives(logs[i : i + 1])[0],
+            gtsam.Pose3.LogmapDerivative(logs[i]),
+            atol=1e-9,
+        )
+        np.testing.assert_allclose(
+            inverse_adjoints(H[i : i + 1])[0], pose.inverse().AdjointMap(), atol=1e-12
+        )

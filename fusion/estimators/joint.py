@@ -242,6 +242,17 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
     return covariance
 
 
+def _block_covariances(problem: _Problem, block: PoseTrackerBlock) -> np.ndarray:
+    """:func:`_covariance` of every reading of a block (N, 6, 6), vectorised."""
+    covariances = block.covariances.copy()
+    unstated = np.array([not m.noise_stated for m in block.models])
+    if unstated.any():
+        sensor = block.models[0].sensor
+        d = np.sqrt(np.repeat([problem.scales[(sensor, 0)], problem.scales[(sensor, 1)]], 3))
+        covariances[unstated] *= d[:, None] * d[None, :]
+    return covariances
+
+
 def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
     values = gtsam.Values()
     values.insert(KEY, initial if initial is not None else _initial_base(problem.models))
@@ -269,7 +280,11 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         offsets[name] = column
         column += unknown.dim
     blocks, chi2_of, rows_of, estimated_of = [], {}, {}, {}
+    pose_trackers: dict[str, list[PoseTrackerMeasurement]] = {}
     for model in problem.models:
+        if isinstance(model, PoseTrackerMeasurement):  # evaluated together, below
+            pose_trackers.setdefault(model.sensor, []).append(model)
+            continue
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
         L = np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3()))
         J = np.zeros((model.dim, column))
@@ -282,6 +297,21 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         chi2_of[model.sensor] = chi2_of.get(model.sensor, 0.0) + float(whitened @ whitened)
         rows_of[model.sensor] = rows_of.get(model.sensor, 0) + model.dim
         estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
+    for sensor, members in pose_trackers.items():
+        block = PoseTrackerBlock(members)
+        r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
+        J = np.zeros((len(block), 6, column))
+        J[:, :, :6] = J_base
+        for name, J_u in J_unknowns.items():
+            if name in offsets:
+                J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
+        W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
+        whitened = (W @ r[:, :, None])[:, :, 0]
+        blocks.append((W @ J).reshape(6 * len(block), column))
+        chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
+        rows_of[sensor] = rows_of.get(sensor, 0) + 6 * len(block)
+        estimated = any(not m.noise_stated for m in members)
+        estimated_of[sensor] = estimated_of.get(sensor, False) or estimated
     n_rows = sum(rows_of.values())
     return {
         "identifiability": identifiability(np.vstack(blocks), _names(problem)),
@@ -356,9 +386,7 @@ def _factor_graph(
 def _block_factor(problem: _Problem, block: PoseTrackerBlock, names: list[str]):
     """All readings of one pose tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
-    T0 = gtsam.Pose3()
-    covariances = np.array([_covariance(problem, m, T0) for m in block.models])
-    W = np.linalg.inv(np.linalg.cholesky(covariances))
+    W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
     kinds = {u.name: u for u in block.models[0].unknowns}
     rows = 6 * len(block)
 
@@ -437,9 +465,10 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
             chi2[group] += float(block @ block)
             rows[group] += block.size
     for sensor, members in pose_trackers.items():
-        r = PoseTrackerBlock(members).residuals_and_jacobians(T, at)[0]
-        covariances = np.array([_covariance(problem, m, gtsam.Pose3()) for m in members])
-        whitened = (np.linalg.inv(np.linalg.cholesky(covariances)) @ r[:, :, None])[:, :, 0]
+        block = PoseTrackerBlock(members)
+        r = block.residuals_and_jacobians(T, at)[0]
+        L = np.linalg.cholesky(_block_covariances(problem, block))
+        whitened = (np.linalg.inv(L) @ r[:, :, None])[:, :, 0]
         for group, part in (((sensor, 0), whitened[:, :3]), ((sensor, 1), whitened[:, 3:])):
             chi2[group] += float(np.sum(part * part))
             rows[group] += part.size

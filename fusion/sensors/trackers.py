@@ -34,7 +34,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.geometry import skew
+from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs, skew
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -283,8 +283,9 @@ class PoseTrackerMeasurement(_ToolTracker):
 class PoseTrackerBlock:
     """The readings of one pose tracker evaluated together (the factor graph's block): the
     same residuals and Jacobians as each :class:`PoseTrackerMeasurement`, with the forward
-    kinematics of every reading in one numpy pass (:meth:`Robot.tips_with_corrections`)
-    and the Jacobian products vectorised. Shapes: N readings, residual 6 each."""
+    kinematics of every reading in one numpy pass (:meth:`Robot.tips_with_corrections`),
+    the SE(3) logs and their derivatives vectorised (:func:`fusion.geometry.pose_logs`).
+    Shapes: N readings, residual 6 each."""
 
     def __init__(self, models: Sequence[PoseTrackerMeasurement]) -> None:
         first = models[0]
@@ -294,7 +295,10 @@ class PoseTrackerBlock:
         self.joints = np.array([m.joints for m in models])
         self.measured = [m.T_tracker_target for m in models]
         self.T_planned_tracker = first.T_planned_tracker
-        self._nominal_tips = [m.T_actual_tip for m in models]
+        self._nominal_tips = np.array([m.T_actual_tip.matrix() for m in models])
+        self._measured_inverse = np.array([m.T_tracker_target.inverse().matrix() for m in models])
+        #: Each reading's covariance (N, 6, 6) as the set states it (or provisional).
+        self.covariances = np.array([m._covariance for m in models])
 
     def __len__(self) -> int:
         return len(self.models)
@@ -307,17 +311,12 @@ class PoseTrackerBlock:
         X = values.get(self.target.name, self.target.nominal)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, J_tips = self._tips(values)
-        A = T_tracker.inverse().compose(T_planned_actual)
-        n = len(self)
-        r = np.empty((n, 6))
-        J_log, Ad_E, Ad_P = np.empty((n, 6, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 6))
-        for i, (tip, measured) in enumerate(zip(tips, self.measured, strict=True)):
-            E = tip.compose(X)
-            P = A.compose(E)
-            r[i] = gtsam.Pose3.Logmap(measured.between(P))
-            J_log[i] = gtsam.Pose3.LogmapDerivative(r[i])
-            Ad_E[i] = E.inverse().AdjointMap()
-            Ad_P[i] = P.inverse().AdjointMap()
+        A = T_tracker.inverse().compose(T_planned_actual).matrix()
+        E = tips @ X.matrix()  # the target in the actual frame, per reading
+        P = A @ E  # what the tracker should see
+        r = pose_logs(self._measured_inverse @ P)
+        J_log = pose_log_derivatives(r)
+        Ad_E, Ad_P = inverse_adjoints(E), inverse_adjoints(P)
         jacobians = {}
         if self.target.name in values:
             jacobians[self.target.name] = J_log
@@ -335,7 +334,8 @@ class PoseTrackerBlock:
         Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
         corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
         R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections)
-        tips = [gtsam.Pose3(gtsam.Rot3(R_i), p_i) for R_i, p_i in zip(R, p, strict=True)]
+        tips = np.zeros((len(R), 4, 4))
+        tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
         J_tips = {}
         if offsets is not None:
             J_tips["joint-offsets"] = J_q
