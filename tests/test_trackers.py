@@ -603,10 +603,11 @@ def test_compare_reports_the_cross_validation_calibrate_computes(zebra, tmp_path
 def test_a_pose_tracker_block_gives_each_readings_residual_and_jacobians(
     zebra, T, T_target, T_tracker, seed
 ):
-    """The vectorised block (the factor graph's) equals the single models, for the base
-    and every unknown: target, registration, joint offsets and origin corrections."""
+    """The vectorised blocks (the factor graph's) equal the single models, pose and point
+    trackers, for the base and every unknown: target, registration, joint offsets and
+    origin corrections."""
     from fusion.sensors import joint_offsets_of, joint_origins_of
-    from fusion.sensors.trackers import PoseTrackerBlock
+    from fusion.sensors.trackers import PointTrackerBlock, PoseTrackerBlock
 
     rng = np.random.default_rng(seed)
     kinematics = (joint_offsets_of(zebra), joint_origins_of(zebra))
@@ -627,7 +628,26 @@ def test_a_pose_tracker_block_gives_each_readings_residual_and_jacobians(
         "joint-offsets": rng.normal(scale=0.02, size=6),
         "joint-origins": rng.normal(scale=0.01, size=36),
     }
-    r, J_base, J_unknowns = PoseTrackerBlock(models).residuals_and_jacobians(T, values)
+    _assert_block_is_its_models(PoseTrackerBlock(models), models, T, values)
+    points = []
+    for model in models:
+        point = PointTrackerMeasurement(
+            zebra,
+            model.joints,
+            T_tracker,
+            rng.normal(size=3),
+            np.eye(3),
+            point_target([0.02, 0.0, 0.03]),
+        )
+        point.with_kinematic_unknowns(*kinematics)
+        points.append(point)
+    values["target:reflector"] = np.array([0.021, -0.003, 0.028])
+    values[points[0].registration.name] = values.pop(models[0].registration.name)
+    _assert_block_is_its_models(PointTrackerBlock(points), points, T, values)
+
+
+def _assert_block_is_its_models(block, models, T, values):
+    r, J_base, J_unknowns = block.residuals_and_jacobians(T, values)
     for i, model in enumerate(models):
         ri, Ji, Jui = model.residual_and_jacobians(T, values)
         np.testing.assert_allclose(r[i], ri, atol=1e-12)

@@ -54,8 +54,8 @@ from fusion.estimators.registry import check_unknowns
 from fusion.sensors.base import MeasurementModel, Unknown
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
-    PoseTrackerBlock,
     PoseTrackerMeasurement,
+    tracker_block,
 )
 
 _TRACKERS = (PointTrackerMeasurement, PoseTrackerMeasurement)
@@ -242,13 +242,13 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
     return covariance
 
 
-def _block_covariances(problem: _Problem, block: PoseTrackerBlock) -> np.ndarray:
-    """:func:`_covariance` of every reading of a block (N, 6, 6), vectorised."""
+def _block_covariances(problem: _Problem, block) -> np.ndarray:
+    """:func:`_covariance` of every reading of a block (N, dim, dim), vectorised."""
     covariances = block.covariances.copy()
     unstated = np.array([not m.noise_stated for m in block.models])
     if unstated.any():
-        sensor = block.models[0].sensor
-        d = np.sqrt(np.repeat([problem.scales[(sensor, 0)], problem.scales[(sensor, 1)]], 3))
+        scales = [problem.scales[group] for group in _groups(block.models[0])]
+        d = np.sqrt(np.repeat(scales, 3))
         covariances[unstated] *= d[:, None] * d[None, :]
     return covariances
 
@@ -280,10 +280,10 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         offsets[name] = column
         column += unknown.dim
     blocks, chi2_of, rows_of, estimated_of = [], {}, {}, {}
-    pose_trackers: dict[str, list[PoseTrackerMeasurement]] = {}
+    trackers: dict[str, list] = {}
     for model in problem.models:
-        if isinstance(model, PoseTrackerMeasurement):  # evaluated together, below
-            pose_trackers.setdefault(model.sensor, []).append(model)
+        if isinstance(model, _TRACKERS):  # evaluated together, below
+            trackers.setdefault(model.sensor, []).append(model)
             continue
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
         L = np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3()))
@@ -297,19 +297,19 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         chi2_of[model.sensor] = chi2_of.get(model.sensor, 0.0) + float(whitened @ whitened)
         rows_of[model.sensor] = rows_of.get(model.sensor, 0) + model.dim
         estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
-    for sensor, members in pose_trackers.items():
-        block = PoseTrackerBlock(members)
+    for sensor, members in trackers.items():
+        block = tracker_block(members)
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
-        J = np.zeros((len(block), 6, column))
+        J = np.zeros((len(block), block.dim, column))
         J[:, :, :6] = J_base
         for name, J_u in J_unknowns.items():
             if name in offsets:
                 J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
         W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
         whitened = (W @ r[:, :, None])[:, :, 0]
-        blocks.append((W @ J).reshape(6 * len(block), column))
+        blocks.append((W @ J).reshape(block.dim * len(block), column))
         chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
-        rows_of[sensor] = rows_of.get(sensor, 0) + 6 * len(block)
+        rows_of[sensor] = rows_of.get(sensor, 0) + block.dim * len(block)
         estimated = any(not m.noise_stated for m in members)
         estimated_of[sensor] = estimated_of.get(sensor, False) or estimated
     n_rows = sum(rows_of.values())
@@ -359,17 +359,17 @@ def _factor_graph(
 ) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
     T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
-    blocks: dict[tuple, list[PoseTrackerMeasurement]] = {}
+    blocks: dict[tuple, list] = {}
     for model in problem.models:
         names = [u.name for u in model.unknowns if u.name in problem.unknowns]
-        if robust == "none" and isinstance(model, PoseTrackerMeasurement):
+        if robust == "none" and isinstance(model, _TRACKERS):
             blocks.setdefault((model.sensor, tuple(names)), []).append(model)
             continue
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
     for (_, names), members in blocks.items():
-        factor_graph.add(_block_factor(problem, PoseTrackerBlock(members), list(names)))
+        factor_graph.add(_block_factor(problem, tracker_block(members), list(names)))
     for name, unknown in problem.unknowns.items():
         prior_sigma = unknown.prior_sigma * (FIXED_SIGMA if name in fixed else 1.0)
         sigmas = gtsam.noiseModel.Diagonal.Sigmas(prior_sigma, False)  # never "constrained"
@@ -383,12 +383,12 @@ def _factor_graph(
     return factor_graph
 
 
-def _block_factor(problem: _Problem, block: PoseTrackerBlock, names: list[str]):
-    """All readings of one pose tracker as one whitened factor (a robust loss weighs each
+def _block_factor(problem: _Problem, block, names: list[str]):
+    """All readings of one tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
     W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
     kinds = {u.name: u for u in block.models[0].unknowns}
-    rows = 6 * len(block)
+    rows = block.dim * len(block)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         keys = this.keys()
@@ -452,10 +452,10 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     chi2 = dict.fromkeys(problem.scales, 0.0)
     rows = dict.fromkeys(problem.scales, 0)
     unstated = [m for m in problem.models if not m.noise_stated]
-    pose_trackers: dict[str, list[PoseTrackerMeasurement]] = {}
+    trackers: dict[str, list] = {}
     for model in unstated:
-        if isinstance(model, PoseTrackerMeasurement):  # evaluated together, below
-            pose_trackers.setdefault(model.sensor, []).append(model)
+        if isinstance(model, _TRACKERS):  # evaluated together, below
+            trackers.setdefault(model.sensor, []).append(model)
             continue
         r = model.residual_and_jacobians(T, at)[0]
         whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
@@ -464,12 +464,13 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
             block = whitened[_rows(model, group[1])]
             chi2[group] += float(block @ block)
             rows[group] += block.size
-    for sensor, members in pose_trackers.items():
-        block = PoseTrackerBlock(members)
+    for members in trackers.values():
+        block = tracker_block(members)
         r = block.residuals_and_jacobians(T, at)[0]
         L = np.linalg.cholesky(_block_covariances(problem, block))
         whitened = (np.linalg.inv(L) @ r[:, :, None])[:, :, 0]
-        for group, part in (((sensor, 0), whitened[:, :3]), ((sensor, 1), whitened[:, 3:])):
+        for group in _groups(members[0]):
+            part = whitened[:, _rows(members[0], group[1])]
             chi2[group] += float(np.sum(part * part))
             rows[group] += part.size
     changed = False

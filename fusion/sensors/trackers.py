@@ -34,7 +34,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs, skew
+from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs, skew, skew_rows
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -280,28 +280,55 @@ class PoseTrackerMeasurement(_ToolTracker):
         return PointPair(p_planned, p_actual, sigma2 * np.eye(3))
 
 
-class PoseTrackerBlock:
-    """The readings of one pose tracker evaluated together (the factor graph's block): the
-    same residuals and Jacobians as each :class:`PoseTrackerMeasurement`, with the forward
-    kinematics of every reading in one numpy pass (:meth:`Robot.tips_with_corrections`),
-    the SE(3) logs and their derivatives vectorised (:func:`fusion.geometry.pose_logs`).
-    Shapes: N readings, residual 6 each."""
+class _TrackerBlock:
+    """What the blocks of both tracker kinds share: the readings, the robot, the unknowns,
+    the recorded joints, the covariances and the forward kinematics of every reading in
+    one numpy pass (:meth:`Robot.tips_with_corrections`)."""
 
-    def __init__(self, models: Sequence[PoseTrackerMeasurement]) -> None:
+    dim: int
+
+    def __init__(self, models: Sequence[_ToolTracker]) -> None:
         first = models[0]
         self.models = list(models)
         self.robot = first._robot
         self.target, self.registration = first.target, first.registration
         self.joints = np.array([m.joints for m in models])
-        self.measured = [m.T_tracker_target for m in models]
         self.T_planned_tracker = first.T_planned_tracker
         self._nominal_tips = np.array([m.T_actual_tip.matrix() for m in models])
-        self._measured_inverse = np.array([m.T_tracker_target.inverse().matrix() for m in models])
-        #: Each reading's covariance (N, 6, 6) as the set states it (or provisional).
+        #: Each reading's covariance (N, dim, dim) as the set states it (or provisional).
         self.covariances = np.array([m._covariance for m in models])
 
     def __len__(self) -> int:
         return len(self.models)
+
+    def _tips(self, values: Mapping[str, Any]):
+        offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
+        if offsets is None and origins is None:
+            return self._nominal_tips, {}
+        Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
+        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
+        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections)
+        tips = np.zeros((len(R), 4, 4))
+        tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
+        J_tips = {}
+        if offsets is not None:
+            J_tips["joint-offsets"] = J_q
+        if origins is not None:
+            J_tips["joint-origins"] = J_o
+        return tips, J_tips
+
+
+class PoseTrackerBlock(_TrackerBlock):
+    """The readings of one pose tracker evaluated together (the factor graph's block): the
+    same residuals and Jacobians as each :class:`PoseTrackerMeasurement`, with the forward
+    kinematics, the SE(3) logs and their derivatives vectorised
+    (:func:`fusion.geometry.pose_logs`). Shapes: N readings, residual 6 each."""
+
+    dim = 6
+
+    def __init__(self, models: Sequence[PoseTrackerMeasurement]) -> None:
+        super().__init__(models)
+        self._measured_inverse = np.array([m.T_tracker_target.inverse().matrix() for m in models])
 
     def residuals_and_jacobians(
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
@@ -327,18 +354,51 @@ class PoseTrackerBlock:
             jacobians[name] = J_target_frame @ J_tip
         return r, J_log @ Ad_E, jacobians
 
-    def _tips(self, values: Mapping[str, Any]):
-        offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
-        if offsets is None and origins is None:
-            return self._nominal_tips, {}
-        Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
-        corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections)
-        tips = np.zeros((len(R), 4, 4))
-        tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
-        J_tips = {}
-        if offsets is not None:
-            J_tips["joint-offsets"] = J_q
-        if origins is not None:
-            J_tips["joint-origins"] = J_o
-        return tips, J_tips
+
+class PointTrackerBlock(_TrackerBlock):
+    """The readings of one point tracker evaluated together: the same residuals and
+    Jacobians as each :class:`PointTrackerMeasurement`, vectorised. Residual 3 each."""
+
+    dim = 3
+
+    def __init__(self, models: Sequence[PointTrackerMeasurement]) -> None:
+        super().__init__(models)
+        self.measured = np.array([m.position_tracker for m in models])
+
+    def residuals_and_jacobians(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Residuals (N, 3) and Jacobians, as :meth:`PoseTrackerBlock.residuals_and_jacobians`."""
+        p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
+        T_tracker = values.get(self.registration.name, self.T_planned_tracker)
+        tips, J_tips = self._tips(values)
+        R_tip = tips[:, :3, :3]
+        p_actual = (R_tip @ p_tip_target) + tips[:, :3, 3]
+        R_tracker_actual = (
+            T_tracker.rotation().inverse().compose(T_planned_actual.rotation()).matrix()
+        )
+        A = T_tracker.inverse().compose(T_planned_actual).matrix()
+        y = p_actual @ A[:3, :3].T + A[:3, 3]
+        n = len(self)
+        J_base = np.empty((n, 3, 6))
+        J_base[:, :, :3] = R_tracker_actual @ -skew_rows(p_actual)
+        J_base[:, :, 3:] = R_tracker_actual
+        R_tracker_tip = R_tracker_actual @ R_tip
+        jacobians = {}
+        if self.target.name in values:
+            jacobians[self.target.name] = R_tracker_tip
+        if self.registration.name in values:
+            J_reg = np.empty((n, 3, 6))
+            J_reg[:, :, :3] = skew_rows(y)
+            J_reg[:, :, 3:] = -np.eye(3)
+            jacobians[self.registration.name] = J_reg
+        for name, J_tip in J_tips.items():  # the tip moves the reflector
+            moved = -skew(p_tip_target) @ J_tip[:, :3] + J_tip[:, 3:]
+            jacobians[name] = R_tracker_tip @ moved
+        return y - self.measured, J_base, jacobians
+
+
+def tracker_block(models: Sequence[_ToolTracker]) -> _TrackerBlock:
+    """The block of one tracker's readings (all of one kind)."""
+    kind = PoseTrackerBlock if isinstance(models[0], PoseTrackerMeasurement) else PointTrackerBlock
+    return kind(models)
