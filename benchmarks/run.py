@@ -18,6 +18,7 @@ import gtsam
 import numpy as np
 
 from fusion.data import datasets_dir, models_dir
+from fusion.errors import FusionError
 from fusion.evaluation.synthesis import preset, simulate
 from fusion.robot import Robot
 from fusion.sensors import build_models
@@ -406,7 +407,7 @@ def recording_rows():
         from fusion.data import robot_urdf
 
         urdf, tip = robot_urdf("ur5")
-    except LookupError:
+    except FusionError:  # no example-robot-data here
         return []
     from fusion.recordings.synthetic import ur5_plan, write_recording
     from fusion.tools.imports import rosbag_set

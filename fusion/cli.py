@@ -18,12 +18,24 @@ from fusion.data import ROBOTS
 from fusion.errors import FusionError, OutputError, UsageError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
+from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
 
 #: What to do with directions the readings do not determine.
 Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
 #: The simulator's presets as a choice of the command line.
 Preset = StrEnum("Preset", {name: name for name in PRESETS})
+#: The pairing rules of a recording (fusion import rosbag, fusion stream --bag).
+StaticWindow = Annotated[
+    float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
+]
+MaxJointSpeed = Annotated[
+    float, typer.Option(min=0.0, help="Fastest joint speed still counted as still [rad/s].")
+]
+SyncTolerance = Annotated[
+    float,
+    typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
+]
 ROBOT_HELP = (
     f"A packaged robot instead of a URDF: one of {', '.join(sorted(ROBOTS))} "
     "(the example-robot-data package: pip install 'fusion[robots]')."
@@ -185,15 +197,9 @@ def stream(
     pose_tracker: Annotated[
         str | None, typer.Option(help="With --bag: a PoseStamped tracker topic.")
     ] = None,
-    static_window: Annotated[
-        float, typer.Option(min=0.0, help="With --bag: still-standing window [s].")
-    ] = 0.5,
-    max_joint_speed: Annotated[
-        float, typer.Option(min=0.0, help="With --bag: fastest 'still' joint speed [rad/s].")
-    ] = 0.01,
-    sync_tolerance: Annotated[
-        float, typer.Option(min=0.0, help="With --bag: largest stamp gap to a joint state [s].")
-    ] = 0.05,
+    static_window: StaticWindow = PairingRules.static_window,
+    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
+    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
 ) -> None:
     """Online EKF: read measurement JSON lines from stdin (or a recording, --bag), write
     one estimate line each.
@@ -206,7 +212,6 @@ def stream(
     With --bag, the recording's tracker readings (taken where the robot stood still) are
     the lines, in stamp order, for the set's tracker of each topic's kind.
     """
-    from fusion.recordings.pairing import PairingRules
     from fusion.tools.stream import BagSource, stream_set
 
     source = None
@@ -600,16 +605,9 @@ def import_rosbag(
             "(needed with a tracker; without one the planned frame is the laser's)."
         ),
     ] = None,
-    static_window: Annotated[
-        float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
-    ] = 0.5,
-    max_joint_speed: Annotated[
-        float, typer.Option(min=0.0, help="Fastest joint speed still counted as still [rad/s].")
-    ] = 0.01,
-    sync_tolerance: Annotated[
-        float,
-        typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
-    ] = 0.05,
+    static_window: StaticWindow = PairingRules.static_window,
+    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
+    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
     force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
 ) -> None:
     """A ROS recording: tracker readings taken while the robot stood still, paired with the
@@ -617,7 +615,6 @@ def import_rosbag(
     Prints, and writes into the set's description, how many readings were paired and how
     many were dropped for each reason."""
     from fusion.format import write_calibration_set
-    from fusion.recordings.pairing import PairingRules
     from fusion.tools.imports import LaserImport, read_reflectors, rosbag_set
     from fusion.tools.simulate import parse_pose
 
@@ -742,7 +739,7 @@ def export(
     root 'planned', encoder offsets and origin corrections into the joints' <origin>,
     each tracker's target as a fixed frame on the tip, each estimated sensor pose as a
     fixed frame."""
-    from fusion.data import RobotNotFound, robot_urdf
+    from fusion.data import robot_urdf
     from fusion.format import read_calibration_result
     from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
 
@@ -752,10 +749,7 @@ def export(
         )
     calibration = read_calibration_result(result)
     if robot is not None:
-        try:
-            urdf = robot_urdf(robot)[0]
-        except RobotNotFound as exc:
-            raise UsageError(str(exc), path="--robot", value=robot) from None
+        urdf = robot_urdf(robot)[0]
     if urdf is None:
         if calibration.robot is None:
             raise UsageError(

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fusion.errors import UsageError
+
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
 
@@ -41,8 +43,8 @@ ROBOTS = {
 ROBOT_SCHEME = "robot:"
 
 
-class RobotNotFound(LookupError):
-    """A robot name that is not known, or whose package is not installed."""
+class RobotNotFound(UsageError):
+    """A robot name that is not known, or whose package is not installed (``--robot``)."""
 
 
 def robot_urdf(name: str) -> tuple[Path, str]:
@@ -53,7 +55,9 @@ def robot_urdf(name: str) -> tuple[Path, str]:
             not installed (``pip install 'fusion[robots]'``).
     """
     if name not in ROBOTS:
-        raise RobotNotFound(f"unknown robot {name!r}; expected one of {sorted(ROBOTS)}")
+        raise RobotNotFound(
+            "unknown robot", path="--robot", value=name, expected=f"one of {sorted(ROBOTS)}"
+        )
     from importlib.metadata import PackageNotFoundError, distribution
 
     try:
@@ -62,10 +66,18 @@ def robot_urdf(name: str) -> tuple[Path, str]:
         )
     except PackageNotFoundError:
         raise RobotNotFound(
-            f"robot {name!r} needs the example-robot-data package: pip install 'fusion[robots]'"
+            "the robot needs the example-robot-data package",
+            path="--robot",
+            value=name,
+            expected="pip install 'fusion[robots]'",
         ) from None
     relative, tip = ROBOTS[name]
     path = Path(str(robots)) / relative
     if not path.is_file():
-        raise RobotNotFound(f"robot {name!r}: {path} is missing from example-robot-data")
+        raise RobotNotFound(
+            f"{path} is missing from example-robot-data",
+            path="--robot",
+            value=name,
+            expected="a complete example-robot-data install",
+        )
     return path, tip

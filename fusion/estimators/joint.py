@@ -391,12 +391,7 @@ def _block_factor(problem: _Problem, block, names: list[str]):
     rows = block.dim * len(block)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        keys = this.keys()
-        T = values.atPose3(keys[0])
-        at = {
-            name: _value(values, key, kinds[name])
-            for name, key in zip(names, keys[1:], strict=True)
-        }
+        T, at = _unpacked(this.keys(), values, names, kinds)
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
         if jacobians is not None:
             jacobians[0] = (W @ J_base).reshape(rows, 6)
@@ -409,17 +404,20 @@ def _block_factor(problem: _Problem, block, names: list[str]):
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
 
 
+def _unpacked(keys, values: gtsam.Values, names: list[str], kinds: dict[str, Unknown]):
+    """A factor's base and its unknowns ``names`` (by name) at ``values``."""
+    T = values.atPose3(keys[0])
+    return T, {
+        name: _value(values, key, kinds[name]) for name, key in zip(names, keys[1:], strict=True)
+    }
+
+
 def _error(model: MeasurementModel, names: list[str]):
     """The CustomFactor error of a reading over the base and its unknowns ``names``."""
     kinds = {u.name: u for u in model.unknowns}
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        keys = this.keys()
-        T = values.atPose3(keys[0])
-        at = {
-            name: _value(values, key, kinds[name])
-            for name, key in zip(names, keys[1:], strict=True)
-        }
+        T, at = _unpacked(this.keys(), values, names, kinds)
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
         if jacobians is not None:
             jacobians[0] = J_base

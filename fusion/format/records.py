@@ -377,8 +377,10 @@ def resolve_urdf(urdf: str, base_dir: Path) -> Path:
     if urdf.startswith(ROBOT_SCHEME):
         try:
             return robot_urdf(urdf[len(ROBOT_SCHEME) :])[0]
-        except RobotNotFound as exc:
-            raise ModelError(str(exc), path="robot.urdf", value=urdf) from None
+        except RobotNotFound as exc:  # named in a file, not by an option
+            raise ModelError(
+                exc.problem, path="robot.urdf", value=urdf, expected=exc.expected
+            ) from None
     local = base_dir / urdf
     if local.is_file():
         return local

@@ -351,6 +351,11 @@ def ros_covariance_to_tangent(covariance_ros: np.ndarray, wxyz: np.ndarray) -> n
     return 0.5 * (C + C.T)
 
 
+def sensor_name(topic: str, fallback: str) -> str:
+    """The set's sensor name for a topic: ``/tracker/point`` is ``tracker_point``."""
+    return topic.strip("/").replace("/", "_") or fallback
+
+
 def check_joint_names(bag_names: Sequence[str], urdf_names: Sequence[str], bag: Path) -> None:
     """The bag's joints are the URDF's (both lists in the message when not)."""
     extra = [n for n in bag_names if n not in urdf_names]

@@ -30,7 +30,7 @@ import gtsam
 import numpy as np
 import yaml
 
-from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
+from fusion.data import ROBOT_SCHEME, robot_urdf
 from fusion.errors import FusionError, OutputError, SetFormatError, UsageError
 from fusion.files import write_text_atomic
 from fusion.format.records import (
@@ -53,6 +53,7 @@ from fusion.recordings.rosbag import (
     bag_robot_description,
     check_joint_names,
     read_recording,
+    sensor_name,
 )
 from fusion.recordings.tables import read_tracker_csv
 from fusion.robot import Robot
@@ -273,7 +274,7 @@ def rosbag_set(
     T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
     sensors, readings, lines = {}, [], []
     for topic, kind in trackers.items():
-        name = topic.strip("/").replace("/", "_") or "tracker"
+        name = sensor_name(topic, "tracker")
         sensors[name] = (
             PointTrackerSpec(T_planned_tracker)
             if kind == "point"
@@ -356,7 +357,7 @@ def read_reflectors(path: Path) -> dict[str, np.ndarray]:
 def _laser_import(laser: LaserImport, recording, bag: Path):
     points = recording.laser_points[laser.topic]
     names = identify(points, laser.reflectors, source=laser.source or bag)
-    name = laser.topic.strip("/").replace("/", "_") or "laser"
+    name = sensor_name(laser.topic, "laser")
     T = PoseRecord.from_pose3(laser.T_planned_laser or gtsam.Pose3())
     readings = [
         LaserReading(
@@ -374,10 +375,7 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
             "the robot is named twice", path="--robot", value=robot, expected="--robot or --urdf"
         )
     if robot is not None:
-        try:
-            return robot_urdf(robot)[0], f"{ROBOT_SCHEME}{robot}"
-        except RobotNotFound as exc:
-            raise UsageError(str(exc), path="--robot", value=robot) from None
+        return robot_urdf(robot)[0], f"{ROBOT_SCHEME}{robot}"
     if urdf is not None:
         return urdf, os.path.relpath(urdf.resolve(), output.parent.resolve())
     written = output.with_suffix(".urdf")

@@ -14,7 +14,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from fusion.data import ROBOT_SCHEME, RobotNotFound, robot_urdf
+from fusion.data import ROBOT_SCHEME, robot_urdf
 from fusion.errors import OutputError, UsageError
 from fusion.evaluation import synthesis as sim
 from fusion.format.records import CalibrationSet, PoseRecord
@@ -81,7 +81,7 @@ def _changed(
     urdf, tip_frame = options.urdf, options.tip_frame
     if options.robot is not None:
         urdf = f"{ROBOT_SCHEME}{options.robot}"
-        tip_frame = tip_frame or _robot_tip(options.robot)
+        tip_frame = tip_frame or robot_urdf(options.robot)[1]
     changes = {
         "grid": grid,
         "seed": options.seed,
@@ -107,13 +107,6 @@ def _changed(
     if other_arm:  # the preset's home pose and joint order mean nothing to another arm
         config = replace(config, q_home=None, joint_names=None)
     return config
-
-
-def _robot_tip(name: str) -> str:
-    try:
-        return robot_urdf(name)[1]
-    except RobotNotFound as exc:
-        raise UsageError(str(exc), path="--robot", value=name) from None
 
 
 def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False) -> CalibrationSet:

@@ -31,7 +31,7 @@ from fusion.format.calibration_set import reading_to_dict
 from fusion.format.records import CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
 from fusion.recordings.pairing import PairingRules
-from fusion.recordings.rosbag import read_recording
+from fusion.recordings.rosbag import read_recording, sensor_name
 from fusion.sensors import load_robot
 
 
@@ -114,7 +114,7 @@ def _sensor_for(cs: CalibrationSet, kind: str, topic: str) -> str:
     names = cs.sensors_of_type(sensor_type)
     if len(names) == 1:
         return names[0]
-    named = topic.strip("/").replace("/", "_")
+    named = sensor_name(topic, "tracker")
     if named in names:
         return named
     raise UsageError(
