@@ -263,3 +263,35 @@ def test_adequacy_passes_the_stated_noise_and_fails_a_sigma_stated_ten_times_too
     assert not estimate.diagnostics["adequacy"]["laser"]["consistent"]
     assert estimate.diagnostics["adequacy"]["laser"]["chi2_ratio"] > 20
     assert "ADEQUACY  laser" in summary(estimate, optimistic)
+
+
+def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
+    """The vectorised factor (points and cameras in one) against one GTSAM factor per
+    reading, noise at the same (closed-form) pose, GTSAM's own LM and Marginals: the same
+    estimate and covariance; a plain list of the models (nothing remembered) too."""
+    models = build_models(paper_experiment.calibration_set)
+    T0 = closed_form(models).T_planned_actual
+    key = gtsam.symbol("x", 0)
+    reference = gtsam.NonlinearFactorGraph()
+    for model in models:
+        noise = gtsam.noiseModel.Gaussian.Covariance(model.covariance(T0))
+
+        def error(_, values, jacobians, model=model):
+            pose = values.atPose3(key)
+            if jacobians is not None:
+                jacobians[0] = model.jacobian(pose)
+            return model.residual(pose)
+
+        reference.add(gtsam.CustomFactor(noise, [key], error))
+    start = gtsam.Values()
+    start.insert(key, T0)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(0.0)
+    solved = gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
+    T_reference = solved.atPose3(key)
+    covariance_reference = gtsam.Marginals(reference, solved).marginalCovariance(key)
+    for readings in (models, list(models)):
+        estimate = graph(readings)
+        assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-9
+        np.testing.assert_allclose(estimate.covariance, covariance_reference, rtol=1e-6)

@@ -27,7 +27,7 @@ from fusion.format.records import (
     UnknownRecord,
 )
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
-from fusion.sensors.base import MeasurementModel
+from fusion.sensors.base import MeasurementModel, derived
 
 #: Information eigenvalue ratio below which a direction counts as undetermined.
 CONDITION_LIMIT = 1e-12
@@ -173,11 +173,12 @@ def residual_statistics(
     none of them excluded.
     """
     skip = set(exclude)
-    in_batches = {id(m) for batch in batches for m in batch.models}
     groups: dict[str, list[MeasurementModel]] = defaultdict(list)
-    for model in models:
-        if model.index not in skip and id(model) not in in_batches:
-            groups[model.sensor].append(model)
+    if skip or sum(len(batch.models) for batch in batches) != len(models):
+        in_batches = {id(m) for batch in batches for m in batch.models}
+        for model in models:
+            if model.index not in skip and id(model) not in in_batches:
+                groups[model.sensor].append(model)
     statistics = {
         batch.models[0].sensor: _statistics(len(batch.models), batch.squared_unit_residuals(T))
         for batch in batches
@@ -186,7 +187,7 @@ def residual_statistics(
         sensor: _statistics(len(group), type(group[0]).squared_unit_residuals(group, T))
         for sensor, group in groups.items()
     }
-    order = {sensor: i for i, sensor in enumerate(dict.fromkeys(m.sensor for m in models))}
+    order = {sensor: i for i, sensor in enumerate(sensors_of(models))}
     return dict(sorted(statistics.items(), key=lambda item: order[item[0]]))
 
 
@@ -261,4 +262,4 @@ def check_observable(
 
 def sensors_of(models: Sequence[MeasurementModel]) -> tuple[str, ...]:
     """The sensor instances present, in first-seen order."""
-    return tuple(dict.fromkeys(m.sensor for m in models))
+    return derived(models, "sensors", lambda: tuple(dict.fromkeys(m.sensor for m in models)))

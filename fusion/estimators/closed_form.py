@@ -25,7 +25,7 @@ from fusion.estimators.base import (
     sensors_of,
 )
 from fusion.geometry import skew_rows
-from fusion.sensors.base import MeasurementModel, PointPair
+from fusion.sensors.base import MeasurementModel, PointPair, derived
 
 #: Singular-value ratio of the centred points below which a grid counts as collinear.
 COLLINEAR_RATIO = 1e-6
@@ -88,18 +88,26 @@ def _labels(models: Sequence[MeasurementModel]) -> list[str]:
 
 def closed_form_pose(models: Sequence[MeasurementModel]) -> gtsam.Pose3:
     """Only the pose of :func:`closed_form`: the initializer of the graph and the EKF."""
-    used, pairs = point_pairs(models)
-    p_planned, p_actual, covariances = stack_pairs(pairs)
-    weights = 3.0 / np.trace(covariances, axis1=1, axis2=2)
+    used, p_planned, p_actual, _, weights = _stacked(models)
     return horn(p_planned, p_actual, weights, used)
+
+
+def _stacked(models: Sequence[MeasurementModel]):
+    """The point pairs stacked with their weights ``3 / trace(Sigma)``, once per readings."""
+
+    def stack():
+        used, pairs = point_pairs(models)
+        p_planned, p_actual, covariances = stack_pairs(pairs)
+        weights = 3.0 / np.trace(covariances, axis1=1, axis2=2)
+        return used, p_planned, p_actual, covariances, weights
+
+    return derived(models, "closed-form:pairs", stack)
 
 
 def closed_form(models: Sequence[MeasurementModel]) -> Estimate:
     """The weighted Horn/Umeyama estimate from every reading that is a point pair."""
     start = time.perf_counter()
-    used, pairs = point_pairs(models)
-    p_planned, p_actual, covariances = stack_pairs(pairs)
-    weights = 3.0 / np.trace(covariances, axis1=1, axis2=2)
+    used, p_planned, p_actual, covariances, weights = _stacked(models)
     T = horn(p_planned, p_actual, weights, used)
     covariance = sandwich_covariance(T, p_actual, covariances, weights, used)
     return Estimate(

@@ -27,6 +27,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -38,10 +39,10 @@ from fusion.estimators.base import (
     residual_statistics,
     sensors_of,
 )
-from fusion.estimators.closed_form import closed_form_pose
+from fusion.estimators.closed_form import closed_form_pose, stack_pairs
 from fusion.estimators.registry import ROBUST_LOSSES
-from fusion.geometry import rotation_angle, skew_rows
-from fusion.sensors.base import MeasurementModel
+from fusion.geometry import rotation_angle
+from fusion.sensors.base import MeasurementModel, derived
 from fusion.sensors.camera import CameraBatch, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
@@ -107,7 +108,7 @@ def graph(
         raise UsageError(
             "unknown robust loss", path="--robust", value=robust, expected=f"one of {ROBUST_LOSSES}"
         )
-    if tuple(unknowns) != ("base",) or not all(m.noise_stated for m in models):
+    if tuple(unknowns) != ("base",) or not _noise_stated(models):
         from fusion.estimators.joint import joint_graph
 
         return joint_graph(
@@ -120,17 +121,20 @@ def graph(
             relative_tolerance=relative_tolerance,
         )
     start = time.perf_counter()
+    stack = derived(models, "graph:point-stack", lambda: _PointStack.of(models))
     T = initial if initial is not None else closed_form_pose(models)
     history = [T]
     converged, iterations, weights = False, 0, None
     for _ in range(3):
         T_noise = T
         if robust == "gnc":
-            T, steps, converged, weights = _gnc(models, T, max_iterations, relative_tolerance)
-            factors = _factors(models, T, robust)
-            factor_graph = _factors(models, T, robust, weights).graph
+            T, steps, converged, weights = _gnc(
+                models, stack, T, max_iterations, relative_tolerance
+            )
+            factors = _factors(models, stack, T, robust)
+            factor_graph = _factors(models, stack, T, robust, weights).graph
         else:
-            factors = _factors(models, T_noise, robust)
+            factors = _factors(models, stack, T_noise, robust)
             factor_graph = factors.graph
             T, steps, converged = _levenberg_marquardt(
                 factor_graph, T, max_iterations, relative_tolerance
@@ -140,10 +144,9 @@ def graph(
         iterations += len(steps)
         if rotation_angle(T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
             break
-    values = gtsam.Values()
-    values.insert(KEY, T)
-    covariance = _covariance(factor_graph, values, models)
+    covariance = _covariance(factor_graph, T, models)
     outliers = _outliers(factors, weights)
+    batches = factors.batches + (stack.batches if not outliers else [])
     return Estimate(
         estimator="graph",
         T_planned_actual=T,
@@ -151,7 +154,7 @@ def graph(
         converged=converged,
         iterations=iterations,
         history=tuple(history),
-        residuals=residual_statistics(models, T, exclude=outliers, batches=factors.batches),
+        residuals=residual_statistics(models, T, exclude=outliers, batches=batches),
         outliers=outliers,
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
@@ -159,45 +162,69 @@ def graph(
     )
 
 
+def _noise_stated(models: Sequence[MeasurementModel]) -> bool:
+    return derived(models, "noise-stated", lambda: all(m.noise_stated for m in models))
+
+
 # -- building the graph -------------------------------------------------------------------
 
 
 def _factors(
-    models: Sequence[MeasurementModel], T: gtsam.Pose3, robust: str, weights=None
+    models: Sequence[MeasurementModel],
+    stack: _PointStack,
+    T: gtsam.Pose3,
+    robust: str,
+    weights=None,
 ) -> _Factors:
-    """One factor per reading, in the readings' order; without a robust loss the point
-    readings (encoders, lasers) are one batched factor and each camera's readings another
-    (a robust loss weighs each reading, so it keeps one factor each). Noise evaluated at T.
+    """Without a robust loss, one factor for all point readings (encoders, lasers) and
+    camera readings, evaluated vectorised per block, plus one per other reading; a robust
+    loss weighs each reading, so then each reading is its own factor. Noise evaluated at T.
 
     ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
     """
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
-    stack = _PointStack.of(models, weights)
-    sqrt_information = _point_sqrt_information(stack, T, weights)
-    factors, cameras = _Factors(), {}
-    per_reading: dict[int, np.ndarray] = {}
-    if robust == "none" and stack.indices:
-        factors.add(*_point_batch_factor(models, stack, sqrt_information))
+    stack = stack.weighted(weights)
+    factors = _Factors()
+    if robust == "none":
+        factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
+        blocks = [_point_block(stack, T)] if stack.indices else []
+        blocks += [_camera_block(batch, T) for batch in factors.batches]
+        if blocks:
+            indices = tuple(models[i].index for i in stack.indices) + tuple(
+                m.index for batch in factors.batches for m in batch.models
+            )
+            factors.add(_fused_factor(blocks, 3 * len(indices)), indices, 3 * len(indices))
+        per_reading: dict[int, np.ndarray] = {}
     else:
+        others = range(len(models))
+        sqrt_information = _point_sqrt_information(stack, T, weights)
         per_reading = dict(zip(stack.indices, sqrt_information, strict=True))
-    in_batch = set(stack.indices) if robust == "none" else set()
-    for i, model in enumerate(models):
-        if weights[i] <= 0 or i in in_batch:
+    for i in others:
+        model = models[i]
+        if weights[i] <= 0:
             continue
         if i in per_reading:
             noise = _robust(gtsam.noiseModel.Gaussian.SqrtInformation(per_reading[i]), robust)
             pair = model.point_pair()
             factor = gtsam.GPSFactorArm(KEY, pair.p_planned, pair.p_actual, noise)
-        elif isinstance(model, CameraMeasurement) and robust == "none":
-            cameras.setdefault(id(model.camera), []).append(model)
-            continue
         else:
             factor = _custom_factor(model, _noise(model.covariance(T) / weights[i], robust))
         factors.add(factor, (model.index,), model.dim)
-    factors.batches = [CameraBatch(group) for group in cameras.values()]
-    for batch in factors.batches:
-        factors.add(*_camera_batch_factor(batch, T))
     return factors
+
+
+def _blocks(
+    models: Sequence[MeasurementModel], stack: _PointStack
+) -> tuple[list[CameraBatch], list[int]]:
+    """Each camera's readings as a batch, and the indices of the readings in no block."""
+    cameras: dict[int, list[CameraMeasurement]] = {}
+    in_stack, others = set(stack.indices), []
+    for i, model in enumerate(models):
+        if isinstance(model, CameraMeasurement):
+            cameras.setdefault(id(model.camera), []).append(model)
+        elif i not in in_stack:
+            others.append(i)
+    return [CameraBatch(group) for group in cameras.values()], others
 
 
 def _is_point_factor(model: MeasurementModel) -> bool:
@@ -209,27 +236,75 @@ def _is_point_factor(model: MeasurementModel) -> bool:
 
 @dataclass(frozen=True)
 class _PointStack:
-    """The point readings (``GPSFactorArm``'s error; weight > 0) and their pairs, stacked
-    once per solve: ``indices`` into the models, ``p_planned``, ``p_actual`` (n, 3) and
+    """The point readings (``GPSFactorArm``'s error) and their pairs, stacked once per
+    call: ``indices`` into the models, ``p_planned``, ``p_actual`` (n, 3) and
     ``covariance_actual`` (n, 3, 3)."""
 
+    models: Sequence[MeasurementModel]
     indices: list[int]
     p_planned: np.ndarray
     p_actual: np.ndarray
     covariance_actual: np.ndarray
 
     @classmethod
-    def of(cls, models: Sequence[MeasurementModel], weights: np.ndarray) -> _PointStack:
-        indices = [i for i, m in enumerate(models) if weights[i] > 0 and _is_point_factor(m)]
+    def of(cls, models: Sequence[MeasurementModel], indices=None) -> _PointStack:
+        if indices is None:
+            indices = [i for i, m in enumerate(models) if _is_point_factor(m)]
         pairs = [models[i].point_pair() for i in indices]
         if not pairs:
-            return cls([], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-        return cls(
-            indices,
-            np.concatenate([p.p_planned for p in pairs]).reshape(-1, 3),
-            np.concatenate([p.p_actual for p in pairs]).reshape(-1, 3),
-            np.concatenate([p.covariance_actual for p in pairs]).reshape(-1, 3, 3),
+            return cls(models, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        p_planned, p_actual, covariance_actual = stack_pairs(pairs)
+        return cls(models, indices, p_planned, p_actual, covariance_actual)
+
+    @cached_property
+    def sqrt_information_actual(self) -> np.ndarray:
+        """``L`` (n, 3, 3) with ``L^T L = covariance_actual^-1``: ``chol(Sigma)^-1``."""
+        return np.linalg.inv(np.linalg.cholesky(self.covariance_actual))
+
+    def weighted(self, weights: np.ndarray) -> _PointStack:
+        """The readings of weight > 0 (GNC drops those of weight 0)."""
+        keep = weights[self.indices] > 0
+        if keep.all():
+            return self
+        return _PointStack(
+            self.models,
+            [i for i, k in zip(self.indices, keep, strict=True) if k],
+            self.p_planned[keep],
+            self.p_actual[keep],
+            self.covariance_actual[keep],
         )
+
+    def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """``T p_actual - p_planned`` [m], (n, 3)."""
+        R = T_planned_actual.rotation().matrix()
+        return self.p_actual @ R.T + T_planned_actual.translation() - self.p_planned
+
+    @cached_property
+    def batches(self) -> list[_PointSensorBatch]:
+        """Per sensor, its readings in the stack (residual statistics reuse the stack)."""
+        rows: dict[str, list[int]] = {}
+        for row, i in enumerate(self.indices):
+            rows.setdefault(self.models[i].sensor, []).append(row)
+        return [_PointSensorBatch(self, np.array(r)) for r in rows.values()]
+
+
+@dataclass(frozen=True)
+class _PointSensorBatch:
+    """One sensor's rows of a point stack, as a ModelBatch for residual statistics.
+
+    Every point reading's residual is the pair's ``T p_actual - p_planned`` (the laser's is
+    that rotated into its frame: the same length), so the squared components have the
+    mean each model class reports."""
+
+    stack: _PointStack
+    rows: np.ndarray
+
+    @cached_property
+    def models(self) -> list[MeasurementModel]:
+        return [self.stack.models[self.stack.indices[r]] for r in self.rows]
+
+    def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return np.square(self.stack.residuals(T_planned_actual)[self.rows]).ravel()
 
 
 def _point_sqrt_information(stack: _PointStack, T: gtsam.Pose3, weights) -> np.ndarray:
@@ -274,43 +349,79 @@ def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gts
     return gtsam.CustomFactor(noise, [KEY], error)
 
 
-def _point_batch_factor(models, stack: _PointStack, L: np.ndarray):
-    """The point readings as one whitened factor: ``L (T p_actual - p_planned)`` per
-    reading (``GPSFactorArm``'s error), vectorised; Jacobian ``L R [-[p_actual]x, I]``."""
-    p_planned, p_actual = stack.p_planned, stack.p_actual
-    minus_skew = -skew_rows(p_actual)
+def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
+    """The point readings' whitened residuals ``L (T p_actual - p_planned)`` per reading
+    (``GPSFactorArm``'s error), vectorised; Jacobian ``L R [-[p_actual]x, I]``.
+
+    The planned-frame covariance at ``T_noise`` is ``R0 Sigma_actual R0^T``, so
+    ``L = L_actual R0^T`` whitens it (``L_actual^T L_actual = Sigma_actual^-1``, computed
+    once per stack). Every product is then a (3n, 3) by 3x3 one: with ``M = R0^T R``,
+    ``L R = L_actual M``, and each row ``l`` of it gives the rotation columns
+    ``-l^T [p]x = (p x l)^T``.
+    """
+    R0 = T_noise.rotation().matrix()
+    L_actual = stack.sqrt_information_actual
     n = len(stack.indices)
+    p_actual = stack.p_actual
+    p_planned_R0 = stack.p_planned @ R0  # rows R0^T p_planned
+    p_rows = np.repeat(p_actual, 3, axis=0)
 
-    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(KEY)
-        R = pose.rotation().matrix()
-        residuals = p_actual @ R.T + pose.translation() - p_planned
-        if jacobians is not None:
-            J = np.empty((n, 3, 6))
-            J[:, :, :3] = R @ minus_skew
-            J[:, :, 3:] = R
-            jacobians[0] = (L @ J).reshape(3 * n, 6)
-        return (L @ residuals[:, :, None]).reshape(3 * n)
+    def evaluate(pose: gtsam.Pose3, with_jacobian: bool):
+        M = R0.T @ pose.rotation().matrix()
+        residuals_R0 = p_actual @ M.T + R0.T @ pose.translation() - p_planned_R0
+        whitened = np.einsum("nij,nj->ni", L_actual, residuals_R0).reshape(3 * n)
+        if not with_jacobian:
+            return whitened, None
+        LR = L_actual.reshape(3 * n, 3) @ M
+        J = np.empty((3 * n, 6))
+        J[:, 0] = p_rows[:, 1] * LR[:, 2] - p_rows[:, 2] * LR[:, 1]
+        J[:, 1] = p_rows[:, 2] * LR[:, 0] - p_rows[:, 0] * LR[:, 2]
+        J[:, 2] = p_rows[:, 0] * LR[:, 1] - p_rows[:, 1] * LR[:, 0]
+        J[:, 3:] = LR
+        return whitened, J
 
-    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * n), [KEY], error)
-    return factor, tuple(models[i].index for i in stack.indices), 3 * n
+    return evaluate
 
 
-def _camera_batch_factor(batch: CameraBatch, T: gtsam.Pose3):
-    """All readings of one camera as one whitened factor (noise fixed at T)."""
+def _camera_block(batch: CameraBatch, T: gtsam.Pose3):
+    """All readings of one camera, whitened with their covariance at T."""
     whitening = np.linalg.inv(np.linalg.cholesky(batch.covariances(T)))
     n = len(batch)
 
+    def evaluate(pose: gtsam.Pose3, with_jacobian: bool):
+        if not with_jacobian:
+            return (whitening @ batch.residuals(pose)[:, :, None]).reshape(3 * n), None
+        residuals, J = batch.residuals_and_jacobians(pose)
+        whitened = (whitening @ residuals[:, :, None]).reshape(3 * n)
+        return whitened, (whitening @ J).reshape(3 * n, 6)
+
+    return evaluate
+
+
+def _fused_factor(blocks, dim: int) -> gtsam.CustomFactor:
+    """The blocks' whitened residuals as one factor: one Python call per evaluation."""
+
+    if len(blocks) == 1:
+        return _block_factor(blocks[0], dim)
+
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
         pose = values.atPose3(KEY)
-        if jacobians is None:
-            return (whitening @ batch.residuals(pose)[:, :, None]).reshape(3 * n)
-        residuals, J = batch.residuals_and_jacobians(pose)
-        jacobians[0] = (whitening @ J).reshape(3 * n, 6)
-        return (whitening @ residuals[:, :, None]).reshape(3 * n)
+        parts = [block(pose, jacobians is not None) for block in blocks]
+        if jacobians is not None:
+            jacobians[0] = np.concatenate([J for _, J in parts])
+        return np.concatenate([r for r, _ in parts])
 
-    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * n), [KEY], error)
-    return factor, tuple(m.index for m in batch.models), 3 * n
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
+
+
+def _block_factor(block, dim: int) -> gtsam.CustomFactor:
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        whitened, J = block(values.atPose3(KEY), jacobians is not None)
+        if jacobians is not None:
+            jacobians[0] = J
+        return whitened
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
 
 
 # -- solving ------------------------------------------------------------------------------
@@ -337,7 +448,7 @@ def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
     return optimizer.values().atPose3(KEY), steps, converged
 
 
-def _gnc(models, T, max_iterations, relative_tolerance):
+def _gnc(models, stack, T, max_iterations, relative_tolerance):
     """Graduated non-convexity with a truncated-least-squares loss (Yang et al. 2020).
 
     The algorithm of GTSAM's ``GncOptimizer`` (its mu initialisation, TLS weight update
@@ -346,7 +457,7 @@ def _gnc(models, T, max_iterations, relative_tolerance):
     """
     from scipy.stats import chi2
 
-    unweighted = _factors(models, T, "gnc")
+    unweighted = _factors(models, stack, T, "gnc")
     thresholds = chi2.ppf(GNC_INLIER_PROBABILITY, np.array(unweighted.dims)) / 2
     weights = np.ones(len(models))
     T, steps, converged = _levenberg_marquardt(
@@ -359,7 +470,7 @@ def _gnc(models, T, max_iterations, relative_tolerance):
     for _ in range(GNC_MAX_STEPS):
         weights = _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
         T, inner, converged = _levenberg_marquardt(
-            _factors(models, T, "gnc", weights).graph, T, max_iterations, relative_tolerance
+            _factors(models, stack, T, "gnc", weights).graph, T, max_iterations, relative_tolerance
         )
         steps += inner
         if np.all((weights < GNC_WEIGHT_TOL) | (weights > 1 - GNC_WEIGHT_TOL)):
@@ -403,18 +514,16 @@ def _robust_weights(factor_graph, T: gtsam.Pose3, robust: str) -> np.ndarray:
     return np.array(weights)
 
 
-def _covariance(factor_graph, values, models) -> np.ndarray:
-    """GTSAM's marginal covariance, or DegenerateGrid when the readings leave a direction
-    open (Marginals then fails, or returns a covariance whose inverse is singular)."""
-    try:
-        covariance = gtsam.Marginals(factor_graph, values).marginalCovariance(KEY)
-    except RuntimeError:
-        information, _ = factor_graph.linearize(values).hessian()
-        check_observable(information, models, what="the readings")
-        raise
-    covariance = 0.5 * (covariance + covariance.T)
-    check_observable(np.linalg.inv(covariance), models, what="the readings")
-    return covariance
+def _covariance(factor_graph, T: gtsam.Pose3, models) -> np.ndarray:
+    """The marginal covariance from the graph's linearisation at T (one variable: the
+    inverse of its information), or DegenerateGrid when the readings leave a direction
+    open."""
+    values = gtsam.Values()
+    values.insert(KEY, T)
+    information, _ = factor_graph.linearize(values).hessian()
+    check_observable(information, models, what="the readings")
+    covariance = np.linalg.inv(information)
+    return 0.5 * (covariance + covariance.T)
 
 
 def _outliers(factors: _Factors, weights) -> tuple[int, ...]:

@@ -34,6 +34,7 @@ from fusion.sensors.base import (
     DEFAULT_REGISTRATION_SIGMA_ROTATION,
     MeasurementModel,
     PointPair,
+    Readings,
     Unknown,
     registration_unknown,
 )
@@ -80,8 +81,9 @@ def build_models(
     *,
     robot: Robot | None = None,
     sensors: Iterable[str] | None = None,
-) -> list[MeasurementModel]:
-    """Measurement models for the set's readings, in recording order.
+) -> Readings:
+    """Measurement models for the set's readings, in recording order (a tuple that
+    remembers what estimators derive from it: :class:`~fusion.sensors.base.Readings`).
 
     Args:
         cs: the calibration set.
@@ -101,7 +103,7 @@ def build_models(
             ):
                 model.with_kinematic_unknowns(*kinematics)
             models.append(model)
-    return models
+    return Readings(models)
 
 
 def joint_origins_of(robot: Robot, spec: RobotSpec | None = None) -> Unknown:

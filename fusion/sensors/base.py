@@ -11,13 +11,36 @@ from __future__ import annotations
 
 import copy as _copy
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Any
+from typing import Any, TypeVar
 
 import gtsam
 import numpy as np
+
+_Derived = TypeVar("_Derived")
+
+
+class Readings(tuple):
+    """The measurement models of a set, in recording order (what :func:`build_models`
+    returns): a tuple that also remembers what estimators derive from all of its readings
+    (stacked point pairs, camera batches), so each is computed once per set, not once
+    per estimator or call. A plain sequence of models works everywhere too."""
+
+    def derived(self, name: str, compute: Callable[[], _Derived]) -> _Derived:
+        cache = self.__dict__.setdefault("_derived", {})
+        if name not in cache:
+            cache[name] = compute()
+        return cache[name]
+
+
+def derived(models: Sequence[Any], name: str, compute: Callable[[], _Derived]) -> _Derived:
+    """``compute()``, remembered under ``name`` when ``models`` is a :class:`Readings`
+    (the readings are immutable, so whatever depends on all of them is too)."""
+    if isinstance(models, Readings):
+        return models.derived(name, compute)
+    return compute()
 
 
 @dataclass(frozen=True)
