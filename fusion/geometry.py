@@ -180,10 +180,12 @@ def pose_log_derivatives(xi: np.ndarray) -> np.ndarray:
         + q2[:, None, None] * (WW @ V + V @ WW - 3.0 * WVW)
         + q3[:, None, None] * (WVW @ W + WW @ V @ W)
     )
+    # [[J_w, 0], [Q, J_w]]^-1 = [[J_w^-1, 0], [-J_w^-1 Q J_w^-1, J_w^-1]]: one 3x3 inverse.
+    J_w_inv = np.linalg.inv(J_w)
     J = np.zeros((len(xi), 6, 6))
-    J[:, :3, :3] = J[:, 3:, 3:] = J_w
-    J[:, 3:, :3] = Q
-    return np.linalg.inv(J)
+    J[:, :3, :3] = J[:, 3:, 3:] = J_w_inv
+    J[:, 3:, :3] = -J_w_inv @ Q @ J_w_inv
+    return J
 
 
 def inverse_adjoints(H: np.ndarray) -> np.ndarray:

@@ -159,13 +159,18 @@ class Robot:
         return T_tip, J_q.copy(), J_o.copy()
 
     def tips_with_corrections(
-        self, Q: np.ndarray, origin_corrections: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        self,
+        Q: np.ndarray,
+        origin_corrections: np.ndarray | None = None,
+        *,
+        jacobians: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         """:meth:`tip_with_corrections` for many configurations at once, in numpy.
 
         ``Q`` (N, dof) in ``joint_names`` order. Returns the tip rotations (N, 3, 3) and
         positions (N, 3) in the actual frame, and the tip-frame Jacobians in ``q``
-        (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]``.
+        (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]`` (None, None
+        when ``jacobians`` is False: an error evaluation needs only the tips).
 
         The chain is walked joint by joint, vectorised over the configurations:
         ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
@@ -194,6 +199,8 @@ class Robot:
             after_motion.append((R, p))
         F = self._tip_placement
         R_tip, p_tip = R @ F[:3, :3], p + R @ F[:3, 3]
+        if not jacobians:
+            return R_tip, p_tip, None, None
         R_tip_T = R_tip.transpose(0, 2, 1)
         J_q = np.empty((n, 6, self.dof))
         J_o = np.empty((n, 6, 6 * self.dof))

@@ -36,6 +36,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -51,9 +52,10 @@ from fusion.estimators.identifiability import (
     parameter_names,
 )
 from fusion.estimators.registry import check_unknowns
-from fusion.sensors.base import MeasurementModel, Unknown
+from fusion.sensors.base import MeasurementModel, Unknown, derived
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
+    PoseTrackerBlock,
     PoseTrackerMeasurement,
     tracker_block,
 )
@@ -168,9 +170,7 @@ def joint_graph(
         converged=converged,
         iterations=iterations,
         history=tuple(history),
-        residuals=residual_statistics(
-            at_estimate(models, {n: e.value for n, e in estimated.items()}), T
-        ),
+        residuals=_residual_statistics(models, T, {n: e.value for n, e in estimated.items()}),
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
         unknowns=estimated,
@@ -297,8 +297,9 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         chi2_of[model.sensor] = chi2_of.get(model.sensor, 0.0) + float(whitened @ whitened)
         rows_of[model.sensor] = rows_of.get(model.sensor, 0) + model.dim
         estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
-    for sensor, members in trackers.items():
-        block = tracker_block(members)
+    for sensor in trackers:
+        block = _tracker_blocks(problem.models)[sensor]
+        members = block.models
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
         J = np.zeros((len(block), block.dim, column))
         J[:, :, :6] = J_base
@@ -325,6 +326,43 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
             for sensor in chi2_of
         },
     }
+
+
+def _tracker_blocks(models: Sequence[MeasurementModel]) -> dict[str, Any]:
+    """Each tracker's readings as one block (:func:`tracker_block`), once per readings."""
+
+    def blocks():
+        members: dict[str, list] = {}
+        for model in models:
+            if isinstance(model, _TRACKERS):
+                members.setdefault(model.sensor, []).append(model)
+        return {sensor: tracker_block(group) for sensor, group in members.items()}
+
+    return derived(models, "joint:tracker-blocks", blocks)
+
+
+@dataclass(frozen=True)
+class _BlockAt:
+    """A tracker block with the unknowns at ``values``, as a ModelBatch for statistics."""
+
+    block: Any
+    values: dict
+
+    @property
+    def models(self):
+        return self.block.models
+
+    def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        return self.block.squared_unit_residuals(T_planned_actual, self.values)
+
+
+def _residual_statistics(models, T: gtsam.Pose3, values: dict):
+    """:func:`residual_statistics` at the estimate: trackers through their blocks, the
+    other readings moved to ``values`` (:func:`at_estimate`)."""
+    blocks = _tracker_blocks(models)
+    batches = [_BlockAt(block, values) for block in blocks.values()]
+    moved = [m if isinstance(m, _TRACKERS) else m.at(values) for m in models]
+    return residual_statistics(moved, T, batches=batches)
 
 
 def _to_fix(directions: list[dict], problem: _Problem) -> tuple[str, ...]:
@@ -368,8 +406,10 @@ def _factor_graph(
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
-    for (_, names), members in blocks.items():
-        factor_graph.add(_block_factor(problem, tracker_block(members), list(names)))
+    for (sensor, names), members in blocks.items():
+        block = _tracker_blocks(problem.models)[sensor]
+        assert len(block) == len(members)  # a tracker's readings share their unknowns
+        factor_graph.add(_block_factor(problem, block, list(names)))
     for name, unknown in problem.unknowns.items():
         prior_sigma = unknown.prior_sigma * (FIXED_SIGMA if name in fixed else 1.0)
         sigmas = gtsam.noiseModel.Diagonal.Sigmas(prior_sigma, False)  # never "constrained"
@@ -392,12 +432,13 @@ def _block_factor(problem: _Problem, block, names: list[str]):
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T, at = _unpacked(this.keys(), values, names, kinds)
+        if jacobians is None:
+            return (W @ block.residuals(T, at)[:, :, None]).reshape(rows)
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
-        if jacobians is not None:
-            jacobians[0] = (W @ J_base).reshape(rows, 6)
-            for i, name in enumerate(names, start=1):
-                J = J_unknowns[name]
-                jacobians[i] = (W @ J).reshape(rows, J.shape[2])
+        jacobians[0] = (W @ J_base).reshape(rows, 6)
+        for i, name in enumerate(names, start=1):
+            J = J_unknowns[name]
+            jacobians[i] = (W @ J).reshape(rows, J.shape[2])
         return (W @ r[:, :, None]).reshape(rows)
 
     keys = [KEY, *(problem.keys[n] for n in names)]
@@ -462,9 +503,9 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
             block = whitened[_rows(model, group[1])]
             chi2[group] += float(block @ block)
             rows[group] += block.size
-    for members in trackers.values():
-        block = tracker_block(members)
-        r = block.residuals_and_jacobians(T, at)[0]
+    for sensor, members in trackers.items():
+        block = _tracker_blocks(problem.models)[sensor]
+        r = block.residuals(T, at)
         L = np.linalg.cholesky(_block_covariances(problem, block))
         whitened = (np.linalg.inv(L) @ r[:, :, None])[:, :, 0]
         for group in _groups(members[0]):
@@ -551,12 +592,16 @@ def pose_differences(
     """Per pose-tracker reading: translation [m] and rotation angle [rad] of
     ``T_pred^-1 T_meas`` with the base ``T`` and the unknowns at ``values``."""
     pairs = []
-    for model in models:
-        if not isinstance(model, PoseTrackerMeasurement):
+    for block in _tracker_blocks(models).values():
+        if not isinstance(block, PoseTrackerBlock):
             continue
-        difference = model.predicted(T, values).between(model.T_tracker_target)
-        angle = float(np.linalg.norm(gtsam.Rot3.Logmap(difference.rotation())))
-        pairs.append((float(np.linalg.norm(difference.translation())), angle))
+        # T_measured^-1 T_predicted: the same translation length and angle as its inverse.
+        D = block.differences(T, values)
+        R = D[:, :3, :3]
+        vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]])
+        cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+        angles = np.arctan2(np.linalg.norm(vee, axis=0) / 2.0, cos)  # exact near 0 and pi
+        pairs += zip(np.linalg.norm(D[:, :3, 3], axis=1).tolist(), angles.tolist(), strict=True)
     return pairs
 
 

@@ -301,16 +301,18 @@ class _TrackerBlock:
     def __len__(self) -> int:
         return len(self.models)
 
-    def _tips(self, values: Mapping[str, Any]):
+    def _tips(self, values: Mapping[str, Any], jacobians: bool = True):
         offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
         if offsets is None and origins is None:
             return self._nominal_tips, {}
         Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
         corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections)
+        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections, jacobians=jacobians)
         tips = np.zeros((len(R), 4, 4))
         tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
         J_tips = {}
+        if not jacobians:
+            return tips, J_tips
         if offsets is not None:
             J_tips["joint-offsets"] = J_q
         if origins is not None:
@@ -335,12 +337,7 @@ class PoseTrackerBlock(_TrackerBlock):
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Residuals (N, 6), Jacobians in the base (N, 6, 6) and in each unknown in
         ``values`` that the readings depend on (N, 6, dim), as the single models give."""
-        X = values.get(self.target.name, self.target.nominal)
-        T_tracker = values.get(self.registration.name, self.T_planned_tracker)
-        tips, J_tips = self._tips(values)
-        A = T_tracker.inverse().compose(T_planned_actual).matrix()
-        E = tips @ X.matrix()  # the target in the actual frame, per reading
-        P = A @ E  # what the tracker should see
+        X, _, J_tips, E, P = self._predicted(T_planned_actual, values)
         r = pose_logs(self._measured_inverse @ P)
         J_log = pose_log_derivatives(r)
         Ad_E, Ad_P = inverse_adjoints(E), inverse_adjoints(P)
@@ -353,6 +350,34 @@ class PoseTrackerBlock(_TrackerBlock):
         for name, J_tip in J_tips.items():
             jacobians[name] = J_target_frame @ J_tip
         return r, J_log @ Ad_E, jacobians
+
+    def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
+        """The residuals (N, 6) alone (no Jacobians: an error evaluation)."""
+        return pose_logs(self.differences(T_planned_actual, values, jacobians=False))
+
+    def _predicted(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = True
+    ):
+        """The target on the tip ``X``, the tips and their Jacobians, the target in the
+        actual frame ``E`` and what the tracker should see ``P`` (N, 4, 4), per reading."""
+        X = values.get(self.target.name, self.target.nominal)
+        T_tracker = values.get(self.registration.name, self.T_planned_tracker)
+        tips, J_tips = self._tips(values, jacobians)
+        A = T_tracker.inverse().compose(T_planned_actual).matrix()
+        E = tips @ X.matrix()
+        return X, tips, J_tips, E, A @ E
+
+    def differences(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = False
+    ) -> np.ndarray:
+        """``T_measured^-1 T_predicted`` (N, 4, 4) with the unknowns at ``values``."""
+        return self._measured_inverse @ self._predicted(T_planned_actual, values, jacobians)[4]
+
+    def squared_unit_residuals(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> np.ndarray:
+        """:meth:`PoseTrackerMeasurement.unit_residual` squared, every reading, flat."""
+        return np.square(self.differences(T_planned_actual, values)[:, :3, 3]).ravel()
 
 
 class PointTrackerBlock(_TrackerBlock):
@@ -396,6 +421,21 @@ class PointTrackerBlock(_TrackerBlock):
             moved = -skew(p_tip_target) @ J_tip[:, :3] + J_tip[:, 3:]
             jacobians[name] = R_tracker_tip @ moved
         return y - self.measured, J_base, jacobians
+
+    def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
+        """The residuals (N, 3) alone (no Jacobians: an error evaluation)."""
+        p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
+        T_tracker = values.get(self.registration.name, self.T_planned_tracker)
+        tips, _ = self._tips(values, jacobians=False)
+        p_actual = (tips[:, :3, :3] @ p_tip_target) + tips[:, :3, 3]
+        A = T_tracker.inverse().compose(T_planned_actual).matrix()
+        return p_actual @ A[:3, :3].T + A[:3, 3] - self.measured
+
+    def squared_unit_residuals(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
+    ) -> np.ndarray:
+        """The residuals [m] squared, every reading, flat (the statistics' unit)."""
+        return np.square(self.residuals(T_planned_actual, values)).ravel()
 
 
 def tracker_block(models: Sequence[_ToolTracker]) -> _TrackerBlock:
