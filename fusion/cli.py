@@ -2,11 +2,13 @@
 
 This module is the single place where a :class:`~fusion.errors.FusionError`
 becomes one line on stderr and exit code 2. Any other exception is a bug in the
-library and is allowed to show its traceback.
+library: one line naming a crash log (the traceback and the versions), exit code 70.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -18,6 +20,14 @@ from fusion.data import ROBOTS
 from fusion.errors import FusionError, OutputError, UsageError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
+from fusion.files import (
+    DEFAULT_LIMITS,
+    FilePolicy,
+    MiB,
+    file_policy,
+    set_file_policy,
+    using_file_policy,
+)
 from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
 
@@ -51,6 +61,47 @@ app = typer.Typer(
 )
 
 EXIT_BAD_INPUT = 2
+
+
+@app.callback()
+def _options(
+    allow_external_files: Annotated[
+        bool,
+        typer.Option(
+            "--allow-external-files",
+            help="Let a set refer to files outside its own folder (an absolute path, '..'). "
+            "Off by default: sets travel between sites and people.",
+        ),
+    ] = False,
+    size_limit: Annotated[
+        list[str] | None,
+        typer.Option(
+            metavar="KIND=N",
+            help="Raise a size limit: KIND one of "
+            f"{', '.join(k for k in DEFAULT_LIMITS if k != 'pixels')} (N in MiB) or pixels "
+            "(N in megapixels). Repeatable. Defaults in docs/reliability.md.",
+        ),
+    ] = None,
+) -> None:
+    """Remote calibration and trajectory replanning of robot manipulators."""
+    limits = dict(_size_limit(item) for item in size_limit or ())
+    set_file_policy(FilePolicy(allow_external=allow_external_files).with_limits(**limits))
+
+
+def _size_limit(item: str) -> tuple[str, int]:
+    kind, _, number = item.partition("=")
+    try:
+        value = float(number)
+    except ValueError:
+        value = -1.0
+    if kind not in DEFAULT_LIMITS or not value > 0:
+        raise UsageError(
+            "bad size limit",
+            path="--size-limit",
+            value=item,
+            expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
+        )
+    return kind, int(value * (1_000_000 if kind == "pixels" else MiB))
 
 
 @app.command()
@@ -770,8 +821,10 @@ def export(
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (2 for bad input, one line on stderr)."""
     try:
-        # Non-standalone click returns a command's typer.Exit code instead of raising it.
-        code = app(args=argv, prog_name="fusion", standalone_mode=False)
+        # Non-standalone click returns a command's typer.Exit code instead of raising it;
+        # the file policy the options set lasts for this call only.
+        with using_file_policy(file_policy()):
+            code = app(args=argv, prog_name="fusion", standalone_mode=False)
     except FusionError as exc:
         print(f"fusion: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -780,13 +833,32 @@ def main(argv: list[str] | None = None) -> int:
     except (typer.Abort, KeyboardInterrupt):
         print("fusion: aborted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (fusion ... | head): nothing to say
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except Exception as exc:  # click's usage errors arrive here in non-standalone mode
         if isinstance(exc, _click_exceptions()):
             # one line, always: click lays choices out over several
             print(f"fusion: error: {' '.join(exc.format_message().split())}", file=sys.stderr)
             return EXIT_BAD_INPUT
-        raise
+        return _crashed(exc, argv)
     return code if isinstance(code, int) else 0
+
+
+EXIT_BUG = 70  # EX_SOFTWARE (sysexits.h): an internal error
+
+
+def _crashed(exc: Exception, argv: list[str] | None) -> int:
+    """An exception no input explains is a bug: one line naming a crash log (the
+    traceback, the command and the library versions), exit 70; never a traceback."""
+    from fusion.crash import write_crash_log
+
+    log = write_crash_log(exc, sys.argv[1:] if argv is None else argv)
+    where = f"details in {log}" if log else "no crash log could be written"
+    summary = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
+    print(f"fusion: internal error ({summary}); this is a bug, {where}", file=sys.stderr)
+    return EXIT_BUG
 
 
 def _click_exceptions() -> tuple[type[Exception], ...]:

@@ -78,6 +78,11 @@ class ImageError(FusionError):
     """A camera image cannot be read, or holds no usable target."""
 
 
+class FileRefused(FusionError):
+    """A file an input refers to is refused: outside the set's folder, not a regular
+    file, or larger than its size limit (:class:`fusion.files.FilePolicy`)."""
+
+
 class CheiralityError(FusionError):
     """A point that a camera should see lies behind it (depth <= 0)."""
 

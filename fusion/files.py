@@ -8,7 +8,11 @@
   folder, fsync, then ``os.replace``, so a reader sees the old file or the new one, never
   half of one; JSON is written with ``allow_nan=False`` (NaN and Infinity are not JSON)
   and floats by ``repr`` (exact round trip);
-- :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused.
+- :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused;
+- untrusted inputs (:class:`FilePolicy`, :func:`referenced_file`, :func:`check_size`):
+  a file a set refers to must stay inside the set's folder (unless external files are
+  allowed), be a regular file and stay under its kind's size limit; every file read is
+  held to that limit before it is read.
 """
 
 from __future__ import annotations
@@ -20,23 +24,149 @@ import json
 import os
 import stat
 import uuid
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextvars import ContextVar
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
-from fusion.errors import FusionError, OutputError, SetFormatError
+from fusion.errors import FileRefused, FusionError, OutputError, SetFormatError
 
 __all__ = [
+    "DEFAULT_LIMITS",
+    "FilePolicy",
     "check_folder",
+    "check_size",
+    "file_policy",
     "load_json",
+    "make_folder",
     "parse_json",
+    "referenced_file",
     "refuse_overwrite",
     "same_file",
+    "using_file_policy",
     "write_bytes_atomic",
     "write_csv_atomic",
     "write_json_atomic",
     "write_text_atomic",
 ]
+
+
+MiB = 1 << 20
+#: Size limits per kind of file [bytes] (``--size-limit KIND=MB`` raises them); ``pixels``
+#: caps an image's width x height, read from its header before it is decoded.
+DEFAULT_LIMITS: dict[str, int] = {
+    "json": 256 * MiB,
+    "urdf": 32 * MiB,
+    "image": 64 * MiB,
+    "pixels": 64_000_000,
+    "bag": 16 * 1024 * MiB,
+    "table": 1024 * MiB,
+}
+
+
+@dataclass(frozen=True)
+class FilePolicy:
+    """What files an input may make us read.
+
+    Attributes:
+        allow_external: a set may refer to files outside its own folder (an absolute
+            path, ``..``, a link that leads out); off by default: sets travel between
+            sites and people, and a set naming ``/etc/passwd`` as its URDF is refused.
+        limits: the size limit of each kind of file (:data:`DEFAULT_LIMITS`).
+    """
+
+    allow_external: bool = False
+    limits: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_LIMITS))
+
+    def with_limits(self, **limits: int) -> FilePolicy:
+        return replace(self, limits={**self.limits, **limits})
+
+
+_DEFAULT_POLICY = FilePolicy()
+_POLICY: ContextVar[FilePolicy | None] = ContextVar("fusion_file_policy", default=None)
+
+
+def file_policy() -> FilePolicy:
+    """The policy in force (the CLI sets it from its options)."""
+    return _POLICY.get() or _DEFAULT_POLICY
+
+
+def set_file_policy(policy: FilePolicy) -> None:
+    """Read files under ``policy`` from now on (in this context: the CLI's options)."""
+    _POLICY.set(policy)
+
+
+@contextlib.contextmanager
+def using_file_policy(policy: FilePolicy) -> Iterator[FilePolicy]:
+    """Read files under ``policy`` inside the ``with`` block."""
+    token = _POLICY.set(policy)
+    try:
+        yield policy
+    finally:
+        _POLICY.reset(token)
+
+
+def check_size(path: Path, kind: str, *, file: str | Path | None = None, field: str | None = None):
+    """Refuse ``path`` when it is not a regular file or exceeds ``kind``'s size limit.
+
+    Returns the file's size [bytes]. ``file``/``field`` name where the path came from.
+
+    Raises:
+        FileRefused: not a regular file (a folder, a device, a pipe) or too large.
+    """
+    where = {"file": file if file is not None else path, "path": field}
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise FileRefused(
+            f"cannot read the file ({exc.strerror})", **where, value=str(path), expected="a file"
+        ) from None
+    if not stat.S_ISREG(info.st_mode):
+        raise FileRefused("not a regular file", **where, value=str(path), expected="a file")
+    limit = file_policy().limits[kind]
+    if info.st_size > limit:
+        raise FileRefused(
+            f"{kind} file too large ({_size_text(info.st_size)})",
+            **where,
+            value=str(path),
+            expected=f"at most {_size_text(limit)} (raise it with --size-limit {kind}=MiB)",
+        )
+    return info.st_size
+
+
+def _size_text(n: int) -> str:
+    return f"{n / MiB:.4g} MiB" if n >= MiB else f"{n} bytes"
+
+
+def referenced_file(
+    base_dir: Path, name: str, kind: str, *, file: str | Path | None, field: str
+) -> Path:
+    """The file a set names (``field`` in ``file``), resolved against the set's folder.
+
+    It must stay inside ``base_dir`` (links followed) unless the policy allows external
+    files, be a regular file and respect ``kind``'s size limit.
+
+    Raises:
+        FileRefused: it leads out of the set's folder, is not a regular file, or is too
+            large; FileNotFoundError is left to the caller (it words "not found").
+    """
+    path = Path(base_dir) / name
+    if not file_policy().allow_external and not _inside(path, Path(base_dir)):
+        raise FileRefused(
+            "refers to a file outside the set's folder",
+            file=file,
+            path=field,
+            value=name,
+            expected="a path inside the set's folder (or --allow-external-files)",
+        )
+    if path.exists():
+        check_size(path, kind, file=file, field=field)
+    return path
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path.resolve().is_relative_to(folder.resolve())
 
 
 class _JSONObject(dict):
@@ -77,7 +207,9 @@ def parse_json(text: str, *, file: str | Path | None = None) -> Any:
 
 
 def load_json(path: Path) -> Any:
-    """The JSON document in ``path``; the file is only read, never modified."""
+    """The JSON document in ``path``; the file is only read, never modified (and
+    refused beyond the policy's ``json`` size limit, or when it is not a regular file)."""
+    check_size(path, "json")
     try:
         text = path.read_bytes().decode("utf-8-sig")
     except OSError as exc:
@@ -133,6 +265,24 @@ def refuse_overwrite(path: Path, protected: Iterable[str | Path | None], what: s
             )
 
 
+def make_folder(folder: Path) -> Path:
+    """Create ``folder`` (and its parents) for outputs.
+
+    Raises:
+        OutputError: it cannot be created (read-only, a file in the way, a full disk).
+    """
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(
+            f"cannot create the output folder ({exc.strerror or exc})",
+            file=folder,
+            show_value=False,
+            expected="a folder that can be written",
+        ) from None
+    return folder
+
+
 def _fsync_folder(folder: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(folder, os.O_RDONLY)
@@ -147,9 +297,9 @@ def _write_atomic(path: Path, write: Callable[[IO[Any]], Any], *, binary: bool) 
 
     On any failure the temporary file is removed and an existing ``path`` is untouched.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
         if path.exists():
             os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))

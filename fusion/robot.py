@@ -22,7 +22,9 @@ import numpy as np
 import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
+from fusion.files import check_size
 from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows
+from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
 CORRECTIONS_CACHE_SIZE = 4096
@@ -405,11 +407,13 @@ def _load_model(urdf_path: Path, source) -> pin.Model:
             value=str(urdf_path),
             expected="a URDF file next to the set or in the package's models/ folder",
         )
+    check_size(urdf_path, "urdf", file=source, field="robot.urdf")
     try:
-        model = pin.buildModelFromUrdf(str(urdf_path))
+        with captured_stderr() as noise:  # urdfdom prints its own lines on descriptor 2
+            model = pin.buildModelFromUrdf(str(urdf_path))
     except (RuntimeError, ValueError) as exc:
         raise ModelError(
-            f"URDF cannot be parsed ({exc})",
+            f"URDF cannot be parsed ({' '.join(str(exc).split())}){noise.said()}",
             file=source,
             path="robot.urdf",
             value=str(urdf_path),

@@ -29,7 +29,14 @@ import fusion.format as fio
 import fusion.robot
 from fusion.cli import main
 from fusion.data import models_dir
-from fusion.errors import CheiralityError, FusionError, ModelError, OutputError, SetFormatError
+from fusion.errors import (
+    CheiralityError,
+    FileRefused,
+    FusionError,
+    ModelError,
+    OutputError,
+    SetFormatError,
+)
 from fusion.format.records import (
     CalibrationResult,
     CalibrationSet,
@@ -793,11 +800,18 @@ def test_write_into_another_folder_rewrites_relative_paths(set_dir, tmp_path):
 
     out = tmp_path / "elsewhere" / "deeper" / "moved.json"  # folders do not exist yet
     fio.write_calibration_set(cs, out)
-    moved = fio.read_calibration_set(out)
+    with pytest.raises(
+        FileRefused, match=r"moved\.json: measurements\[2\]\.image: refers to a file outside"
+    ):
+        fio.read_calibration_set(out)  # the paths lead out of its folder: not by default
+    with files.using_file_policy(files.FilePolicy(allow_external=True)):
+        moved = fio.read_calibration_set(out)
+        urdf_path = moved.urdf_path()
+        image_path = moved.image_path(moved.measurements[2])
     assert moved.robot.urdf == "../../site/arm.urdf"
     assert moved.measurements[2].image == "../../site/images/g01.png"
-    assert os.path.samefile(moved.urdf_path(), set_dir / "arm.urdf")
-    assert os.path.samefile(moved.image_path(moved.measurements[2]), set_dir / "images" / "g01.png")
+    assert os.path.samefile(urdf_path, set_dir / "arm.urdf")
+    assert os.path.samefile(image_path, set_dir / "images" / "g01.png")
     expected = dataclasses.replace(
         cs,
         robot=dataclasses.replace(cs.robot, urdf=moved.robot.urdf),
@@ -813,7 +827,8 @@ def test_a_shipped_urdf_stays_a_bare_name_in_another_folder(set_path, tmp_path):
     cs = fio.read_calibration_set(set_path)
     out = tmp_path / "other" / "moved.json"
     fio.write_calibration_set(cs, out)
-    moved = fio.read_calibration_set(out)
+    with files.using_file_policy(files.FilePolicy(allow_external=True)):  # the images
+        moved = fio.read_calibration_set(out)
     assert moved.robot.urdf == "zebra_zero.urdf"
     assert moved.urdf_path() == models_dir() / "zebra_zero.urdf"
     assert moved.measurements[2].image == "../site/images/g01.png"
@@ -944,14 +959,16 @@ def test_generated_sets_round_trip_exactly(cs):
         assert again.source == folder / "set.json"
 
         fio.write_calibration_set(again, folder / "sub" / "set.json")
-        moved = fio.read_calibration_set(folder / "sub" / "set.json")
-        assert moved.grid == cs.grid and moved.sensors == cs.sensors and moved.truth == cs.truth
-        for a, b in zip(moved.measurements, cs.measurements, strict=True):
-            if isinstance(a, CameraReading) and a.image is not None:
-                assert a.image == f"../{b.image}"
-                assert os.path.samefile(moved.image_path(a), cs.image_path(b))
-            else:
-                assert a == b
+        with files.using_file_policy(files.FilePolicy(allow_external=True)):  # ../ images
+            moved = fio.read_calibration_set(folder / "sub" / "set.json")
+            assert moved.grid == cs.grid and moved.sensors == cs.sensors
+            assert moved.truth == cs.truth
+            for a, b in zip(moved.measurements, cs.measurements, strict=True):
+                if isinstance(a, CameraReading) and a.image is not None:
+                    assert a.image == f"../{b.image}"
+                    assert os.path.samefile(moved.image_path(a), cs.image_path(b))
+                else:
+                    assert a == b
 
 
 def test_a_quaternion_normalised_on_read_is_stable_afterwards(set_path):

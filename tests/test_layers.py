@@ -26,6 +26,8 @@ LAYERS = {
     "geometry": 0,
     "robot": 0,
     "files": 0,
+    "native": 0,
+    "crash": 0,
     "data": 0,
     "control_newton": 0,
     "format": 1,

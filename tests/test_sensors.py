@@ -17,6 +17,7 @@ from fusion.sensors import (
     LaserMeasurement,
     build_models,
 )
+from fusion.sensors.encoders import ORIENTATION_NOISE_FLOOR
 from tests.conftest import poses, rotation_angles, unit_vectors
 from tests.jacobians import assert_jacobian_close, numerical_jacobian, numerical_pose_jacobian
 
@@ -90,6 +91,7 @@ def test_encoder_covariance_is_joint_noise_through_the_fk_jacobian(zebra, T, see
     G = numerical_jacobian(residual_of_joints, q)
     expected = G @ np.diag(sigmas**2) @ G.T
     expected[:3, :3] += (2e-4) ** 2 * np.eye(3)
+    expected[3:, 3:] += ORIENTATION_NOISE_FLOOR**2 * np.eye(3)  # the floor (module docstring)
     np.testing.assert_allclose(model.covariance(T), expected, rtol=1e-6, atol=1e-14)
 
 

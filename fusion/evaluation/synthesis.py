@@ -297,7 +297,7 @@ class SimulatedSet:
 def simulate(config: SimulationConfig, *, base_dir: Path = Path(".")) -> SimulatedSet:
     """Draw a calibration set from a config; deterministic for ``config.seed``."""
     rng = np.random.default_rng(config.seed)
-    urdf_path = resolve_urdf(config.urdf, base_dir)
+    urdf_path = resolve_urdf(config.urdf, base_dir, trusted=True)  # named by the user
     robot = Robot(urdf_path, config.tip_frame, config.joint_names)
     T_planned_actual = _true_pose(config, rng)
     grid, T_planned_targets = _grid(config, T_planned_actual, rng) if config.grid else ([], [])

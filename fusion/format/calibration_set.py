@@ -24,15 +24,25 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from fusion.data import ROBOT_SCHEME, models_dir
-from fusion.errors import CheiralityError
-from fusion.files import load_json, refuse_overwrite, same_file, write_json_atomic
+from fusion.errors import CheiralityError, OutputError
+from fusion.files import (
+    file_policy,
+    load_json,
+    make_folder,
+    referenced_file,
+    refuse_overwrite,
+    same_file,
+    using_file_policy,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from fusion.format.records import (
     TRACKER_TYPES,
     CalibrationSet,
@@ -61,6 +71,7 @@ from fusion.format.schema import (
     fast_validator,
     floats,
     format_error,
+    json_path,
     orientation,
     passes,
     pose_record,
@@ -71,6 +82,7 @@ from fusion.format.schema import (
 __all__ = [
     "calibration_set_from_dict",
     "calibration_set_to_dict",
+    "portable_urdf",
     "read_calibration_set",
     "reading_from_dict",
     "reading_to_dict",
@@ -463,7 +475,8 @@ def _camera_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) ->
     _check_point(obj, parts, ctx)
     if "image" in obj:
         image = obj["image"]
-        if not (ctx.base_dir / image).is_file():
+        field = json_path((*parts, "image"))
+        if not referenced_file(ctx.base_dir, image, "image", file=ctx.file, field=field).is_file():
             raise format_error(
                 "image file not found",
                 ctx.file,
@@ -631,6 +644,35 @@ def read_calibration_set(path: str | Path) -> CalibrationSet:
     return calibration_set_from_dict(load_json(path), file=path, base_dir=path.parent)
 
 
+def portable_urdf(urdf: Path, folder: Path) -> str:
+    """How a set written into ``folder`` names a URDF the user gave (``--urdf``), so that
+    the set stands on its own (it reads back without ``--allow-external-files``): the
+    file's name in the package's models/, its path inside ``folder``, or else a copy of
+    it written into ``folder`` under its own name.
+
+    Raises:
+        OutputError: another file of that name is already in ``folder``.
+    """
+    urdf, folder = Path(urdf).resolve(), Path(folder).resolve()
+    if urdf.is_relative_to(models_dir().resolve()):
+        name = urdf.relative_to(models_dir().resolve()).as_posix()
+        if not (folder / name).exists():
+            return name
+    if urdf.is_relative_to(folder):
+        return urdf.relative_to(folder).as_posix()
+    copy = folder / urdf.name
+    content = urdf.read_bytes()
+    if copy.exists() and copy.read_bytes() != content:
+        raise OutputError(
+            "another file of the URDF's name is next to the set",
+            path="--urdf",
+            value=str(copy),
+            expected="a new output folder, or --urdf with that file",
+        )
+    write_bytes_atomic(content, copy)
+    return urdf.name
+
+
 def relocated_path(written: str, target: Path, new_base: Path, fallback: Path | None = None) -> str:
     """How to write a relative path in a file in ``new_base`` so it resolves to ``target``.
 
@@ -640,6 +682,11 @@ def relocated_path(written: str, target: Path, new_base: Path, fallback: Path | 
     """
     if Path(written).is_absolute() or written.startswith(ROBOT_SCHEME):
         return written
+    if fallback is not None and target.resolve().is_relative_to(fallback.resolve()):
+        # One of the package's files: its name there, unless the new folder has its own.
+        name = target.resolve().relative_to(fallback.resolve()).as_posix()
+        if not (new_base / name).exists():
+            return name
     candidate = new_base / written
     if fallback is not None and not candidate.is_file():
         candidate = fallback / written
@@ -798,7 +845,9 @@ def write_calibration_set(cs: CalibrationSet, path: str | Path) -> None:
     """
     path = Path(path)
     refuse_overwrite(path, [cs.source], "the file the set was read from")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)  # relative paths through it must resolve
     doc = calibration_set_to_dict(cs, base_dir=path.parent)
-    calibration_set_from_dict(doc, file=path, base_dir=path.parent)
+    # The format is checked here; where its paths lead is for whoever reads it to allow.
+    with using_file_policy(replace(file_policy(), allow_external=True)):
+        calibration_set_from_dict(doc, file=path, base_dir=path.parent)
     write_json_atomic(doc, path)

@@ -19,6 +19,7 @@ import gtsam
 
 from fusion.data import ROBOT_SCHEME, RobotNotFound, models_dir, robot_urdf
 from fusion.errors import ModelError
+from fusion.files import referenced_file
 from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_wxyz
 
 Vector = tuple[float, ...]
@@ -282,13 +283,15 @@ class CalibrationSet:
 
     def urdf_path(self) -> Path:
         """``robot.urdf`` resolved: first next to the set, then in the package's models/."""
-        return resolve_urdf(self.robot.urdf, self.base_dir)
+        return resolve_urdf(self.robot.urdf, self.base_dir, file=self.source)
 
     def image_path(self, reading: CameraReading) -> Path:
         """A camera reading's image file, resolved against the set's folder."""
         if reading.image is None:
             raise ModelError("camera reading has no image", value=reading)
-        return self.base_dir / reading.image
+        index = self.measurements.index(reading)
+        field = f"measurements[{index}].image"
+        return referenced_file(self.base_dir, reading.image, "image", file=self.source, field=field)
 
     @property
     def version(self) -> int:
@@ -368,12 +371,27 @@ class CalibrationResult:
 
     def urdf_path(self) -> Path | None:
         """``robot.urdf`` resolved (as a set's), or None without a robot."""
-        return None if self.robot is None else resolve_urdf(self.robot.urdf, self.base_dir)
+        # A result names the URDF it was computed with, wherever the set was: our output,
+        # read only by ``fusion export`` (size-capped there), so not held to one folder.
+        if self.robot is None:
+            return None
+        return resolve_urdf(self.robot.urdf, self.base_dir, trusted=True)
 
 
-def resolve_urdf(urdf: str, base_dir: Path) -> Path:
+def resolve_urdf(
+    urdf: str, base_dir: Path, *, file: str | Path | None = None, trusted: bool = False
+) -> Path:
     """A URDF path as files write it: relative to ``base_dir``, else in the package models/;
-    ``robot:<name>`` a packaged robot (:data:`fusion.data.ROBOTS`)."""
+    ``robot:<name>`` a packaged robot (:data:`fusion.data.ROBOTS`).
+
+    A set's URDF must stay inside its folder (:func:`fusion.files.referenced_file`) unless
+    ``trusted`` (the user named it on the command line) or the policy allows external
+    files; a name found in the package's models/ is one of ours.
+
+    Raises:
+        FileRefused: the path leads out of the set's folder, or the file is not a regular
+            file or too large.
+    """
     if urdf.startswith(ROBOT_SCHEME):
         try:
             return robot_urdf(urdf[len(ROBOT_SCHEME) :])[0]
@@ -381,8 +399,13 @@ def resolve_urdf(urdf: str, base_dir: Path) -> Path:
             raise ModelError(
                 exc.problem, path="robot.urdf", value=urdf, expected=exc.expected
             ) from None
-    local = base_dir / urdf
-    if local.is_file():
+    local, shipped = base_dir / urdf, models_dir() / urdf
+    if not local.is_file() and shipped.is_file() and _inside(shipped, models_dir()):
+        return shipped
+    if trusted:
         return local
-    shipped = models_dir() / urdf
-    return shipped if shipped.is_file() else local
+    return referenced_file(base_dir, urdf, "urdf", file=file, field="robot.urdf")
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path.resolve().is_relative_to(folder.resolve())

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.errors import FusionError, UsageError
+from fusion.files import check_size
 from fusion.format.records import PointTrackerReading, PoseRecord, PoseTrackerReading
 from fusion.recordings.pairing import (
     NOT_FINITE,
@@ -101,6 +102,9 @@ def open_reader(paths: Sequence[Path]) -> Iterator:
     for path in paths:
         if not path.exists():
             raise BagError("no such recording", file=path, show_value=False)
+        for part in sorted(path.rglob("*")) if path.is_dir() else [path]:
+            if part.is_file():  # a ROS 2 bag is a folder: each of its files is capped
+                check_size(part, "bag")
     try:
         reader = AnyReader(paths)
         reader.open()

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.errors import SetFormatError
+from fusion.files import check_size
 
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 ANGLE_UNITS = {"rad": 1.0, "deg": np.pi / 180}
@@ -50,6 +51,8 @@ def read_tracker_csv(
             file, the row and the column), or a non-unit quaternion.
     """
     length, angle = LENGTH_UNITS[length_unit], ANGLE_UNITS[angle_unit]
+    if path.exists():  # a missing one is "cannot read", below
+        check_size(path, "table")
     try:
         with path.open(newline="", encoding="utf-8-sig") as handle:  # a BOM (Excel) too
             reader = csv.DictReader(handle)

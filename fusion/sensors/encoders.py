@@ -13,6 +13,14 @@ it is touched with; the paper's future work, "consider the orientation problem")
 
 joins it. The covariance comes from the encoder sigmas through the FK Jacobian,
 plus the grid point's survey sigma.
+
+That propagated covariance ``J Sigma_q J^T`` has the rank of the Jacobian: a chain with
+fewer joints than the residual's dimension (a 2-axis positioner) or an arm at a
+singularity leaves directions with no noise at all, and every estimator would divide by
+zero. The grid's survey sigma fills them; where the set states less, a floor of
+:data:`POSITION_NOISE_FLOOR` (and :data:`ORIENTATION_NOISE_FLOOR` for the orientation)
+does, so each reading's covariance is positive definite. :func:`kinematic_warnings`
+names the readings concerned.
 """
 
 from __future__ import annotations
@@ -33,6 +41,15 @@ from fusion.sensors.base import (
     kinematics_at,
     point_pair_residuals,
 )
+
+#: The least 1-sigma [m] of an encoder reading's position, in every direction (the grid's
+#: survey sigma where the set states more): 1 um, below any survey of a grid.
+POSITION_NOISE_FLOOR = 1e-6
+#: The least 1-sigma [rad] of an encoder reading's orientation residual, likewise.
+ORIENTATION_NOISE_FLOOR = 1e-6
+#: A reading is near a singularity when its Jacobian's smallest singular value is below
+#: this fraction of its largest (the arm loses a direction of motion there).
+SINGULARITY_RATIO = 1e-3
 
 
 class EncoderMeasurement(MeasurementModel):
@@ -152,8 +169,24 @@ class EncoderMeasurement(MeasurementModel):
             return R @ self.point_pair().covariance_actual @ R.T
         G = self._joint_sensitivity(T_planned_actual)
         Sigma = G @ self._Sigma_q @ G.T
-        Sigma[:3, :3] += self.survey_sigma**2 * np.eye(3)
+        Sigma[:3, :3] += self._position_floor**2 * np.eye(3)
+        Sigma[3:, 3:] += ORIENTATION_NOISE_FLOOR**2 * np.eye(3)
         return Sigma
+
+    @property
+    def _position_floor(self) -> float:
+        """The survey sigma, at least :data:`POSITION_NOISE_FLOOR` (module docstring)."""
+        return max(self.survey_sigma, POSITION_NOISE_FLOOR)
+
+    def singularity(self) -> float:
+        """The reading's Jacobian's smallest over largest singular value, over the
+        directions it measures (position, and orientation when constrained): 0 when the
+        joints cannot move the tip in some direction (too few, or a singular pose)."""
+        J = self._J_position_actual
+        if self.has_orientation:
+            J = np.vstack([J, self._J_omega_tip])
+        s = np.linalg.svd(J, compute_uv=False)
+        return float(s[-1] / s[0]) if len(s) >= J.shape[0] and s[0] > 0 else 0.0
 
     def _joint_sensitivity(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """d residual / d q: how encoder noise enters the residual."""
@@ -181,5 +214,29 @@ class EncoderMeasurement(MeasurementModel):
 
     def _compute_point_pair(self) -> PointPair:
         J = self._J_position_actual
-        cov = J @ self._Sigma_q @ J.T + self.survey_sigma**2 * np.eye(3)
+        cov = J @ self._Sigma_q @ J.T + self._position_floor**2 * np.eye(3)
         return PointPair(self.p_planned_grid, self.p_actual_tip, cov)
+
+
+def kinematic_warnings(models: Sequence[MeasurementModel]) -> list[str]:
+    """What the summary says about encoder readings whose noise the floor holds: a chain
+    with fewer joints than the readings' dimension, and readings near a singularity."""
+    encoders = [m for m in models if isinstance(m, EncoderMeasurement)]
+    if not encoders:
+        return []
+    dim, dof = max(m.dim for m in encoders), len(encoders[0].joints)
+    if dof < dim:
+        return [
+            f"{encoders[0].sensor}: {dof} joints move the tip in fewer than the {dim} "
+            f"directions each reading measures; the survey sigma (at least "
+            f"{POSITION_NOISE_FLOOR * 1e6:g} um) holds the others"
+        ]
+    near = [m for m in encoders if m.singularity() < SINGULARITY_RATIO]
+    if not near:
+        return []
+    names = ", ".join(f"measurements[{m.index}]" for m in near[:6])
+    more = f" and {len(near) - 6} more" if len(near) > 6 else ""
+    return [
+        f"{len(near)} encoder reading(s) near a singularity ({names}{more}): the arm "
+        "cannot move the tip in some direction there; the survey sigma holds it"
+    ]

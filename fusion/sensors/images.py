@@ -17,6 +17,7 @@ the undistorted ``(X / Z, Y / Z)``.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,8 +26,10 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fusion.errors import CheiralityError, ImageError
+from fusion.errors import CheiralityError, FileRefused, ImageError
+from fusion.files import check_size, file_policy
 from fusion.format.records import CameraSpec
+from fusion.native import captured_stderr
 
 if TYPE_CHECKING:
     from fusion.sensors.camera import Camera
@@ -465,16 +468,24 @@ def read_target_image(path: str | Path) -> np.ndarray:
     Raises :class:`ImageError` naming the file when it cannot be read or decoded.
     """
     path = Path(path)
+    if path.exists():  # a missing one is "cannot read", below
+        check_size(path, "image")
     try:
-        data = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+        content = path.read_bytes()
     except OSError as exc:
         raise ImageError(
             f"cannot read image file ({exc.strerror or exc})", file=path, show_value=False
         ) from exc
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    _check_dimensions(content, path)
+    data = np.frombuffer(content, dtype=np.uint8)
+    with captured_stderr() as noise:
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
         raise ImageError(
-            "cannot decode image file", file=path, show_value=False, expected="a PNG or TIFF"
+            f"cannot decode image file{noise.said()}",
+            file=path,
+            show_value=False,
+            expected="a PNG or TIFF",
         )
     if image.ndim == 3 and image.shape[2] == 1:
         return image[:, :, 0]
@@ -482,6 +493,46 @@ def read_target_image(path: str | Path) -> np.ndarray:
         code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         return cv2.cvtColor(image, code)
     return image
+
+
+def image_dimensions(content: bytes) -> tuple[int, int] | None:
+    """Width and height [px] from a PNG's or TIFF's header (None for other content), read
+    before decoding: a small file can claim a huge image."""
+    if content[:8] == b"\x89PNG\r\n\x1a\n" and len(content) >= 24:
+        return struct.unpack(">II", content[16:24])
+    if content[:4] in (b"II*\x00", b"MM\x00*"):
+        return _tiff_dimensions(content)
+    return None
+
+
+def _tiff_dimensions(content: bytes) -> tuple[int, int] | None:
+    """ImageWidth (tag 256) and ImageLength (257) of a TIFF's first directory."""
+    order = "<" if content[:2] == b"II" else ">"
+    try:
+        (offset,) = struct.unpack_from(order + "I", content, 4)
+        (count,) = struct.unpack_from(order + "H", content, offset)
+        found = {}
+        for i in range(count):
+            tag, kind, _, value = struct.unpack_from(order + "HHI4s", content, offset + 2 + 12 * i)
+            if tag in (256, 257):
+                short = kind == 3  # SHORT, else LONG
+                (found[tag],) = struct.unpack_from(order + ("H" if short else "I"), value)
+    except struct.error:
+        return None
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def _check_dimensions(content: bytes, path: Path) -> None:
+    size = image_dimensions(content)
+    limit = file_policy().limits["pixels"]
+    if size is not None and size[0] * size[1] > limit:
+        raise FileRefused(
+            f"image too large ({size[0]} x {size[1]} px)",
+            file=path,
+            show_value=False,
+            expected=f"at most {limit / 1e6:g} megapixels (raise it with --size-limit "
+            "pixels=MEGAPIXELS)",
+        )
 
 
 def encode_png(image: np.ndarray) -> bytes:

@@ -17,11 +17,14 @@ from fusion.errors import UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.evaluation.crossval import cross_validate
+from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format import read_calibration_set
 from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
+from fusion.native import libraries_quiet
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import unknown_option
+from fusion.sensors.encoders import kinematic_warnings
 
 
 def estimate_set(
@@ -118,6 +121,7 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         ),
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
         *_locked_lines(cs),
+        *(f"  warning   {w}" for w in kinematic_warnings(build_models(cs))),
         *_unknown_lines(estimate),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
@@ -306,11 +310,20 @@ class Calibrated:
     converged: bool
 
 
-def calibrate_file(index: int, path: Path, options: dict, folds: int = 0, seed: int = 0):
-    """Read, calibrate (and cross-validate) one set file: what a worker does."""
-    cs = read_calibration_set(path)
-    estimate = estimate_set(cs, **options)
-    cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None
+def calibrate_file(
+    index: int,
+    path: Path,
+    options: dict,
+    folds: int = 0,
+    seed: int = 0,
+    policy: FilePolicy | None = None,
+):
+    """Read, calibrate (and cross-validate) one set file: what a worker does, under the
+    caller's file ``policy`` (a worker process does not share the command's)."""
+    with using_file_policy(policy or file_policy()), libraries_quiet():
+        cs = read_calibration_set(path)
+        estimate = estimate_set(cs, **options)
+        cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None
     result = estimate.to_result(cs)
     if cv is not None:
         result = with_cross_validation(result, cv)
@@ -348,7 +361,11 @@ def calibrate_files(
         client = runner.client
         futures = [
             # absolute: a remote scheduler's workers start elsewhere
-            client.submit(calibrate_file, i, Path(path).resolve(), options, folds, seed, pure=False)
+            client.submit(
+                calibrate_file,
+                *(i, Path(path).resolve(), options, folds, seed, file_policy()),
+                pure=False,
+            )
             for i, path in enumerate(paths)
         ]
         with tqdm(total=len(paths), disable=not show, file=sys.stderr, unit="set") as bar:

@@ -20,7 +20,6 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,8 @@ import yaml
 
 from fusion.data import ROBOT_SCHEME, robot_urdf
 from fusion.errors import FusionError, OutputError, SetFormatError, UsageError
-from fusion.files import write_text_atomic
+from fusion.files import check_size, write_text_atomic
+from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import (
     CalibrationSet,
     LaserReading,
@@ -66,6 +66,8 @@ POSE_KEYS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 
 def read_yaml(path: Path) -> Any:
     """A YAML document, read safely; one-line errors naming the file."""
+    if path.exists():  # a missing one is "cannot read", below
+        check_size(path, "table")
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
@@ -377,7 +379,7 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
     if robot is not None:
         return robot_urdf(robot)[0], f"{ROBOT_SCHEME}{robot}"
     if urdf is not None:
-        return urdf, os.path.relpath(urdf.resolve(), output.parent.resolve())
+        return urdf, portable_urdf(urdf, output.parent)
     written = output.with_suffix(".urdf")
     text = bag_robot_description(sources)
     if written.exists() and written.read_text(encoding="utf-8", errors="replace") != text:

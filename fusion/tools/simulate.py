@@ -17,7 +17,8 @@ import numpy as np
 from fusion.data import ROBOT_SCHEME, robot_urdf
 from fusion.errors import OutputError, UsageError
 from fusion.evaluation import synthesis as sim
-from fusion.format.records import CalibrationSet, PoseRecord
+from fusion.format.calibration_set import portable_urdf
+from fusion.format.records import CalibrationSet, PoseRecord, resolve_urdf
 from fusion.geometry import pose_from_rpy_zyx
 from fusion.sensors import SENSOR_TYPES
 
@@ -122,6 +123,11 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
             "output exists", path="-o", value=str(output), expected="a new file, or --force"
         )
     simulated = sim.simulate(config, base_dir=output.parent)
+    if options.urdf is not None:  # the user's file: the set names it, or a copy, inside
+        cs = simulated.calibration_set
+        urdf = resolve_urdf(options.urdf, output.parent, trusted=True)
+        robot = replace(cs.robot, urdf=portable_urdf(urdf, output.parent))
+        simulated = replace(simulated, calibration_set=replace(cs, robot=robot))
     sim.write_simulated_set(simulated, output)
     return simulated.calibration_set
 
