@@ -222,7 +222,9 @@ def stream(
         Path | None,
         typer.Option(
             help="Filter state file: restored at start if it exists, saved after every line "
-            "(atomically), so a killed run resumes at line lines_done + 1 of the stream."
+            "(atomically, with a checksum), locked while the stream runs. After a kill, feed "
+            "the same stream again (lines already applied are checked and skipped) or only "
+            "the lines after lines_done."
         ),
     ] = None,
     gate: Annotated[

@@ -16,7 +16,7 @@ import pytest
 
 from fusion.cli import main
 from fusion.estimators.ekf import ekf
-from fusion.estimators.online import OnlineCalibrator
+from fusion.estimators.online import OnlineCalibrator, state_checksum
 from fusion.format import read_calibration_result, read_calibration_set, reading_to_dict
 from fusion.sensors import build_models
 from tests.poses import pose_difference
@@ -210,8 +210,112 @@ def test_a_state_of_another_set_is_refused(cs, tmp_path):
     calibrator.save(state)
     doc = json.loads(state.read_text())
     doc["set"] = "someone-else"
+    doc["checksum"] = state_checksum(doc)  # as fusion wrote it for that other set
     state.write_text(json.dumps(doc))
     from fusion.errors import FusionError
 
     with pytest.raises(FusionError, match="another set"):
         OnlineCalibrator.load(state, cs)
+
+
+def test_a_killed_run_replayed_from_its_start_applies_each_line_once(lines, tmp_path):
+    """What a user does after a kill: the same command again, the whole stream on stdin."""
+    reference_out = tmp_path / "reference.json"
+    run_to_end(lines, None, reference_out)
+    reference = read_calibration_result(reference_out)
+    state = tmp_path / "state.json"
+    run_until_killed(lines, state, 40)
+    done = json.loads(state.read_text())["lines_done"]
+    out = tmp_path / "result.json"
+    rows = run_to_end(lines, state, out)  # the full stream again
+    assert [r["line"] for r in rows] == list(range(done + 1, len(lines) + 1))
+    resumed = read_calibration_result(out)
+    assert (
+        pose_difference(resumed.T_planned_actual.pose3(), reference.T_planned_actual.pose3())
+        <= 1e-12
+    )
+    np.testing.assert_allclose(resumed.covariance, reference.covariance, rtol=1e-12, atol=0)
+    final = json.loads(state.read_text())
+    indices = [u[0] for u in final["updates"]] + final["init_indices"] + final["init_rejected"]
+    assert sorted(indices) == list(range(len(lines)))  # each reading exactly once
+    assert final["lines_done"] == len(lines)
+
+
+def _stream(state, text, monkeypatch, capsys):
+    import io
+
+    monkeypatch.setattr(sys, "stdin", io.StringIO(text))
+    code = main(["stream", "--set", str(DATASET), "--state", str(state)])
+    return code, capsys.readouterr()
+
+
+def test_a_replay_that_differs_from_what_was_applied_names_the_first_differing_line(
+    lines, tmp_path, monkeypatch, capsys
+):
+    state = tmp_path / "state.json"
+    assert _stream(state, "\n".join(lines[:30]) + "\n", monkeypatch, capsys)[0] == 0
+    before = state.read_bytes()
+    changed = [*lines[:6], lines[20], *lines[7:]]
+    code, captured = _stream(state, "\n".join(changed) + "\n", monkeypatch, capsys)
+    assert code == 2 and captured.err.count("\n") == 1
+    assert "line 7: line 7 differs from the line 7 the state applied" in captured.err
+    assert state.read_bytes() == before  # nothing applied
+    # Only the remainder: applied from line 31 on.
+    code, captured = _stream(state, "\n".join(lines[30:]) + "\n", monkeypatch, capsys)
+    assert code == 0, captured.err
+    assert json.loads(captured.out.splitlines()[0])["line"] == 31
+
+
+@pytest.mark.parametrize("damage", ["truncated", "edited", "not json"])
+def test_a_damaged_state_is_refused_naming_it_never_restarted(
+    lines, tmp_path, monkeypatch, capsys, damage
+):
+    state = tmp_path / "state.json"
+    assert _stream(state, "\n".join(lines[:30]) + "\n", monkeypatch, capsys)[0] == 0
+    text = state.read_text()
+    if damage == "truncated":
+        state.write_text(text[: len(text) // 2])
+    elif damage == "edited":
+        doc = json.loads(text)
+        doc["covariance"][0][0] *= 2.0
+        state.write_text(json.dumps(doc))
+    else:
+        state.write_bytes(b"\x00\xff garbage")
+    damaged = state.read_bytes()
+    code, captured = _stream(state, "\n".join(lines) + "\n", monkeypatch, capsys)
+    assert code == 2 and captured.err.count("\n") == 1 and captured.out == ""
+    assert str(state) in captured.err
+    if damage == "edited":
+        assert "corrupted (its checksum does not match" in captured.err
+    assert state.read_bytes() == damaged
+
+
+def test_a_second_stream_on_the_same_state_is_refused_naming_the_holder(lines, tmp_path):
+    state = tmp_path / "state.json"
+    first = subprocess.Popen(
+        [*fusion_command(), "stream", "--set", str(DATASET), "--state", str(state)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for line in lines[:30]:
+            first.stdin.write(line + "\n")
+            first.stdin.flush()
+            first.stdout.readline()  # applied: it holds the lock
+        second = subprocess.run(
+            [*fusion_command(), "stream", "--set", str(DATASET), "--state", str(state)],
+            input="\n".join(lines) + "\n",
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        assert second.returncode == 2
+        assert f"in use by another fusion stream (process {first.pid})" in second.stderr
+        assert second.stderr.count("\n") == 1 and second.stdout == ""
+    finally:
+        first.stdin.close()
+        first.wait(timeout=60)
+    assert first.returncode == 0
+    assert json.loads(state.read_text())["lines_done"] == 30

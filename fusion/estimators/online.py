@@ -25,12 +25,24 @@ lines a stream has consumed: resume it from the next one), ``initialised``,
 ``buffer``, ``init`` and ``fused`` (measurement objects of the set format with their
 index: waiting for the start, used by it, accepted as updates), ``updates``
 (``[index, nis, accepted, dim]`` per update), ``init_indices``, ``init_rejected``,
-``last_t`` (the last time stamp seen, s, or null). Version 1 states (written before the
-update dimension was kept) are refused with a message: re-run the stream from its start.
+``last_t`` (the last time stamp seen, s, or null), ``line_digests`` (8 hex digits per
+input line consumed, the first 32 bits of the SHA-256 of the line without its line end:
+what a replay is checked against) and ``checksum`` (the SHA-256, hex, of the document's
+canonical JSON without this key: ``json.dumps(doc, sort_keys=True, separators=(",", ":"))``).
+Version 3; older states (without digests or checksum) are refused with a message: re-run
+the stream from its start. A truncated, edited or corrupted state is refused, naming it;
+nothing restarts from scratch silently.
+
+**Resuming is idempotent.** A stream fed to a resumed calibrator whose first line is the
+first line the state applied is a *replay*: each line up to ``lines_done`` must equal the
+one applied (by digest) and is skipped, not applied again; the first that differs is
+refused (:class:`ReplayMismatch`, naming its number). A stream starting with any other
+line is the *remainder* and is applied from ``lines_done + 1`` on.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Iterable, Iterator, Sequence
@@ -50,14 +62,34 @@ from fusion.estimators.ekf import (
     ekf_estimate,
     initial_state,
 )
-from fusion.files import parse_json, write_json_atomic
+from fusion.files import load_json, parse_json, write_json_atomic
 from fusion.format import reading_from_dict, reading_to_dict
 from fusion.format.records import CalibrationSet, Reading
 from fusion.sensors import cameras_of, load_robot, model_of
 from fusion.sensors.base import MeasurementModel
 
 STATE_FORMAT = "fusion-online-state"
-STATE_VERSION = 2
+STATE_VERSION = 3
+#: Hex digits kept of each line's SHA-256 (32 bits: a differing line is found, the state
+#: grows by 8 bytes a line).
+LINE_DIGEST_CHARS = 8
+
+
+class ReplayMismatch(SetFormatError):
+    """A replayed stream differs from the lines the resumed state applied."""
+
+
+def line_digest(text: str) -> str:
+    """The digest a state keeps of an input line (its line end ignored)."""
+    digest = hashlib.sha256(text.rstrip("\r\n").encode("utf-8", "surrogatepass"))
+    return digest.hexdigest()[:LINE_DIGEST_CHARS]
+
+
+def state_checksum(doc: dict) -> str:
+    """SHA-256 (hex) of a state's canonical JSON, its ``checksum`` key left out."""
+    body = {k: v for k, v in doc.items() if k != "checksum"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -96,12 +128,14 @@ class LineResult:
         t: its time stamp [s], or None.
         update: what the reading did (None for a blank or a bad line).
         error: why a bad line was refused (None otherwise); the filter is unchanged.
+        skipped: a line of a replay that the resumed state had applied (not applied again).
     """
 
     number: int
     t: float | None
     update: OnlineUpdate | None
     error: FusionError | None = None
+    skipped: bool = False  # a replayed line the state had applied
 
 
 class OnlineCalibrator:
@@ -135,6 +169,9 @@ class OnlineCalibrator:
         self._init: InitialState | None = None
         self._readings_seen = 0
         self._lines_done = 0  # input lines consumed by a stream, kept for resuming it
+        self._digests: list[str] = []  # one per line consumed (line_digest)
+        self._replay: int | None = None  # lines of a replay checked; None: undecided
+        self._replay_end = 0  # the lines a replay repeats (0: the stream is not one)
         self._last_t: float | None = None
         if prior is not None:
             self.reset(prior)
@@ -161,9 +198,17 @@ class OnlineCalibrator:
 
         A blank line is counted and does nothing. A bad line (malformed JSON, NaN, an
         unknown sensor or grid point, a wrong joint count, time going backwards, ...) is
-        counted and returned with its error; the filter is as it was.
+        counted and returned with its error; the filter is as it was. After a resume, the
+        lines of a replay already applied are skipped (module docstring).
+
+        Raises:
+            ReplayMismatch: a replayed line differs from the one the state applied.
         """
+        digest = line_digest(text)
+        if self._skips(digest):
+            return LineResult(self._replay, None, None, skipped=True)
         self._lines_done += 1
+        self._digests.append(digest)
         number = self._lines_done
         if not text.strip():
             return LineResult(number, None, None)
@@ -181,11 +226,32 @@ class OnlineCalibrator:
             self._last_t = t
         return LineResult(number, t, update)
 
+    def _skips(self, digest: str) -> bool:
+        """Whether this line belongs to a replay of lines already applied (and is skipped)."""
+        if self._replay is None:
+            # The first line after a resume decides: the state's first line starts a replay
+            # of the lines applied so far (those after them are new).
+            replay = bool(self._digests) and digest == self._digests[0]
+            self._replay, self._replay_end = 0, len(self._digests) if replay else 0
+        if self._replay >= self._replay_end:
+            return False
+        if digest != self._digests[self._replay]:
+            raise ReplayMismatch(
+                f"line {self._replay + 1} differs from the line {self._replay + 1} the state "
+                f"applied (of {self._replay_end})",
+                path=f"line {self._replay + 1}",
+                show_value=False,
+                expected="the same stream from its start (a replay), or only the lines "
+                f"after line {self._replay_end}",
+            )
+        self._replay += 1
+        return True
+
     def take_lines(self, lines: Iterable[str]) -> Iterator[LineResult]:
         """:meth:`take_line` of each line, as they come (blank lines are not yielded)."""
         for text in lines:
             result = self.take_line(text)
-            if result.update is not None or result.error is not None:
+            if (result.update is not None or result.error is not None) and not result.skipped:
                 yield result
 
     def update(self, reading: Reading) -> OnlineUpdate:
@@ -321,27 +387,34 @@ class OnlineCalibrator:
             "updates": [[r.index, r.nis, r.accepted, r.dim] for r in self._records],
             "init_indices": list(self._init.indices) if self._init else [],
             "init_rejected": list(self._init.rejected) if self._init else [],
+            "line_digests": "".join(self._digests),
         }
 
     def save(self, path: str | Path) -> None:
         """Write the state atomically (temp file + rename): a kill leaves the old or new."""
-        write_json_atomic(self.state(), path)
+        doc = self.state()
+        doc["checksum"] = state_checksum(doc)
+        write_json_atomic(doc, path)
 
     @classmethod
     def load(cls, path: str | Path, cs: CalibrationSet) -> OnlineCalibrator:
         """The calibrator saved in ``path``, for the set ``cs`` it was made for."""
         path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise FusionError(
-                f"cannot read the filter state ({exc})", file=path, show_value=False
-            ) from None
+        doc = load_json(path)
         _check_state(doc, path, cs)
-        calibrator = cls(
-            cs, gate_probability=doc["gate_probability"], process_sigma=doc["process_sigma"]
-        )
-        calibrator._restore(doc, path)
+        try:
+            calibrator = cls(
+                cs, gate_probability=doc["gate_probability"], process_sigma=doc["process_sigma"]
+            )
+            calibrator._restore(doc, path)
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            # The checksum held, yet the content does not: written by another tool.
+            raise SetFormatError(
+                f"malformed filter state ({type(exc).__name__}: {exc})",
+                file=path,
+                show_value=False,
+                expected="a state written by fusion stream --state",
+            ) from None
         return calibrator
 
     def _restore(self, doc: dict, path: Path) -> None:
@@ -356,6 +429,12 @@ class OnlineCalibrator:
 
         self._readings_seen = int(doc["readings_seen"])
         self._lines_done = int(doc["lines_done"])
+        digests = doc["line_digests"]
+        if not isinstance(digests, str) or len(digests) != LINE_DIGEST_CHARS * self._lines_done:
+            raise ValueError("line_digests does not hold one digest per line done")
+        self._digests = [
+            digests[i : i + LINE_DIGEST_CHARS] for i in range(0, len(digests), LINE_DIGEST_CHARS)
+        ]
         self._last_t = doc["last_t"]
         self._records = [
             UpdateRecord(int(i), float(n), bool(ok), int(dim)) for i, n, ok, dim in doc["updates"]
@@ -387,6 +466,15 @@ def _check_state(doc: Any, path: Path, cs: CalibrationSet) -> None:
             value=doc.get("format") if isinstance(doc, dict) else doc,
             expected=repr(STATE_FORMAT),
         )
+    if doc.get("version") == STATE_VERSION and not _checksum_holds(doc):
+        raise SetFormatError(
+            "the state file is corrupted (its checksum does not match its content)",
+            file=path,
+            path="checksum",
+            show_value=False,
+            expected="the state as fusion stream wrote it (re-run the stream from its start "
+            "without it)",
+        )
     if doc.get("version") != STATE_VERSION:
         raise SetFormatError(
             "unsupported state version",
@@ -404,6 +492,13 @@ def _check_state(doc: Any, path: Path, cs: CalibrationSet) -> None:
             value=doc.get("set"),
             expected=repr(cs.name),
         )
+
+
+def _checksum_holds(doc: dict) -> bool:
+    try:
+        return doc.get("checksum") == state_checksum(doc)
+    except (TypeError, ValueError):  # NaN, or what JSON cannot hold: not what we wrote
+        return False
 
 
 def _time_stamp(obj: Any, last_t: float | None) -> float | None:

@@ -15,7 +15,9 @@ leaves the filter as it was; the stream goes on.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,9 +25,10 @@ from typing import IO
 
 import numpy as np
 
-from fusion.errors import UsageError
+from fusion.errors import OutputError, UsageError
 from fusion.estimators.base import Estimate
 from fusion.estimators.online import LineResult, OnlineCalibrator
+from fusion.files import make_folder
 from fusion.format import read_calibration_set, write_calibration_result
 from fusion.format.calibration_set import reading_to_dict
 from fusion.format.records import CalibrationSet
@@ -52,14 +55,54 @@ def stream_set(
     cs = read_calibration_set(set_path)
     if bag is not None:
         lines = bag_lines(cs, bag)
-    if state is not None and state.exists():
-        calibrator = OnlineCalibrator.load(state, cs)
-    else:
-        calibrator = OnlineCalibrator(cs, gate_probability=gate)
-    estimate = run_stream(calibrator, lines, out, err, state=state)
+    with contextlib.ExitStack() as held:
+        if state is not None:
+            held.enter_context(state_lock(state))
+        if state is not None and state.exists():
+            calibrator = OnlineCalibrator.load(state, cs)
+        else:
+            calibrator = OnlineCalibrator(cs, gate_probability=gate)
+        estimate = run_stream(calibrator, lines, out, err, state=state)
     if output is not None:
         write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
     return estimate
+
+
+@contextlib.contextmanager
+def state_lock(state: Path) -> Iterator[Path]:
+    """Hold ``<state>.lock`` exclusively while the block runs (one stream per state file;
+    the lock goes with the process, so a killed holder leaves nothing to clean up).
+
+    Raises:
+        UsageError: another process holds it (naming its PID).
+    """
+    import fcntl
+
+    lock = state.with_name(state.name + ".lock")
+    make_folder(lock.parent)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise OutputError(
+            f"cannot create the state's lock file ({exc.strerror})", file=lock, show_value=False
+        ) from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            raise UsageError(
+                f"the state file is in use by another fusion stream (process {holder})",
+                file=state,
+                path="--state",
+                show_value=False,
+                expected="one stream per state file: wait for it, or stop it",
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield lock
+    finally:
+        os.close(fd)  # releases the lock
 
 
 @dataclass(frozen=True)
@@ -142,6 +185,8 @@ def run_stream(
     """
     for text in lines:
         result = calibrator.take_line(text)
+        if result.skipped:  # a replayed line the state had applied
+            continue
         if result.error is not None:
             err.write(f"fusion: stream: line {result.number}: {result.error}\n")
             err.flush()
