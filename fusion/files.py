@@ -6,8 +6,9 @@
 - atomic writes (:func:`write_json_atomic`, :func:`write_bytes_atomic`,
   :func:`write_text_atomic`, :func:`write_csv_atomic`): a temporary file in the target's
   folder, fsync, then ``os.replace``, so a reader sees the old file or the new one, never
-  half of one; JSON is written with ``allow_nan=False`` (NaN and Infinity are not JSON)
-  and floats by ``repr`` (exact round trip);
+  half of one (a writer killed mid-way leaves a hidden ``.<name>.<pid>-<id>.tmp``, which
+  the next write of that file removes); JSON is written with ``allow_nan=False`` (NaN
+  and Infinity are not JSON) and floats by ``repr`` (exact round trip);
 - :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused;
 - untrusted inputs (:class:`FilePolicy`, :func:`referenced_file`, :func:`check_size`):
   a file a set refers to must stay inside the set's folder (unless external files are
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import glob
 import io
 import json
 import os
@@ -297,7 +299,7 @@ def _write_atomic(path: Path, write: Callable[[IO[Any]], Any], *, binary: bool) 
 
     On any failure the temporary file is removed and an existing ``path`` is untouched.
     """
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
@@ -324,6 +326,26 @@ def _write_atomic(path: Path, write: Callable[[IO[Any]], Any], *, binary: bool) 
             ) from exc
         raise
     _fsync_folder(path.parent)
+    _remove_stale_temporaries(path)
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove the temporary files a killed writer of ``path`` left (its process gone)."""
+    for stale in path.parent.glob(f".{glob.escape(path.name)}.*-*.tmp"):
+        pid = stale.name[len(path.name) + 2 :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
 
 
 def write_json_atomic(doc: Any, path: str | Path) -> None:

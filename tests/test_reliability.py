@@ -261,3 +261,131 @@ def test_calibrate_says_which_readings_the_floor_holds(tmp_path, capsys, make, w
         out, err = capsys.readouterr()
         assert code == 0, err
         assert warning in out
+
+
+# -- faults: kills, a full disk, a read-only folder -------------------------------------------
+
+
+def _fusion(*args: str, **options) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "fusion.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        **options,
+    )
+
+
+def _complete_json_files(folder: Path) -> list[Path]:
+    """Every file in ``folder`` (recursively) is whole: JSON parses, nothing half written."""
+    files = [p for p in folder.rglob("*") if p.is_file()]
+    assert not [p for p in files if p.name.startswith(".") and not _stale_temp(p)]
+    for path in files:
+        if path.suffix == ".json" and not path.name.startswith("."):
+            json.loads(path.read_text())  # raises on a partial file
+    return files
+
+
+def _stale_temp(path: Path) -> bool:
+    """A killed writer's hidden temporary file (never under the final name)."""
+    return path.name.startswith(".") and path.name.endswith(".tmp")
+
+
+def test_sigkill_during_a_fleet_leaves_whole_results_and_a_rerun_completes(tmp_path):
+    import signal
+    import time
+
+    sets = []
+    for i in range(100):
+        doc = json.loads((datasets_dir() / "paper-experiment.json").read_text())
+        doc["name"] = f"site{i:03d}"
+        sets.append(tmp_path / f"site{i:03d}.json")
+        sets[-1].write_text(json.dumps(doc))
+    inputs = {p: p.read_bytes() for p in sets}
+    out = tmp_path / "out"
+    args = ["calibrate", *map(str, sets), "--workers", "1", "-o", str(out)]
+    for wait_for in (5, 40):  # killed early, then later in the run
+        run = _fusion(*args)
+        deadline = time.monotonic() + 120
+        while len(list(out.glob("*.result.json"))) < wait_for and time.monotonic() < deadline:
+            time.sleep(0.01)
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=60)
+        done = [p for p in _complete_json_files(out) if p.name.endswith(".result.json")]
+        assert wait_for <= len(done) < 100
+    rerun = subprocess.run(
+        [sys.executable, "-m", "fusion.cli", *args], capture_output=True, text=True, check=False
+    )
+    assert rerun.returncode == 0, rerun.stderr
+    files = _complete_json_files(out)
+    assert len([p for p in files if p.name.endswith(".result.json")]) == 100
+    assert not [p for p in files if _stale_temp(p)]  # the rerun removed what the kill left
+    assert all(p.read_bytes() == content for p, content in inputs.items())
+
+
+def test_sigkill_during_compare_and_a_rerun_completes(tmp_path):
+    import signal
+    import time
+
+    report = tmp_path / "report"
+    args = ["compare", str(datasets_dir() / "paper-experiment.json"), "--report", str(report)]
+    args += ["--trials", "40", "--serial", "--no-progress"]
+    run = _fusion(*args)
+    time.sleep(3.0)
+    run.send_signal(signal.SIGKILL)
+    run.wait(timeout=60)
+    if report.exists():
+        _complete_json_files(report)
+    rerun = subprocess.run(
+        [sys.executable, "-m", "fusion.cli", *args], capture_output=True, text=True, check=False
+    )
+    assert rerun.returncode == 0, rerun.stderr
+    files = _complete_json_files(report)
+    assert {"report.html", "results.json"} <= {p.name for p in files}
+    assert not [p for p in files if _stale_temp(p)]
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_output_and_the_inputs_intact(
+    tmp_path, capsys, monkeypatch
+):
+    import errno
+
+    import fusion.files
+
+    path = _set(tmp_path)
+    before = path.read_bytes()
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(fusion.files.os, "fsync", full)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(path), "-o", str(out / "r.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No space left on device" in err and "r.json" in err
+    assert not out.exists() or not list(out.iterdir())
+    assert path.read_bytes() == before
+
+
+def test_a_read_only_output_folder_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import fusion.files
+
+    path = _set(tmp_path)
+    assert main(["calibrate", str(path), "-o", "/proc/fusion-reliability/out"]) == 2
+    err = _one_line(capsys)
+    assert "/proc/fusion-reliability" in err and "cannot" in err
+    real_open = fusion.files.os.open
+
+    def read_only(name, *args, **kwargs):
+        if str(name).startswith(str(tmp_path / "ro")):
+            raise PermissionError(errno.EACCES, "Permission denied", str(name))
+        return real_open(name, *args, **kwargs)
+
+    (tmp_path / "ro").mkdir()
+    monkeypatch.setattr(fusion.files.os, "open", read_only)
+    assert main(["calibrate", str(path), "-o", str(tmp_path / "ro" / "r.json")]) == 2
+    err = _one_line(capsys)
+    assert "Permission denied" in err and "r.json" in err
+    assert not list((tmp_path / "ro").iterdir())
