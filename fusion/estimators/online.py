@@ -506,6 +506,8 @@ def _time_stamp(obj: Any, last_t: float | None) -> float | None:
     if not isinstance(obj, dict) or "t" not in obj:
         return None
     t = obj["t"]
+    if isinstance(t, int) and not isinstance(t, bool) and abs(t) > 1e300:
+        t = math.inf  # an integer beyond any float: not a time stamp either
     if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
         raise SetFormatError("bad time stamp", path="t", value=t, expected="a finite number [s]")
     if last_t is not None and t < last_t:

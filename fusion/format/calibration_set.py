@@ -152,7 +152,7 @@ def _check_reading_keys(
 ) -> None:
     """The reading names a known sensor and has exactly the keys of that sensor's type."""
     name = reading["sensor"]
-    if name not in sensors:
+    if not isinstance(name, str) or name not in sensors:
         raise format_error(
             "unknown sensor", file, (*parts, "sensor"), name, f"one of the sensors {list(sensors)}"
         )

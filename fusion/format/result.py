@@ -31,6 +31,7 @@ from fusion.format.schema import (
     check_header,
     check_schema,
     check_values,
+    finite_number,
     floats,
     format_error,
     pose_to_dict,
@@ -75,7 +76,8 @@ def _result_pose(
                 show_value=False,
             )
         value = obj[key]
-        if not (isinstance(value, list) and len(value) == size):
+        numbers = isinstance(value, list) and all(finite_number(v) for v in value)
+        if not (numbers and len(value) == size):
             raise format_error(
                 "wrong type" if not isinstance(value, list) else f"wrong length ({len(value)})",
                 file,
@@ -186,7 +188,8 @@ def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
             )
         record = _result_pose(value, file, (*parts, "value"))
     else:
-        if not (isinstance(value, list) and len(value) == size):
+        numbers = isinstance(value, list) and all(finite_number(v) for v in value)
+        if not (numbers and len(value) == size):
             raise format_error(
                 f"a {obj['kind']} unknown's value is not {size} numbers",
                 file,

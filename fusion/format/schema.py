@@ -326,6 +326,13 @@ def _schema_error(error: Any, file: str | Path | None, base: Parts) -> FusionErr
     )
 
 
+def finite_number(value: Any) -> bool:
+    """A JSON number that is a finite float (not a bool, NaN, Infinity or a huge integer)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return abs(value) < 1e308 if isinstance(value, int) else math.isfinite(value)
+
+
 def floats(values: Iterable[Any]) -> Vector:
     """A tuple of Python floats (how records hold vectors)."""
     return tuple(float(v) for v in values)

@@ -108,9 +108,11 @@ def open_reader(paths: Sequence[Path]) -> Iterator:
     try:
         reader = AnyReader(paths)
         reader.open()
-    except (AnyReaderError, Reader1Error, Reader2Error, OSError, ValueError, KeyError) as exc:
+    except Exception as exc:
+        ours = isinstance(exc, AnyReaderError | Reader1Error | Reader2Error | OSError)
+        why = " ".join((str(exc) if ours else f"{type(exc).__name__}: {exc}").split())
         raise BagError(
-            f"cannot read the recording ({exc})",
+            f"cannot read the recording ({why})",
             file=paths[0],
             show_value=False,
             expected="a ROS 1 bag, or a ROS 2 bag folder (sqlite3 or MCAP)",
@@ -219,10 +221,29 @@ def _robot_description(reader, available: dict[str, str], bag: Path) -> str:
 
 
 def _messages(reader, topic: str) -> Iterator:
-    """The topic's messages, deserialised, in time order."""
+    """The topic's messages, deserialised, in time order.
+
+    Raises:
+        BagError: the recording is damaged past its header (rosbags' own errors, and the
+            assertion, key and decoding errors its readers raise on broken bytes).
+    """
     connections = [c for c in reader.connections if c.topic == topic]
-    for connection, _, raw in reader.messages(connections=connections):
-        yield reader.deserialize(raw, connection.msgtype)
+    messages = iter(reader.messages(connections=connections))
+    while True:
+        try:
+            connection, _, raw = next(messages)
+            message = reader.deserialize(raw, connection.msgtype)
+        except StopIteration:
+            return
+        except Exception as exc:
+            raise BagError(
+                f"the recording is damaged ({type(exc).__name__}: {' '.join(str(exc).split())})",
+                file=getattr(reader, "paths", ["?"])[0],
+                path=topic,
+                show_value=False,
+                expected="a complete ROS 1 bag, or a ROS 2 bag folder (sqlite3 or MCAP)",
+            ) from None
+        yield message
 
 
 def _stamp(header) -> float:
