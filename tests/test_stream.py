@@ -319,3 +319,38 @@ def test_a_second_stream_on_the_same_state_is_refused_naming_the_holder(lines, t
         first.wait(timeout=60)
     assert first.returncode == 0
     assert json.loads(state.read_text())["lines_done"] == 30
+
+
+def test_a_long_stream_with_bad_lines_reports_each_by_number_in_flat_memory(cs, lines):
+    """30 000 lines, 1 % malformed: each bad line named by its number; the memory the
+    calibrator holds stops growing once its statistics window is full."""
+    import io
+
+    import psutil
+
+    from fusion.estimators.online import STATISTICS_WINDOW
+    from fusion.tools.stream import run_stream
+
+    rng = np.random.default_rng(0)
+    n = 30_000
+    bad = set(rng.choice(np.arange(1, n + 1), size=n // 100, replace=False).tolist())
+    readings = [json.dumps(reading_to_dict(r)) for r in cs.measurements]
+    rss = {}
+
+    def stream():
+        for number in range(1, n + 1):
+            if number in (STATISTICS_WINDOW + 5_000, n):
+                rss[number] = psutil.Process().memory_info().rss
+            yield (
+                '{"sensor": "encoders", "point": \n'
+                if number in bad
+                else readings[number % len(readings)] + "\n"
+            )
+
+    out, err = io.StringIO(), io.StringIO()
+    run_stream(OnlineCalibrator(cs), stream(), out, err)
+    reported = [int(line.split()[3].rstrip(":")) for line in err.getvalue().splitlines()]
+    assert reported == sorted(bad)
+    assert len(out.getvalue().splitlines()) == n - len(bad)
+    growth = rss[n] - rss[STATISTICS_WINDOW + 5_000]
+    assert growth < 20e6, f"{growth / 1e6:.1f} MB over {n - STATISTICS_WINDOW - 5_000} lines"

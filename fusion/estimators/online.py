@@ -45,6 +45,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from array import array
+from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +75,52 @@ STATE_VERSION = 3
 #: Hex digits kept of each line's SHA-256 (32 bits: a differing line is found, the state
 #: grows by 8 bytes a line).
 LINE_DIGEST_CHARS = 8
+
+
+#: The residual statistics of a stream are over its latest this many accepted updates
+#: (with the readings of the start): a long stream's memory stays flat. A shorter stream's
+#: are over all of them, the batch EKF's.
+STATISTICS_WINDOW = 2_000
+
+
+class _Digests(bytearray):
+    """The line digests, 4 bytes each (:func:`line_digest`), indexable as hex."""
+
+    def append(self, digest: str) -> None:  # type: ignore[override]
+        self.extend(bytes.fromhex(digest))
+
+    def __len__(self) -> int:
+        return bytearray.__len__(self) // (LINE_DIGEST_CHARS // 2)
+
+    def __getitem__(self, i: int) -> str:  # type: ignore[override]
+        size = LINE_DIGEST_CHARS // 2
+        return bytes(bytearray.__getitem__(self, slice(size * i, size * i + size))).hex()
+
+
+class _UpdateLog:
+    """Every update's record, in typed arrays (17 bytes an update, not a Python object)."""
+
+    def __init__(self, records: Iterable[UpdateRecord] = ()) -> None:
+        self._index, self._nis = array("q"), array("d")
+        self._accepted, self._dim = array("b"), array("b")
+        for record in records:
+            self.append(record)
+
+    def append(self, record: UpdateRecord) -> None:
+        self._index.append(record.index)
+        self._nis.append(record.nis)
+        self._accepted.append(record.accepted)
+        self._dim.append(record.dim)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __iter__(self) -> Iterator[UpdateRecord]:
+        for i, n, ok, dim in zip(self._index, self._nis, self._accepted, self._dim, strict=True):
+            yield UpdateRecord(i, n, bool(ok), dim)
+
+    def indices(self) -> list[int]:
+        return self._index.tolist()
 
 
 class ReplayMismatch(SetFormatError):
@@ -164,12 +212,14 @@ class OnlineCalibrator:
         self._filter: PoseErrorStateEKF | None = None
         self._buffer: list[tuple[Reading, MeasurementModel]] = []  # waiting for the start
         self._init_readings: list[tuple[Reading, MeasurementModel]] = []  # made the start
-        self._fused: list[tuple[Reading, MeasurementModel]] = []  # accepted updates
-        self._records: list[UpdateRecord] = []  # every update, rejected ones too
+        # The accepted updates the residual statistics are over: the latest ones, as
+        # (reading, index); their models are rebuilt when an estimate is asked for.
+        self._fused: deque[tuple[Reading, int]] = deque(maxlen=STATISTICS_WINDOW)
+        self._records = _UpdateLog()  # every update, rejected ones too (compact)
         self._init: InitialState | None = None
         self._readings_seen = 0
         self._lines_done = 0  # input lines consumed by a stream, kept for resuming it
-        self._digests: list[str] = []  # one per line consumed (line_digest)
+        self._digests = _Digests()  # one per line consumed (line_digest), 4 bytes each
         self._replay: int | None = None  # lines of a replay checked; None: undecided
         self._replay_end = 0  # the lines a replay repeats (0: the stream is not one)
         self._last_t: float | None = None
@@ -300,12 +350,15 @@ class OnlineCalibrator:
         init = self._init or InitialState(self._filter.pose, self._filter.covariance)
         return ekf_estimate(
             "ekf",
-            [m for _, m in (*self._init_readings, *self._fused)],
+            [
+                *(m for _, m in self._init_readings),
+                *(self._model(r, i) for r, i in self._fused),
+            ],
             init,
             self._records,
             (self._filter.pose,),
             self._filter.covariance,
-            update_indices=[r.index for r in self._records],
+            update_indices=self._records.indices(),
             process_sigma=self.process_sigma,
         )
 
@@ -352,7 +405,7 @@ class OnlineCalibrator:
         record = self._filter.update(model)
         self._records.append(record)
         if record.accepted:
-            self._fused.append((reading, model))
+            self._fused.append((reading, model.index))
         status = "fused" if record.accepted else "rejected"
         gate = self._filter.gate(record.dim)
         reason = (
@@ -383,11 +436,11 @@ class OnlineCalibrator:
             "covariance": self._filter.P.tolist() if started else None,
             "buffer": _entries(self._buffer, reading_to_dict),
             "init": _entries(self._init_readings, reading_to_dict),
-            "fused": _entries(self._fused, reading_to_dict),
+            "fused": [{"index": i, "measurement": reading_to_dict(r)} for r, i in self._fused],
             "updates": [[r.index, r.nis, r.accepted, r.dim] for r in self._records],
             "init_indices": list(self._init.indices) if self._init else [],
             "init_rejected": list(self._init.rejected) if self._init else [],
-            "line_digests": "".join(self._digests),
+            "line_digests": self._digests.hex(),
         }
 
     def save(self, path: str | Path) -> None:
@@ -432,16 +485,14 @@ class OnlineCalibrator:
         digests = doc["line_digests"]
         if not isinstance(digests, str) or len(digests) != LINE_DIGEST_CHARS * self._lines_done:
             raise ValueError("line_digests does not hold one digest per line done")
-        self._digests = [
-            digests[i : i + LINE_DIGEST_CHARS] for i in range(0, len(digests), LINE_DIGEST_CHARS)
-        ]
+        self._digests = _Digests(bytes.fromhex(digests))
         self._last_t = doc["last_t"]
-        self._records = [
+        self._records = _UpdateLog(
             UpdateRecord(int(i), float(n), bool(ok), int(dim)) for i, n, ok, dim in doc["updates"]
-        ]
+        )
         self._buffer = [(r, self._model(r, i)) for r, i in entries("buffer")]
         self._init_readings = [(r, self._model(r, i)) for r, i in entries("init")]
-        self._fused = [(r, self._model(r, i)) for r, i in entries("fused")]
+        self._fused = deque(entries("fused"), maxlen=STATISTICS_WINDOW)
         if doc["initialised"]:
             T = gtsam.Pose3(np.array(doc["T_planned_actual"], dtype=float))
             P = np.array(doc["covariance"], dtype=float)

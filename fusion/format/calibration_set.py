@@ -538,13 +538,27 @@ def reading_from_dict(
     if not isinstance(obj, dict):
         raise format_error("a measurement must be an object", file, parts, obj, "a JSON object")
     check_values(obj, file)
-    sensors = {name: {"type": spec.type} for name, spec in cs.sensors.items()}
+    sensors, grid_ids = _lookups(cs)
     if "sensor" not in obj:
         raise format_error("missing field", file, (*parts, "sensor"), None, "the sensor's name")
     _check_reading_keys(obj, parts, sensors, file)
-    ctx = _Context(file, cs.base_dir, cs.robot.joint_names, frozenset(p.id for p in cs.grid))
+    ctx = _Context(file, cs.base_dir, cs.robot.joint_names, grid_ids)
     spec = cs.sensors[obj["sensor"]]
     return _READING_BUILDERS[spec.type](obj, parts, spec, ctx)
+
+
+_LOOKUPS: dict[int, tuple[CalibrationSet, dict, frozenset]] = {}
+
+
+def _lookups(cs: CalibrationSet) -> tuple[dict, frozenset]:
+    """The set's sensor types and grid ids, built once per set (a stream asks per line)."""
+    found = _LOOKUPS.get(id(cs))
+    if found is None or found[0] is not cs:
+        if len(_LOOKUPS) > 64:
+            _LOOKUPS.clear()
+        sensors = {name: {"type": spec.type} for name, spec in cs.sensors.items()}
+        found = _LOOKUPS[id(cs)] = (cs, sensors, frozenset(p.id for p in cs.grid))
+    return found[1], found[2]
 
 
 def reading_to_dict(reading: Reading) -> dict[str, Any]:
