@@ -296,6 +296,13 @@ class Robot:
         q = np.asarray(q, dtype=float)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
+    def link_frames(self, q: Sequence[float]) -> np.ndarray:
+        """Each joint's frame and the tip's, in the actual frame (Pinocchio's FK): (n + 1,
+        4, 4) in chain order, for drawing the arm."""
+        pin.framesForwardKinematics(self.model, self.data, self._pin_q(q))
+        frames = [self.data.oMi[j].homogeneous for j in range(1, self.model.njoints)]
+        return np.array([*frames, self.data.oMf[self._tip_id].homogeneous])
+
     def _fk(self, q: Sequence[float]) -> pin.SE3:
         pin.framesForwardKinematics(self.model, self.data, self._pin_q(q))
         return self.data.oMf[self._tip_id]

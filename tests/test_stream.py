@@ -354,3 +354,13 @@ def test_a_long_stream_with_bad_lines_reports_each_by_number_in_flat_memory(cs, 
     assert len(out.getvalue().splitlines()) == n - len(bad)
     growth = rss[n] - rss[STATISTICS_WINDOW + 5_000]
     assert growth < 20e6, f"{growth / 1e6:.1f} MB over {n - STATISTICS_WINDOW - 5_000} lines"
+
+
+def test_an_estimate_taken_mid_stream_does_not_stop_it(cs, lines):
+    calibrator = OnlineCalibrator(cs)
+    for line in lines[:60]:
+        calibrator.take_line(line)
+    middle = calibrator.estimate
+    for line in lines[60:]:
+        assert calibrator.take_line(line).error is None
+    assert len(middle.diagnostics["nis"]) < len(calibrator.finish().diagnostics["nis"])

@@ -421,9 +421,19 @@ def ekf_estimate(
         elapsed_s: wall time [s].
         process_sigma: the random walk per reading, or None.
     """
-    rejected = tuple(r.index for r in records if not r.accepted)
+    if hasattr(records, "arrays"):  # a long stream's compact log: no object per update
+        indices, nis_values, accepted, dims = records.arrays()
+        rejected = tuple(indices[~accepted].tolist())
+        nis: Sequence[float] = nis_values
+        n_accepted, n_dims = int(accepted.sum()), int(dims.sum())
+        update_indices = indices
+    else:
+        rejected = tuple(r.index for r in records if not r.accepted)
+        nis = [r.nis for r in records]
+        n_accepted = sum(r.accepted for r in records)
+        n_dims = sum(r.dim for r in records)
+        update_indices = tuple(update_indices)
     outliers = tuple(sorted((*initial.rejected, *rejected)))
-    nis = [r.nis for r in records]
     T = history[-1]
     skip = set(outliers)
     used = [m for m in models if m.index not in skip]
@@ -431,7 +441,7 @@ def ekf_estimate(
         estimator=name,
         T_planned_actual=T,
         covariance=covariance,
-        converged=not records or any(r.accepted for r in records),
+        converged=not len(records) or n_accepted > 0,
         iterations=len(records),
         history=tuple(history),
         residuals=residual_statistics(models, T, exclude=outliers) if models else {},
@@ -440,15 +450,13 @@ def ekf_estimate(
         sensors=sensors_of(used),
         diagnostics={
             "nis": nis,
-            "mean_nis": float(np.mean(nis)) if nis else float("nan"),
-            "mean_nis_per_dof": (
-                float(np.sum(nis) / sum(r.dim for r in records)) if nis else float("nan")
-            ),
+            "mean_nis": float(np.mean(nis)) if len(nis) else float("nan"),
+            "mean_nis_per_dof": float(np.sum(nis) / n_dims) if len(nis) else float("nan"),
             "rejected": (*initial.rejected, *rejected),
             "init_indices": initial.indices,
             "init_rejected": initial.rejected,
             "init_well_conditioned": initial.well_conditioned,
-            "update_indices": tuple(update_indices),
+            "update_indices": update_indices,
             "process_sigma": (
                 None if process_sigma is None else np.asarray(process_sigma, float).tolist()
             ),

@@ -119,8 +119,15 @@ class _UpdateLog:
         for i, n, ok, dim in zip(self._index, self._nis, self._accepted, self._dim, strict=True):
             yield UpdateRecord(i, n, bool(ok), dim)
 
-    def indices(self) -> list[int]:
-        return self._index.tolist()
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Indices, NIS, accepted (bool) and dimensions, as numpy copies of the log (a view
+        would stop the log from growing)."""
+        return (
+            np.frombuffer(self._index, dtype=np.int64).copy(),
+            np.frombuffer(self._nis, dtype=np.float64).copy(),
+            np.frombuffer(self._accepted, dtype=np.int8).astype(bool),
+            np.frombuffer(self._dim, dtype=np.int8).copy(),
+        )
 
 
 class ReplayMismatch(SetFormatError):
@@ -358,7 +365,7 @@ class OnlineCalibrator:
             self._records,
             (self._filter.pose,),
             self._filter.covariance,
-            update_indices=self._records.indices(),
+            update_indices=(),  # the log's own (ekf_estimate reads its arrays)
             process_sigma=self.process_sigma,
         )
 

@@ -10,6 +10,7 @@ import io
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 
 def _png(figure: Figure) -> bytes:
@@ -69,7 +70,22 @@ def figure6(run, trajectory) -> bytes:
     space = figure.add_subplot(1, 2, 2, projection="3d")
     space.plot(*(planned.T * 1e3), "-.", label="planned")
     space.plot(*(tip.T * 1e3), "-", lw=1, label="tracked")
-    space.set_xlabel("x [mm]")
-    space.set_ylabel("y [mm]")
-    space.set_zlabel("z [mm]")
+    equal_axes_3d(space, np.vstack([planned, tip]) * 1e3)
+    space.set_xlabel("x [mm]", labelpad=8)
+    space.set_ylabel("y [mm]", labelpad=8)
+    space.set_zlabel("z [mm]", labelpad=8)
     return _png(figure)
+
+
+def equal_axes_3d(ax, points: np.ndarray) -> None:
+    """One scale on the three axes, a cube around ``points`` (n, 3), and tick labels
+    without an offset: a path a few millimetres thick in y stays readable."""
+    low, high = points.min(axis=0), points.max(axis=0)
+    centre, half = (low + high) / 2, max(float(np.max(high - low)) / 2, 1e-9)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.get_major_formatter().set_useOffset(False)
+        axis.set_major_locator(MaxNLocator(5))

@@ -18,7 +18,7 @@ import numpy as np
 
 import fusion
 from fusion.errors import DegenerateGrid, UsageError
-from fusion.estimators.base import Estimate
+from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.estimators.registry import (
     EstimatorSpec,
     SensorSubset,
@@ -42,6 +42,7 @@ from fusion.evaluation.montecarlo import (
 from fusion.evaluation.synthesis import Outliers
 from fusion.format.records import CalibrationSet, PoseRecord, PoseTrackerReading
 from fusion.geometry import rotation_angle, rpy_zyx_from_rot
+from fusion.report.headline import headline
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import MeasurementModel
@@ -212,7 +213,7 @@ def _set_entry(
         runs.append(run)
         if estimate is not None:
             estimates[(index, estimator.label, subset.label)] = estimate
-    return {
+    entry = {
         "name": cs.name,
         "source": str(cs.source) if cs.source is not None else None,
         "has_truth": cs.truth is not None,
@@ -222,6 +223,8 @@ def _set_entry(
         "montecarlo_note": None,
         "cross_validation_note": _cross_validation_note(cs, options),
     }
+    entry["headline"] = headline(entry)
+    return entry
 
 
 def _cross_validation_note(cs: CalibrationSet, options: _RunOptions) -> str | None:
@@ -264,6 +267,8 @@ def _single_run(
         "error_vs_truth": None,
         "fit": None,
         "cross_validation": None,
+        "adequacy": {},
+        "identifiability": [],
     }
     missing = subset.missing(cs)
     if missing:
@@ -313,6 +318,8 @@ def _single_run(
         outliers=[int(i) for i in estimate.outliers],
         fit=(estimate.diagnostics.get("fit") or None),
         cross_validation=_cross_validation(models, estimator, options),
+        adequacy=_adequacy(estimate, models),
+        identifiability=_identifiability_warnings(estimate),
     )
     if cs.truth is not None:
         T_true = cs.truth.pose3()
@@ -322,6 +329,27 @@ def _single_run(
             "tangent": _floats(estimate.error_to(T_true)),
         }
     return run, estimate
+
+
+def _adequacy(estimate: Estimate, models: Sequence[MeasurementModel]) -> dict[str, Any]:
+    """Per sensor, the chi-square verdict of its whitened residuals at the estimate."""
+    found = estimate.diagnostics.get("adequacy") or sensor_adequacy(
+        models, estimate.T_planned_actual, exclude=estimate.outliers
+    )
+    return {
+        sensor: {
+            "chi2_ratio": float(a["chi2_ratio"]),
+            "dof": float(a["dof"]),
+            "consistent": bool(a["consistent"]),
+            "noise_estimated": bool(a["noise_estimated"]),
+        }
+        for sensor, a in found.items()
+    }
+
+
+def _identifiability_warnings(estimate: Estimate) -> list[str]:
+    found = estimate.diagnostics.get("identifiability") or {}
+    return [d["explanation"] for d in (*found.get("unobservable", []), *found.get("weak", []))]
 
 
 def _cross_validation(

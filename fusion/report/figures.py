@@ -205,3 +205,91 @@ def runtime_figure(
     if title:
         fig.suptitle(title)
     return fig
+
+
+#: Sensors' colours in the per-reading figures (in the order the set lists them).
+SENSOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:cyan")
+
+
+def reading_residual_figure(
+    readings: np.ndarray,
+    sensors: Sequence[str],
+    whitened: np.ndarray,
+    outliers: Sequence[int],
+    *,
+    title: str,
+) -> Figure:
+    """Each reading's whitened residual ``|L^-1 r| / sqrt(dim)`` (about 1 for a reading
+    that fits its noise) against its index, coloured by sensor, outliers marked: the bad
+    reading is found by eye."""
+    fig = _figure(9.0, 3.2)
+    ax = fig.subplots()
+    names = list(dict.fromkeys(sensors))
+    sensors = np.asarray(sensors)
+    for k, name in enumerate(names):
+        mine = sensors == name
+        colour = SENSOR_COLOURS[k % len(SENSOR_COLOURS)]
+        ax.scatter(readings[mine], whitened[mine], s=9, color=colour, label=name)
+    bad = np.isin(readings, list(outliers))
+    if bad.any():
+        ax.scatter(readings[bad], whitened[bad], s=70, facecolors="none", edgecolors="red",
+                   linewidths=1.5, label="outlier")  # fmt: skip
+        for i, w in zip(readings[bad][:12], whitened[bad][:12], strict=True):
+            ax.annotate(f"#{i}", (i, w), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.axhline(3.0, color="0.4", lw=0.8, ls="--", label="3 σ")
+    if whitened.max() > 30:
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(0.0, max(3.6, 1.1 * float(whitened.max())))
+    ax.set_xlabel("reading (measurements[i])")
+    ax.set_ylabel("whitened residual [σ]")
+    ax.set_title(title, fontsize=10, loc="left")
+    ax.legend(fontsize=8, ncols=min(len(names) + 2, 6), loc="upper right")
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def scene_figure(
+    grid_planned: np.ndarray,
+    T_planned_actual: np.ndarray,
+    arms_planned: Sequence[np.ndarray],
+    residuals: tuple[np.ndarray, np.ndarray] | None,
+    *,
+    title: str,
+) -> Figure:
+    """The site in the planned frame [mm]: the grid, the planned and the estimated base
+    frames, the arm at a few grid poses (its joint frames, from Pinocchio) and the
+    encoder residuals magnified (the scale in the legend)."""
+    from fusion.replan.figures import equal_axes_3d
+
+    fig = _figure(7.0, 6.0)
+    ax = fig.add_subplot(projection="3d")
+    mm = 1e3
+    ax.scatter(*(grid_planned.T * mm), s=8, color="tab:blue", label="grid (planned)")
+    points = [grid_planned * mm, np.zeros((1, 3)), T_planned_actual[None, :3, 3] * mm]
+    for frames in arms_planned:
+        origins = frames[:, :3, 3] * mm
+        ax.plot(*origins.T, "-o", color="0.35", lw=1.2, ms=2.5)
+        points.append(origins)
+    if arms_planned:
+        ax.plot([], [], "-o", color="0.35", label=f"arm at {len(arms_planned)} grid poses")
+    extent = float(np.ptp(np.vstack(points), axis=0).max()) or 1.0
+    length = 0.12 * extent
+    for H, name in ((np.eye(4), "planned"), (T_planned_actual, "actual (estimated)")):
+        origin = H[:3, 3] * mm
+        for axis, colour in zip(H[:3, :3].T, ("red", "green", "blue"), strict=True):
+            ax.quiver(*origin, *(axis * length), color=colour, lw=1.5 if name == "planned" else 2.5)
+        ax.text(*origin, f"  {name}", fontsize=8)
+    if residuals is not None:
+        start, vector = residuals
+        size = float(np.max(np.linalg.norm(vector, axis=1))) or 1.0
+        scale = 0.1 * extent / (size * mm)
+        ax.quiver(*(start.T * mm), *(vector.T * mm * scale), color="tab:red", lw=0.8,
+                  arrow_length_ratio=0.2, label=f"encoder residuals x{scale:.3g}")  # fmt: skip
+    equal_axes_3d(ax, np.vstack(points))
+    ax.set_xlabel("x [mm]", labelpad=8)
+    ax.set_ylabel("y [mm]", labelpad=8)
+    ax.set_zlabel("z [mm]", labelpad=8)
+    ax.set_title(title, fontsize=10, loc="left")
+    ax.legend(fontsize=8, loc="upper left")
+    return fig

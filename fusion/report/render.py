@@ -32,16 +32,23 @@ import numpy as np
 
 from fusion.errors import OutputError
 from fusion.files import check_folder, write_bytes_atomic, write_json_atomic, write_text_atomic
+from fusion.format.records import CalibrationSet
 from fusion.report.comparison import Comparison
 from fusion.report.figures import (
     convergence_figure,
     ellipse_figure,
     error_distribution_figure,
     png_bytes,
+    reading_residual_figure,
     runtime_figure,
+    scene_figure,
 )
+from fusion.sensors import build_models, load_robot
+from fusion.sensors.encoders import EncoderMeasurement
 
 MISSING = "—"
+#: Tables longer than this are collapsed (``<details>``), their summary rows shown.
+COLLAPSE_ROWS = 12
 REPORT_FILES = ("report.html", "report.md", "results.json")
 AXIS_HEADERS = ("ωx", "ωy", "ωz", "vx", "vy", "vz")
 
@@ -55,6 +62,19 @@ class Table:
     description: str
     columns: tuple[str, ...]
     rows: tuple[tuple[str, ...], ...]
+    left_out: str = ""  # one line: the rows that do not apply, and why
+
+    @property
+    def summary_rows(self) -> tuple[tuple[str, ...], ...]:
+        """The rows shown while a long table is collapsed: the fused subset's (``all``)."""
+        if len(self.rows) <= COLLAPSE_ROWS:
+            return self.rows
+        fused = tuple(r for r in self.rows if len(r) > 2 and r[2] == "all")
+        return fused[:COLLAPSE_ROWS] or self.rows[: COLLAPSE_ROWS // 2]
+
+    @property
+    def collapsed(self) -> bool:
+        return len(self.rows) > COLLAPSE_ROWS
 
 
 @dataclass(frozen=True)
@@ -75,11 +95,44 @@ def number(value: float | None, *, scale: float = 1.0, digits: int = 4) -> str:
     return f"{value * scale:.{digits}g}"
 
 
+def fixed(value: float | None, *, scale: float = 1.0, decimals: int = 3) -> str:
+    """``value * scale`` with ``decimals`` decimals (one column, one precision; a
+    round-off ``-0.000`` shows as ``0.000``), or the missing mark."""
+    if value is None or not np.isfinite(value):
+        return MISSING
+    text = f"{value * scale:.{decimals}f}"
+    return text[1:] if text.startswith("-") and not text.strip("-0.") else text
+
+
 # -- tables -----------------------------------------------------------------------------------
 
 
 def _key(entry: dict, run: dict) -> tuple[str, str, str]:
     return entry["name"], run["estimator"], run["sensors_requested"]
+
+
+def _fixed_vector(values: Sequence[float | None] | None, n: int, **options) -> tuple[str, ...]:
+    if values is None:
+        return (MISSING,) * n
+    return tuple(fixed(v, **options) for v in values)
+
+
+def _left_out(doc: dict[str, Any]) -> str:
+    """One line naming the runs that do not apply (status unavailable), and why."""
+    why: dict[str, list[str]] = {}
+    for entry in doc["sets"]:
+        for run in entry["runs"]:
+            if run["status"] == "unavailable":
+                label = f"{run['estimator']} [{run['sensors_requested']}]"
+                why.setdefault(run["message"] or "unavailable", []).append(label)
+    if not why:
+        return ""
+    n = sum(len(v) for v in why.values())
+    reasons = "; ".join(
+        f"{', '.join(labels[:4])}{' ...' if len(labels) > 4 else ''}: {reason}"
+        for reason, labels in why.items()
+    )
+    return f"{n} runs left out, as they do not apply ({reasons})."
 
 
 def _vector(values: Sequence[float | None] | None, n: int, **options) -> tuple[str, ...]:
@@ -95,22 +148,24 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
     for entry in sets:
         for run in entry["runs"]:
             pose = run["pose"]
+            if run["status"] == "unavailable":
+                continue  # said once, under the table
             estimates.append(
                 (
                     *_key(entry, run),
                     run["status"],
                     number(run["iterations"], digits=6),
-                    number(run["elapsed_s"], scale=1e3),
-                    *_vector(pose and pose["position_m"], 3, scale=1e3, digits=7),
-                    *_vector(pose and pose["rpy_zyx_rad"], 3, scale=180 / np.pi, digits=7),
+                    fixed(run["elapsed_s"], scale=1e3, decimals=2),
+                    *_fixed_vector(pose and pose["position_m"], 3, scale=1e3, decimals=4),
+                    *_fixed_vector(pose and pose["rpy_zyx_rad"], 3, scale=180 / np.pi, decimals=5),
                     str(len(run["outliers"])) if pose else MISSING,
                 )
             )
             bounds.append(
                 (
                     *_key(entry, run),
-                    *_vector(run["sigma3_position_m"], 3, scale=1e3),
-                    *_vector(run["sigma3_rotation_rad"], 3, scale=1e3),
+                    *_fixed_vector(run["sigma3_position_m"], 3, scale=1e3, decimals=4),
+                    *_fixed_vector(run["sigma3_rotation_rad"], 3, scale=1e3, decimals=4),
                 )
             )
             for sensor, stats in run["residuals"].items():
@@ -129,8 +184,8 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
                 errors.append(
                     (
                         *_key(entry, run),
-                        number(error.get("position_m"), scale=1e3),
-                        number(error.get("rotation_rad"), scale=1e3),
+                        fixed(error.get("position_m"), scale=1e3, decimals=4),
+                        fixed(error.get("rotation_rad"), scale=1e3, decimals=4),
                     )
                 )
     ident = ("Set", "Estimator", "Sensors")
@@ -143,6 +198,7 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
             (*ident, "Status", "Iterations", "Runtime [ms]", "x [mm]", "y [mm]", "z [mm]",
              "φ [deg]", "θ [deg]", "ψ [deg]", "Outliers"),
             tuple(estimates),
+            _left_out(doc),
         ),
         Table(
             "bounds",
@@ -152,6 +208,7 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
             (*ident, "3σ x [mm]", "3σ y [mm]", "3σ z [mm]", "3σ ωx [mrad]", "3σ ωy [mrad]",
              "3σ ωz [mrad]"),
             tuple(bounds),
+            _left_out(doc),
         ),
         Table(
             "residuals",
@@ -160,6 +217,7 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
             "excluded.",
             (*ident, "Sensor", "Readings", "RMS", "Unit"),
             tuple(residuals),
+            _left_out(doc),
         ),
     ]  # fmt: skip
     if errors:
@@ -227,6 +285,8 @@ def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
         if mc is None:
             continue
         for run in mc["runs"]:
+            if run["status"] == "unavailable":
+                continue  # as in the estimates: said once there
             key = _key(entry, run)
             ok = run["status"] == "ok"
             interval = run.get("nees_interval") if ok else None
@@ -357,6 +417,7 @@ def build_figures(comparison: Comparison) -> list[FigureFile]:
     for i, cs in enumerate(comparison.sets):
         entry = comparison.doc["sets"][i]
         slug = set_slug(i, cs.name)
+        figures += headline_figures(comparison, i, slug)
         runs = [r for r in entry["runs"] if r["pose"] is not None]
         first = _main_subset(comparison.doc["sensor_subsets"])
         histories = [
@@ -423,18 +484,203 @@ def build_figures(comparison: Comparison) -> list[FigureFile]:
     return figures
 
 
+#: The arm is drawn at this many grid poses in the scene.
+SCENE_POSES = 4
+
+
+def headline_figures(comparison: Comparison, i: int, slug: str) -> list[FigureFile]:
+    """The recommended estimate's per-reading residuals and the 3-D scene of the set."""
+    cs, head = comparison.sets[i], comparison.doc["sets"][i]["headline"]
+    if head is None:
+        return []
+    estimate = comparison.estimates[(i, head["estimator"], head["sensors_requested"])]
+    subset = None if head["sensors_requested"] == "all" else head["sensors_requested"].split(",")
+    models = build_models(cs, sensors=subset)
+    T = estimate.T_planned_actual
+    values = {name: u.value for name, u in estimate.unknowns.items()}
+    moved = [m.at(values) for m in models] if values else list(models)
+    whitened = np.array(
+        [np.linalg.norm(m.whitened(T)[0]) / np.sqrt(m.dim) for m in moved], dtype=float
+    )
+    label = f"{head['estimator']} [{head['sensors_requested']}]"
+    title = f"{cs.name}: each reading's whitened residual at the {label} estimate"
+    fig = reading_residual_figure(
+        np.array([m.index for m in moved]),
+        [m.sensor for m in moved],
+        whitened,
+        estimate.outliers,
+        title=title,
+    )
+    figures = [FigureFile(f"{slug}-readings.png", title, "readings", i, png_bytes(fig))]
+    title = f"{cs.name}: the site in the planned frame, {label} estimate"
+    fig = scene_figure(*_scene(cs, moved, T), title=title)
+    figures.append(FigureFile(f"{slug}-scene.png", title, "scene", i, png_bytes(fig)))
+    return figures
+
+
+def _scene(cs: CalibrationSet, models, T):
+    """The grid, the base, the arm at a few encoder poses and the encoder residuals, in
+    the planned frame."""
+    grid = np.array([p.position for p in cs.grid], dtype=float).reshape(-1, 3)
+    encoders = [m for m in models if isinstance(m, EncoderMeasurement)]
+    robot = load_robot(cs)
+    T_matrix = T.matrix()
+    picks = encoders[:: max(len(encoders) // SCENE_POSES, 1)][:SCENE_POSES]
+    arms = [T_matrix @ robot.link_frames(m.joints) for m in picks]
+    residuals = None
+    if encoders:
+        start = np.array([m.p_planned_grid for m in encoders])
+        residuals = (start, np.array([m.residual(T)[:3] for m in encoders]))
+    return grid, T_matrix, arms, residuals
+
+
+# -- headlines and navigation -----------------------------------------------------------------
+
+#: Which section each kind of figure stands beside.
+FIGURE_SECTION = {
+    "readings": "headline",
+    "scene": "headline",
+    "convergence": "estimates",
+    "runtime": "bounds",
+    "errors": "montecarlo",
+    "ellipses": "rmse",
+    "replanning-fig5": "replanning",
+    "replanning-fig6": "replanning",
+}
+
+
+@dataclass(frozen=True)
+class Headline:
+    """A set's headline as the page shows it (:mod:`fusion.report.headline`)."""
+
+    id: str
+    name: str
+    verdict: str
+    reasons: tuple[str, ...]
+    rows: tuple[tuple[str, str], ...]
+    values: dict[str, float]  # the numbers shown, by key (the browser test reads them)
+
+
+def headline_view(entry: dict[str, Any], index: int) -> Headline | None:
+    """The rows of a set's headline: the estimate with 3 sigma [mm, mrad], agreement,
+    adequacy per sensor, cross-validation, identifiability, outliers."""
+    head = entry["headline"]
+    if head is None:
+        return None
+    position, rpy = head["pose"]["position_m"], head["pose"]["rpy_zyx_rad"]
+    s_p, s_r = head["sigma3_position_m"], head["sigma3_rotation_rad"]
+    values = {f"position_mm_{a}": 1e3 * v for a, v in zip("xyz", position, strict=True)}
+    values |= {f"sigma3_mm_{a}": 1e3 * v for a, v in zip("xyz", s_p, strict=True)}
+    values |= {f"rpy_deg_{a}": np.rad2deg(v) for a, v in zip("φθψ", rpy, strict=True)}
+    values |= {f"sigma3_mrad_{a}": 1e3 * v for a, v in zip("xyz", s_r, strict=True)}
+    rows = (
+        ("Recommended", f"{head['estimator']} [{head['sensors_requested']}]: {head['why']}"),
+        ("Position (planned frame, ± 3σ)", _position_text(position, s_p)),
+        ("Orientation (rpy_zyx, ± 3σ on the body axes)", _orientation_text(rpy, s_r)),
+        ("Estimators agree", _agreement(head["agreement"]["estimators"])),
+        ("Sensor subsets agree", _agreement(head["agreement"]["sensor_subsets"])),
+        ("Model adequacy (χ²/dof, 99 %)", _adequacy_text(head["adequacy"])),
+        ("Cross-validated accuracy", _cross_validated(head["cross_validation"])),
+        ("Identifiability", "; ".join(head["identifiability"]) or "every parameter determined"),
+        ("Outliers", _outliers_text(head["outliers"])),
+    )
+    verdict = "use this calibration" if head["verdict"] == "use" else "check before use"
+    return Headline(
+        f"headline-set{index + 1}",
+        entry["name"],
+        verdict,
+        tuple(head["reasons"]),
+        rows,
+        values,
+    )
+
+
+def _position_text(position, sigma3) -> str:
+    return "   ".join(
+        f"{a} {fixed(p, scale=1e3, decimals=3)} ± {fixed(e, scale=1e3, decimals=3)} mm"
+        for a, p, e in zip("xyz", position, sigma3, strict=True)
+    )
+
+
+def _orientation_text(rpy, sigma3) -> str:
+    return "   ".join(
+        f"{a} {fixed(r, scale=180 / np.pi, decimals=4)}° ± {fixed(e, scale=1e3, decimals=3)} mrad"
+        for a, r, e in zip("φθψ", rpy, sigma3, strict=True)
+    )
+
+
+def _adequacy_text(adequacy: dict) -> str:
+    return (
+        "; ".join(
+            f"{sensor} {'✓' if a['consistent'] else '✗'} {a['chi2_ratio']:.2f}"
+            + (" (noise estimated)" if a["noise_estimated"] else "")
+            for sensor, a in adequacy.items()
+        )
+        or MISSING
+    )
+
+
+def _outliers_text(outliers: list[int]) -> str:
+    if not outliers:
+        return "none"
+    shown = ", ".join(f"#{i}" for i in outliers[:12])
+    return f"{len(outliers)}: {shown}{' ...' if len(outliers) > 12 else ''}"
+
+
+def _agreement(found: dict | None) -> str:
+    if found is None:
+        return "— (one run only)"
+    mark = "✓" if found["sigma"] <= 3.0 else "✗"
+    return f"{mark} largest difference {found['sigma']:.2f} σ ({found['with']})"
+
+
+def _cross_validated(cv: dict | None) -> str:
+    if cv is None:
+        return "not run (fusion compare --cross-validate K, with pose-tracker readings)"
+    return (
+        f"held-out pose-tracker readings, {cv['folds']} folds: mean "
+        f"{cv['position_mean_m'] * 1e3:.3f} mm, {np.rad2deg(cv['rotation_mean_rad']):.4f}°; "
+        f"max {cv['position_max_m'] * 1e3:.3f} mm"
+    )
+
+
+def contents(headlines, tables: Sequence[Table], figures: Sequence[FigureFile]) -> list:
+    """The table of contents: ``(anchor, text, depth)``."""
+    entries = [(f"#{h.id}", f"{h.name}: {h.verdict}", 0) for h in headlines]
+    entries += [(f"#section-{t.id}", t.title, 0) for t in tables]
+    entries += [(f"#figure-{f.file.replace('.png', '')}", f.title, 1) for f in figures]
+    return entries
+
+
 # -- documents --------------------------------------------------------------------------------
 
 _CSS = """
-body { font-family: system-ui, sans-serif; margin: 2em; color: #222; }
-table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.85em; }
+body { font-family: system-ui, sans-serif; margin: 1em 2em; color: #222; }
+h1 { font-size: 1.4em; margin: 0.2em 0 0.4em; }
+h2 { font-size: 1.15em; margin: 0.8em 0 0.3em; }
+table { border-collapse: collapse; margin: 0.3em 0 1em; font-size: 0.85em; }
 caption { text-align: left; font-weight: bold; padding: 0.3em 0; }
-th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; text-align: right; }
+th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; text-align: right;
+  font-variant-numeric: tabular-nums; }
 th { background: #f0f0f0; }
 td:nth-child(-n+3) { text-align: left; }
-figure { margin: 1em 0 2em; }
+.headline { border: 2px solid #999; border-radius: 6px; padding: 0.2em 1em 0.5em;
+  margin-bottom: 1em; }
+.headline.use { border-color: #2a7; } .headline.check { border-color: #d80; }
+.headline .verdict { text-transform: uppercase; font-size: 0.9em; }
+.headline.use .verdict { color: #172; } .headline.check .verdict { color: #a50; }
+.headline-table th { text-align: left; width: 16em; }
+.headline-table td { text-align: left; }
+.reasons { color: #a50; margin: 0.2em 0; }
+.beside { display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }
+.beside figure { margin: 0; max-width: 48%; }
+.table-wrap { max-width: 100%; overflow-x: auto; }
 figure img { max-width: 100%; border: 1px solid #ddd; }
-.note { color: #555; font-size: 0.9em; }
+figcaption { font-size: 0.85em; color: #444; }
+nav#contents ul { columns: 2; font-size: 0.9em; margin: 0.2em 0; }
+nav#contents li.depth1 { margin-left: 1.5em; font-size: 0.9em; }
+details > summary { cursor: pointer; color: #246; margin: 0.3em 0; }
+.note { color: #555; font-size: 0.9em; margin: 0.2em 0; }
 """
 
 
@@ -485,17 +731,35 @@ def _environment() -> jinja2.Environment:
 
 
 def _render(template: str, doc: dict[str, Any], tables, figures) -> str:
+    headlines = [h for i, e in enumerate(doc["sets"]) if (h := headline_view(e, i))]
     return (
         _environment()
         .get_template(template)
         .render(
             title=_title(doc),
             description=_run_description(doc),
+            headlines=headlines,
+            contents=contents(headlines, tables, figures),
             tables=tables,
             figures=figures,
+            beside=_placed(figures, headlines, tables),
             css=_CSS,
         )
     )
+
+
+def _placed(figures, headlines, tables) -> dict[str, list[FigureFile]]:
+    """Each figure beside what it explains: its set's headline, or its table (``more``
+    when that table is not in the report)."""
+    places: dict[str, list[FigureFile]] = {h.id: [] for h in headlines}
+    places |= {t.id: [] for t in tables}
+    places["more"] = []
+    for figure in figures:
+        section = FIGURE_SECTION.get(figure.kind, "more")
+        if section == "headline":
+            section = f"headline-set{figure.set_index + 1}"
+        places.setdefault(section if section in places else "more", []).append(figure)
+    return places
 
 
 def render_html(doc: dict[str, Any], tables: Sequence[Table], figures: Sequence[FigureFile]) -> str:
