@@ -13,6 +13,7 @@ class ReportParser(HTMLParser):
     def __init__(self) -> None:
         super().__init__()
         self.tables: dict[str, dict[str, list]] = {}
+        self.headlines: list[dict[str, list]] = []  # each set's headline table, in order
         self.images: list[dict[str, str]] = []
         self.figure_ids: list[str] = []
         self.external: list[tuple[str, str]] = []
@@ -27,8 +28,15 @@ class ReportParser(HTMLParser):
             if value and not value.startswith(("data:", "#")):
                 self.external.append((tag, value))
         if tag == "table":
-            self._table = attrs["id"]
-            self.tables[self._table] = {"columns": [], "rows": []}
+            # A collapsed table's full version (id "<id>-all") is the table; the headline's
+            # has a class, not an id.
+            if attrs.get("class") == "headline-table":
+                self.headlines.append({"columns": [], "rows": []})
+                self._table = f"headline-{len(self.headlines)}"
+                self.tables[self._table] = self.headlines[-1]
+            else:
+                self._table = attrs["id"].removesuffix("-all")
+                self.tables[self._table] = {"columns": [], "rows": []}
         elif tag == "tr" and self._table:
             self._row = []
         elif tag in ("td", "th") and self._row is not None:
@@ -54,6 +62,8 @@ class ReportParser(HTMLParser):
                 table["rows"].append(self._row)
             self._row = None
         elif tag == "table":
+            if self._table and self._table.startswith("headline-"):
+                del self.tables[self._table]  # kept in .headlines
             self._table = None
 
 
@@ -65,18 +75,26 @@ def as_number(text: str) -> float | None:
 
 
 def same(cell: str, value: float | None, scale: float = 1.0) -> bool:
-    """A table cell shows value * scale (4+ significant digits), or the missing mark."""
+    """A table cell shows value * scale, to the digits it shows (fixed decimals: within
+    half its last decimal; else 4+ significant digits), or the missing mark."""
     if value is None:
         return cell == "—"
     shown = as_number(cell)
-    return shown is not None and math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
+    if shown is None:
+        return False
+    if "." in cell and "e" not in cell.lower():
+        decimals = len(cell.split(".")[1])
+        return abs(shown - value * scale) <= 0.5 * 10.0**-decimals * (1 + 1e-9)
+    return math.isclose(shown, value * scale, rel_tol=1e-3, abs_tol=1e-12)
 
 
 def runs_of(results: dict):
-    """``(set entry, run)`` for every run of a results.json document, in table order."""
+    """``(set entry, run)`` for every run of a results.json document, in table order
+    (runs that do not apply are left out of the tables, said in one line under them)."""
     for entry in results["sets"]:
         for run in entry["runs"]:
-            yield entry, run
+            if run["status"] != "unavailable":
+                yield entry, run
 
 
 def check_estimate_row(row: list[str], bound: list[str], entry: dict, run: dict) -> None:

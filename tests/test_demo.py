@@ -6,6 +6,7 @@ import base64
 import contextlib
 import io
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -135,21 +136,30 @@ def test_every_set_estimator_and_subset_is_compared(demo):
     assert [e["source"] and Path(e["source"]).stem for e in results["sets"]] == list(DEMO_SETS)
     rows = demo["parser"].tables["estimates"]["rows"]
     keys = [(row[0], row[1], row[2]) for row in rows]
-    expected = [
+    compared = [(entry["name"], run) for entry in results["sets"] for run in entry["runs"]]
+    assert [(name, run["estimator"], run["sensors_requested"]) for name, run in compared] == [
         (entry["name"], estimator, subset)
         for entry in results["sets"]
         for subset in SUBSET_LABELS
         for estimator in ESTIMATOR_LABELS
     ]
-    assert keys == expected
-    for entry, run in runs_of(results):
-        if run["estimator"] == "velocity-space" and run["sensors_requested"] != "encoders":
-            # The §5.2 calibration uses the encoders only: reported, not silently reduced.
-            assert run["status"] == "unavailable" and "encoders" in run["message"]
-            assert run["pose"] is None
-        else:
-            assert run["status"] == "ok", (entry["name"], run["estimator"], run["message"])
-            assert run["error_vs_truth"] is not None
+    # The runs that do not apply are left out of the tables, said once under them.
+    assert keys == [
+        (name, run["estimator"], run["sensors_requested"])
+        for name, run in compared
+        if run["status"] != "unavailable"
+    ]
+    html = (demo["out"] / "report.html").read_text(encoding="utf-8")
+    assert "9 runs left out, as they do not apply (velocity-space [camera]: velocity-space " in html
+    for entry in results["sets"]:
+        for run in entry["runs"]:
+            if run["estimator"] == "velocity-space" and run["sensors_requested"] != "encoders":
+                # The §5.2 calibration uses the encoders only: reported, not silently reduced.
+                assert run["status"] == "unavailable" and "encoders" in run["message"]
+                assert run["pose"] is None
+            else:
+                assert run["status"] == "ok", (entry["name"], run["estimator"], run["message"])
+                assert run["error_vs_truth"] is not None
 
 
 def test_estimate_tables_match_results_json(demo):
@@ -157,7 +167,7 @@ def test_estimate_tables_match_results_json(demo):
     rows = parser.tables["estimates"]["rows"]
     bounds = parser.tables["bounds"]["rows"]
     runs = list(runs_of(results))
-    assert len(rows) == len(bounds) == len(runs) == 3 * 5 * 4
+    assert len(rows) == len(bounds) == len(runs) == 3 * 5 * 4 - 9  # 9 do not apply
     for row, bound, (entry, run) in zip(rows, bounds, runs, strict=True):
         check_estimate_row(row, bound, entry, run)
         if run["pose"] is None:
@@ -197,9 +207,11 @@ def test_monte_carlo_tables_match_results_json(demo):
     mc = entry["montecarlo"]
     assert mc["trials"] == results["trials"] == TRIALS and mc["runner"] == "serial"
     summary = parser.tables["montecarlo"]["rows"]
-    assert len(summary) == len(mc["runs"]) == len(ESTIMATOR_LABELS) * len(SUBSET_LABELS)
+    assert len(mc["runs"]) == len(ESTIMATOR_LABELS) * len(SUBSET_LABELS)
+    applied = [r for r in mc["runs"] if r["status"] != "unavailable"]  # the tables' rows
+    assert len(summary) == len(applied) == len(mc["runs"]) - 3
     tables = {name: parser.tables[name]["rows"] for name in ("rmse", "crlb", "efficiency")}
-    for k, run in enumerate(mc["runs"]):
+    for k, run in enumerate(applied):
         row = summary[k]
         assert row[:5] == [
             entry["name"], run["estimator"], run["sensors_requested"], run["status"], str(TRIALS),
@@ -341,8 +353,12 @@ def test_every_figure_is_an_embedded_non_empty_png(demo):
     assert kinds.count("convergence") == kinds.count("runtime") == 3
     assert kinds.count("errors") == kinds.count("ellipses") == 1
     assert kinds.count("replanning-fig5") == kinds.count("replanning-fig6") == 2
+    assert kinds.count("readings") == kinds.count("scene") == 3  # in each set's headline
     assert len(parser.images) == len(results["figures"]) == len(parser.figure_ids)
-    for image, figure in zip(parser.images, results["figures"], strict=True):
+    # Figures stand beside what they explain: matched by their id, not their order.
+    by_id = dict(zip(parser.figure_ids, parser.images, strict=True))
+    for figure in results["figures"]:
+        image = by_id["figure-" + figure["file"].replace(".png", "")]
         prefix = "data:image/png;base64,"
         assert image["src"].startswith(prefix)
         data = base64.b64decode(image["src"][len(prefix) :], validate=True)
@@ -363,3 +379,104 @@ def test_markdown_has_the_tables_and_links_the_figures(demo):
     for figure in results["figures"]:
         assert f"]({figure['file']})" in text
         assert (out / figure["file"]).is_file()
+
+
+# -- in a real browser ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def page(demo):
+    from tests.browser import open_browser
+
+    driver = open_browser()
+    driver.get((demo["out"] / "report.html").resolve().as_uri())
+    yield driver
+    driver.quit()
+
+
+def test_the_report_in_chromium_has_no_console_errors_and_every_image_decodes(page, demo):
+    from tests.browser import full_page_screenshot
+
+    errors = [e for e in page.get_log("browser") if e["level"] == "SEVERE"]
+    assert errors == []
+    images = page.execute_script(
+        "return Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.alt]);"
+    )
+    assert len(images) == len(demo["results"]["figures"])
+    assert all(done and width > 0 for done, width, _ in images), images
+    shot = full_page_screenshot(page, demo["out"] / "report-screenshot.png")
+    print(f"full-page screenshot of the report: {shot}")  # for the reader of the CI log
+    assert shot.read_bytes().startswith(PNG_SIGNATURE)
+
+
+def test_the_first_screen_holds_the_first_sets_headline_and_its_numbers_are_the_results(page, demo):
+    first = demo["results"]["sets"][0]
+    head = first["headline"]
+    box = page.execute_script(
+        "const h = document.querySelector('section.headline');"
+        "if (!h) return null; const r = h.querySelector('table').getBoundingClientRect();"
+        "return [r.top, r.bottom, h.querySelector('h2').textContent];"
+    )
+    assert box is not None, "no headline"
+    top, bottom, title = box
+    assert top >= 0 and bottom <= 900, f"the headline table ends at {bottom} px"
+    assert title.startswith(first["name"])
+    rows = dict(
+        page.execute_script(
+            "return Array.from(document.querySelectorAll('section.headline')[0]"
+            ".querySelectorAll('tr')).map(r => [r.cells[0].textContent, r.cells[1].textContent]);"
+        )
+    )
+    position = rows["Position (planned frame, ± 3σ)"]
+    shown = [float(v) for v in re.findall(r"[xyz] (-?\d+\.\d+) ±", position)]
+    expected = np.array(head["pose"]["position_m"]) * 1e3
+    np.testing.assert_allclose(shown, expected, atol=0.0005 + 1e-12)
+    sigma = [float(v) for v in re.findall(r"± (\d+\.\d+) mm", position)]
+    np.testing.assert_allclose(sigma, np.array(head["sigma3_position_m"]) * 1e3, atol=0.0005)
+    assert rows["Recommended"].startswith(f"{head['estimator']} [{head['sensors_requested']}]")
+    assert head["estimator"] == "graph" and head["sensors_requested"] == "all"
+
+
+def test_every_table_of_contents_link_resolves(page):
+    links = page.execute_script(
+        "return Array.from(document.querySelectorAll('nav#contents a'))"
+        ".map(a => [a.getAttribute('href'), !!document.getElementById("
+        "a.getAttribute('href').slice(1))]);"
+    )
+    assert len(links) >= 10
+    assert [href for href, found in links if not found] == []
+
+
+def test_the_report_of_a_10000_reading_set_is_small_and_opens_quickly(tmp_path):
+    from dataclasses import replace
+
+    from fusion.evaluation.synthesis import GridLayout, preset, simulate, write_simulated_set
+    from tests.browser import open_browser
+
+    config = replace(
+        preset("paper-experiment"),
+        grid=GridLayout(rows=100, cols=50, spacing=(0.001, 0.004)),
+        name="big",
+    )
+    path = write_simulated_set(simulate(config, base_dir=tmp_path), tmp_path / "big.json")
+    report = tmp_path / "report"
+    args = ["compare", str(path), "--estimators", "graph,closed-form", "--report", str(report)]
+    assert main([*args, "--no-progress"]) == 0
+    n = len(json.loads(path.read_text())["measurements"])
+    assert n >= 10_000
+    size = (report / "report.html").stat().st_size
+    assert size < 5e6, f"{size / 1e6:.2f} MB"
+    driver = open_browser()
+    try:
+        driver.get((report / "report.html").resolve().as_uri())
+        load_ms = driver.execute_script(
+            "const t = performance.getEntriesByType('navigation')[0];"
+            "return t.loadEventEnd - t.startTime;"
+        )
+        decoded = driver.execute_script(
+            "return Array.from(document.images).every(i => i.complete && i.naturalWidth > 0);"
+        )
+    finally:
+        driver.quit()
+    print(f"{n} readings: report {size / 1e6:.2f} MB, loaded in {load_ms:.0f} ms")
+    assert decoded and 0 < load_ms < 3000

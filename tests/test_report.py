@@ -86,11 +86,13 @@ def test_every_figure_is_an_embedded_png(report):
     out, parser, results = report
     # Per set: convergence and run time; the set with a truth adds errors and ellipses.
     assert [f["kind"] for f in results["figures"]] == [
-        "convergence", "runtime", "errors", "ellipses", "convergence", "runtime",
+        "readings", "scene", "convergence", "runtime", "errors", "ellipses",
+        "readings", "scene", "convergence", "runtime",
     ]  # fmt: skip
     assert len(parser.images) == len(results["figures"])
-    sources = [image["src"] for image in parser.images]
-    for src, figure in zip(sources, results["figures"], strict=True):
+    by_id = dict(zip(parser.figure_ids, (i["src"] for i in parser.images), strict=True))
+    for figure in results["figures"]:
+        src = by_id["figure-" + figure["file"].replace(".png", "")]
         prefix = "data:image/png;base64,"
         assert src.startswith(prefix)
         data = base64.b64decode(src[len(prefix) :], validate=True)
@@ -336,3 +338,24 @@ def test_the_html_report_escapes_what_it_shows():
     assert "data:image/png;base64,iVBORw==" in page
     markdown = render_markdown(doc, [table], [figure])
     assert "| <script>alert(1)</script> |" in markdown and '![fig "1"](set1-a.png)' in markdown
+
+
+def test_fig6_3d_axes_share_one_scale_and_read_without_an_offset():
+    """A path a few micrometres thick in y (the demo's circle) once gave an axis with an
+    offset text over its label; now one scale for the three axes, no offset."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from fusion.replan.figures import equal_axes_3d
+
+    fig = Figure()
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(projection="3d")
+    s = np.linspace(0, 2 * np.pi, 200)
+    points = np.column_stack([75 * np.cos(s), 300 + 0.002 * np.sin(s), 155 + 75 * np.sin(s)])
+    ax.plot(*points.T)
+    equal_axes_3d(ax, points)
+    fig.canvas.draw()
+    spans = [np.ptp(ax.get_xlim()), np.ptp(ax.get_ylim()), np.ptp(ax.get_zlim())]
+    np.testing.assert_allclose(spans, np.ptp(points, axis=0).max(), rtol=1e-12)
+    assert [a.get_offset_text().get_text() for a in (ax.xaxis, ax.yaxis, ax.zaxis)] == [""] * 3

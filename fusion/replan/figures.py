@@ -16,7 +16,8 @@ from matplotlib.ticker import MaxNLocator
 def _png(figure: Figure) -> bytes:
     FigureCanvasAgg(figure)
     buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110)
+    # "tight": every label inside the picture, whatever the tick labels' widths
+    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight", pad_inches=0.12)
     return buffer.getvalue()
 
 
@@ -51,6 +52,7 @@ def figure5(run, calibration=None) -> bytes:
     axes[-1].set_xlabel("t [s]")
     for ax in axes:
         ax.grid(True, alpha=0.3)
+    figure.align_ylabels(axes)
     return _png(figure)
 
 

@@ -129,8 +129,7 @@ def _left_out(doc: dict[str, Any]) -> str:
         return ""
     n = sum(len(v) for v in why.values())
     reasons = "; ".join(
-        f"{', '.join(labels[:4])}{' ...' if len(labels) > 4 else ''}: {reason}"
-        for reason, labels in why.items()
+        f"{', '.join(dict.fromkeys(labels))}: {reason}" for reason, labels in why.items()
     )
     return f"{n} runs left out, as they do not apply ({reasons})."
 
