@@ -35,8 +35,8 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
                  "montecarlo",
                  "rmse", "crlb", "efficiency", "replanning"],  # the HTML table ids written
       "figures": [{"file": "set1-NAME-convergence.png", "title": "...",
-                   "kind": "convergence" | "runtime" | "errors" | "ellipses"
-                           | "replanning-fig5" | "replanning-fig6", "set": 0}],
+                   "kind": "readings" | "scene" | "convergence" | "runtime" | "errors"
+                           | "ellipses" | "replanning-fig5" | "replanning-fig6", "set": 0}],
       "sets": [{
         "name": "...", "source": "path/to/set.json" | null, "has_truth": true,
         "truth": POSE | null,
@@ -56,9 +56,21 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
           "error_vs_truth": {"position_m": m, "rotation_rad": rad, "tangent": [6]} | null,
           "fit": null | {...},         # in sample over the pose-tracker readings, the
                                        # fields of a result's fit.in_sample
-          "cross_validation": null | {...}  # --cross-validate: a result's
+          "cross_validation": null | {...}, # --cross-validate: a result's
                                        # fit.cross_validation (folds, seed, per_fold, ...)
+          "adequacy": {"encoders": {"chi2_ratio": r, "dof": d, "consistent": bool,
+                                    "noise_estimated": bool}, ...},  # per sensor, 99 %
+          "identifiability": ["...explanation...", ...]  # unobservable, then weak
         }],                            # fields after "message" are null unless ok/not-converged
+        "headline": null | {           # fusion.report.headline: can it be used?
+          "estimator": "graph", "sensors_requested": "all", "why": "...",
+          "pose": POSE, "sigma3_position_m": [3], "sigma3_rotation_rad": [3],
+          "agreement": {"estimators": {"sigma": s, "with": "newton [all]"} | null,
+                        "sensor_subsets": {...} | null},   # largest, in combined sigmas
+          "adequacy": {...}, "cross_validation": {...} | null,
+          "identifiability": [...], "outliers": [...],
+          "verdict": "use" | "check", "reasons": ["..."]
+        },
         "montecarlo": null | {
           "trials": N, "seed": S, "runner": "serial" | "dask",
           "runs": [{

@@ -9,6 +9,14 @@
 - ``<set>-<kind>.png``: the figures; figures passed in (a replanned run's Fig. 5 and 6)
   where their ``file`` says, relative to the folder.
 
+The HTML page opens with each set's headline (:mod:`fusion.report.headline`: the
+recommended estimate, agreement, adequacy, cross-validation, identifiability, outliers,
+a verdict) beside its per-reading residuals and its 3-D scene; then a table of contents,
+the run's description (collapsed) and the tables, each figure beside the table it
+explains. Tables longer than :data:`COLLAPSE_ROWS` show the fused subset's rows and hold
+the rest in ``<details>``; runs that do not apply (status ``unavailable``) are left out,
+said in one line under the tables.
+
 Tables (HTML ``<table id=...>``, in this order, rows in the order of ``results.json``:
 sets, then runs): ``estimates``, ``bounds``, ``residuals``, ``truth-errors`` (sets with a
 truth), with a Monte Carlo campaign ``montecarlo``, ``rmse``, ``crlb``, ``efficiency``,
