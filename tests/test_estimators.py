@@ -295,3 +295,61 @@ def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
         estimate = graph(readings)
         assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-9
         np.testing.assert_allclose(estimate.covariance, covariance_reference, rtol=1e-6)
+
+
+@pytest.mark.parametrize("robust", ["huber", "cauchy"])
+def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_reading(
+    paper_experiment, robust
+):
+    """Huber and Cauchy weigh each reading inside the vectorised factor: the estimate,
+    covariance and per-reading weights of one GTSAM Robust factor per reading."""
+    from fusion.estimators.graph import CAUCHY_K, HUBER_K, robust_loss, robust_weight
+
+    cs = paper_experiment.calibration_set
+    bad = next(i for i, r in enumerate(cs.measurements) if r.sensor == "encoders")
+    joints = list(cs.measurements[bad].joints)
+    joints[1] += 0.02  # a gross error: its weight drops
+    readings = list(cs.measurements)
+    readings[bad] = replace(readings[bad], joints=tuple(joints))
+    models = build_models(replace(cs, measurements=tuple(readings)))
+    kernel = (
+        gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
+        if robust == "huber"
+        else gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K)
+    )
+    u = np.array([0.0, 0.3, 1.0, 1.345, 2.0, 7.5, 40.0])
+    np.testing.assert_allclose(robust_loss(u, robust), [kernel.loss(x) for x in u], rtol=1e-12)
+    np.testing.assert_allclose(robust_weight(u, robust), [kernel.weight(x) for x in u], rtol=1e-12)
+    T0 = closed_form(models).T_planned_actual
+    key = gtsam.symbol("x", 0)
+    reference = gtsam.NonlinearFactorGraph()
+    for model in models:
+        noise = gtsam.noiseModel.Robust.Create(
+            kernel, gtsam.noiseModel.Gaussian.Covariance(model.covariance(T0))
+        )
+
+        def error(_, values, jacobians, model=model):
+            pose = values.atPose3(key)
+            if jacobians is not None:
+                jacobians[0] = model.jacobian(pose)
+            return model.residual(pose)
+
+        reference.add(gtsam.CustomFactor(noise, [key], error))
+    start = gtsam.Values()
+    start.insert(key, T0)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(0.0)
+    solved = gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
+    T_reference = solved.atPose3(key)
+    estimate = graph(models, robust=robust)
+    assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-8
+    information, _ = reference.linearize(solved).hessian()
+    np.testing.assert_allclose(estimate.covariance, np.linalg.inv(information), rtol=1e-5)
+    weights = estimate.diagnostics["weights"]
+    for i, model in enumerate(models):
+        factor = reference.at(i)
+        whitened = factor.noiseModel().noise().whiten(factor.unwhitenedError(solved))
+        expected = kernel.weight(float(np.linalg.norm(whitened)))
+        assert weights[model.index] == pytest.approx(expected, rel=2e-5, abs=1e-9)
+    assert weights[bad] < 0.1 and bad in estimate.outliers

@@ -1,25 +1,30 @@
-"""The factor-graph estimator (GTSAM): one Pose3 variable, one factor per reading.
+"""The factor-graph estimator (GTSAM): one Pose3 variable, the readings' factors.
 
 The base error ``T_planned_actual`` is the graph's only variable. Factors, all built
 from the shared sensor models:
 
-- encoders + FK (paper eq. 4): ``GPSFactorArm`` — its error ``T * p_actual_tip - p_planned``
-  is exactly the encoder model's residual, computed in C++. Readings whose grid point has
-  an orientation use a ``CustomFactor`` over the model's 6-D residual.
+- encoders + FK (paper eq. 4): ``GPSFactorArm``'s error ``T * p_actual_tip - p_planned``,
+  exactly the encoder model's residual. Readings whose grid point has an orientation use
+  a ``CustomFactor`` over the model's 6-D residual.
 - laser: the reading in the planned frame, ``T_planned_laser * position``, against the
-  reflector: again ``GPSFactorArm``; the model's residual is that error rotated into the
+  reflector: again that error; the model's residual is that error rotated into the
   laser frame, and its isotropic noise makes the two identical in likelihood.
-- camera (paper eq. 7-17): pixel projection plus area-derived depth, ``CustomFactor``s over
-  the camera model — one per reading under a robust loss (each needs its own weight),
-  or one per camera evaluated vectorised (:class:`~fusion.sensors.camera.CameraBatch`)
-  otherwise, for speed.
+- camera (paper eq. 7-17): pixel projection plus area-derived depth, over the camera
+  model (:class:`~fusion.sensors.camera.CameraBatch`).
+
+The point readings and every camera's readings are evaluated vectorised, block by block,
+in one ``CustomFactor`` (one Python call per evaluation); readings with an orientation
+keep a factor each. Huber and Cauchy weigh each reading inside that factor as GTSAM's
+robust noise model would weigh its own factor; GNC keeps a factor per reading (its
+weights change the noise models between its steps).
 
 Noise comes from the models' covariances, evaluated at the linearisation pose; the
 graph is solved with Levenberg-Marquardt from the closed-form estimate (so it needs no
 initial guess), and re-solved once if the covariances moved with the estimate. Robust
 options: Huber, Cauchy, and GNC with a truncated-least-squares loss for gross outliers.
 Readings whose final weight is below 10 % are reported as outliers. The covariance is
-GTSAM's ``Marginals``.
+the inverse of the graph's information at the estimate (its linearisation: for one
+variable, GTSAM's marginal).
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ class _Factors:
     indices: list[tuple[int, ...]] = field(default_factory=list)
     dims: list[int] = field(default_factory=list)
     batches: list[CameraBatch] = field(default_factory=list)
+    fused: tuple[int, list] | None = None  # a robust fused factor: its position, its blocks
 
     def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...], dim: int) -> None:
         self.graph.add(factor)
@@ -139,14 +145,14 @@ def graph(
             T, steps, converged = _levenberg_marquardt(
                 factor_graph, T, max_iterations, relative_tolerance
             )
-            weights = _robust_weights(factor_graph, T, robust) if robust != "none" else None
+            weights = _robust_weights(factors, T, robust) if robust != "none" else None
         history += steps
         iterations += len(steps)
         if rotation_angle(T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
             break
     covariance = _covariance(factor_graph, T, models)
     outliers = _outliers(factors, weights)
-    batches = factors.batches + (stack.batches if not outliers else [])
+    batches = [] if outliers else factors.batches + stack.batches
     return Estimate(
         estimator="graph",
         T_planned_actual=T,
@@ -180,12 +186,13 @@ def _factors(
     camera readings, evaluated vectorised per block, plus one per other reading; a robust
     loss weighs each reading, so then each reading is its own factor. Noise evaluated at T.
 
+    Huber and Cauchy weigh each reading inside the fused factor (:func:`_robust_fused_factor`).
     ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
     """
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
     stack = stack.weighted(weights)
     factors = _Factors()
-    if robust == "none":
+    if robust in ("none", "huber", "cauchy"):
         factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
         blocks = [_point_block(stack, T)] if stack.indices else []
         blocks += [_camera_block(batch, T) for batch in factors.batches]
@@ -193,7 +200,12 @@ def _factors(
             indices = tuple(models[i].index for i in stack.indices) + tuple(
                 m.index for batch in factors.batches for m in batch.models
             )
-            factors.add(_fused_factor(blocks, 3 * len(indices)), indices, 3 * len(indices))
+            dim = 3 * len(indices)
+            if robust == "none":
+                factors.add(_fused_factor(blocks, dim), indices, dim)
+            else:
+                factors.fused = (factors.graph.size(), blocks)
+                factors.add(_robust_fused_factor(blocks, dim, robust), indices, dim)
         per_reading: dict[int, np.ndarray] = {}
     else:
         others = range(len(models))
@@ -414,6 +426,42 @@ def _fused_factor(blocks, dim: int) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
 
 
+def _robust_fused_factor(blocks, dim: int, robust: str) -> gtsam.CustomFactor:
+    """The blocks as one factor under an M-estimator that weighs each reading (each 3 rows):
+    as GTSAM's Robust noise model does per factor, the linearisation is scaled by
+    ``sqrt(w(u))`` and the error is ``rho(u)`` (u the reading's whitened error norm), so
+    the LM steps are those of one robust factor per reading."""
+
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(KEY)
+        parts = [block(pose, jacobians is not None) for block in blocks]
+        r = np.concatenate([p[0] for p in parts]).reshape(-1, 3)
+        u = np.linalg.norm(r, axis=1)
+        if jacobians is None:  # 0.5 |e_i|^2 = rho(u_i): the robust cost LM compares
+            scale = np.sqrt(2.0 * robust_loss(u, robust)) / np.where(u > 0, u, 1.0)
+            return (r * scale[:, None]).ravel()
+        root = np.sqrt(robust_weight(u, robust))
+        J = np.concatenate([p[1] for p in parts]).reshape(-1, 3, 6)
+        jacobians[0] = (J * root[:, None, None]).reshape(-1, 6)
+        return (r * root[:, None]).ravel()
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
+
+
+def robust_loss(u: np.ndarray, robust: str) -> np.ndarray:
+    """GTSAM's ``mEstimator`` loss rho(u) of whitened error norms u, vectorised."""
+    if robust == "huber":
+        return np.where(u <= HUBER_K, 0.5 * u**2, HUBER_K * u - 0.5 * HUBER_K**2)
+    return 0.5 * CAUCHY_K**2 * np.log1p((u / CAUCHY_K) ** 2)
+
+
+def robust_weight(u: np.ndarray, robust: str) -> np.ndarray:
+    """GTSAM's ``mEstimator`` weight w(u) = rho'(u) / u, vectorised."""
+    if robust == "huber":
+        return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, HUBER_K))
+    return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
+
+
 def _block_factor(block, dim: int) -> gtsam.CustomFactor:
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
         whitened, J = block(values.atPose3(KEY), jacobians is not None)
@@ -497,21 +545,21 @@ def _tls_weights(costs: np.ndarray, thresholds: np.ndarray, mu: float) -> np.nda
     return np.clip(weights, 0.0, 1.0)
 
 
-def _robust_weights(factor_graph, T: gtsam.Pose3, robust: str) -> np.ndarray:
-    """The M-estimator weight of each factor at T."""
-    kernel = (
-        gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
-        if robust == "huber"
-        else gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K)
-    )
+def _robust_weights(factors: _Factors, T: gtsam.Pose3, robust: str) -> list[np.ndarray]:
+    """The M-estimator weight of each reading at T, per factor (a fused factor's readings
+    each have their own)."""
     values = gtsam.Values()
     values.insert(KEY, T)
     weights = []
-    for i in range(factor_graph.size()):
-        factor = factor_graph.at(i)
+    for i in range(factors.graph.size()):
+        if factors.fused is not None and i == factors.fused[0]:
+            r = np.concatenate([block(T, False)[0] for block in factors.fused[1]])
+            weights.append(robust_weight(np.linalg.norm(r.reshape(-1, 3), axis=1), robust))
+            continue
+        factor = factors.graph.at(i)
         whitened = factor.noiseModel().noise().whiten(factor.unwhitenedError(values))
-        weights.append(kernel.weight(float(np.linalg.norm(whitened))))
-    return np.array(weights)
+        weights.append(robust_weight(np.array([np.linalg.norm(whitened)]), robust))
+    return weights
 
 
 def _covariance(factor_graph, T: gtsam.Pose3, models) -> np.ndarray:
@@ -527,21 +575,17 @@ def _covariance(factor_graph, T: gtsam.Pose3, models) -> np.ndarray:
 
 
 def _outliers(factors: _Factors, weights) -> tuple[int, ...]:
-    if weights is None:
-        return ()
-    return tuple(
-        sorted(
-            i
-            for indices, w in zip(factors.indices, weights, strict=True)
-            if w < OUTLIER_WEIGHT
-            for i in indices
-        )
-    )
+    weights_of = _reading_weights(factors, weights)
+    return tuple(sorted(i for i, w in weights_of.items() if w < OUTLIER_WEIGHT))
 
 
 def _reading_weights(factors: _Factors, weights) -> dict[int, float]:
+    """Each reading's weight: ``weights`` per factor, one number (every reading of the
+    factor) or one per reading (a robust fused factor)."""
     if weights is None:
         return {}
-    return {
-        i: float(w) for indices, w in zip(factors.indices, weights, strict=True) for i in indices
-    }
+    found = {}
+    for indices, w in zip(factors.indices, weights, strict=True):
+        w = np.broadcast_to(np.asarray(w, dtype=float), (len(indices),))
+        found.update(zip(indices, w.tolist(), strict=True))
+    return found
