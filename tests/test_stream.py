@@ -364,3 +364,20 @@ def test_an_estimate_taken_mid_stream_does_not_stop_it(cs, lines):
     for line in lines[60:]:
         assert calibrator.take_line(line).error is None
     assert len(middle.diagnostics["nis"]) < len(calibrator.finish().diagnostics["nis"])
+
+
+def test_a_version_2_state_is_refused_with_what_to_do(cs, tmp_path):
+    """States written before digests and checksums (version 2) cannot resume a replay."""
+    from fusion.errors import FusionError
+
+    calibrator = OnlineCalibrator(cs)
+    calibrator.update(cs.measurements[0])
+    state = tmp_path / "state.json"
+    calibrator.save(state)
+    doc = json.loads(state.read_text())
+    doc["version"] = 2
+    for key in ("checksum", "line_digests"):
+        del doc[key]
+    state.write_text(json.dumps(doc))
+    with pytest.raises(FusionError, match="unsupported state version.*run the stream from its"):
+        OnlineCalibrator.load(state, cs)
