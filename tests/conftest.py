@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -10,9 +12,37 @@ import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
+import fusion
 from fusion.data import models_dir
 from fusion.evaluation.synthesis import SimulatedSet, preset, simulate
 from fusion.robot import Robot
+
+#: The package's sources, hashed when the suite starts (its modules are imported then).
+_SOURCES = Path(fusion.__file__).parent
+
+
+def _sources_digest() -> str:
+    digest = hashlib.sha256()
+    for path in sorted(_SOURCES.rglob("*.py")):
+        digest.update(path.relative_to(_SOURCES).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+_SOURCES_AT_START = _sources_digest()
+
+
+def check_sources_unchanged() -> None:
+    """For a test comparing this process with fresh ones (Dask workers, subprocesses):
+    those import fusion/ as it is on disk when they start, this process as it was when the
+    suite started, so an edit in between makes them run different code. Say so, rather
+    than report the numbers that differ."""
+    if _sources_digest() != _SOURCES_AT_START:
+        pytest.fail(
+            "fusion/ was edited while the suite ran: the fresh worker processes imported "
+            "the new code, this process the old one; run the suite again (or on a copy)",
+            pytrace=False,
+        )
+
 
 settings.register_profile(
     "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]

@@ -16,6 +16,7 @@ from fusion.cli import main
 from fusion.format import read_calibration_set
 from fusion.format.result import VERSION_2_KEYS
 from fusion.sensors import build_models
+from tests.conftest import check_sources_unchanged
 
 DATA = Path(__file__).parent / "data"
 
@@ -425,6 +426,7 @@ def test_a_fleet_on_dask_gives_the_serial_results_exactly(tmp_path, capsys):
             p.name: {k: v for k, v in json.loads(p.read_text()).items() if k != "elapsed_s"}
             for p in out.iterdir()
         }
+    check_sources_unchanged()
     assert len(docs["2"]) == 4 and docs["1"] == docs["2"]
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "calibration-set", "version": 1}')

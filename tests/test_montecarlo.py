@@ -24,6 +24,7 @@ from fusion.evaluation.montecarlo import (
 from fusion.evaluation.synthesis import Outliers, preset, simulate
 from fusion.format.records import CameraReading, EncoderReading, LaserReading
 from fusion.sensors import build_models
+from tests.conftest import check_sources_unchanged
 
 GRAPH_ALL = (EstimatorSpec("graph"), SensorSubset())
 
@@ -239,6 +240,7 @@ def test_dask_campaign_equals_the_serial_one_bit_for_bit(recorded):
             )
         # Another seed changes the numbers (the comparison below is not vacuous).
         other = run_campaign(recorded, combos[:1], 2, seed + 1, runner=DaskRunner(client))
+    check_sources_unchanged()
     assert distributed.runner == "dask" and serial.runner == "serial"
     for name in ARRAYS:
         a, b = getattr(serial, name), getattr(distributed, name)

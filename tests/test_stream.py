@@ -379,5 +379,5 @@ def test_a_version_2_state_is_refused_with_what_to_do(cs, tmp_path):
     for key in ("checksum", "line_digests"):
         del doc[key]
     state.write_text(json.dumps(doc))
-    with pytest.raises(FusionError, match="unsupported state version.*run the stream from its"):
+    with pytest.raises(FusionError, match=r"unsupported state version.*run the stream from its"):
         OnlineCalibrator.load(state, cs)

@@ -103,7 +103,10 @@ def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
     """
     norms = np.linalg.norm(J_whitened, axis=0)
     scaled = J_whitened / np.where(norms > 0, norms, 1.0)
-    # Only V is needed: the full U of a tall Jacobian (rows x rows) is most of the cost.
+    # Only s and V are needed: a tall Jacobian is first reduced to its triangular factor
+    # (J = Q R: the same singular values and right vectors), whose SVD is small.
+    if scaled.shape[0] > scaled.shape[1]:
+        scaled = np.linalg.qr(scaled, mode="r")
     _, s, Vt = np.linalg.svd(scaled, full_matrices=scaled.shape[0] < scaled.shape[1])
     s_full = np.zeros(len(names))
     s_full[: len(s)] = s
