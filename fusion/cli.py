@@ -7,8 +7,7 @@ library: one line naming a crash log (the traceback and the versions), exit code
 
 from __future__ import annotations
 
-import contextlib
-import os
+import math
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -94,14 +93,14 @@ def _size_limit(item: str) -> tuple[str, int]:
         value = float(number)
     except ValueError:
         value = -1.0
-    if kind not in DEFAULT_LIMITS or not value > 0:
+    if kind not in DEFAULT_LIMITS or not (math.isfinite(value) and value > 0):
         raise UsageError(
             "bad size limit",
             path="--size-limit",
             value=item,
             expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
         )
-    return kind, int(value * (1_000_000 if kind == "pixels" else MiB))
+    return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
 
 
 @app.command()
@@ -835,10 +834,6 @@ def main(argv: list[str] | None = None) -> int:
     except (typer.Abort, KeyboardInterrupt):
         print("fusion: aborted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # the reader went away (fusion ... | head): nothing to say
-        with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141
     except Exception as exc:  # click's usage errors arrive here in non-standalone mode
         if isinstance(exc, _click_exceptions()):
             # one line, always: click lays choices out over several

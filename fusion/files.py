@@ -120,6 +120,10 @@ def check_size(path: Path, kind: str, *, file: str | Path | None = None, field: 
     where = {"file": file if file is not None else path, "path": field}
     try:
         info = path.stat()
+    except ValueError:  # a NUL byte in the name
+        raise FileRefused(
+            "not a valid file name", **where, value=str(path), expected="a file"
+        ) from None
     except OSError as exc:
         raise FileRefused(
             f"cannot read the file ({exc.strerror})", **where, value=str(path), expected="a file"
@@ -162,13 +166,20 @@ def referenced_file(
             value=name,
             expected="a path inside the set's folder (or --allow-external-files)",
         )
-    if path.exists():
+    try:
+        exists = path.exists()
+    except (OSError, ValueError):
+        exists = True  # let check_size name what is wrong with it
+    if exists:
         check_size(path, kind, file=file, field=field)
     return path
 
 
 def _inside(path: Path, folder: Path) -> bool:
-    return path.resolve().is_relative_to(folder.resolve())
+    try:
+        return path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError, ValueError):  # a link loop, a NUL byte: not a file of ours
+        return False
 
 
 class _JSONObject(dict):

@@ -4,7 +4,8 @@ urdfdom (through Pinocchio), GTSAM and OpenCV write their own diagnostics straig
 descriptor 2 (``Error: Error=XML_ERROR_PARSING_TEXT ... at line 103 in model.cpp``),
 below Python's ``sys.stderr``. :func:`captured_stderr` points descriptor 2 at a temporary
 file while a call runs; the caller folds what was said into its error
-(:meth:`Captured.said`) or drops it when the call succeeded (:func:`libraries_quiet`).
+(:meth:`Captured.said`) or drops it when the call succeeded. Only the native calls are
+wrapped (a URDF parse, an image decode): Python's own warnings stay on stderr.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ import tempfile
 import threading
 from collections.abc import Iterator
 from typing import IO
-
-from fusion.errors import FusionError
 
 #: The longest excerpt of a library's output folded into a message [characters].
 MAX_SAID = 240
@@ -67,18 +66,3 @@ def captured_stderr() -> Iterator[Captured]:
             captured.read()
             os.dup2(saved, 2)
             os.close(saved)
-
-
-@contextlib.contextmanager
-def libraries_quiet() -> Iterator[Captured]:
-    """:func:`captured_stderr` for a parse or a solve: what the libraries said is dropped
-    when the block succeeds, and folded into a :class:`~fusion.errors.FusionError` (its
-    one line) when one escapes."""
-    with captured_stderr() as captured:
-        try:
-            yield captured
-        except FusionError as exc:
-            said = captured.said()
-            if said and said not in str(exc):
-                exc.args = (f"{exc}{said}",)
-            raise

@@ -353,3 +353,20 @@ def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_read
         expected = kernel.weight(float(np.linalg.norm(whitened)))
         assert weights[model.index] == pytest.approx(expected, rel=2e-5, abs=1e-9)
     assert weights[bad] < 0.1 and bad in estimate.outliers
+
+
+def test_residual_statistics_cover_every_reading_when_some_have_an_orientation():
+    """One encoder point with an orientation: the sensor's statistics still cover all of
+    its readings (the point block holds only the others), as computed model by model."""
+    import json
+
+    from fusion.data import datasets_dir
+    from fusion.estimators.base import residual_statistics
+    from fusion.format import calibration_set_from_dict
+
+    doc = json.loads((datasets_dir() / "paper-experiment.json").read_text())
+    doc["grid"][0]["orientation_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+    models = build_models(calibration_set_from_dict(doc, base_dir=datasets_dir()))
+    estimate = graph(models)
+    assert estimate.residuals == residual_statistics(list(models), estimate.T_planned_actual)
+    assert estimate.residuals["encoders"].n == 50

@@ -389,3 +389,37 @@ def test_a_read_only_output_folder_is_one_line(tmp_path, capsys, monkeypatch):
     err = _one_line(capsys)
     assert "Permission denied" in err and "r.json" in err
     assert not list((tmp_path / "ro").iterdir())
+
+
+@pytest.mark.parametrize("name", ["loop.urdf", "x\u0000y.urdf"])
+def test_a_link_loop_or_a_nul_byte_is_one_line_not_a_crash(tmp_path, capsys, name):
+    if name == "loop.urdf":
+        os.symlink(tmp_path / "loop.urdf", tmp_path / "loop.urdf")
+    path = _set(tmp_path, urdf=name)
+    assert main(["validate", str(path)]) == 2
+    assert "robot.urdf" in _one_line(capsys)
+
+
+@pytest.mark.parametrize("limit", ["json=inf", "json=1e400", "json=nan", "json=-1"])
+def test_a_size_limit_that_is_not_a_positive_number_is_refused(tmp_path, capsys, limit):
+    assert main(["--size-limit", limit, "validate", str(_set(tmp_path))]) == 2
+    assert "--size-limit: bad size limit" in _one_line(capsys)
+
+
+def test_dask_workers_read_under_the_commands_file_policy(tmp_path):
+    """A campaign's trials run in worker processes: they get the caller's policy."""
+    import pickle
+
+    from fusion.evaluation.montecarlo import CampaignSpec, run_trial
+    from fusion.files import FilePolicy, using_file_policy
+
+    (tmp_path / "robots").mkdir()
+    (tmp_path / "sets").mkdir()
+    (tmp_path / "robots" / "arm.urdf").write_bytes((models_dir() / "zebra_zero.urdf").read_bytes())
+    path = _set(tmp_path / "sets", urdf="../robots/arm.urdf")
+    with using_file_policy(FilePolicy(allow_external=True)):
+        cs = read_calibration_set(path)
+        spec = CampaignSpec(cs, (), 0)
+    shipped = pickle.loads(pickle.dumps(spec))  # as a worker receives it
+    assert shipped.policy.allow_external
+    run_trial(0, shipped)  # under the default policy this would refuse the URDF

@@ -381,3 +381,19 @@ def test_a_version_2_state_is_refused_with_what_to_do(cs, tmp_path):
     state.write_text(json.dumps(doc))
     with pytest.raises(FusionError, match=r"unsupported state version.*run the stream from its"):
         OnlineCalibrator.load(state, cs)
+
+
+def test_blank_lines_do_not_decide_between_a_replay_and_the_remainder(
+    lines, tmp_path, monkeypatch, capsys
+):
+    stream = ["", *lines]  # the stream begins with a blank line
+    state = tmp_path / "state.json"
+    assert _stream(state, "\n".join(stream[:31]) + "\n", monkeypatch, capsys)[0] == 0
+    code, captured = _stream(state, "\n".join(["", *stream[31:]]) + "\n", monkeypatch, capsys)
+    assert code == 0, captured.err  # a remainder that also begins with a blank line
+    assert json.loads(captured.out.splitlines()[0])["line"] == 33
+    replay = tmp_path / "replay.json"
+    assert _stream(replay, "\n".join(stream[:31]) + "\n", monkeypatch, capsys)[0] == 0
+    code, captured = _stream(replay, "\n".join(stream) + "\n", monkeypatch, capsys)
+    assert code == 0, captured.err  # the whole stream again: its first 31 lines skipped
+    assert json.loads(captured.out.splitlines()[0])["line"] == 32

@@ -30,6 +30,7 @@ variable, GTSAM's marginal).
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -297,7 +298,10 @@ class _PointStack:
         rows: dict[str, list[int]] = {}
         for row, i in enumerate(self.indices):
             rows.setdefault(self.models[i].sensor, []).append(row)
-        return [_PointSensorBatch(self, np.array(r)) for r in rows.values()]
+        # A sensor with readings outside the stack (an encoder point with an orientation)
+        # is left to the statistics' own grouping, which sees all of its readings.
+        count = Counter(m.sensor for m in self.models)
+        return [_PointSensorBatch(self, np.array(r)) for s, r in rows.items() if len(r) == count[s]]
 
 
 @dataclass(frozen=True)

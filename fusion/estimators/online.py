@@ -229,6 +229,7 @@ class OnlineCalibrator:
         self._digests = _Digests()  # one per line consumed (line_digest), 4 bytes each
         self._replay: int | None = None  # lines of a replay checked; None: undecided
         self._replay_end = 0  # the lines a replay repeats (0: the stream is not one)
+        self._held_blanks = 0  # blank lines before the first that decides
         self._last_t: float | None = None
         if prior is not None:
             self.reset(prior)
@@ -262,6 +263,10 @@ class OnlineCalibrator:
             ReplayMismatch: a replayed line differs from the one the state applied.
         """
         digest = line_digest(text)
+        if self._replay is None and self._digests and not text.strip():
+            # Blank lines do not tell a replay from the remainder: held until a line does.
+            self._held_blanks += 1
+            return LineResult(self._lines_done + self._held_blanks, None, None, skipped=True)
         if self._skips(digest):
             return LineResult(self._replay, None, None, skipped=True)
         self._lines_done += 1
@@ -286,10 +291,17 @@ class OnlineCalibrator:
     def _skips(self, digest: str) -> bool:
         """Whether this line belongs to a replay of lines already applied (and is skipped)."""
         if self._replay is None:
-            # The first line after a resume decides: the state's first line starts a replay
-            # of the lines applied so far (those after them are new).
-            replay = bool(self._digests) and digest == self._digests[0]
-            self._replay, self._replay_end = 0, len(self._digests) if replay else 0
+            # The first line after a resume that is not blank decides: the state's first
+            # such line (after the same blank lines) starts a replay of the lines applied.
+            held, self._held_blanks = self._held_blanks, 0
+            blank = line_digest("")
+            first = next((k for k in range(len(self._digests)) if self._digests[k] != blank), None)
+            replay = first is not None and first == held and digest == self._digests[first]
+            self._replay, self._replay_end = (held, len(self._digests)) if replay else (0, 0)
+            if not replay:
+                for _ in range(held):  # the remainder's own blank lines, counted now
+                    self._lines_done += 1
+                    self._digests.append(blank)
         if self._replay >= self._replay_end:
             return False
         if digest != self._digests[self._replay]:

@@ -57,6 +57,7 @@ from fusion.evaluation.synthesis import (
     laser_noise,
     survey_noise,
 )
+from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format.records import (
     CalibrationSet,
     CameraReading,
@@ -222,6 +223,8 @@ class CampaignSpec:
     combos: tuple[Combo, ...]
     seed: int
     outliers: Outliers | None = None
+    # The caller's file policy: a worker process does not share the command's.
+    policy: FilePolicy = field(default_factory=file_policy)
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,6 +260,11 @@ TRIAL_FAILURES = (FusionError, RuntimeError, ArithmeticError, ValueError, np.lin
 
 def run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     """Draw trial ``trial``'s noise and run every combo on it (pure: seed and index only)."""
+    with using_file_policy(spec.policy):
+        return _run_trial(trial, spec)
+
+
+def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     robot = load_robot(spec.clean)
     redrawn = redraw_noise(
         spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, robot=robot

@@ -33,6 +33,7 @@ import numpy as np
 from fusion.data import ROBOT_SCHEME, models_dir
 from fusion.errors import CheiralityError, OutputError
 from fusion.files import (
+    check_size,
     file_policy,
     load_json,
     make_folder,
@@ -667,6 +668,7 @@ def portable_urdf(urdf: Path, folder: Path) -> str:
     Raises:
         OutputError: another file of that name is already in ``folder``.
     """
+    check_size(Path(urdf), "urdf", field="--urdf")  # a missing or odd file: one line
     urdf, folder = Path(urdf).resolve(), Path(folder).resolve()
     if urdf.is_relative_to(models_dir().resolve()):
         name = urdf.relative_to(models_dir().resolve()).as_posix()

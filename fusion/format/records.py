@@ -289,8 +289,8 @@ class CalibrationSet:
         """A camera reading's image file, resolved against the set's folder."""
         if reading.image is None:
             raise ModelError("camera reading has no image", value=reading)
-        index = self.measurements.index(reading)
-        field = f"measurements[{index}].image"
+        index = next((i for i, r in enumerate(self.measurements) if r is reading), None)
+        field = "image" if index is None else f"measurements[{index}].image"
         return referenced_file(self.base_dir, reading.image, "image", file=self.source, field=field)
 
     @property
@@ -400,12 +400,22 @@ def resolve_urdf(
                 exc.problem, path="robot.urdf", value=urdf, expected=exc.expected
             ) from None
     local, shipped = base_dir / urdf, models_dir() / urdf
-    if not local.is_file() and shipped.is_file() and _inside(shipped, models_dir()):
+    if not _is_file(local) and _is_file(shipped) and _inside(shipped, models_dir()):
         return shipped
     if trusted:
         return local
     return referenced_file(base_dir, urdf, "urdf", file=file, field="robot.urdf")
 
 
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def _inside(path: Path, folder: Path) -> bool:
-    return path.resolve().is_relative_to(folder.resolve())
+    try:
+        return path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError, ValueError):  # a link loop, a NUL byte
+        return False

@@ -80,7 +80,7 @@ def _recommended(ok: list[dict]) -> dict:
 def _why(best: dict, ok: list[dict]) -> str:
     if best["estimator"] == "graph" and best["sensors_requested"] == "all":
         return "the fused factor graph (maximum likelihood over every sensor)"
-    return "the fused factor graph did not succeed; the best run that did"
+    return "the first of the runs that succeeded (no fused factor graph among them)"
 
 
 def _pose3(run: dict) -> gtsam.Pose3:

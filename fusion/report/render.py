@@ -497,7 +497,7 @@ SCENE_POSES = 4
 
 def headline_figures(comparison: Comparison, i: int, slug: str) -> list[FigureFile]:
     """The recommended estimate's per-reading residuals and the 3-D scene of the set."""
-    cs, head = comparison.sets[i], comparison.doc["sets"][i]["headline"]
+    cs, head = comparison.sets[i], comparison.doc["sets"][i].get("headline")
     if head is None:
         return []
     estimate = comparison.estimates[(i, head["estimator"], head["sensors_requested"])]
@@ -571,7 +571,7 @@ class Headline:
 def headline_view(entry: dict[str, Any], index: int) -> Headline | None:
     """The rows of a set's headline: the estimate with 3 sigma [mm, mrad], agreement,
     adequacy per sensor, cross-validation, identifiability, outliers."""
-    head = entry["headline"]
+    head = entry.get("headline")  # absent from documents written before it
     if head is None:
         return None
     position, rpy = head["pose"]["position_m"], head["pose"]["rpy_zyx_rad"]

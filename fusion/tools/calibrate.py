@@ -21,7 +21,6 @@ from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format import read_calibration_set
 from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_from_rot
-from fusion.native import libraries_quiet
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import unknown_option
 from fusion.sensors.encoders import kinematic_warnings
@@ -121,7 +120,7 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         ),
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
         *_locked_lines(cs),
-        *(f"  warning   {w}" for w in kinematic_warnings(build_models(cs))),
+        *(f"  warning   {w}" for w in _kinematic_warnings(cs)),
         *_unknown_lines(estimate),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
@@ -134,6 +133,12 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         position_error, rotation_error = result.error_vs_truth
         lines.append(f"  vs truth  {position_error * 1e3:.4f} mm, {rotation_error * 1e3:.4f} mrad")
     return "\n".join(lines)
+
+
+def _kinematic_warnings(cs: CalibrationSet) -> list[str]:
+    """:func:`kinematic_warnings` of the set's encoder readings (only those are built)."""
+    encoders = [name for name, spec in cs.sensors.items() if spec.type == "encoders"]
+    return kinematic_warnings(build_models(cs, sensors=encoders)) if encoders else []
 
 
 def _locked_lines(cs: CalibrationSet) -> list[str]:
@@ -320,7 +325,7 @@ def calibrate_file(
 ):
     """Read, calibrate (and cross-validate) one set file: what a worker does, under the
     caller's file ``policy`` (a worker process does not share the command's)."""
-    with using_file_policy(policy or file_policy()), libraries_quiet():
+    with using_file_policy(policy or file_policy()):
         cs = read_calibration_set(path)
         estimate = estimate_set(cs, **options)
         cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None

@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,7 +59,26 @@ from fusion.recordings.rosbag import (
 from fusion.recordings.tables import read_tracker_csv
 from fusion.robot import Robot
 
+
 #: The shipped URDF of the source's example robot (the two-axis positioner).
+def _copy_removed_on_failure(build):
+    """An import that fails leaves no URDF copied next to the set (:func:`portable_urdf`)."""
+
+    @functools.wraps(build)
+    def wrapper(source, output: Path, **options):
+        urdf = options.get("urdf")
+        copy = output.parent / Path(urdf).name if urdf is not None else None
+        existed = copy is not None and copy.exists()
+        try:
+            return build(source, output, **options)
+        except BaseException:
+            if copy is not None and not existed:
+                copy.unlink(missing_ok=True)
+            raise
+
+    return wrapper
+
+
 POSITIONER_URDF = "two_axis_positioner.urdf"
 POSITIONER_TIP = "tool0"
 POSE_KEYS = ("x", "y", "z", "qw", "qx", "qy", "qz")
@@ -218,6 +238,7 @@ def _description(measurements: Path, guess_doc: dict, guesses: Path, n: int) -> 
 # -- ROS recordings -----------------------------------------------------------------------
 
 
+@_copy_removed_on_failure
 def rosbag_set(
     bags: Sequence[Path],
     output: Path,
@@ -396,6 +417,7 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
 # -- tracker exports (CSV) -------------------------------------------------------------------
 
 
+@_copy_removed_on_failure
 def csv_set(
     table: Path,
     output: Path,
