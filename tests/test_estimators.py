@@ -370,3 +370,26 @@ def test_residual_statistics_cover_every_reading_when_some_have_an_orientation()
     estimate = graph(models)
     assert estimate.residuals == residual_statistics(list(models), estimate.T_planned_actual)
     assert estimate.residuals["encoders"].n == 50
+
+
+def test_gnc_in_the_fused_factor_rejects_gross_errors_and_is_least_squares_on_the_rest(
+    paper_experiment,
+):
+    """GNC's per-reading weights inside the vectorised factor: the readings given gross
+    errors get weight 0, the others 1, and the estimate is the plain graph's without them."""
+    cs = paper_experiment.calibration_set
+    readings = list(cs.measurements)
+    bad = [i for i, r in enumerate(readings) if r.sensor == "encoders"][3:30:9]
+    for i in bad:
+        joints = list(readings[i].joints)
+        joints[2] += 0.05
+        readings[i] = replace(readings[i], joints=tuple(joints))
+    models = build_models(replace(cs, measurements=tuple(readings)))
+    estimate = graph(models, robust="gnc")
+    assert list(estimate.outliers) == bad
+    weights = estimate.diagnostics["weights"]
+    assert all(weights[i] < 1e-3 for i in bad)
+    assert all(w > 1 - 1e-3 for i, w in weights.items() if i not in bad)
+    clean = graph([m for m in models if m.index not in bad])
+    error = tangent_error(estimate.T_planned_actual, clean.T_planned_actual)
+    assert np.abs(error).max() < 1e-7

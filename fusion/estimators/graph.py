@@ -138,8 +138,10 @@ def graph(
             T, steps, converged, weights = _gnc(
                 models, stack, T, max_iterations, relative_tolerance
             )
-            factors = _factors(models, stack, T, robust)
+            factors = _factors(models, stack, T, robust)  # every reading, for the weights
             factor_graph = _factors(models, stack, T, robust, weights).graph
+            weight_of = {m.index: w for m, w in zip(models, weights, strict=True)}
+            weights = [np.array([weight_of[i] for i in idx]) for idx in factors.indices]
         else:
             factors = _factors(models, stack, T_noise, robust)
             factor_graph = factors.graph
@@ -193,7 +195,7 @@ def _factors(
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
     stack = stack.weighted(weights)
     factors = _Factors()
-    if robust in ("none", "huber", "cauchy"):
+    if robust in ("none", "huber", "cauchy", "gnc"):
         factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
         blocks = [_point_block(stack, T)] if stack.indices else []
         blocks += [_camera_block(batch, T) for batch in factors.batches]
@@ -202,7 +204,12 @@ def _factors(
                 m.index for batch in factors.batches for m in batch.models
             )
             dim = 3 * len(indices)
-            if robust == "none":
+            if robust == "gnc":  # each reading's information scaled by its GNC weight
+                position = {m.index: k for k, m in enumerate(models)}
+                root = np.sqrt(np.repeat([weights[position[i]] for i in indices], 3))
+                factors.fused = (factors.graph.size(), blocks)
+                factors.add(_fused_factor(blocks, dim, root), indices, dim)
+            elif robust == "none":
                 factors.add(_fused_factor(blocks, dim), indices, dim)
             else:
                 factors.fused = (factors.graph.size(), blocks)
@@ -414,18 +421,20 @@ def _camera_block(batch: CameraBatch, T: gtsam.Pose3):
     return evaluate
 
 
-def _fused_factor(blocks, dim: int) -> gtsam.CustomFactor:
-    """The blocks' whitened residuals as one factor: one Python call per evaluation."""
+def _fused_factor(blocks, dim: int, root_weights=None) -> gtsam.CustomFactor:
+    """The blocks' whitened residuals as one factor: one Python call per evaluation; each
+    row scaled by ``root_weights`` when given (GNC's fixed weights, square-rooted)."""
 
-    if len(blocks) == 1:
+    if len(blocks) == 1 and root_weights is None:
         return _block_factor(blocks[0], dim)
+    scale = 1.0 if root_weights is None else np.asarray(root_weights, dtype=float)
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
         pose = values.atPose3(KEY)
         parts = [block(pose, jacobians is not None) for block in blocks]
         if jacobians is not None:
-            jacobians[0] = np.concatenate([J for _, J in parts])
-        return np.concatenate([r for r, _ in parts])
+            jacobians[0] = np.concatenate([J for _, J in parts]) * np.reshape(scale, (-1, 1))
+        return np.concatenate([r for r, _ in parts]) * scale
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
 
@@ -510,17 +519,17 @@ def _gnc(models, stack, T, max_iterations, relative_tolerance):
     from scipy.stats import chi2
 
     unweighted = _factors(models, stack, T, "gnc")
-    thresholds = chi2.ppf(GNC_INLIER_PROBABILITY, np.array(unweighted.dims)) / 2
+    thresholds = chi2.ppf(GNC_INLIER_PROBABILITY, np.array([m.dim for m in models])) / 2
     weights = np.ones(len(models))
     T, steps, converged = _levenberg_marquardt(
         unweighted.graph, T, max_iterations, relative_tolerance
     )
-    costs = _factor_costs(unweighted, T)
+    costs = _reading_costs(unweighted, T, models)
     if np.all(costs <= thresholds):
         return T, steps, converged, weights
     mu = thresholds.max() / (2 * costs.max() - thresholds.max())
     for _ in range(GNC_MAX_STEPS):
-        weights = _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
+        weights = _tls_weights(_reading_costs(unweighted, T, models), thresholds, mu)
         T, inner, converged = _levenberg_marquardt(
             _factors(models, stack, T, "gnc", weights).graph, T, max_iterations, relative_tolerance
         )
@@ -528,14 +537,25 @@ def _gnc(models, stack, T, max_iterations, relative_tolerance):
         if np.all((weights < GNC_WEIGHT_TOL) | (weights > 1 - GNC_WEIGHT_TOL)):
             break
         mu *= GNC_MU_STEP
-    return T, steps, converged, _tls_weights(_factor_costs(unweighted, T), thresholds, mu)
+    final = _tls_weights(_reading_costs(unweighted, T, models), thresholds, mu)
+    return T, steps, converged, final
 
 
-def _factor_costs(factors: _Factors, T: gtsam.Pose3) -> np.ndarray:
-    """Each factor's cost ``0.5 |whitened error|^2`` at T."""
+def _reading_costs(factors: _Factors, T: gtsam.Pose3, models) -> np.ndarray:
+    """Each reading's cost ``0.5 |whitened error|^2`` at T, in the models' order (a fused
+    factor's readings each their own, 3 rows each)."""
     values = gtsam.Values()
     values.insert(KEY, T)
-    return np.array([factors.graph.at(i).error(values) for i in range(factors.graph.size())])
+    cost_of: dict[int, float] = {}
+    for k in range(factors.graph.size()):
+        indices = factors.indices[k]
+        if factors.fused is not None and k == factors.fused[0]:
+            r = np.concatenate([block(T, False)[0] for block in factors.fused[1]])
+            costs = 0.5 * np.sum(r.reshape(-1, 3) ** 2, axis=1)
+            cost_of.update(zip(indices, costs.tolist(), strict=True))
+        else:
+            cost_of[indices[0]] = factors.graph.at(k).error(values)
+    return np.array([cost_of[m.index] for m in models])
 
 
 def _tls_weights(costs: np.ndarray, thresholds: np.ndarray, mu: float) -> np.ndarray:
