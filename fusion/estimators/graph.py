@@ -15,8 +15,8 @@ from the shared sensor models:
 The point readings and every camera's readings are evaluated vectorised, block by block,
 in one ``CustomFactor`` (one Python call per evaluation); readings with an orientation
 keep a factor each. Huber and Cauchy weigh each reading inside that factor as GTSAM's
-robust noise model would weigh its own factor; GNC keeps a factor per reading (its
-weights change the noise models between its steps).
+robust noise model would weigh its own factor; GNC scales each reading's rows by the
+square root of its weight between its steps.
 
 Noise comes from the models' covariances, evaluated at the linearisation pose; the
 graph is solved with Levenberg-Marquardt from the closed-form estimate (so it needs no
@@ -185,12 +185,12 @@ def _factors(
     robust: str,
     weights=None,
 ) -> _Factors:
-    """Without a robust loss, one factor for all point readings (encoders, lasers) and
-    camera readings, evaluated vectorised per block, plus one per other reading; a robust
-    loss weighs each reading, so then each reading is its own factor. Noise evaluated at T.
+    """One factor for all point readings (encoders, lasers) and camera readings, evaluated
+    vectorised per block, plus one per other reading (an orientation). Noise evaluated at T.
 
     Huber and Cauchy weigh each reading inside the fused factor (:func:`_robust_fused_factor`).
-    ``weights`` (GNC) scale each reading's information; a reading of weight 0 is left out.
+    ``weights`` (GNC, in the models' order) scale each reading's information; a point
+    reading or a single factor of weight 0 is left out.
     """
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
     stack = stack.weighted(weights)
