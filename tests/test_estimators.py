@@ -265,16 +265,13 @@ def test_adequacy_passes_the_stated_noise_and_fails_a_sigma_stated_ten_times_too
     assert "ADEQUACY  laser" in summary(estimate, optimistic)
 
 
-def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
-    """The vectorised factor (points and cameras in one) against one GTSAM factor per
-    reading, noise at the same (closed-form) pose, GTSAM's own LM and Marginals: the same
-    estimate and covariance; a plain list of the models (nothing remembered) too."""
-    models = build_models(paper_experiment.calibration_set)
+def _per_reading_graph(models, noise_of):
+    """One GTSAM factor per reading (noise ``noise_of(covariance)`` at the closed-form
+    pose), solved by GTSAM's own LM from there: the reference for the fused factor."""
     T0 = closed_form(models).T_planned_actual
     key = gtsam.symbol("x", 0)
     reference = gtsam.NonlinearFactorGraph()
     for model in models:
-        noise = gtsam.noiseModel.Gaussian.Covariance(model.covariance(T0))
 
         def error(_, values, jacobians, model=model):
             pose = values.atPose3(key)
@@ -282,13 +279,22 @@ def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
                 jacobians[0] = model.jacobian(pose)
             return model.residual(pose)
 
-        reference.add(gtsam.CustomFactor(noise, [key], error))
+        reference.add(gtsam.CustomFactor(noise_of(model.covariance(T0)), [key], error))
     start = gtsam.Values()
     start.insert(key, T0)
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-14)
     params.setAbsoluteErrorTol(0.0)
-    solved = gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
+    return reference, gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
+
+
+def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
+    """The vectorised factor (points and cameras in one) against one GTSAM factor per
+    reading, noise at the same (closed-form) pose, GTSAM's own LM and Marginals: the same
+    estimate and covariance; a plain list of the models (nothing remembered) too."""
+    models = build_models(paper_experiment.calibration_set)
+    reference, solved = _per_reading_graph(models, gtsam.noiseModel.Gaussian.Covariance)
+    key = gtsam.symbol("x", 0)
     T_reference = solved.atPose3(key)
     covariance_reference = gtsam.Marginals(reference, solved).marginalCovariance(key)
     for readings in (models, list(models)):
@@ -320,28 +326,13 @@ def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_read
     u = np.array([0.0, 0.3, 1.0, 1.345, 2.0, 7.5, 40.0])
     np.testing.assert_allclose(robust_loss(u, robust), [kernel.loss(x) for x in u], rtol=1e-12)
     np.testing.assert_allclose(robust_weight(u, robust), [kernel.weight(x) for x in u], rtol=1e-12)
-    T0 = closed_form(models).T_planned_actual
-    key = gtsam.symbol("x", 0)
-    reference = gtsam.NonlinearFactorGraph()
-    for model in models:
-        noise = gtsam.noiseModel.Robust.Create(
-            kernel, gtsam.noiseModel.Gaussian.Covariance(model.covariance(T0))
-        )
-
-        def error(_, values, jacobians, model=model):
-            pose = values.atPose3(key)
-            if jacobians is not None:
-                jacobians[0] = model.jacobian(pose)
-            return model.residual(pose)
-
-        reference.add(gtsam.CustomFactor(noise, [key], error))
-    start = gtsam.Values()
-    start.insert(key, T0)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-14)
-    params.setAbsoluteErrorTol(0.0)
-    solved = gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
-    T_reference = solved.atPose3(key)
+    reference, solved = _per_reading_graph(
+        models,
+        lambda covariance: gtsam.noiseModel.Robust.Create(
+            kernel, gtsam.noiseModel.Gaussian.Covariance(covariance)
+        ),
+    )
+    T_reference = solved.atPose3(gtsam.symbol("x", 0))
     estimate = graph(models, robust=robust)
     assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-8
     information, _ = reference.linearize(solved).hessian()
