@@ -178,6 +178,21 @@ def run_to_end(lines: list[str], state: Path | None, out: Path) -> list[dict]:
     return [json.loads(line) for line in done.stdout.splitlines()]
 
 
+def assert_resumed_exactly(out: Path, reference, state: Path, n_lines: int) -> dict:
+    """The resumed run's result is the uninterrupted one's (1e-12) and its state applied
+    each reading exactly once; returns that final state."""
+    resumed = read_calibration_result(out)
+    assert (
+        pose_difference(resumed.T_planned_actual.pose3(), reference.T_planned_actual.pose3())
+        <= 1e-12
+    )
+    np.testing.assert_allclose(resumed.covariance, reference.covariance, rtol=1e-12, atol=0)
+    final = json.loads(state.read_text())
+    indices = [u[0] for u in final["updates"]] + final["init_indices"] + final["init_rejected"]
+    assert sorted(indices) == list(range(n_lines))  # each reading exactly once
+    return final
+
+
 def test_killed_with_sigkill_and_restarted_resumes_exactly(lines, tmp_path):
     reference_out = tmp_path / "reference.json"
     run_to_end(lines, None, reference_out)
@@ -190,15 +205,7 @@ def test_killed_with_sigkill_and_restarted_resumes_exactly(lines, tmp_path):
         assert kill_after - 1 <= done <= kill_after + 1
         out = tmp_path / f"result{trial}.json"
         run_to_end(lines[done:], state, out)
-        resumed = read_calibration_result(out)
-        assert (
-            pose_difference(resumed.T_planned_actual.pose3(), reference.T_planned_actual.pose3())
-            <= 1e-12
-        )
-        np.testing.assert_allclose(resumed.covariance, reference.covariance, rtol=1e-12, atol=0)
-        final = json.loads(state.read_text())
-        indices = [u[0] for u in final["updates"]] + final["init_indices"] + final["init_rejected"]
-        assert sorted(indices) == list(range(len(lines)))  # each reading exactly once
+        assert_resumed_exactly(out, reference, state, len(lines))
 
 
 def test_a_state_of_another_set_is_refused(cs, tmp_path):
@@ -229,15 +236,7 @@ def test_a_killed_run_replayed_from_its_start_applies_each_line_once(lines, tmp_
     out = tmp_path / "result.json"
     rows = run_to_end(lines, state, out)  # the full stream again
     assert [r["line"] for r in rows] == list(range(done + 1, len(lines) + 1))
-    resumed = read_calibration_result(out)
-    assert (
-        pose_difference(resumed.T_planned_actual.pose3(), reference.T_planned_actual.pose3())
-        <= 1e-12
-    )
-    np.testing.assert_allclose(resumed.covariance, reference.covariance, rtol=1e-12, atol=0)
-    final = json.loads(state.read_text())
-    indices = [u[0] for u in final["updates"]] + final["init_indices"] + final["init_rejected"]
-    assert sorted(indices) == list(range(len(lines)))  # each reading exactly once
+    final = assert_resumed_exactly(out, reference, state, len(lines))
     assert final["lines_done"] == len(lines)
 
 
