@@ -196,3 +196,41 @@ def inverse_adjoints(H: np.ndarray) -> np.ndarray:
     Ad[:, :3, :3] = Ad[:, 3:, 3:] = R_T
     Ad[:, 3:, :3] = skew_rows(p) @ R_T
     return Ad
+
+
+def inverse_cholesky(covariances: np.ndarray) -> np.ndarray:
+    """Whitening matrices ``W = chol(Sigma)^-1`` (lower triangular, ``W Sigma W^T = I``) of
+    a stack of covariances (n, d, d).
+
+    3x3 stacks, what every point and camera block holds, use the closed-form factor: NumPy's
+    batched ``cholesky`` and ``inv`` cost about 30 us on 50 readings, most of a camera
+    block's setup, where these few products take about half that. Other sizes go to NumPy.
+
+    Raises:
+        numpy.linalg.LinAlgError: a covariance is not positive definite (as NumPy does).
+    """
+    S = np.asarray(covariances, dtype=float)
+    if S.ndim != 3 or S.shape[1:] != (3, 3) or len(S) == 0:
+        return np.linalg.inv(np.linalg.cholesky(S))
+    s00, _, _, s10, s11, _, s20, s21, s22 = S.reshape(-1, 9).T
+    # Each pivot is checked before it is used: a covariance that is not positive definite
+    # goes to NumPy, which raises (or factors it where rounding favours it).
+    if not s00.min() > 0:
+        return np.linalg.inv(np.linalg.cholesky(S))
+    w00 = 1.0 / np.sqrt(s00)
+    c10, c20 = s10 * w00, s20 * w00
+    d11 = s11 - c10 * c10
+    if not d11.min() > 0:
+        return np.linalg.inv(np.linalg.cholesky(S))
+    w11 = 1.0 / np.sqrt(d11)
+    c21 = (s21 - c20 * c10) * w11
+    d22 = s22 - c20 * c20 - c21 * c21
+    if not d22.min() > 0:
+        return np.linalg.inv(np.linalg.cholesky(S))
+    w22 = 1.0 / np.sqrt(d22)
+    W = np.zeros((len(S), 9))
+    W[:, 0], W[:, 4], W[:, 8] = w00, w11, w22
+    W[:, 3] = -c10 * w00 * w11
+    W[:, 7] = -c21 * w11 * w22
+    W[:, 6] = (c10 * c21 * w11 - c20) * w00 * w22
+    return W.reshape(-1, 3, 3)

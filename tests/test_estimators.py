@@ -359,7 +359,11 @@ def test_residual_statistics_cover_every_reading_when_some_have_an_orientation()
     doc["grid"][0]["orientation_wxyz"] = [1.0, 0.0, 0.0, 0.0]
     models = build_models(calibration_set_from_dict(doc, base_dir=datasets_dir()))
     estimate = graph(models)
-    assert estimate.residuals == residual_statistics(list(models), estimate.T_planned_actual)
+    expected = residual_statistics(list(models), estimate.T_planned_actual)
+    assert list(estimate.residuals) == list(expected)
+    for sensor, statistics in expected.items():  # the laser's rows differ by a rotation
+        assert estimate.residuals[sensor].n == statistics.n
+        assert estimate.residuals[sensor].rms == pytest.approx(statistics.rms, rel=1e-12)
     assert estimate.residuals["encoders"].n == 50
 
 

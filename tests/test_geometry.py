@@ -117,3 +117,40 @@ def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
         np.testing.assert_allclose(
             inverse_adjoints(H[i : i + 1])[0], pose.inverse().AdjointMap(), atol=1e-12
         )
+
+
+@given(
+    roots=st.lists(
+        st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=9, max_size=9),
+        min_size=1,
+        max_size=6,
+    ),
+    scale=st.sampled_from([1e-12, 1e-6, 1.0, 1e6]),
+)
+def test_closed_form_inverse_cholesky_equals_numpys(roots, scale):
+    """The 3x3 whitening factor equals NumPy's ``inv(cholesky(S))`` on random covariances
+    (well and badly conditioned, micrometre to kilometre scales), and whitens them."""
+    from fusion.geometry import inverse_cholesky
+
+    A = np.array(roots).reshape(-1, 3, 3)
+    S = scale * (A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(3))
+    W = inverse_cholesky(S)
+    expected = np.linalg.inv(np.linalg.cholesky(S))
+    np.testing.assert_allclose(W, expected, rtol=1e-6, atol=1e-6 * np.abs(expected).max())
+    np.testing.assert_allclose(
+        W @ S @ W.transpose(0, 2, 1), np.broadcast_to(np.eye(3), S.shape), atol=1e-6
+    )
+    assert np.all(np.triu(W, 1) == 0)
+
+
+def test_inverse_cholesky_refuses_what_numpy_refuses_and_passes_other_sizes():
+    from fusion.geometry import inverse_cholesky
+
+    singular = np.array([np.eye(3), np.diag([1.0, 0.0, 1.0])])
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_cholesky(singular)
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_cholesky(np.array([np.diag([1.0, -1.0, 1.0])]))
+    assert inverse_cholesky(np.zeros((0, 3, 3))).shape == (0, 3, 3)
+    six = np.array([np.diag(np.arange(1.0, 7.0))])
+    np.testing.assert_allclose(inverse_cholesky(six)[0], np.diag(1 / np.sqrt(np.arange(1.0, 7.0))))

@@ -9,6 +9,7 @@ a convergence flag.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -192,7 +193,7 @@ def residual_statistics(
 
 
 def _statistics(n: int, squares: np.ndarray) -> SensorResiduals:
-    return SensorResiduals(n, float(np.sqrt(np.mean(squares))))
+    return SensorResiduals(n, math.sqrt(float(squares.sum()) / squares.size))
 
 
 def sensor_adequacy(

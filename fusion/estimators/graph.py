@@ -47,7 +47,7 @@ from fusion.estimators.base import (
 )
 from fusion.estimators.closed_form import closed_form_pose, stack_pairs
 from fusion.estimators.registry import ROBUST_LOSSES
-from fusion.geometry import rotation_angle
+from fusion.geometry import inverse_cholesky, rotation_angle
 from fusion.sensors.base import MeasurementModel, derived
 from fusion.sensors.camera import CameraBatch, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
@@ -80,7 +80,7 @@ class _Factors:
     indices: list[tuple[int, ...]] = field(default_factory=list)
     dims: list[int] = field(default_factory=list)
     batches: list[CameraBatch] = field(default_factory=list)
-    fused: tuple[int, list] | None = None  # a robust fused factor: its position, its blocks
+    fused: tuple[int, _Fused] | None = None  # the fused factor: its position, its blocks
 
     def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...], dim: int) -> None:
         self.graph.add(factor)
@@ -195,41 +195,28 @@ def _factors(
     weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
     stack = stack.weighted(weights)
     factors = _Factors()
-    if robust in ("none", "huber", "cauchy", "gnc"):
-        factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
-        blocks = [_point_block(stack, T)] if stack.indices else []
-        blocks += [_camera_block(batch, T) for batch in factors.batches]
-        if blocks:
-            indices = tuple(models[i].index for i in stack.indices) + tuple(
-                m.index for batch in factors.batches for m in batch.models
-            )
-            dim = 3 * len(indices)
-            if robust == "gnc":  # each reading's information scaled by its GNC weight
-                position = {m.index: k for k, m in enumerate(models)}
-                root = np.sqrt(np.repeat([weights[position[i]] for i in indices], 3))
-                factors.fused = (factors.graph.size(), blocks)
-                factors.add(_fused_factor(blocks, dim, root), indices, dim)
-            elif robust == "none":
-                factors.add(_fused_factor(blocks, dim), indices, dim)
-            else:
-                factors.fused = (factors.graph.size(), blocks)
-                factors.add(_robust_fused_factor(blocks, dim, robust), indices, dim)
-        per_reading: dict[int, np.ndarray] = {}
-    else:
-        others = range(len(models))
-        sqrt_information = _point_sqrt_information(stack, T, weights)
-        per_reading = dict(zip(stack.indices, sqrt_information, strict=True))
+    factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
+    blocks = [_point_block(stack, T)] if stack.indices else []
+    blocks += [_camera_block(batch, T) for batch in factors.batches]
+    if blocks:
+        indices = tuple(models[i].index for i in stack.indices) + tuple(
+            m.index for batch in factors.batches for m in batch.models
+        )
+        root = None
+        if robust == "gnc":  # each reading's information scaled by its GNC weight
+            position = {m.index: k for k, m in enumerate(models)}
+            root = np.sqrt(np.repeat([weights[position[i]] for i in indices], 3))
+        fused = _Fused(blocks, 3 * len(indices), root)
+        factors.fused = (factors.graph.size(), fused)
+        if robust in ("huber", "cauchy"):
+            factors.add(_robust_fused_factor(fused, robust), indices, fused.dim)
+        else:
+            factors.add(_fused_factor(fused), indices, fused.dim)
     for i in others:
         model = models[i]
-        if weights[i] <= 0:
-            continue
-        if i in per_reading:
-            noise = _robust(gtsam.noiseModel.Gaussian.SqrtInformation(per_reading[i]), robust)
-            pair = model.point_pair()
-            factor = gtsam.GPSFactorArm(KEY, pair.p_planned, pair.p_actual, noise)
-        else:
+        if weights[i] > 0:
             factor = _custom_factor(model, _noise(model.covariance(T) / weights[i], robust))
-        factors.add(factor, (model.index,), model.dim)
+            factors.add(factor, (model.index,), model.dim)
     return factors
 
 
@@ -265,6 +252,7 @@ class _PointStack:
     p_planned: np.ndarray
     p_actual: np.ndarray
     covariance_actual: np.ndarray
+    _last_residuals: list = field(default_factory=lambda: [None], repr=False, compare=False)
 
     @classmethod
     def of(cls, models: Sequence[MeasurementModel], indices=None) -> _PointStack:
@@ -279,7 +267,7 @@ class _PointStack:
     @cached_property
     def sqrt_information_actual(self) -> np.ndarray:
         """``L`` (n, 3, 3) with ``L^T L = covariance_actual^-1``: ``chol(Sigma)^-1``."""
-        return np.linalg.inv(np.linalg.cholesky(self.covariance_actual))
+        return inverse_cholesky(self.covariance_actual)
 
     def weighted(self, weights: np.ndarray) -> _PointStack:
         """The readings of weight > 0 (GNC drops those of weight 0)."""
@@ -295,9 +283,17 @@ class _PointStack:
         )
 
     def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
-        """``T p_actual - p_planned`` [m], (n, 3)."""
+        """``T p_actual - p_planned`` [m], (n, 3), read-only; remembered for the last pose
+        (each sensor's statistics ask for them at the same pose)."""
+        key = T_planned_actual.matrix().tobytes()
+        last = self._last_residuals[0]  # one read: replaced whole, never changed
+        if last is not None and last[0] == key:
+            return last[1]
         R = T_planned_actual.rotation().matrix()
-        return self.p_actual @ R.T + T_planned_actual.translation() - self.p_planned
+        residuals = self.p_actual @ R.T + T_planned_actual.translation() - self.p_planned
+        residuals.setflags(write=False)
+        self._last_residuals[0] = (key, residuals)
+        return residuals
 
     @cached_property
     def batches(self) -> list[_PointSensorBatch]:
@@ -328,22 +324,6 @@ class _PointSensorBatch:
 
     def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return np.square(self.stack.residuals(T_planned_actual)[self.rows]).ravel()
-
-
-def _point_sqrt_information(stack: _PointStack, T: gtsam.Pose3, weights) -> np.ndarray:
-    """Upper-triangular square-root information (n, 3, 3) of the point factors, vectorised.
-
-    The planned-frame covariance of ``T p_actual - p_planned`` is ``R Sigma_actual R^T``:
-    the encoder model's covariance (:meth:`EncoderMeasurement.covariance`), and the laser's
-    isotropic one, which rotation leaves as it is.
-    """
-    if not stack.indices:
-        return np.zeros((0, 3, 3))
-    R = T.rotation().matrix()
-    Sigma_planned = R @ stack.covariance_actual @ R.T / weights[stack.indices][:, None, None]
-    information = np.linalg.inv(Sigma_planned)
-    # chol(information) = L with L L^T = information; R_sqrt = L^T has R^T R = information.
-    return np.linalg.cholesky(information).transpose(0, 2, 1)
 
 
 def _noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
@@ -378,29 +358,29 @@ def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
 
     The planned-frame covariance at ``T_noise`` is ``R0 Sigma_actual R0^T``, so
     ``L = L_actual R0^T`` whitens it (``L_actual^T L_actual = Sigma_actual^-1``, computed
-    once per stack). Every product is then a (3n, 3) by 3x3 one: with ``M = R0^T R``,
-    ``L R = L_actual M``, and each row ``l`` of it gives the rotation columns
-    ``-l^T [p]x = (p x l)^T``.
+    once per stack). Every product is then one (3n, 3) by 3x4 one: with
+    ``[M | c] = R0^T [R | t]``, each row ``l`` of ``L_actual [M | c]`` holds a row of
+    ``L R`` (the translation columns) and ``l . c``; the whitened residual is that row
+    dotted with ``[p_actual; 1]`` less ``L_actual R0^T p_planned`` (fixed), and the
+    rotation columns are ``-l^T [p]x = (p x l)^T``.
     """
-    R0 = T_noise.rotation().matrix()
-    L_actual = stack.sqrt_information_actual
-    n = len(stack.indices)
-    p_actual = stack.p_actual
-    p_planned_R0 = stack.p_planned @ R0  # rows R0^T p_planned
-    p_rows = np.repeat(p_actual, 3, axis=0)
+    R0_T = np.ascontiguousarray(T_noise.rotation().matrix().T)
+    L_rows = stack.sqrt_information_actual.reshape(-1, 3)
+    p_rows = np.repeat(stack.p_actual, 3, axis=0)
+    p_homogeneous = np.hstack([p_rows, np.ones((len(p_rows), 1))])
+    L_p_planned = np.einsum("nij,nj->ni", stack.sqrt_information_actual, stack.p_planned @ R0_T.T)
+    L_p_planned = L_p_planned.ravel()
+    p0, p1, p2 = (np.ascontiguousarray(p_rows[:, k]) for k in range(3))
 
-    def evaluate(pose: gtsam.Pose3, with_jacobian: bool):
-        M = R0.T @ pose.rotation().matrix()
-        residuals_R0 = p_actual @ M.T + R0.T @ pose.translation() - p_planned_R0
-        whitened = np.einsum("nij,nj->ni", L_actual, residuals_R0).reshape(3 * n)
-        if not with_jacobian:
-            return whitened, None
-        LR = L_actual.reshape(3 * n, 3) @ M
-        J = np.empty((3 * n, 6))
-        J[:, 0] = p_rows[:, 1] * LR[:, 2] - p_rows[:, 2] * LR[:, 1]
-        J[:, 1] = p_rows[:, 2] * LR[:, 0] - p_rows[:, 0] * LR[:, 2]
-        J[:, 2] = p_rows[:, 0] * LR[:, 1] - p_rows[:, 1] * LR[:, 0]
-        J[:, 3:] = LR
+    def evaluate(pose: gtsam.Pose3):
+        LRc = L_rows @ (R0_T @ pose.matrix()[:3])  # rows [l^T M, l . c]
+        whitened = np.einsum("ij,ij->i", LRc, p_homogeneous) - L_p_planned
+        J = np.empty((len(L_rows), 6))
+        l0, l1, l2 = LRc[:, 0], LRc[:, 1], LRc[:, 2]
+        np.subtract(p1 * l2, p2 * l1, out=J[:, 0])
+        np.subtract(p2 * l0, p0 * l2, out=J[:, 1])
+        np.subtract(p0 * l1, p1 * l0, out=J[:, 2])
+        J[:, 3:] = LRc[:, :3]
         return whitened, J
 
     return evaluate
@@ -408,57 +388,79 @@ def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
 
 def _camera_block(batch: CameraBatch, T: gtsam.Pose3):
     """All readings of one camera, whitened with their covariance at T."""
-    whitening = np.linalg.inv(np.linalg.cholesky(batch.covariances(T)))
-    n = len(batch)
+    whitening = batch.whitening(T)
 
-    def evaluate(pose: gtsam.Pose3, with_jacobian: bool):
-        if not with_jacobian:
-            return (whitening @ batch.residuals(pose)[:, :, None]).reshape(3 * n), None
+    def evaluate(pose: gtsam.Pose3):
         residuals, J = batch.residuals_and_jacobians(pose)
-        whitened = (whitening @ residuals[:, :, None]).reshape(3 * n)
-        return whitened, (whitening @ J).reshape(3 * n, 6)
+        whitened = np.einsum("nij,nj->ni", whitening, residuals).ravel()
+        return whitened, (whitening @ J).reshape(-1, 6)
 
     return evaluate
 
 
-def _fused_factor(blocks, dim: int, root_weights=None) -> gtsam.CustomFactor:
-    """The blocks' whitened residuals as one factor: one Python call per evaluation; each
-    row scaled by ``root_weights`` when given (GNC's fixed weights, square-rooted)."""
+class _Fused:
+    """The blocks' whitened residuals (3 rows a reading) and Jacobian, each row scaled by
+    ``root_weights`` when given (GNC's fixed weights, square-rooted).
 
-    if len(blocks) == 1 and root_weights is None:
-        return _block_factor(blocks[0], dim)
-    scale = 1.0 if root_weights is None else np.asarray(root_weights, dtype=float)
+    The Jacobian is computed with every residual and both are kept for the last pose: LM
+    asks for the error at each new pose and then linearises there, and the covariance,
+    the weights and the costs are asked at the final pose, so each pose is evaluated once.
+    """
+
+    def __init__(self, blocks, dim: int, root_weights=None) -> None:
+        self.blocks = blocks
+        self.dim = dim
+        self.scale = None if root_weights is None else np.asarray(root_weights, dtype=float)
+        self._last: tuple[bytes, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, pose: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        key = pose.matrix().tobytes()
+        last = self._last  # one read: replaced whole, never changed
+        if last is not None and last[0] == key:
+            return last[1], last[2]
+        parts = [block(pose) for block in self.blocks]
+        if len(parts) == 1:
+            r, J = parts[0]
+        else:
+            r = np.concatenate([p[0] for p in parts])
+            J = np.concatenate([p[1] for p in parts])
+        if self.scale is not None:
+            r = r * self.scale
+            J = J * self.scale[:, None]
+        self._last = (key, r, J)
+        return r, J
+
+
+def _fused_factor(fused: _Fused) -> gtsam.CustomFactor:
+    """The fused blocks as one factor: one Python call per evaluation."""
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(KEY)
-        parts = [block(pose, jacobians is not None) for block in blocks]
+        r, J = fused(values.atPose3(KEY))
         if jacobians is not None:
-            jacobians[0] = np.concatenate([J for _, J in parts]) * np.reshape(scale, (-1, 1))
-        return np.concatenate([r for r, _ in parts]) * scale
+            jacobians[0] = J
+        return r
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [KEY], error)
 
 
-def _robust_fused_factor(blocks, dim: int, robust: str) -> gtsam.CustomFactor:
+def _robust_fused_factor(fused: _Fused, robust: str) -> gtsam.CustomFactor:
     """The blocks as one factor under an M-estimator that weighs each reading (each 3 rows):
     as GTSAM's Robust noise model does per factor, the linearisation is scaled by
     ``sqrt(w(u))`` and the error is ``rho(u)`` (u the reading's whitened error norm), so
     the LM steps are those of one robust factor per reading."""
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(KEY)
-        parts = [block(pose, jacobians is not None) for block in blocks]
-        r = np.concatenate([p[0] for p in parts]).reshape(-1, 3)
+        r, J = fused(values.atPose3(KEY))
+        r = r.reshape(-1, 3)
         u = np.linalg.norm(r, axis=1)
         if jacobians is None:  # 0.5 |e_i|^2 = rho(u_i): the robust cost LM compares
             scale = np.sqrt(2.0 * robust_loss(u, robust)) / np.where(u > 0, u, 1.0)
             return (r * scale[:, None]).ravel()
         root = np.sqrt(robust_weight(u, robust))
-        J = np.concatenate([p[1] for p in parts]).reshape(-1, 3, 6)
-        jacobians[0] = (J * root[:, None, None]).reshape(-1, 6)
+        jacobians[0] = (J.reshape(-1, 3, 6) * root[:, None, None]).reshape(-1, 6)
         return (r * root[:, None]).ravel()
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [KEY], error)
 
 
 def robust_loss(u: np.ndarray, robust: str) -> np.ndarray:
@@ -473,16 +475,6 @@ def robust_weight(u: np.ndarray, robust: str) -> np.ndarray:
     if robust == "huber":
         return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, HUBER_K))
     return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
-
-
-def _block_factor(block, dim: int) -> gtsam.CustomFactor:
-    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        whitened, J = block(values.atPose3(KEY), jacobians is not None)
-        if jacobians is not None:
-            jacobians[0] = J
-        return whitened
-
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KEY], error)
 
 
 # -- solving ------------------------------------------------------------------------------
@@ -550,7 +542,7 @@ def _reading_costs(factors: _Factors, T: gtsam.Pose3, models) -> np.ndarray:
     for k in range(factors.graph.size()):
         indices = factors.indices[k]
         if factors.fused is not None and k == factors.fused[0]:
-            r = np.concatenate([block(T, False)[0] for block in factors.fused[1]])
+            r = factors.fused[1](T)[0]
             costs = 0.5 * np.sum(r.reshape(-1, 3) ** 2, axis=1)
             cost_of.update(zip(indices, costs.tolist(), strict=True))
         else:
@@ -577,7 +569,7 @@ def _robust_weights(factors: _Factors, T: gtsam.Pose3, robust: str) -> list[np.n
     weights = []
     for i in range(factors.graph.size()):
         if factors.fused is not None and i == factors.fused[0]:
-            r = np.concatenate([block(T, False)[0] for block in factors.fused[1]])
+            r = factors.fused[1](T)[0]
             weights.append(robust_weight(np.linalg.norm(r.reshape(-1, 3), axis=1), robust))
             continue
         factor = factors.graph.at(i)

@@ -52,6 +52,7 @@ from fusion.estimators.identifiability import (
     parameter_names,
 )
 from fusion.estimators.registry import check_unknowns
+from fusion.geometry import inverse_cholesky
 from fusion.sensors.base import MeasurementModel, Unknown, derived
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
@@ -306,7 +307,7 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         for name, J_u in J_unknowns.items():
             if name in offsets:
                 J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
-        W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
+        W = inverse_cholesky(_block_covariances(problem, block))
         whitened = (W @ r[:, :, None])[:, :, 0]
         blocks.append((W @ J).reshape(block.dim * len(block), column))
         chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
@@ -426,7 +427,7 @@ def _factor_graph(
 def _block_factor(problem: _Problem, block, names: list[str]):
     """All readings of one tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
-    W = np.linalg.inv(np.linalg.cholesky(_block_covariances(problem, block)))
+    W = inverse_cholesky(_block_covariances(problem, block))
     kinds = {u.name: u for u in block.models[0].unknowns}
     rows = block.dim * len(block)
 
@@ -506,8 +507,8 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     for sensor, members in trackers.items():
         block = _tracker_blocks(problem.models)[sensor]
         r = block.residuals(T, at)
-        L = np.linalg.cholesky(_block_covariances(problem, block))
-        whitened = (np.linalg.inv(L) @ r[:, :, None])[:, :, 0]
+        whitening = inverse_cholesky(_block_covariances(problem, block))
+        whitened = (whitening @ r[:, :, None])[:, :, 0]
         for group in _groups(members[0]):
             part = whitened[:, _rows(members[0], group[1])]
             chi2[group] += float(np.sum(part * part))

@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import gtsam
@@ -30,7 +30,7 @@ import numpy as np
 
 from fusion.errors import CheiralityError
 from fusion.format.records import CameraSpec, PoseRecord
-from fusion.geometry import pose, skew_rows
+from fusion.geometry import inverse_cholesky, pose, skew_rows
 from fusion.sensors.base import MeasurementModel, PointPair, Unknown, registration_unknown
 
 _BACK_PROJECTION_NEWTON_STEPS = 5
@@ -345,6 +345,16 @@ def _inverse_action(B: np.ndarray, points: np.ndarray) -> np.ndarray:
     return jacobians
 
 
+class _View(NamedTuple):
+    """The grid seen from one base pose: points in the actual and camera frames (n, 3),
+    their pixels (n, 2) and d pixel / d p_camera (n, 2, 3)."""
+
+    p_actual: np.ndarray
+    p_camera: np.ndarray
+    pixels: np.ndarray
+    d_pixel: np.ndarray
+
+
 class CameraBatch:
     """The readings of one camera evaluated together: the camera physics, vectorised.
 
@@ -369,9 +379,25 @@ class CameraBatch:
         self._base_covariance[:, 2, 2] = sigma_z**2
         self._R_camera_actual = self.camera.T_actual_camera.rotation().matrix().T
         self._t_actual_camera = np.asarray(self.camera.T_actual_camera.translation())
+        self._last_view: tuple[bytes, _View] | None = None
 
     def __len__(self) -> int:
         return len(self.models)
+
+    def _view(self, T_planned_actual: gtsam.Pose3) -> _View:
+        """The grid as this camera sees it from ``T_planned_actual``, remembered for the
+        last pose asked: an optimiser asks for the residuals, then the Jacobians, then
+        the covariances and statistics at the same pose, and each asks for this."""
+        key = T_planned_actual.matrix().tobytes()
+        last = self._last_view  # one read: a view is replaced whole, never changed
+        if last is not None and last[0] == key:
+            return last[1]
+        p_actual, p_camera = self._points(T_planned_actual)
+        view = _View(p_actual, p_camera, *self._project(p_camera))
+        for array in view:
+            array.setflags(write=False)
+        self._last_view = (key, view)
+        return view
 
     def _points(self, T_planned_actual: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
         """Grid points in the actual frame and in the camera frame (paper eq. 7), (n, 3)."""
@@ -403,8 +429,8 @@ class CameraBatch:
 
     def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Predicted minus measured ``[u, v, z]``, shape (n, 3)."""
-        _, p_camera = self._points(T_planned_actual)
-        return self._residuals(p_camera, self._project(p_camera)[0])
+        view = self._view(T_planned_actual)
+        return self._residuals(view.p_camera, view.pixels)
 
     def _residuals(self, p_camera: np.ndarray, pixels: np.ndarray) -> np.ndarray:
         residuals = np.empty((len(p_camera), 3))
@@ -416,13 +442,12 @@ class CameraBatch:
         self, T_planned_actual: gtsam.Pose3
     ) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (n, 3) and their Jacobians (n, 3, 6) over ``[omega, v]``."""
-        p_actual, p_camera = self._points(T_planned_actual)
-        pixels, d_pixel = self._project(p_camera)
-        residuals = self._residuals(p_camera, pixels)
+        view = self._view(T_planned_actual)
+        residuals = self._residuals(view.p_camera, view.pixels)
         # (T Exp(xi))^-1 p = p - (omega x p + v): d p_actual / d xi = [[p]x, -I], then
         # into the camera (R_camera_actual) and through [u, v, z] (A = [d pixel; e_z]).
-        B = _measurement_rows(d_pixel) @ self._R_camera_actual
-        return residuals, _inverse_action(B, p_actual)
+        B = _measurement_rows(view.d_pixel) @ self._R_camera_actual
+        return residuals, _inverse_action(B, view.p_actual)
 
     def residuals_and_all_jacobians(
         self, T_planned_actual: gtsam.Pose3
@@ -430,19 +455,30 @@ class CameraBatch:
         """Residuals (n, 3), their Jacobians in the base (n, 3, 6) and in the camera's
         mount ``T_actual_camera`` (n, 3, 6), both over ``[omega, v]``, right perturbations."""
         residuals, jacobians = self.residuals_and_jacobians(T_planned_actual)
-        _, p_camera = self._points(T_planned_actual)
-        _, d_pixel = self._project(p_camera)
-        return residuals, jacobians, _inverse_action(_measurement_rows(d_pixel), p_camera)
+        view = self._view(T_planned_actual)
+        return residuals, jacobians, _inverse_action(_measurement_rows(view.d_pixel), view.p_camera)
 
     def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Residual covariances (n, 3, 3): pixel and eq. (16) depth noise, plus survey."""
         if not np.any(self.survey_sigma > 0):
             return self._base_covariance.copy()
-        _, p_camera = self._points(T_planned_actual)
-        _, d_pixel = self._project(p_camera)
+        d_pixel = self._view(T_planned_actual).d_pixel
         # The grid point's survey error moves the prediction: J_point Sigma J_point^T.
         R_camera_planned = self._R_camera_actual @ T_planned_actual.rotation().matrix().T
         depth_row = np.broadcast_to(np.eye(3)[2:3], (len(self), 1, 3))
         J_point = np.concatenate([d_pixel, depth_row], axis=1) @ R_camera_planned
         survey = self.survey_sigma[:, None, None] ** 2 * (J_point @ J_point.transpose(0, 2, 1))
         return self._base_covariance + survey
+
+    def whitening(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
+        """``chol(covariances)^-1`` (n, 3, 3): whitened residual = ``W r``. Without survey
+        error the covariances do not depend on the pose, and this is computed once."""
+        if not np.any(self.survey_sigma > 0):
+            return self._pose_free_whitening
+        return inverse_cholesky(self.covariances(T_planned_actual))
+
+    @cached_property
+    def _pose_free_whitening(self) -> np.ndarray:
+        whitening = inverse_cholesky(self._base_covariance)
+        whitening.setflags(write=False)
+        return whitening
