@@ -12,6 +12,7 @@ eq. (2), Phi_bb1) or unit quaternions in ``[w, x, y, z]`` order.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import gtsam
@@ -103,7 +104,7 @@ def local(T_a: gtsam.Pose3, T_b: gtsam.Pose3) -> np.ndarray:
 
 def rotation_angle(R_a: gtsam.Rot3, R_b: gtsam.Rot3) -> float:
     """Angle [rad] of ``R_a^T R_b``."""
-    return float(np.linalg.norm(gtsam.Rot3.Logmap(R_a.between(R_b))))
+    return math.hypot(*gtsam.Rot3.Logmap(R_a.between(R_b)))
 
 
 def adjoint_v_omega(T: gtsam.Pose3) -> np.ndarray:

@@ -288,6 +288,65 @@ def _per_reading_graph(models, noise_of):
     return reference, gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
 
 
+_BLOCK_POSES = {  # where the graph's blocks are checked: near the truth, and far from it
+    "near identity step": np.array([1e-7, -2e-7, 1e-7, 1e-7, 0.0, -1e-7]),
+    "large angle": np.array([0.3, -2.6, 0.9, 0.05, -0.02, 0.01]),
+}
+
+
+@pytest.mark.parametrize("where", list(_BLOCK_POSES))
+def test_graph_blocks_jacobians_are_central_differences(paper_experiment, where):
+    """The point block, its compressed form and the camera block: analytic Jacobians of the
+    whitened rows against central differences on the manifold (noise fixed at the truth)."""
+    from fusion.estimators.graph import (
+        _camera_block,
+        _compressed_point_block,
+        _point_block,
+        _PointStack,
+    )
+    from fusion.sensors.camera import CameraBatch
+    from tests.jacobians import assert_jacobian_close, numerical_pose_jacobian
+
+    models = build_models(paper_experiment.calibration_set)
+    T_true = paper_experiment.calibration_set.truth.pose3()
+    T = T_true.compose(gtsam.Pose3.Expmap(_BLOCK_POSES[where]))
+    stack = _PointStack.of(models)
+    blocks = {
+        "points": _point_block(stack, T_true),
+        "compressed points": _compressed_point_block(stack, T_true),
+    }
+    if where == "near identity step":  # the grid stays in front of the camera
+        cameras = CameraBatch([m for m in models if m.sensor == "camera"])
+        blocks["camera"] = _camera_block(cameras, T_true)
+    for name, block in blocks.items():
+        numeric = numerical_pose_jacobian(lambda pose, b=block: b(pose)[0], T)
+        try:
+            assert_jacobian_close(block(T)[1], numeric, rel=1e-6)
+        except AssertionError as error:
+            raise AssertionError(f"{name}: {error}") from error
+
+
+@pytest.mark.parametrize("where", list(_BLOCK_POSES))
+def test_compressed_point_rows_have_the_cost_and_normal_equations_of_all_rows(
+    paper_experiment, where
+):
+    """13 rows for any number of point readings: the same cost, gradient and information
+    as the 3n rows, at the noise pose and away from it."""
+    from fusion.estimators.graph import _compressed_point_block, _point_block, _PointStack
+
+    models = build_models(paper_experiment.calibration_set)
+    T_noise = paper_experiment.calibration_set.truth.pose3()
+    stack = _PointStack.of(models)
+    full, compressed = _point_block(stack, T_noise), _compressed_point_block(stack, T_noise)
+    T = T_noise.compose(gtsam.Pose3.Expmap(_BLOCK_POSES[where]))
+    r, J = full(T)
+    r_c, J_c = compressed(T)
+    assert len(r) == 3 * len(stack.indices) > 13 == len(r_c)
+    assert r_c @ r_c == pytest.approx(r @ r, rel=1e-10)
+    np.testing.assert_allclose(J_c.T @ r_c, J.T @ r, rtol=1e-9, atol=1e-9 * np.abs(J.T @ r).max())
+    np.testing.assert_allclose(J_c.T @ J_c, J.T @ J, rtol=1e-10, atol=1e-12 * np.abs(J.T @ J).max())
+
+
 def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
     """The vectorised factor (points and cameras in one) against one GTSAM factor per
     reading, noise at the same (closed-form) pose, GTSAM's own LM and Marginals: the same

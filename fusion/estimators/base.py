@@ -239,8 +239,9 @@ def covariance_from_information(
     Raises:
         DegenerateGrid: the information is (numerically) singular.
     """
-    check_observable(information, models, what=what)
-    covariance = np.linalg.inv(information)
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (information + information.T))
+    _check_eigenvalues(eigenvalues, models, what)
+    covariance = (vectors / eigenvalues) @ vectors.T
     return 0.5 * (covariance + covariance.T)
 
 
@@ -249,7 +250,12 @@ def check_observable(
 ) -> None:
     """Raise DegenerateGrid when the information leaves a pose direction undetermined."""
     # Scale rotations and translations alike (1 rad ~ 1 m) before comparing eigenvalues.
-    eigenvalues = np.linalg.eigvalsh(0.5 * (information + information.T))
+    _check_eigenvalues(np.linalg.eigvalsh(0.5 * (information + information.T)), models, what)
+
+
+def _check_eigenvalues(
+    eigenvalues: np.ndarray, models: Sequence[MeasurementModel], what: str
+) -> None:
     if eigenvalues[-1] <= 0 or eigenvalues[0] <= CONDITION_LIMIT * eigenvalues[-1]:
         sensors = sorted({m.sensor for m in models})
         raise DegenerateGrid(

@@ -63,10 +63,29 @@ def horn(
             value=_labels(models),
             expected=">= 3 non-collinear calibration points",
         )
+    return horn_from_moments(*weighted_moments(p_planned, p_actual, weights), models)
+
+
+def weighted_moments(
+    p_planned: np.ndarray, p_actual: np.ndarray, weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weighted means of the planned and actual points [m] and their cross-covariance
+    ``H = sum w (p_actual - mean_actual)(p_planned - mean_planned)^T`` [m^2], w normalised:
+    all Horn's fit needs of the points."""
     w = weights / np.sum(weights)
     mean_planned = w @ p_planned
     mean_actual = w @ p_actual
     H = (p_actual - mean_actual).T @ (w[:, None] * (p_planned - mean_planned))
+    return mean_planned, mean_actual, H
+
+
+def horn_from_moments(
+    mean_planned: np.ndarray,
+    mean_actual: np.ndarray,
+    H: np.ndarray,
+    models: Sequence[MeasurementModel] = (),
+) -> gtsam.Pose3:
+    """Horn's fit from the points' :func:`weighted_moments` (the SVD of ``H``)."""
     U, singular, Vt = np.linalg.svd(H)
     # Collinear points give a rank-1 cross-covariance: its second singular value vanishes.
     if singular[0] <= 0 or singular[1] <= COLLINEAR_RATIO * singular[0]:
@@ -89,7 +108,12 @@ def _labels(models: Sequence[MeasurementModel]) -> list[str]:
 def closed_form_pose(models: Sequence[MeasurementModel]) -> gtsam.Pose3:
     """Only the pose of :func:`closed_form`: the initializer of the graph and the EKF."""
     used, p_planned, p_actual, _, weights = _stacked(models)
-    return horn(p_planned, p_actual, weights, used)
+    if len(used) < 3:
+        return horn(p_planned, p_actual, weights, used)  # which says why it cannot
+    moments = derived(
+        models, "closed-form:moments", lambda: weighted_moments(p_planned, p_actual, weights)
+    )
+    return horn_from_moments(*moments, used)
 
 
 def _stacked(models: Sequence[MeasurementModel]):

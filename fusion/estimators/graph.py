@@ -41,7 +41,7 @@ import numpy as np
 from fusion.errors import UsageError
 from fusion.estimators.base import (
     Estimate,
-    check_observable,
+    covariance_from_information,
     residual_statistics,
     sensors_of,
 )
@@ -139,21 +139,20 @@ def graph(
                 models, stack, T, max_iterations, relative_tolerance
             )
             factors = _factors(models, stack, T, robust)  # every reading, for the weights
-            factor_graph = _factors(models, stack, T, robust, weights).graph
+            solved = _factors(models, stack, T, robust, weights)
             weight_of = {m.index: w for m, w in zip(models, weights, strict=True)}
             weights = [np.array([weight_of[i] for i in idx]) for idx in factors.indices]
         else:
-            factors = _factors(models, stack, T_noise, robust)
-            factor_graph = factors.graph
+            factors = solved = _factors(models, stack, T_noise, robust)
             T, steps, converged = _levenberg_marquardt(
-                factor_graph, T, max_iterations, relative_tolerance
+                factors.graph, T, max_iterations, relative_tolerance
             )
             weights = _robust_weights(factors, T, robust) if robust != "none" else None
         history += steps
         iterations += len(steps)
         if rotation_angle(T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
             break
-    covariance = _covariance(factor_graph, T, models)
+    covariance = _covariance(solved, T, models, robust)
     outliers = _outliers(factors, weights)
     batches = [] if outliers else factors.batches + stack.batches
     return Estimate(
@@ -192,21 +191,28 @@ def _factors(
     ``weights`` (GNC, in the models' order) scale each reading's information; a point
     reading or a single factor of weight 0 is left out.
     """
-    weights = np.ones(len(models)) if weights is None else np.asarray(weights, dtype=float)
-    stack = stack.weighted(weights)
+    if weights is not None:
+        weights = np.asarray(weights, dtype=float)
+        stack = stack.weighted(weights)
     factors = _Factors()
     factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
-    blocks = [_point_block(stack, T)] if stack.indices else []
+    # Without a loss the point rows can be compressed; a loss weighs each reading's own.
+    point_block = _compressed_point_block if robust == "none" else _point_block
+    blocks = [point_block(stack, T)] if stack.indices else []
     blocks += [_camera_block(batch, T) for batch in factors.batches]
     if blocks:
-        indices = tuple(models[i].index for i in stack.indices) + tuple(
-            m.index for batch in factors.batches for m in batch.models
+        camera_indices = derived(
+            models,
+            "graph:camera-indices",
+            lambda: tuple(m.index for batch in factors.batches for m in batch.models),
         )
+        indices = stack.reading_indices + camera_indices
         root = None
-        if robust == "gnc":  # each reading's information scaled by its GNC weight
+        if weights is not None:  # GNC: each reading's information scaled by its weight
             position = {m.index: k for k, m in enumerate(models)}
             root = np.sqrt(np.repeat([weights[position[i]] for i in indices], 3))
-        fused = _Fused(blocks, 3 * len(indices), root)
+        point_rows = (13 if robust == "none" else 3 * len(stack.indices)) if stack.indices else 0
+        fused = _Fused(blocks, point_rows + 3 * len(camera_indices), root)
         factors.fused = (factors.graph.size(), fused)
         if robust in ("huber", "cauchy"):
             factors.add(_robust_fused_factor(fused, robust), indices, fused.dim)
@@ -214,8 +220,9 @@ def _factors(
             factors.add(_fused_factor(fused), indices, fused.dim)
     for i in others:
         model = models[i]
-        if weights[i] > 0:
-            factor = _custom_factor(model, _noise(model.covariance(T) / weights[i], robust))
+        weight = 1.0 if weights is None else weights[i]
+        if weight > 0:
+            factor = _custom_factor(model, _noise(model.covariance(T) / weight, robust))
             factors.add(factor, (model.index,), model.dim)
     return factors
 
@@ -265,9 +272,39 @@ class _PointStack:
         return cls(models, indices, p_planned, p_actual, covariance_actual)
 
     @cached_property
+    def reading_indices(self) -> tuple[int, ...]:
+        """The readings' indices in the set (``MeasurementModel.index``)."""
+        return tuple(self.models[i].index for i in self.indices)
+
+    @cached_property
+    def p_actual_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``[p_actual; 1]`` repeated for each of its 3 residual rows (3n, 4), and its first
+        three columns, each contiguous (3, 3n)."""
+        rows = np.repeat(np.hstack([self.p_actual, np.ones((len(self.p_actual), 1))]), 3, axis=0)
+        return rows, rows.T[:3].copy()
+
+    @cached_property
     def sqrt_information_actual(self) -> np.ndarray:
         """``L`` (n, 3, 3) with ``L^T L = covariance_actual^-1``: ``chol(Sigma)^-1``."""
         return inverse_cholesky(self.covariance_actual)
+
+    @cached_property
+    def compressed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The point rows reduced to 12 (:func:`_compressed_point_block`): ``Q`` (3n, 12)
+        and ``Rq`` (12, 12) of the QR factorisation of the rows' coefficients of
+        ``x = vec([M | c])``, ``A = [L_actual (x) [p_actual; 1]^T]``, and ``G`` (72, 9)
+        with ``Rq dx/dxi = (G vec(M)).reshape(12, 6)``."""
+        p_homogeneous = np.hstack([self.p_actual, np.ones((len(self.p_actual), 1))])
+        # Row k of reading n: sum_ab L[n, k, a] [p; 1][n, b] x[4a + b].
+        A = np.einsum("nka,nb->nkab", self.sqrt_information_actual, p_homogeneous)
+        Q, Rq = np.linalg.qr(A.reshape(-1, 12))
+        Rq_ab = Rq.reshape(12, 3, 4)
+        # Right perturbation: M -> M (I + [omega]x), c -> c + M v. Column b < 3 of M moves
+        # by M [omega]x e_b = -M [e_b]x omega; c by M v.
+        G = np.zeros((12, 6, 3, 3))  # [row, xi, a, k] multiplying M[a, k]
+        G[:, :3] = np.einsum("iab,bkj->ijak", Rq_ab[:, :, :3], _LEVI_CIVITA)
+        G[:, 3:] = np.einsum("ia,jk->ijak", Rq_ab[:, :, 3], np.eye(3))
+        return Q, Rq, G.reshape(72, 9)
 
     def weighted(self, weights: np.ndarray) -> _PointStack:
         """The readings of weight > 0 (GNC drops those of weight 0)."""
@@ -366,11 +403,9 @@ def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
     """
     R0_T = np.ascontiguousarray(T_noise.rotation().matrix().T)
     L_rows = stack.sqrt_information_actual.reshape(-1, 3)
-    p_rows = np.repeat(stack.p_actual, 3, axis=0)
-    p_homogeneous = np.hstack([p_rows, np.ones((len(p_rows), 1))])
+    p_homogeneous, (p0, p1, p2) = stack.p_actual_rows
     L_p_planned = np.einsum("nij,nj->ni", stack.sqrt_information_actual, stack.p_planned @ R0_T.T)
     L_p_planned = L_p_planned.ravel()
-    p0, p1, p2 = (np.ascontiguousarray(p_rows[:, k]) for k in range(3))
 
     def evaluate(pose: gtsam.Pose3):
         LRc = L_rows @ (R0_T @ pose.matrix()[:3])  # rows [l^T M, l . c]
@@ -382,6 +417,40 @@ def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
         np.subtract(p0 * l1, p1 * l0, out=J[:, 2])
         J[:, 3:] = LRc[:, :3]
         return whitened, J
+
+    return evaluate
+
+
+#: ``eps[b, k, j]``, the Levi-Civita symbol: ``[e_b]x[k, j] = -eps[b, k, j]``.
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+for _b, _k, _j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _LEVI_CIVITA[_b, _k, _j], _LEVI_CIVITA[_b, _j, _k] = 1.0, -1.0
+
+
+def _compressed_point_block(stack: _PointStack, T_noise: gtsam.Pose3):
+    """The point readings as 13 rows with the same cost and normal equations as their
+    3n rows of :func:`_point_block`, whatever n.
+
+    Those rows are linear in ``x = vec([M | c])`` (12 numbers, ``[M | c] = R0^T [R | t]``):
+    ``A x - y`` with ``A`` fixed per stack and ``y = L_actual R0^T p_planned``. With
+    ``A = Q Rq`` (QR, once per stack), ``|A x - y|^2 = |Rq x - Q^T y|^2 + |y - Q Q^T y|^2``:
+    the first 12 rows are ``Rq x - Q^T y``, the 13th the constant ``|y - Q Q^T y|`` (zero
+    Jacobian), so the LM steps, the error and the information are those of the 3n rows.
+    """
+    R0_T = np.ascontiguousarray(T_noise.rotation().matrix().T)
+    y = np.einsum("nij,nj->ni", stack.sqrt_information_actual, stack.p_planned @ R0_T.T).ravel()
+    Q, Rq, G = stack.compressed
+    z = Q.T @ y
+    rho = float(np.linalg.norm(y - Q @ z))
+
+    def evaluate(pose: gtsam.Pose3):
+        Mc = R0_T @ pose.matrix()[:3]  # [M | c]
+        r = np.empty(13)
+        r[:12] = Rq @ Mc.ravel() - z
+        r[12] = rho
+        J = np.zeros((13, 6))
+        J[:12] = (G @ Mc[:, :3].ravel()).reshape(12, 6)
+        return r, J
 
     return evaluate
 
@@ -451,16 +520,24 @@ def _robust_fused_factor(fused: _Fused, robust: str) -> gtsam.CustomFactor:
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
         r, J = fused(values.atPose3(KEY))
-        r = r.reshape(-1, 3)
-        u = np.linalg.norm(r, axis=1)
         if jacobians is None:  # 0.5 |e_i|^2 = rho(u_i): the robust cost LM compares
+            r = r.reshape(-1, 3)
+            u = np.linalg.norm(r, axis=1)
             scale = np.sqrt(2.0 * robust_loss(u, robust)) / np.where(u > 0, u, 1.0)
             return (r * scale[:, None]).ravel()
-        root = np.sqrt(robust_weight(u, robust))
-        jacobians[0] = (J.reshape(-1, 3, 6) * root[:, None, None]).reshape(-1, 6)
-        return (r * root[:, None]).ravel()
+        r, jacobians[0] = _robust_rows(r, J, robust)
+        return r
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [KEY], error)
+
+
+def _robust_rows(r: np.ndarray, J: np.ndarray, robust: str) -> tuple[np.ndarray, np.ndarray]:
+    """Each reading's rows (3 each) of a whitened residual and Jacobian scaled by the square
+    root of its M-estimator weight: GTSAM's Robust noise model's linearisation."""
+    r = r.reshape(-1, 3)
+    root = np.sqrt(robust_weight(np.linalg.norm(r, axis=1), robust))
+    J = (J.reshape(-1, 3, 6) * root[:, None, None]).reshape(-1, 6)
+    return (r * root[:, None]).ravel(), J
 
 
 def robust_loss(u: np.ndarray, robust: str) -> np.ndarray:
@@ -578,16 +655,21 @@ def _robust_weights(factors: _Factors, T: gtsam.Pose3, robust: str) -> list[np.n
     return weights
 
 
-def _covariance(factor_graph, T: gtsam.Pose3, models) -> np.ndarray:
+def _covariance(factors: _Factors, T: gtsam.Pose3, models, robust: str) -> np.ndarray:
     """The marginal covariance from the graph's linearisation at T (one variable: the
     inverse of its information), or DegenerateGrid when the readings leave a direction
-    open."""
-    values = gtsam.Values()
-    values.insert(KEY, T)
-    information, _ = factor_graph.linearize(values).hessian()
-    check_observable(information, models, what="the readings")
-    covariance = np.linalg.inv(information)
-    return 0.5 * (covariance + covariance.T)
+    open. A graph of the fused factor alone has the information ``J^T J`` of the
+    evaluation LM made at T, its last; other factors are linearised by GTSAM."""
+    if factors.fused is not None and factors.graph.size() == 1:
+        r, J = factors.fused[1](T)
+        if robust in ("huber", "cauchy"):
+            J = _robust_rows(r, J, robust)[1]
+        information = J.T @ J
+    else:
+        values = gtsam.Values()
+        values.insert(KEY, T)
+        information, _ = factors.graph.linearize(values).hessian()
+    return covariance_from_information(information, models)
 
 
 def _outliers(factors: _Factors, weights) -> tuple[int, ...]:

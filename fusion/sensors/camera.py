@@ -329,11 +329,16 @@ class CameraMeasurement(MeasurementModel):
         )
 
 
-def _measurement_rows(d_pixel: np.ndarray) -> np.ndarray:
-    """``[d pixel; e_z]`` (n, 3, 3): how ``[u, v, z]`` moves with the point in the camera."""
+def _measurement_rows(d_pixel: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    """``[d pixel; e_z] R`` (n, 3, 3): how ``[u, v, z]`` moves with the point in the camera
+    (``R`` maps the point's frame into the camera; the identity when None)."""
     rows = np.empty((len(d_pixel), 3, 3))
-    rows[:, :2] = d_pixel
-    rows[:, 2] = (0.0, 0.0, 1.0)
+    if R is None:
+        rows[:, :2] = d_pixel
+        rows[:, 2] = (0.0, 0.0, 1.0)
+    else:
+        np.matmul(d_pixel, R, out=rows[:, :2])
+        rows[:, 2] = R[2]
     return rows
 
 
@@ -404,7 +409,7 @@ class CameraBatch:
         R = T_planned_actual.rotation().matrix()
         p_actual = (self.p_planned_grid - T_planned_actual.translation()) @ R
         p_camera = (p_actual - self._t_actual_camera) @ self._R_camera_actual.T
-        if not (p_camera[:, 2] > 0).all():
+        if not p_camera[:, 2].min() > 0:  # NaN fails too
             bad = np.flatnonzero(~(p_camera[:, 2] > 0))
             model = self.models[bad[0]]
             raise CheiralityError(
@@ -446,7 +451,7 @@ class CameraBatch:
         residuals = self._residuals(view.p_camera, view.pixels)
         # (T Exp(xi))^-1 p = p - (omega x p + v): d p_actual / d xi = [[p]x, -I], then
         # into the camera (R_camera_actual) and through [u, v, z] (A = [d pixel; e_z]).
-        B = _measurement_rows(view.d_pixel) @ self._R_camera_actual
+        B = _measurement_rows(view.d_pixel, self._R_camera_actual)
         return residuals, _inverse_action(B, view.p_actual)
 
     def residuals_and_all_jacobians(
