@@ -2,10 +2,15 @@
 
 Each row times an operation (median of repeated runs) and, where one exists, a
 baseline measured in the same run, with the ratio baseline / ours. This machine
-is noisy: read the medians and ratios, never assert on them in tests.
+is noisy: read the medians and ratios, never assert on them in tests. BLAS runs on one
+thread, as the ``fusion`` command runs it (:mod:`fusion.blas`).
 """
 
 from __future__ import annotations
+
+import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy loads)
+
+# isort: split
 
 import json
 import statistics

@@ -3,9 +3,15 @@
 This module is the single place where a :class:`~fusion.errors.FusionError`
 becomes one line on stderr and exit code 2. Any other exception is a bug in the
 library: one line naming a crash log (the traceback and the versions), exit code 70.
+
+The command runs NumPy's and SciPy's BLAS on one thread (:mod:`fusion.blas`).
 """
 
 from __future__ import annotations
+
+import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy loads)
+
+# isort: split
 
 import math
 import sys

@@ -437,3 +437,32 @@ def test_a_fleet_on_dask_gives_the_serial_results_exactly(tmp_path, capsys):
     # errors cross process boundaries as they are
     error = SetFormatError("bad", file="f.json", path="grid", value=3, expected="a list")
     assert str(pickle.loads(pickle.dumps(error))) == str(error)
+
+
+_NUMPY_WATCH = """
+import os, sys
+
+class Watch:  # reports what NumPy will read when it loads
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy":
+            print("numpy loads with", os.environ.get("OPENBLAS_NUM_THREADS"), flush=True)
+            sys.meta_path.remove(self)
+        return None
+
+sys.meta_path.insert(0, Watch())
+import fusion.cli
+"""
+
+
+@pytest.mark.parametrize(("given", "expected"), [(None, "1"), ("3", "3")])
+def test_the_command_runs_blas_on_one_thread_unless_told(given, expected):
+    """``fusion.cli`` sets OPENBLAS_NUM_THREADS before NumPy loads; a user's value stays."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    run = subprocess.run(
+        [sys.executable, "-c", _NUMPY_WATCH], env=env, capture_output=True, text=True, check=True
+    )
+    assert run.stdout.splitlines()[0] == f"numpy loads with {expected}"

@@ -28,6 +28,7 @@ LAYERS = {
     "files": 0,
     "native": 0,
     "crash": 0,
+    "blas": 0,
     "data": 0,
     "control_newton": 0,
     "format": 1,
