@@ -1305,3 +1305,47 @@ def test_atomic_writers_create_folders_and_replace_files(tmp_path):
     text = (tmp_path / "c" / "doc.json").read_text(encoding="utf-8")
     assert text == '{\n  "x": 0.1,\n  "name": "café"\n}\n'
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b", "c", "doc.json", "img.png"]
+
+
+@pytest.mark.parametrize("name", ["calibration-set", "calibration-result"])
+def test_the_compiled_schema_check_refuses_a_float_where_an_integer_is_due(name):
+    """The fast path's yes is jsonschema's: 5.0 is not an integer here (JSON Schema since
+    draft 6 says it is; this format does not), so the compiled check refuses it too."""
+    from fusion.format.schema import fast_validator, passes
+
+    check = fast_validator(name)
+    if name == "calibration-set":
+        from fusion.data import datasets_dir
+
+        doc = json.loads((datasets_dir() / "paper-experiment.json").read_text())
+        camera = next(s for s in doc["sensors"].values() if "image_size" in s)
+        good, bad = camera["image_size"][0], float(camera["image_size"][0])
+        assert passes(check, doc)
+        camera["image_size"][0] = bad
+    else:
+        from tests.fuzzing import seed_of
+
+        doc = json.loads(seed_of("result"))
+        good = doc["iterations"]
+        assert passes(check, doc)
+        doc["iterations"] = float(good)
+    assert not passes(check, doc)
+
+
+@given(seed=st.integers(0, 2**32 - 1))
+def test_the_compiled_schema_check_says_yes_only_where_jsonschema_does(seed):
+    """Structurally mutated sets and results (tests/fuzzing.py): the compiled check never
+    accepts what jsonschema refuses, so the fast path cannot let a bad document in."""
+    import random
+
+    from fusion.format.schema import fast_validator, passes, schema_validator
+    from tests.fuzzing import seed_of, structural
+
+    rng = random.Random(seed)
+    for target, name in (("set", "calibration-set"), ("result", "calibration-result")):
+        try:
+            doc = json.loads(structural(json.loads(seed_of(target)), rng))
+        except (ValueError, RecursionError):
+            continue  # not JSON, or too deep to load: refused before the schema
+        if passes(fast_validator(name), doc):
+            assert schema_validator(name).is_valid(doc), (target, seed)

@@ -66,18 +66,15 @@ from fusion.format.records import (
 from fusion.format.schema import (
     SET_FORMAT,
     Parts,
+    check_document,
     check_header,
-    check_schema,
     check_values,
-    fast_validator,
     floats,
     format_error,
     json_path,
     orientation,
-    passes,
     pose_record,
     pose_to_dict,
-    schema_validator,
 )
 
 __all__ = [
@@ -158,8 +155,7 @@ def _check_reading_keys(
             "unknown sensor", file, (*parts, "sensor"), name, f"one of the sensors {list(sensors)}"
         )
     kind = sensors[name]["type"]
-    if not passes(fast_validator(SET_FORMAT, f"{kind}_reading"), reading):
-        check_schema(schema_validator(SET_FORMAT, f"{kind}_reading"), reading, file, parts)
+    check_document(SET_FORMAT, reading, file, f"{kind}_reading", parts)
     if kind == "camera":
         _check_camera_keys(reading, parts, file)
 
@@ -644,7 +640,7 @@ def calibration_set_from_dict(
     """
     check_header(doc, file, SET_FORMAT, versions=SET_VERSIONS)
     check_values(doc, file)
-    check_schema(schema_validator(SET_FORMAT), doc, file)
+    check_document(SET_FORMAT, doc, file)
     _check_set_structure(doc, file)
     return _build_set(doc, _Context(file, Path(base_dir)))
 

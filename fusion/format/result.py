@@ -28,14 +28,13 @@ from fusion.format.records import (
 )
 from fusion.format.schema import (
     RESULT_FORMAT,
+    check_document,
     check_header,
-    check_schema,
     check_values,
     finite_number,
     floats,
     format_error,
     pose_to_dict,
-    schema_validator,
     unit_quaternion,
 )
 from fusion.geometry import (
@@ -130,7 +129,7 @@ def calibration_result_from_dict(
     """
     check_header(doc, file, RESULT_FORMAT, versions=RESULT_VERSIONS)
     check_values(doc, file)
-    check_schema(schema_validator(RESULT_FORMAT), doc, file)
+    check_document(RESULT_FORMAT, doc, file)
     robot = _robot(doc, file)
     error = doc.get("error_vs_truth")
     return CalibrationResult(
