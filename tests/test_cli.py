@@ -439,6 +439,43 @@ def test_a_fleet_on_dask_gives_the_serial_results_exactly(tmp_path, capsys):
     assert str(pickle.loads(pickle.dumps(error))) == str(error)
 
 
+def test_a_fleet_task_holds_several_sets_and_a_bad_one_stops_after_those_before_it(
+    tmp_path, monkeypatch
+):
+    """Two sets a Dask task: the same results as one after the other; a bad set second in
+    its task stops the run with its error after the first set of that task is out."""
+    from fusion.errors import SetFormatError
+    from fusion.evaluation.synthesis import preset, simulate, write_simulated_set
+    from fusion.tools import calibrate
+
+    assert calibrate._sets_per_task(4, 2) == 1 and calibrate._sets_per_task(200, 2) == 13
+    assert calibrate._sets_per_task(10_000, 2) == calibrate.MAX_SETS_PER_TASK
+    monkeypatch.setattr(calibrate, "TASKS_PER_WORKER", 1)  # 4 sets, 2 workers: 2 a task
+    sets = []
+    for seed in range(3):
+        config = replace(preset("paper-experiment"), seed=seed, name=f"site{seed}")
+        sets.append(
+            write_simulated_set(simulate(config, base_dir=tmp_path), tmp_path / f"site{seed}.json")
+        )
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "calibration-set", "version": 1}')
+    options = {"estimator": "graph", "sensors": None, "robust": "none",
+               "unknowns": ["base"], "unobservable": "prior"}  # fmt: skip
+    serial = {c.index: c for c in calibrate.calibrate_files(sets, options, workers=1)}
+    paths = [sets[0], sets[1], sets[2], bad]  # tasks [0, 1] and [2, bad]
+    seen = []
+    with pytest.raises(SetFormatError, match=r"bad\.json"):
+        for calibrated in calibrate.calibrate_files(paths, options, workers=2):
+            seen.append(calibrated)
+    check_sources_unchanged()
+    # The bad set's task mate came out first; the other task may or may not have finished.
+    assert 2 in {c.index for c in seen} and {c.index for c in seen} <= {0, 1, 2}
+    for calibrated in seen:
+        expected = serial[calibrated.index]
+        assert calibrated.result.T_planned_actual == expected.result.T_planned_actual
+        assert calibrated.result.covariance == expected.result.covariance
+
+
 _NUMPY_WATCH = """
 import os, sys
 

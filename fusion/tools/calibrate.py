@@ -5,6 +5,7 @@ The tool layer between the estimators and the ``fusion calibrate`` command.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.errors import UsageError
+from fusion.errors import FusionError, UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.evaluation.crossval import cross_validate
@@ -335,6 +336,13 @@ def calibrate_file(
     return Calibrated(index, summary(estimate, cs, cv), result, estimate.converged)
 
 
+#: Sets per Dask task: about this many tasks per worker, at most :data:`MAX_SETS_PER_TASK`
+#: sets each. A task costs Dask about 5 ms here, a paper-size set about 20 ms of work: one
+#: set a task made 2 workers take 0.65x the serial time, 5 to 25 sets a task 0.53-0.56x.
+TASKS_PER_WORKER = 8
+MAX_SETS_PER_TASK = 25
+
+
 def calibrate_files(
     paths: Sequence[Path],
     options: dict,
@@ -347,8 +355,9 @@ def calibrate_files(
 ) -> Iterator[Calibrated]:
     """Each set calibrated, yielded as it finishes: in this process for one set, one core
     or ``workers=1``; else on Dask — ``scheduler`` (a running cluster) or a local cluster
-    of ``workers`` processes (default: one per core, at most one per set). The results do
-    not depend on where they were computed. A progress bar on stderr when it is a
+    of ``workers`` processes (default: one per core, at most one per set), a few sets a
+    task (:data:`TASKS_PER_WORKER`), each task's sets yielded when it finishes. The results
+    do not depend on where they were computed. A progress bar on stderr when it is a
     terminal (``progress`` None)."""
     n_workers = workers or min(os.cpu_count() or 1, len(paths))
     if scheduler is None and (len(paths) < 2 or n_workers < 2):
@@ -364,19 +373,53 @@ def calibrate_files(
     show = sys.stderr.isatty() if progress is None else progress
     with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
         client = runner.client
+        if scheduler is not None:  # the running cluster's size
+            n_workers = max(1, sum(client.nthreads().values()))
+        # absolute: a remote scheduler's workers start elsewhere
+        items = [(i, Path(path).resolve()) for i, path in enumerate(paths)]
+        size = _sets_per_task(len(items), n_workers)
         futures = [
-            # absolute: a remote scheduler's workers start elsewhere
             client.submit(
-                calibrate_file,
-                *(i, Path(path).resolve(), options, folds, seed, file_policy()),
+                calibrate_chunk,
+                items[k : k + size],
+                options,
+                folds,
+                seed,
+                file_policy(),
                 pure=False,
             )
-            for i, path in enumerate(paths)
+            for k in range(0, len(items), size)
         ]
         with tqdm(total=len(paths), disable=not show, file=sys.stderr, unit="set") as bar:
             try:
-                for _, calibrated in as_completed(futures, with_results=True):
-                    bar.update()
-                    yield calibrated
+                for _, chunk in as_completed(futures, with_results=True):
+                    for calibrated in chunk:
+                        if isinstance(calibrated, FusionError):
+                            raise calibrated  # the task's sets before it are out already
+                        bar.update()
+                        yield calibrated
             finally:
                 client.cancel(futures)
+
+
+def _sets_per_task(n_sets: int, n_workers: int) -> int:
+    return max(1, min(MAX_SETS_PER_TASK, math.ceil(n_sets / (n_workers * TASKS_PER_WORKER))))
+
+
+def calibrate_chunk(
+    items: Sequence[tuple[int, Path]],
+    options: dict,
+    folds: int,
+    seed: int,
+    policy: FilePolicy | None,
+) -> list[Calibrated | FusionError]:
+    """:func:`calibrate_file` on each ``(index, path)``: one Dask task's work. A set's
+    FusionError ends the list (the sets before it still count, as when run one by one)."""
+    done: list[Calibrated | FusionError] = []
+    for i, path in items:
+        try:
+            done.append(calibrate_file(i, path, options, folds, seed, policy))
+        except FusionError as error:
+            done.append(error)
+            break
+    return done
