@@ -82,14 +82,15 @@ def skew(a: Sequence[float]) -> np.ndarray:
     return gtsam.Rot3.Hat(np.asarray(a, dtype=float))
 
 
+#: ``[p]x`` as a gather of p's components (row-major), and their signs.
+_SKEW_COMPONENTS = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_SKEW_SIGNS = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])
+
+
 def skew_rows(p: np.ndarray) -> np.ndarray:
     """``[p_i]x`` for each row of an (n, 3) array, shape (n, 3, 3)."""
     p = np.asarray(p, dtype=float)
-    S = np.zeros((len(p), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
-    return S
+    return (p[:, _SKEW_COMPONENTS] * _SKEW_SIGNS).reshape(-1, 3, 3)
 
 
 def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:

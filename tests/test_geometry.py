@@ -154,3 +154,18 @@ def test_inverse_cholesky_refuses_what_numpy_refuses_and_passes_other_sizes():
     assert inverse_cholesky(np.zeros((0, 3, 3))).shape == (0, 3, 3)
     six = np.array([np.diag(np.arange(1.0, 7.0))])
     np.testing.assert_allclose(inverse_cholesky(six)[0], np.diag(1 / np.sqrt(np.arange(1.0, 7.0))))
+
+
+@given(
+    rows=st.lists(
+        st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=3, max_size=3), max_size=12
+    )
+)
+def test_skew_rows_are_gtsams_hat(rows):
+    from fusion.geometry import skew_rows
+
+    p = np.array(rows, dtype=float).reshape(-1, 3)
+    S = skew_rows(p)
+    assert S.shape == (len(p), 3, 3)
+    for p_i, S_i in zip(p, S, strict=True):
+        np.testing.assert_array_equal(S_i, gtsam.Rot3.Hat(p_i))

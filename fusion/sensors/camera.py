@@ -352,12 +352,13 @@ def _inverse_action(B: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 class _View(NamedTuple):
     """The grid seen from one base pose: points in the actual and camera frames (n, 3),
-    their pixels (n, 2) and d pixel / d p_camera (n, 2, 3)."""
+    d pixel / d p_camera (n, 2, 3) and the residuals ``[u, v, z]`` (n, 3). Shared by
+    every caller at that pose: read, never written."""
 
     p_actual: np.ndarray
     p_camera: np.ndarray
-    pixels: np.ndarray
     d_pixel: np.ndarray
+    residuals: np.ndarray
 
 
 class CameraBatch:
@@ -398,9 +399,8 @@ class CameraBatch:
         if last is not None and last[0] == key:
             return last[1]
         p_actual, p_camera = self._points(T_planned_actual)
-        view = _View(p_actual, p_camera, *self._project(p_camera))
-        for array in view:
-            array.setflags(write=False)
+        pixels, d_pixel = self._project(p_camera)
+        view = _View(p_actual, p_camera, d_pixel, self._residuals(p_camera, pixels))
         self._last_view = (key, view)
         return view
 
@@ -430,12 +430,11 @@ class CameraBatch:
 
     def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Squared pixel residuals [px^2] of every reading, flat (residual statistics)."""
-        return np.square(self.residuals(T_planned_actual)[:, :2]).ravel()
+        return np.square(self._view(T_planned_actual).residuals[:, :2]).ravel()
 
     def residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Predicted minus measured ``[u, v, z]``, shape (n, 3)."""
-        view = self._view(T_planned_actual)
-        return self._residuals(view.p_camera, view.pixels)
+        return self._view(T_planned_actual).residuals.copy()
 
     def _residuals(self, p_camera: np.ndarray, pixels: np.ndarray) -> np.ndarray:
         residuals = np.empty((len(p_camera), 3))
@@ -448,7 +447,7 @@ class CameraBatch:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (n, 3) and their Jacobians (n, 3, 6) over ``[omega, v]``."""
         view = self._view(T_planned_actual)
-        residuals = self._residuals(view.p_camera, view.pixels)
+        residuals = view.residuals.copy()
         # (T Exp(xi))^-1 p = p - (omega x p + v): d p_actual / d xi = [[p]x, -I], then
         # into the camera (R_camera_actual) and through [u, v, z] (A = [d pixel; e_z]).
         B = _measurement_rows(view.d_pixel, self._R_camera_actual)
