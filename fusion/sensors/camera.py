@@ -378,6 +378,7 @@ class CameraBatch:
         self.p_planned_grid = np.array([m.p_planned_grid for m in models])
         self.measured = np.array([m.measured for m in models])
         self.survey_sigma = np.array([m.survey_sigma for m in models])
+        self._surveyed = bool(np.any(self.survey_sigma > 0))  # else the noise is pose-free
         areas = np.array([m.area for m in models])
         sigma_z = self.measured[:, 2] / (2.0 * areas) * self.camera.sigma_area  # eq. (16)
         self._base_covariance = np.zeros((len(models), 3, 3))
@@ -464,7 +465,7 @@ class CameraBatch:
 
     def covariances(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """Residual covariances (n, 3, 3): pixel and eq. (16) depth noise, plus survey."""
-        if not np.any(self.survey_sigma > 0):
+        if not self._surveyed:
             return self._base_covariance.copy()
         d_pixel = self._view(T_planned_actual).d_pixel
         # The grid point's survey error moves the prediction: J_point Sigma J_point^T.
@@ -477,7 +478,7 @@ class CameraBatch:
     def whitening(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         """``chol(covariances)^-1`` (n, 3, 3): whitened residual = ``W r``. Without survey
         error the covariances do not depend on the pose, and this is computed once."""
-        if not np.any(self.survey_sigma > 0):
+        if not self._surveyed:
             return self._pose_free_whitening
         return inverse_cholesky(self.covariances(T_planned_actual))
 
