@@ -152,36 +152,68 @@ def pose_logs(H: np.ndarray) -> np.ndarray:
     return logs
 
 
+def _jacobian_series(f2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`pose_log_derivatives`' coefficients q1, q2, q3 and c, series in phi^2."""
+    return (
+        1.0 / 6.0 - f2 / 120.0 + f2**2 / 5040.0,
+        -1.0 / 24.0 + f2 / 720.0 - f2**2 / 40320.0,
+        1.0 / 120.0 - f2 / 2520.0 + f2**2 / 120960.0,
+        1.0 / 12.0 + f2 / 720.0 + f2**2 / 30240.0 + f2**3 / 1209600.0,
+    )
+
+
+def _jacobian_closed_forms(p: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The same coefficients in closed form, at the angles ``p`` (not small)."""
+    s, cos = np.sin(p), np.cos(p)
+    quartic = (1.0 - p**2 / 2.0 - cos) / p**4
+    return (
+        (p - s) / p**3,
+        quartic,
+        -0.5 * (quartic - 3.0 * (p - s - p**3 / 6.0) / p**5),
+        (1.0 - p * s / (2.0 * (1.0 - cos))) / p**2,
+    )
+
+
+def _where_small(phi: np.ndarray, series, closed) -> tuple[np.ndarray, ...]:
+    """``series(phi^2)`` below :data:`_SERIES_ANGLE_JACOBIAN`, ``closed(phi)`` above, each
+    evaluated only when some angle needs it (residual rotations are mostly small)."""
+    small = phi < _SERIES_ANGLE_JACOBIAN
+    if small.all():
+        return series(phi**2)
+    if not small.any():
+        return closed(phi)
+    p = np.where(small, 1.0, phi)
+    return tuple(np.where(small, a, b) for a, b in zip(series(phi**2), closed(p), strict=True))
+
+
 def pose_log_derivatives(xi: np.ndarray) -> np.ndarray:
     """``Pose3.LogmapDerivative`` of many tangents (N, 6): the inverse of the right
-    Jacobian ``[[J_w, 0], [Q, J_w]]`` (GTSAM's ``ExpmapDerivative``, its Q)."""
+    Jacobian ``[[J_w, 0], [Q, J_w]]`` (GTSAM's ``ExpmapDerivative``, its Q), that is
+    ``[[J_w^-1, 0], [-J_w^-1 Q J_w^-1, J_w^-1]]``.
+
+    ``J_w^-1 = I + W/2 + c W^2`` in closed form (Barfoot, *State Estimation for Robotics*,
+    eq. 7.86; ``c`` as in :func:`pose_logs`), and GTSAM's Q with its products of skew
+    matrices reduced by ``[a]x [b]x = b a^T - (a.b) I`` to outer products: NumPy's
+    batched ``inv`` and 3x3 ``matmul`` calls were most of the 260 us this took on 205
+    readings."""
     xi = np.asarray(xi, dtype=float)
-    W, V = skew_rows(xi[:, :3]), skew_rows(xi[:, 3:])
-    phi = np.linalg.norm(xi[:, :3], axis=1)
-    small = phi < _SERIES_ANGLE_JACOBIAN
-    p = np.where(small, 1.0, phi)
-    s, c = np.sin(p), np.cos(p)
-    f2 = phi**2
-    a = np.where(small, 0.5 - f2 / 24.0 + f2**2 / 720.0, (1.0 - c) / p**2)
-    b = np.where(small, 1.0 / 6.0 - f2 / 120.0 + f2**2 / 5040.0, (p - s) / p**3)
-    q1 = b
-    q2 = np.where(small, -1.0 / 24.0 + f2 / 720.0 - f2**2 / 40320.0, (1.0 - p**2 / 2.0 - c) / p**4)
-    q3 = np.where(
-        small,
-        1.0 / 120.0 - f2 / 2520.0 + f2**2 / 120960.0,
-        -0.5 * ((1.0 - p**2 / 2.0 - c) / p**4 - 3.0 * (p - s - p**3 / 6.0) / p**5),
-    )
-    WW = W @ W
-    WV, VW, WVW = W @ V, V @ W, W @ V @ W
-    J_w = np.eye(3) - a[:, None, None] * W + b[:, None, None] * WW
+    w, v = xi[:, :3], xi[:, 3:]
+    W, V = skew_rows(w), skew_rows(v)
+    f2 = np.einsum("ij,ij->i", w, w)
+    q1, q2, q3, c = _where_small(np.sqrt(f2), _jacobian_series, _jacobian_closed_forms)
+    d = np.einsum("ij,ij->i", w, v)
+    WW = w[:, :, None] * w[:, None, :] - f2[:, None, None] * np.eye(3)
+    # With d = w.v: WV + VW = v w^T + w v^T - 2d I, WVW = -d W, W^2 V + V W^2 = -d W - |w|^2 V
+    # and WVW W = W W V W = -d W^2, so GTSAM's
+    # Q = -V/2 + q1 (WV + VW - WVW) + q2 (W^2 V + V W^2 - 3 WVW) + q3 (WVW W + W W V W) is
     Q = (
-        -0.5 * V
-        + q1[:, None, None] * (WV + VW - WVW)
-        + q2[:, None, None] * (WW @ V + V @ WW - 3.0 * WVW)
-        + q3[:, None, None] * (WVW @ W + WW @ V @ W)
+        (-0.5 - q2 * f2)[:, None, None] * V
+        + (d * (q1 + 2.0 * q2))[:, None, None] * W
+        + q1[:, None, None] * (v[:, :, None] * w[:, None, :] + w[:, :, None] * v[:, None, :])
+        - (2.0 * q1 * d)[:, None, None] * np.eye(3)
+        - (2.0 * q3 * d)[:, None, None] * WW
     )
-    # [[J_w, 0], [Q, J_w]]^-1 = [[J_w^-1, 0], [-J_w^-1 Q J_w^-1, J_w^-1]]: one 3x3 inverse.
-    J_w_inv = np.linalg.inv(J_w)
+    J_w_inv = np.eye(3) + 0.5 * W + c[:, None, None] * WW
     J = np.zeros((len(xi), 6, 6))
     J[:, :3, :3] = J[:, 3:, 3:] = J_w_inv
     J[:, 3:, :3] = -J_w_inv @ Q @ J_w_inv

@@ -119,6 +119,34 @@ def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
         )
 
 
+def test_log_derivatives_of_a_stack_mixing_small_and_large_angles_are_gtsams():
+    """One call over angles on both sides of the series' threshold (each coefficient is
+    taken from its own branch per reading), and a finite difference of the log itself:
+    ``Log(Exp(xi) Exp(d)) ~ xi + LogmapDerivative(xi) d``."""
+    from fusion.geometry import pose_log_derivatives
+
+    rng = np.random.default_rng(7)
+    axes = rng.normal(size=(8, 3))
+    angles = np.array([0.0, 1e-9, 1e-3, 0.049, 0.051, 0.7, 2.5, 3.1])
+    omega = axes / np.linalg.norm(axes, axis=1)[:, None] * angles[:, None]
+    xi = np.hstack([omega, rng.normal(size=(8, 3))])
+    J = pose_log_derivatives(xi)
+    for i, x in enumerate(xi):
+        np.testing.assert_allclose(J[i], gtsam.Pose3.LogmapDerivative(x), atol=1e-12)
+        T, h = gtsam.Pose3.Expmap(x), 1e-6
+        numeric = np.column_stack(
+            [
+                (
+                    gtsam.Pose3.Logmap(T.compose(gtsam.Pose3.Expmap(h * e)))
+                    - gtsam.Pose3.Logmap(T.compose(gtsam.Pose3.Expmap(-h * e)))
+                )
+                / (2 * h)
+                for e in np.eye(6)
+            ]
+        )
+        np.testing.assert_allclose(J[i], numeric, atol=1e-6)
+
+
 @given(
     roots=st.lists(
         st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=9, max_size=9),
