@@ -13,6 +13,7 @@ pose tangent.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -172,7 +173,9 @@ class Robot:
         ``Q`` (N, dof) in ``joint_names`` order. Returns the tip rotations (N, 3, 3) and
         positions (N, 3) in the actual frame, and the tip-frame Jacobians in ``q``
         (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]`` (None, None
-        when ``jacobians`` is False: an error evaluation needs only the tips).
+        when ``jacobians`` is False: an error evaluation needs only the tips). The arrays
+        are read-only: the chain is remembered for the last ``(Q, corrections)``, since an
+        optimiser asks for the tips at a point and then linearises there.
 
         The chain is walked joint by joint, vectorised over the configurations:
         ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
@@ -183,45 +186,90 @@ class Robot:
             if origin_corrections is None
             else np.asarray(origin_corrections, float)
         )
+        chain = self._chain(Q, corrections)
+        if not jacobians:
+            return chain.R_tip, chain.p_tip, None, None
+        J_q, J_o = self._jacobians_of(chain)
+        return chain.R_tip, chain.p_tip, J_q, J_o
+
+    def _chain(self, Q: np.ndarray, corrections: np.ndarray) -> _Chain:
+        """The chain's frames at ``Q`` (N, dof) with ``corrections`` (dof, 6), remembered for
+        the last pair asked (an error evaluation, then the linearisation at the same point)."""
+        key = (Q.tobytes(), corrections.tobytes())
+        last = self._last_chain[0]  # one read: replaced whole, never changed
+        if last is not None and last[0] == key:
+            return last[1]
         n = len(Q)
-        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        p = np.zeros((n, 3))
-        after_motion, origins = [], []
+        R, p = None, np.zeros(3)
+        origins, motions = [], []
         for k, (placement, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
             D = placement @ gtsam.Pose3.Expmap(corrections[api]).matrix()
-            p = p + R @ D[:3, 3]
-            R = R @ D[:3, :3]
+            if R is None:  # the first origin: the same for every configuration
+                R, p = np.broadcast_to(D[:3, :3], (n, 3, 3)), np.broadcast_to(D[:3, 3], (n, 3))
+            else:
+                R, p = _times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
             origins.append((R, p))
             q = Q[:, api]
-            if revolute:
-                R = R @ _rotations_about(axis, q)
+            if revolute:  # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), Rodrigues
+                K = skew_rows(axis[None])[0]
+                R = (
+                    R
+                    + np.sin(q)[:, None, None] * _times(R, K)
+                    + (1.0 - np.cos(q))[:, None, None] * _times(R, K @ K)
+                )
             else:
-                p = p + (R @ axis) * q[:, None]
-            after_motion.append((R, p))
+                p = p + _rotated(R, axis) * q[:, None]
+            motions.append((R, p))
         F = self._tip_placement
-        R_tip, p_tip = R @ F[:3, :3], p + R @ F[:3, 3]
-        if not jacobians:
-            return R_tip, p_tip, None, None
+        R_tip, p_tip = _times(R, F[:3, :3]), p + _rotated(R, F[:3, 3])
+        chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
+        self._last_chain[0] = (key, chain, None)
+        return chain
+
+    def _jacobians_of(self, chain: _Chain) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_chain_jacobians`, remembered with the last chain."""
+        last = self._last_chain[0]
+        if last is not None and last[1] is chain and last[2] is not None:
+            return last[2]
+        jacobians = self._chain_jacobians(chain)
+        if last is not None and last[1] is chain:
+            self._last_chain[0] = (last[0], chain, jacobians)
+        return jacobians
+
+    def _chain_jacobians(self, chain: _Chain) -> tuple[np.ndarray, np.ndarray]:
+        """The tip-frame Jacobians (N, 6, dof) in ``q`` and (N, 6, 6 dof) in the corrections.
+
+        Joint k's axis seen in the tip frame turns the tip by ``[a; p x a]`` (``p`` the
+        joint's origin in the tip frame); a right perturbation of its origin moves the tip by
+        ``Ad(T_origin_tip^-1) Jr(delta_k)`` (as :meth:`_tip_with_corrections`), whose rows are
+        ``R_c Jr_top`` and ``[p_c]x R_c Jr_top + R_c Jr_bottom``."""
+        R_tip, p_tip = chain.R_tip, chain.p_tip
+        n = len(R_tip)
         R_tip_T = R_tip.transpose(0, 2, 1)
         J_q = np.empty((n, 6, self.dof))
         J_o = np.empty((n, 6, 6 * self.dof))
         for k, (_, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
-            R_k, p_k = after_motion[k]
-            R_x, p_x = R_tip_T @ R_k, (R_tip_T @ (p_k - p_tip)[:, :, None])[:, :, 0]
-            axis_tip = R_x @ axis  # the joint's axis seen in the tip frame
+            R_o, p_o = chain.origins[k]
+            R_k = chain.motions[k][0]
+            # A revolute joint turns about its origin, a prismatic one does not move the
+            # axis: either way the origin's position and R_k's axis are what J_q needs.
+            p_c = np.einsum("nji,nj->ni", R_tip, p_o - p_tip)  # R_tip^T (p_o - p_tip)
+            axis_tip = np.einsum("nji,nj->ni", R_tip, _rotated(R_k, axis))
             if revolute:
-                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, np.cross(p_x, axis_tip)
+                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, _cross_rows(p_c, axis_tip)
             else:
                 J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
-            R_o, p_o = origins[k]
-            R_c, p_c = R_tip_T @ R_o, (R_tip_T @ (p_o - p_tip)[:, :, None])[:, :, 0]
-            Ad = np.zeros((n, 6, 6))
-            Ad[:, :3, :3] = Ad[:, 3:, 3:] = R_c
-            Ad[:, 3:, :3] = skew_rows(p_c) @ R_c
-            J_o[:, :, 6 * api : 6 * api + 6] = Ad @ gtsam.Pose3.ExpmapDerivative(corrections[api])
-        return R_tip, p_tip, J_q, J_o
+            R_c = R_tip_T @ R_o
+            Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
+            top = _times(R_c, Jr[:3])
+            block = J_o[:, :, 6 * api : 6 * api + 6]
+            block[:, :3] = top
+            block[:, 3:] = skew_rows(p_c) @ top + _times(R_c, Jr[3:])
+        J_q.setflags(write=False)
+        J_o.setflags(write=False)
+        return J_q, J_o
 
     @functools.cached_property
     def _chain_geometry(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
@@ -255,6 +303,11 @@ class Robot:
     @functools.cached_property
     def _corrections_cache(self) -> dict:
         return {}
+
+    @functools.cached_property
+    def _last_chain(self) -> list:
+        """``[(key, _Chain, its Jacobians or None) or None]``: the last chain walked."""
+        return [None]
 
     def _tip_with_corrections(
         self, q: np.ndarray, corrections: np.ndarray
@@ -387,11 +440,43 @@ class Robot:
         return q, err_norm
 
 
-def _rotations_about(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotations (N, 3, 3) by ``angles`` about the unit ``axis``."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+def _times(A: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``A[i] @ M`` for a stack A (N, 3, k) and one M (k, m): one matrix product, not N."""
+    return (A.reshape(-1, A.shape[-1]) @ M).reshape(len(A), A.shape[1], M.shape[-1])
+
+
+def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R[i] @ v`` for a stack R (N, 3, 3) and one vector v (3,), as (N, 3)."""
+    return (R.reshape(-1, 3) @ v).reshape(len(R), 3)
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a[i] x b[i]`` (N, 3), without ``np.cross``'s axis handling."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Chain:
+    """The frames of a chain walked at many configurations (:meth:`Robot._chain`): each
+    joint's corrected origin and the frame after its motion, (R (N, 3, 3), p (N, 3)) in
+    the actual frame, and the tip (read-only)."""
+
+    corrections: np.ndarray
+    origins: list[tuple[np.ndarray, np.ndarray]]
+    motions: list[tuple[np.ndarray, np.ndarray]]
+    R_tip: np.ndarray
+    p_tip: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.R_tip.setflags(write=False)
+        self.p_tip.setflags(write=False)
 
 
 def _damped_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
