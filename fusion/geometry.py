@@ -91,6 +91,12 @@ def skew_rows(p: np.ndarray) -> np.ndarray:
     return S
 
 
+def stack_times(A: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``A[i] @ M`` for a stack A (N, n, k) and one matrix M (k, m), as one matrix product
+    (NumPy's broadcast ``A @ M`` loops over the stack: several times slower for 3x3)."""
+    return (A.reshape(-1, A.shape[-1]) @ M).reshape(len(A), A.shape[1], M.shape[-1])
+
+
 def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:
     """``T * Exp(xi)``, xi = [omega, v] (right perturbation)."""
     return T.compose(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))

@@ -24,7 +24,7 @@ import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
 from fusion.files import check_size
-from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows
+from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows, stack_times
 from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
@@ -208,21 +208,21 @@ class Robot:
             if R is None:  # the first origin: the same for every configuration
                 R, p = np.broadcast_to(D[:3, :3], (n, 3, 3)), np.broadcast_to(D[:3, 3], (n, 3))
             else:
-                R, p = _times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
+                R, p = stack_times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
             origins.append((R, p))
             q = Q[:, api]
             if revolute:  # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), Rodrigues
                 K = skew_rows(axis[None])[0]
                 R = (
                     R
-                    + np.sin(q)[:, None, None] * _times(R, K)
-                    + (1.0 - np.cos(q))[:, None, None] * _times(R, K @ K)
+                    + np.sin(q)[:, None, None] * stack_times(R, K)
+                    + (1.0 - np.cos(q))[:, None, None] * stack_times(R, K @ K)
                 )
             else:
                 p = p + _rotated(R, axis) * q[:, None]
             motions.append((R, p))
         F = self._tip_placement
-        R_tip, p_tip = _times(R, F[:3, :3]), p + _rotated(R, F[:3, 3])
+        R_tip, p_tip = stack_times(R, F[:3, :3]), p + _rotated(R, F[:3, 3])
         chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
         self._last_chain[0] = (key, chain, None)
         return chain
@@ -263,10 +263,10 @@ class Robot:
                 J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
             R_c = R_tip_T @ R_o
             Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
-            top = _times(R_c, Jr[:3])
+            top = stack_times(R_c, Jr[:3])
             block = J_o[:, :, 6 * api : 6 * api + 6]
             block[:, :3] = top
-            block[:, 3:] = skew_rows(p_c) @ top + _times(R_c, Jr[3:])
+            block[:, 3:] = skew_rows(p_c) @ top + stack_times(R_c, Jr[3:])
         J_q.setflags(write=False)
         J_o.setflags(write=False)
         return J_q, J_o
@@ -438,11 +438,6 @@ class Robot:
                 dq = _damped_step(np.where(blocked, 0.0, J), err, damping)
             q = self._into_limits(q + dq)
         return q, err_norm
-
-
-def _times(A: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``A[i] @ M`` for a stack A (N, 3, k) and one M (k, m): one matrix product, not N."""
-    return (A.reshape(-1, A.shape[-1]) @ M).reshape(len(A), A.shape[1], M.shape[-1])
 
 
 def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -654,3 +654,38 @@ def _assert_block_is_its_models(block, models, T, values):
         np.testing.assert_allclose(J_base[i], Ji, atol=1e-10)
         for name, J in Jui.items():
             np.testing.assert_allclose(J_unknowns[name][i], J, atol=1e-10)
+
+
+def test_a_block_remembers_only_its_last_point(zebra):
+    """Residuals, then Jacobians, then another point, then the first again, and the same
+    values with an unknown left out: each answer is the single models' at that point (a
+    block remembers its last point, never a neighbour's), and read-only."""
+    from fusion.sensors import joint_origins_of
+    from fusion.sensors.trackers import PoseTrackerBlock
+
+    rng = np.random.default_rng(11)
+    T_target = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+    models = []
+    for _ in range(4):
+        measured = gtsam.Pose3.Expmap(rng.normal(scale=0.3, size=6))
+        model = PoseTrackerMeasurement(
+            zebra, rng.uniform(-1, 1, 6), gtsam.Pose3(), measured, np.eye(6), pose_target(T_target)
+        )
+        model.with_kinematic_unknowns(joint_origins_of(zebra))
+        models.append(model)
+    block = PoseTrackerBlock(models)
+    T = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+    fixed = {"target:board": T_target, models[0].registration.name: gtsam.Pose3()}
+    first = {**fixed, "joint-origins": rng.normal(scale=0.01, size=36)}
+    second = {**first, "joint-origins": first["joint-origins"] + 1e-3}
+    moved = T.compose(gtsam.Pose3.Expmap(np.full(6, 1e-3)))
+    points = ((T, first), (T, first), (T, second), (T, first), (moved, first), (T, fixed))
+    for T_at, values in points:
+        r = block.residuals(T_at, values)
+        for i, model in enumerate(models):
+            np.testing.assert_allclose(
+                r[i], model.residual_and_jacobians(T_at, values)[0], atol=1e-12
+            )
+        _assert_block_is_its_models(block, models, T_at, values)
+        assert set(block.residuals_and_jacobians(T_at, values)[2]) == set(values)
+        assert not r.flags.writeable

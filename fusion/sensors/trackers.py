@@ -34,7 +34,14 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs, skew, skew_rows
+from fusion.geometry import (
+    inverse_adjoints,
+    pose_log_derivatives,
+    pose_logs,
+    skew,
+    skew_rows,
+    stack_times,
+)
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -283,7 +290,12 @@ class PoseTrackerMeasurement(_ToolTracker):
 class _TrackerBlock:
     """What the blocks of both tracker kinds share: the readings, the robot, the unknowns,
     the recorded joints, the covariances and the forward kinematics of every reading in
-    one numpy pass (:meth:`Robot.tips_with_corrections`)."""
+    one numpy pass (:meth:`Robot.tips_with_corrections`).
+
+    What a block computes at a point (the base and the unknowns) is remembered for the last
+    point, residuals and Jacobians apart, and returned read-only: an optimiser evaluates the
+    error at a point and then linearises there, and variance components, covariances and
+    statistics ask again at the same point."""
 
     dim: int
 
@@ -297,9 +309,27 @@ class _TrackerBlock:
         self._nominal_tips = np.array([m.T_actual_tip.matrix() for m in models])
         #: Each reading's covariance (N, dim, dim) as the set states it (or provisional).
         self.covariances = np.array([m._covariance for m in models])
+        self._last: dict[str, tuple[tuple, Any]] = {}
 
     def __len__(self) -> int:
         return len(self.models)
+
+    def _point(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> tuple:
+        """What the readings depend on at a point, as bytes (a key of :meth:`_remembered`):
+        the base, and each unknown of theirs in ``values`` (or its absence)."""
+        names = (self.target.name, self.registration.name, "joint-offsets", "joint-origins")
+        return (T_planned_actual.matrix().tobytes(), *(_bytes(values.get(n)) for n in names))
+
+    def _remembered(self, what: str, point: tuple, compute):
+        """``compute()``, remembered as ``what`` for the last ``point`` (arrays read-only)."""
+        last = self._last.get(what)  # one read: replaced whole, never changed
+        if last is not None and last[0] == point:
+            return last[1]
+        result = compute()
+        for array in _arrays(result):
+            array.setflags(write=False)
+        self._last[what] = (point, result)
+        return result
 
     def _tips(self, values: Mapping[str, Any], jacobians: bool = True):
         offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
@@ -320,6 +350,26 @@ class _TrackerBlock:
         return tips, J_tips
 
 
+def _bytes(value: Any) -> bytes | None:
+    """A pose's or an array's value as bytes (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, gtsam.Pose3):
+        return value.matrix().tobytes()
+    return np.asarray(value, dtype=float).tobytes()
+
+
+def _arrays(result: Any) -> list[np.ndarray]:
+    """The arrays in a block's result: an array, or a tuple of arrays and dicts of them."""
+    if isinstance(result, np.ndarray):
+        return [result]
+    if isinstance(result, dict):
+        return [a for v in result.values() for a in _arrays(v)]
+    if isinstance(result, tuple):
+        return [a for v in result for a in _arrays(v)]
+    return []
+
+
 class PoseTrackerBlock(_TrackerBlock):
     """The readings of one pose tracker evaluated together (the factor graph's block): the
     same residuals and Jacobians as each :class:`PoseTrackerMeasurement`, with the forward
@@ -337,41 +387,54 @@ class PoseTrackerBlock(_TrackerBlock):
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Residuals (N, 6), Jacobians in the base (N, 6, 6) and in each unknown in
         ``values`` that the readings depend on (N, 6, dim), as the single models give."""
-        X, _, J_tips, E, P = self._predicted(T_planned_actual, values)
-        r = pose_logs(self._measured_inverse @ P)
+        point = self._point(T_planned_actual, values)
+        return self._remembered(
+            "jacobians", point, lambda: self._jacobians(T_planned_actual, values, point)
+        )
+
+    def _jacobians(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point):
+        X, E, P, _, r = self._evaluated(T_planned_actual, values, point)
+        _, J_tips = self._tips(values)  # the robot remembers the chain just walked
         J_log = pose_log_derivatives(r)
-        Ad_E, Ad_P = inverse_adjoints(E), inverse_adjoints(P)
         jacobians = {}
         if self.target.name in values:
             jacobians[self.target.name] = J_log
         if self.registration.name in values:
-            jacobians[self.registration.name] = -J_log @ Ad_P
-        J_target_frame = J_log @ X.inverse().AdjointMap()
-        for name, J_tip in J_tips.items():
-            jacobians[name] = J_target_frame @ J_tip
-        return r, J_log @ Ad_E, jacobians
+            jacobians[self.registration.name] = -J_log @ inverse_adjoints(P)
+        if J_tips:
+            J_target_frame = stack_times(J_log, X.inverse().AdjointMap())
+            for name, J_tip in J_tips.items():
+                jacobians[name] = J_target_frame @ J_tip
+        return r, J_log @ inverse_adjoints(E), jacobians
 
     def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """The residuals (N, 6) alone (no Jacobians: an error evaluation)."""
-        return pose_logs(self.differences(T_planned_actual, values, jacobians=False))
+        return self._evaluated(T_planned_actual, values)[4]
 
-    def _predicted(
-        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = True
-    ):
-        """The target on the tip ``X``, the tips and their Jacobians, the target in the
-        actual frame ``E`` and what the tracker should see ``P`` (N, 4, 4), per reading."""
+    def _evaluated(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point: tuple | None = None
+    ) -> tuple:
+        """The target on the tip ``X``, the target in the actual frame ``E``, what the
+        tracker should see ``P``, ``T_measured^-1 P`` and its log (the residuals), per
+        reading (N, 4, 4; N, 6), remembered for the last point."""
+        point = self._point(T_planned_actual, values) if point is None else point
+        return self._remembered(
+            "residuals", point, lambda: self._evaluate(T_planned_actual, values)
+        )
+
+    def _evaluate(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> tuple:
         X = values.get(self.target.name, self.target.nominal)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
-        tips, J_tips = self._tips(values, jacobians)
+        tips, _ = self._tips(values, jacobians=False)
         A = T_tracker.inverse().compose(T_planned_actual).matrix()
         E = tips @ X.matrix()
-        return X, tips, J_tips, E, A @ E
+        P = A @ E
+        D = self._measured_inverse @ P
+        return X, E, P, D, pose_logs(D)
 
-    def differences(
-        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = False
-    ) -> np.ndarray:
+    def differences(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """``T_measured^-1 T_predicted`` (N, 4, 4) with the unknowns at ``values``."""
-        return self._measured_inverse @ self._predicted(T_planned_actual, values, jacobians)[4]
+        return self._evaluated(T_planned_actual, values)[3]
 
     def squared_unit_residuals(
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
@@ -394,6 +457,13 @@ class PointTrackerBlock(_TrackerBlock):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Residuals (N, 3) and Jacobians, as :meth:`PoseTrackerBlock.residuals_and_jacobians`."""
+        return self._remembered(
+            "jacobians",
+            self._point(T_planned_actual, values),
+            lambda: self._jacobians(T_planned_actual, values),
+        )
+
+    def _jacobians(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, J_tips = self._tips(values)
@@ -424,6 +494,13 @@ class PointTrackerBlock(_TrackerBlock):
 
     def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """The residuals (N, 3) alone (no Jacobians: an error evaluation)."""
+        return self._remembered(
+            "residuals",
+            self._point(T_planned_actual, values),
+            lambda: self._residuals(T_planned_actual, values),
+        )
+
+    def _residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, _ = self._tips(values, jacobians=False)
