@@ -689,3 +689,39 @@ def test_a_block_remembers_only_its_last_point(zebra):
         _assert_block_is_its_models(block, models, T_at, values)
         assert set(block.residuals_and_jacobians(T_at, values)[2]) == set(values)
         assert not r.flags.writeable
+
+
+@pytest.mark.parametrize("correlated", [False, True])
+def test_a_blocks_scaled_whitening_is_the_factor_of_its_scaled_covariances(zebra, correlated):
+    """The graph's whitening of a block with variance factors (unstated readings scaled,
+    stated ones not) whitens exactly the covariances :func:`_covariance` gives, and the
+    row-scaling shortcut for diagonal noise is the matrix product."""
+    from fusion.estimators.joint import _block_whitening, _covariance, _Problem, _whitener
+    from fusion.sensors.trackers import PoseTrackerBlock
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(6, 6)) if correlated else np.diag(rng.uniform(0.5, 2.0, 6))
+    models = []
+    for i in range(5):
+        measured = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+        model = PoseTrackerMeasurement(
+            zebra,
+            rng.uniform(-1, 1, 6),
+            gtsam.Pose3(),
+            measured,
+            1e-6 * A @ A.T,
+            pose_target(gtsam.Pose3()),
+        )
+        model.noise_stated = i % 2 == 0
+        models.append(model)
+    block = PoseTrackerBlock(models)
+    sensor = models[0].sensor
+    problem = _Problem(models, {}, {}, {(sensor, 0): 2.5, (sensor, 1): 0.3})
+    W = _block_whitening(problem, block)
+    for i, model in enumerate(models):
+        C = _covariance(problem, model, gtsam.Pose3())
+        np.testing.assert_allclose(W[i] @ C @ W[i].T, np.eye(6), atol=1e-12)
+        reference = np.linalg.inv(np.linalg.cholesky(C))
+        np.testing.assert_allclose(W[i], reference, atol=1e-12 * np.abs(reference).max())
+    J = rng.normal(size=(5, 6, 4))
+    np.testing.assert_array_equal(_whitener(W)(J), W @ J)

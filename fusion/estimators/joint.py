@@ -34,7 +34,7 @@ rotation of ``T_predicted^-1 T_measured`` per reading (mean, sd, max).
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,7 +52,6 @@ from fusion.estimators.identifiability import (
     parameter_names,
 )
 from fusion.estimators.registry import check_unknowns
-from fusion.geometry import inverse_cholesky
 from fusion.sensors.base import MeasurementModel, Unknown, derived
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
@@ -243,15 +242,29 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
     return covariance
 
 
-def _block_covariances(problem: _Problem, block) -> np.ndarray:
-    """:func:`_covariance` of every reading of a block (N, dim, dim), vectorised."""
-    covariances = block.covariances.copy()
-    unstated = np.array([not m.noise_stated for m in block.models])
-    if unstated.any():
-        scales = [problem.scales[group] for group in _groups(block.models[0])]
-        d = np.sqrt(np.repeat(scales, 3))
-        covariances[unstated] *= d[:, None] * d[None, :]
-    return covariances
+def _block_whitening(problem: _Problem, block) -> np.ndarray:
+    """The whitening ``W = chol(Sigma)^-1`` of every reading of a block (N, dim, dim), with
+    :func:`_covariance`'s variance factors: an unstated reading's covariance is scaled to
+    ``D Sigma D`` (D diagonal, positive), and ``chol(D Sigma D) = D chol(Sigma)``, so its
+    W is the block's stated whitening with its columns divided by D (no factorisation)."""
+    unstated = block.noise_unstated
+    if not unstated.any():
+        return block.whitening
+    scales = [problem.scales[group] for group in _groups(block.models[0])]
+    W = block.whitening.copy()
+    W[unstated] /= np.sqrt(np.repeat(scales, 3))
+    return W
+
+
+def _whitener(W: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``A -> W @ A`` over a block's readings (A (N, dim, k)); a row scaling when every W
+    is diagonal (uncorrelated noise, as trackers without stated noise have): the same
+    numbers, without NumPy's batched matrix product."""
+    diagonal = np.diagonal(W, axis1=1, axis2=2)
+    if np.array_equal(W, diagonal[:, :, None] * np.eye(W.shape[1])):
+        scale = diagonal[:, :, None]
+        return lambda A: scale * A
+    return lambda A: W @ A
 
 
 def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
@@ -307,9 +320,9 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         for name, J_u in J_unknowns.items():
             if name in offsets:
                 J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
-        W = inverse_cholesky(_block_covariances(problem, block))
-        whitened = (W @ r[:, :, None])[:, :, 0]
-        blocks.append((W @ J).reshape(block.dim * len(block), column))
+        whiten = _whitener(_block_whitening(problem, block))
+        whitened = whiten(r[:, :, None])[:, :, 0]
+        blocks.append(whiten(J).reshape(block.dim * len(block), column))
         chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
         rows_of[sensor] = rows_of.get(sensor, 0) + block.dim * len(block)
         estimated = any(not m.noise_stated for m in members)
@@ -427,20 +440,20 @@ def _factor_graph(
 def _block_factor(problem: _Problem, block, names: list[str]):
     """All readings of one tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
-    W = inverse_cholesky(_block_covariances(problem, block))
+    whiten = _whitener(_block_whitening(problem, block))
     kinds = {u.name: u for u in block.models[0].unknowns}
     rows = block.dim * len(block)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T, at = _unpacked(this.keys(), values, names, kinds)
         if jacobians is None:
-            return (W @ block.residuals(T, at)[:, :, None]).reshape(rows)
+            return whiten(block.residuals(T, at)[:, :, None]).reshape(rows)
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
-        jacobians[0] = (W @ J_base).reshape(rows, 6)
+        jacobians[0] = whiten(J_base).reshape(rows, 6)
         for i, name in enumerate(names, start=1):
             J = J_unknowns[name]
-            jacobians[i] = (W @ J).reshape(rows, J.shape[2])
-        return (W @ r[:, :, None]).reshape(rows)
+            jacobians[i] = whiten(J).reshape(rows, J.shape[2])
+        return whiten(r[:, :, None]).reshape(rows)
 
     keys = [KEY, *(problem.keys[n] for n in names)]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
@@ -507,8 +520,7 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     for sensor, members in trackers.items():
         block = _tracker_blocks(problem.models)[sensor]
         r = block.residuals(T, at)
-        whitening = inverse_cholesky(_block_covariances(problem, block))
-        whitened = (whitening @ r[:, :, None])[:, :, 0]
+        whitened = _whitener(_block_whitening(problem, block))(r[:, :, None])[:, :, 0]
         for group in _groups(members[0]):
             part = whitened[:, _rows(members[0], group[1])]
             chi2[group] += float(np.sum(part * part))

@@ -28,6 +28,7 @@ point ``y`` becomes ``y + [y]x omega - v`` (Jacobian ``[[y]x, -I]``).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from fusion.geometry import (
     inverse_adjoints,
+    inverse_cholesky,
     pose_log_derivatives,
     pose_logs,
     skew,
@@ -313,6 +315,19 @@ class _TrackerBlock:
 
     def __len__(self) -> int:
         return len(self.models)
+
+    @functools.cached_property
+    def whitening(self) -> np.ndarray:
+        """``chol(Sigma)^-1`` of each reading's covariance as the set states it (N, dim,
+        dim), read-only: the factor graph scales it, it never changes."""
+        W = inverse_cholesky(self.covariances)
+        W.setflags(write=False)
+        return W
+
+    @functools.cached_property
+    def noise_unstated(self) -> np.ndarray:
+        """Per reading, whether its noise is to be estimated (not stated), (N,)."""
+        return np.array([not m.noise_stated for m in self.models])
 
     def _point(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> tuple:
         """What the readings depend on at a point, as bytes (a key of :meth:`_remembered`):
