@@ -289,15 +289,20 @@ class PoseTrackerMeasurement(_ToolTracker):
         return PointPair(p_planned, p_actual, sigma2 * np.eye(3))
 
 
+#: How many points a tracker block remembers what it computed at (:class:`_TrackerBlock`).
+REMEMBERED = 2
+
+
 class _TrackerBlock:
     """What the blocks of both tracker kinds share: the readings, the robot, the unknowns,
     the recorded joints, the covariances and the forward kinematics of every reading in
     one numpy pass (:meth:`Robot.tips_with_corrections`).
 
     What a block computes at a point (the base and the unknowns) is remembered for the last
-    point, residuals and Jacobians apart, and returned read-only: an optimiser evaluates the
-    error at a point and then linearises there, and variance components, covariances and
-    statistics ask again at the same point."""
+    :data:`REMEMBERED` points, residuals and Jacobians apart, and returned read-only: an
+    optimiser evaluates the error at a point and then linearises there, and variance
+    components, covariances and statistics ask again at the same point (two: LM's last
+    trial step, rejected at convergence, comes between the solution and those questions)."""
 
     dim: int
 
@@ -311,7 +316,7 @@ class _TrackerBlock:
         self._nominal_tips = np.array([m.T_actual_tip.matrix() for m in models])
         #: Each reading's covariance (N, dim, dim) as the set states it (or provisional).
         self.covariances = np.array([m._covariance for m in models])
-        self._last: dict[str, tuple[tuple, Any]] = {}
+        self._last: dict[str, tuple[tuple[tuple, Any], ...]] = {}
 
     def __len__(self) -> int:
         return len(self.models)
@@ -336,14 +341,15 @@ class _TrackerBlock:
         return (T_planned_actual.matrix().tobytes(), *(_bytes(values.get(n)) for n in names))
 
     def _remembered(self, what: str, point: tuple, compute):
-        """``compute()``, remembered as ``what`` for the last ``point`` (arrays read-only)."""
-        last = self._last.get(what)  # one read: replaced whole, never changed
-        if last is not None and last[0] == point:
-            return last[1]
+        """``compute()``, remembered as ``what`` for ``point`` (arrays read-only)."""
+        last = self._last.get(what, ())  # one read: replaced whole, never changed
+        for seen, result in last:
+            if seen == point:
+                return result
         result = compute()
         for array in _arrays(result):
             array.setflags(write=False)
-        self._last[what] = (point, result)
+        self._last[what] = ((point, result), *last[: REMEMBERED - 1])
         return result
 
     def _tips(self, values: Mapping[str, Any], jacobians: bool = True):
