@@ -133,29 +133,48 @@ _NEAR_PI = 3.0
 
 def pose_logs(H: np.ndarray) -> np.ndarray:
     """``Pose3.Logmap`` of many 4x4 poses (N, 4, 4): ``[omega, v]`` (N, 6), where
-    ``omega = Log(R)`` and ``v = V(omega)^-1 t`` (the exact SE(3) log, GTSAM's)."""
+    ``omega = Log(R)`` and ``v = V(omega)^-1 t`` (the exact SE(3) log, GTSAM's).
+
+    ``V^-1 = I - K/2 + c K^2`` (``K = [omega]x``) is applied as vectors, with
+    ``K t = omega x t`` and ``K^2 t = omega (omega . t) - |omega|^2 t``: no stack of 3x3
+    matrices (half of what this cost)."""
     H = np.asarray(H, dtype=float)
     R, t = H[:, :3, :3], H[:, :3, 3]
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos)
     vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    small = theta < _SERIES_ANGLE
-    safe = np.where(small, 1.0, theta)
-    t2 = theta**2
-    scale = np.where(small, 0.5 + t2 / 12.0 + 7.0 * t2**2 / 720.0, safe / (2.0 * np.sin(safe)))
+    scale, c = _where_small(theta, _SERIES_ANGLE, _log_series, _log_closed_forms)
     omega = scale[:, None] * vee
-    K = skew_rows(omega)
-    # V^-1 = I - K/2 + c K^2, c = (1 - theta sin / (2 (1 - cos))) / theta^2
-    c = np.where(
-        small,
-        1.0 / 12.0 + t2 / 720.0 + t2**2 / 30240.0,
-        (1.0 - safe * np.sin(safe) / (2.0 * (1.0 - np.cos(safe)))) / safe**2,
-    )
-    V_inv = np.eye(3) - 0.5 * K + c[:, None, None] * (K @ K)
-    logs = np.concatenate([omega, (V_inv @ t[:, :, None])[:, :, 0]], axis=1)
+    dot = np.einsum("ij,ij->i", omega, t)
+    norm2 = np.einsum("ij,ij->i", omega, omega)
+    v = t - 0.5 * cross_rows(omega, t) + c[:, None] * (omega * dot[:, None] - norm2[:, None] * t)
+    logs = np.concatenate([omega, v], axis=1)
     for i in np.flatnonzero(theta > _NEAR_PI):
         logs[i] = gtsam.Pose3.Logmap(gtsam.Pose3(H[i]))
     return logs
+
+
+def _log_series(t2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`pose_logs`' ``theta / (2 sin theta)`` and ``c``, series in theta^2."""
+    return 0.5 + t2 / 12.0 + 7.0 * t2**2 / 720.0, 1.0 / 12.0 + t2 / 720.0 + t2**2 / 30240.0
+
+
+def _log_closed_forms(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The same in closed form, ``c = (1 - theta sin / (2 (1 - cos))) / theta^2``."""
+    s = np.sin(theta)
+    return theta / (2.0 * s), (1.0 - theta * s / (2.0 * (1.0 - np.cos(theta)))) / theta**2
+
+
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a[i] x b[i]`` (N, 3), without ``np.cross``'s axis handling."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
 
 
 def _jacobian_series(f2: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -180,10 +199,10 @@ def _jacobian_closed_forms(p: np.ndarray) -> tuple[np.ndarray, ...]:
     )
 
 
-def _where_small(phi: np.ndarray, series, closed) -> tuple[np.ndarray, ...]:
-    """``series(phi^2)`` below :data:`_SERIES_ANGLE_JACOBIAN`, ``closed(phi)`` above, each
-    evaluated only when some angle needs it (residual rotations are mostly small)."""
-    small = phi < _SERIES_ANGLE_JACOBIAN
+def _where_small(phi: np.ndarray, threshold: float, series, closed) -> tuple[np.ndarray, ...]:
+    """``series(phi^2)`` below ``threshold``, ``closed(phi)`` above, each evaluated only
+    when some angle needs it (residual rotations are mostly small)."""
+    small = phi < threshold
     if small.all():
         return series(phi**2)
     if not small.any():
@@ -206,7 +225,9 @@ def pose_log_derivatives(xi: np.ndarray) -> np.ndarray:
     w, v = xi[:, :3], xi[:, 3:]
     W, V = skew_rows(w), skew_rows(v)
     f2 = np.einsum("ij,ij->i", w, w)
-    q1, q2, q3, c = _where_small(np.sqrt(f2), _jacobian_series, _jacobian_closed_forms)
+    q1, q2, q3, c = _where_small(
+        np.sqrt(f2), _SERIES_ANGLE_JACOBIAN, _jacobian_series, _jacobian_closed_forms
+    )
     d = np.einsum("ij,ij->i", w, v)
     WW = w[:, :, None] * w[:, None, :] - f2[:, None, None] * np.eye(3)
     # With d = w.v: WV + VW = v w^T + w v^T - 2d I, WVW = -d W, W^2 V + V W^2 = -d W - |w|^2 V

@@ -24,7 +24,7 @@ import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
 from fusion.files import check_size
-from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows, stack_times
+from fusion.geometry import cross_rows, pose_from_pin, pose_to_pin, skew_rows, stack_times
 from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
@@ -258,7 +258,7 @@ class Robot:
             p_c = np.einsum("nji,nj->ni", R_tip, p_o - p_tip)  # R_tip^T (p_o - p_tip)
             axis_tip = np.einsum("nji,nj->ni", R_tip, _rotated(R_k, axis))
             if revolute:
-                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, _cross_rows(p_c, axis_tip)
+                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, cross_rows(p_c, axis_tip)
             else:
                 J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
             R_c = R_tip_T @ R_o
@@ -443,18 +443,6 @@ class Robot:
 def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``R[i] @ v`` for a stack R (N, 3, 3) and one vector v (3,), as (N, 3)."""
     return (R.reshape(-1, 3) @ v).reshape(len(R), 3)
-
-
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a[i] x b[i]`` (N, 3), without ``np.cross``'s axis handling."""
-    return np.stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ],
-        axis=1,
-    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -119,17 +119,24 @@ def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
         )
 
 
-def test_log_derivatives_of_a_stack_mixing_small_and_large_angles_are_gtsams():
-    """One call over angles on both sides of the series' threshold (each coefficient is
+def test_logs_and_derivatives_of_a_stack_mixing_small_and_large_angles_are_gtsams():
+    """One call over angles on both sides of the series' thresholds (each coefficient is
     taken from its own branch per reading), and a finite difference of the log itself:
     ``Log(Exp(xi) Exp(d)) ~ xi + LogmapDerivative(xi) d``."""
-    from fusion.geometry import pose_log_derivatives
+    from fusion.geometry import pose_log_derivatives, pose_logs
 
     rng = np.random.default_rng(7)
-    axes = rng.normal(size=(8, 3))
-    angles = np.array([0.0, 1e-9, 1e-3, 0.049, 0.051, 0.7, 2.5, 3.1])
+    axes = rng.normal(size=(10, 3))
+    angles = np.array([0.0, 1e-9, 1e-3, 0.0099, 0.0101, 0.049, 0.051, 0.7, 2.5, 3.1])
     omega = axes / np.linalg.norm(axes, axis=1)[:, None] * angles[:, None]
-    xi = np.hstack([omega, rng.normal(size=(8, 3))])
+    xi = np.hstack([omega, rng.normal(size=(10, 3))])
+    H = np.array([gtsam.Pose3.Expmap(x).matrix() for x in xi])
+    for subset in (slice(None), slice(0, 4), slice(7, None)):  # mixed, all small, all large
+        np.testing.assert_allclose(
+            pose_logs(H[subset]),
+            [gtsam.Pose3.Logmap(gtsam.Pose3(h)) for h in H[subset]],
+            atol=1e-11,
+        )
     J = pose_log_derivatives(xi)
     for i, x in enumerate(xi):
         np.testing.assert_allclose(J[i], gtsam.Pose3.LogmapDerivative(x), atol=1e-12)
