@@ -36,6 +36,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import gtsam
@@ -73,10 +74,51 @@ FIXED_SIGMA = 1e-9
 
 @dataclass
 class _Problem:
+    """The readings, the estimated unknowns and their keys, the variance factors, and how
+    the readings split into factors (fixed for a solve: asked once, not each re-solve)."""
+
     models: Sequence[MeasurementModel]
     unknowns: dict[str, Unknown]  # the estimated ones, by name
     keys: dict[str, int]
     scales: dict[tuple[str, int], float]  # (sensor, block) -> variance factor
+
+    @cached_property
+    def names(self) -> list[list[str]]:
+        """Per reading, the estimated unknowns it depends on."""
+        return [[u.name for u in m.unknowns if u.name in self.unknowns] for m in self.models]
+
+    @cached_property
+    def others(self) -> list[tuple[MeasurementModel, list[str]]]:
+        """The readings that are not trackers' (a factor each), with :attr:`names`."""
+        pairs = zip(self.models, self.names, strict=True)
+        return [(m, names) for m, names in pairs if not isinstance(m, _TRACKERS)]
+
+    @cached_property
+    def tracker_groups(self) -> dict[tuple[str, tuple[str, ...]], list[MeasurementModel]]:
+        """The trackers' readings by sensor and unknowns (one block factor each)."""
+        groups: dict[tuple[str, tuple[str, ...]], list[MeasurementModel]] = {}
+        for model, names in zip(self.models, self.names, strict=True):
+            if isinstance(model, _TRACKERS):
+                groups.setdefault((model.sensor, tuple(names)), []).append(model)
+        return groups
+
+    @cached_property
+    def n_rows(self) -> int:
+        return sum(m.dim for m in self.models)
+
+    @cached_property
+    def unstated(self) -> tuple[list[MeasurementModel], dict[str, list[MeasurementModel]]]:
+        """The readings whose noise is estimated: those with a factor each, and the
+        trackers' by sensor (their blocks are evaluated together)."""
+        singles, trackers = [], {}
+        for model in self.models:
+            if model.noise_stated:
+                continue
+            if isinstance(model, _TRACKERS):
+                trackers.setdefault(model.sensor, []).append(model)
+            else:
+                singles.append(model)
+        return singles, trackers
 
 
 def joint_graph(
@@ -411,12 +453,11 @@ def _factor_graph(
 ) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
     T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
-    blocks: dict[tuple, list] = {}
-    for model in problem.models:
-        names = [u.name for u in model.unknowns if u.name in problem.unknowns]
-        if robust == "none" and isinstance(model, _TRACKERS):
-            blocks.setdefault((model.sensor, tuple(names)), []).append(model)
-            continue
+    if robust == "none":  # a tracker's readings as one block
+        blocks, singles = problem.tracker_groups, problem.others
+    else:  # a robust loss weighs each reading: a factor each
+        blocks, singles = {}, zip(problem.models, problem.names, strict=True)
+    for model, names in singles:
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
@@ -500,16 +541,12 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
         return False
     T = values.atPose3(KEY)
     at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
-    n_rows = sum(m.dim for m in problem.models)
+    n_rows = problem.n_rows
     n_parameters = 6 + sum(u.dim for u in problem.unknowns.values())
     chi2 = dict.fromkeys(problem.scales, 0.0)
     rows = dict.fromkeys(problem.scales, 0)
-    unstated = [m for m in problem.models if not m.noise_stated]
-    trackers: dict[str, list] = {}
-    for model in unstated:
-        if isinstance(model, _TRACKERS):  # evaluated together, below
-            trackers.setdefault(model.sensor, []).append(model)
-            continue
+    singles, trackers = problem.unstated
+    for model in singles:
         r = model.residual_and_jacobians(T, at)[0]
         whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
         whitened = whitening @ r
