@@ -24,7 +24,14 @@ import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
 from fusion.files import check_size
-from fusion.geometry import cross_rows, pose_from_pin, pose_to_pin, skew_rows, stack_times
+from fusion.geometry import (
+    cross_columns,
+    cross_rows,
+    pose_from_pin,
+    pose_to_pin,
+    skew_rows,
+    stack_times,
+)
 from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
@@ -180,21 +187,44 @@ class Robot:
         The chain is walked joint by joint, vectorised over the configurations:
         ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
         """
+        chain = self._chain(Q, origin_corrections)
+        if not jacobians:
+            return chain.R_tip, chain.p_tip, None, None
+        J_q, J_o = self.tip_jacobians(Q, origin_corrections)
+        return chain.R_tip, chain.p_tip, J_q, J_o
+
+    def tip_jacobians(
+        self,
+        Q: np.ndarray,
+        origin_corrections: np.ndarray | None = None,
+        *,
+        joints: bool = True,
+        origins: bool = True,
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """:meth:`tips_with_corrections`' Jacobians in ``q`` (when ``joints``) and in the
+        corrections (when ``origins``), None for the one not asked: a calibration that
+        estimates the origins alone needs no Jacobian in ``q``. Remembered with the chain."""
+        chain = self._chain(Q, origin_corrections)
+        last = self._last_chain[0]  # one read: replaced whole, never changed
+        known = last[2] if last is not None and last[1] is chain else {}
+        found = dict(known)
+        if joints and "joints" not in found:
+            found["joints"] = self._joint_jacobian(chain)
+        if origins and "origins" not in found:
+            found["origins"] = self._origin_jacobian(chain)
+        if len(found) > len(known) and last is not None and last[1] is chain:
+            self._last_chain[0] = (last[0], chain, found)
+        return (found["joints"] if joints else None, found["origins"] if origins else None)
+
+    def _chain(self, Q: np.ndarray, origin_corrections: np.ndarray | None) -> _Chain:
+        """The chain's frames at ``Q`` (N, dof) with the corrections (dof, 6), remembered
+        for the last pair asked (an error evaluation, then the linearisation there)."""
         Q = np.asarray(Q, dtype=float).reshape(-1, self.dof)
         corrections = (
             np.zeros((self.dof, 6))
             if origin_corrections is None
             else np.asarray(origin_corrections, float)
         )
-        chain = self._chain(Q, corrections)
-        if not jacobians:
-            return chain.R_tip, chain.p_tip, None, None
-        J_q, J_o = self._jacobians_of(chain)
-        return chain.R_tip, chain.p_tip, J_q, J_o
-
-    def _chain(self, Q: np.ndarray, corrections: np.ndarray) -> _Chain:
-        """The chain's frames at ``Q`` (N, dof) with ``corrections`` (dof, 6), remembered for
-        the last pair asked (an error evaluation, then the linearisation at the same point)."""
         key = (Q.tobytes(), corrections.tobytes())
         last = self._last_chain[0]  # one read: replaced whole, never changed
         if last is not None and last[0] == key:
@@ -224,52 +254,44 @@ class Robot:
         F = self._tip_placement
         R_tip, p_tip = stack_times(R, F[:3, :3]), p + _rotated(R, F[:3, 3])
         chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
-        self._last_chain[0] = (key, chain, None)
+        self._last_chain[0] = (key, chain, {})
         return chain
 
-    def _jacobians_of(self, chain: _Chain) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_chain_jacobians`, remembered with the last chain."""
-        last = self._last_chain[0]
-        if last is not None and last[1] is chain and last[2] is not None:
-            return last[2]
-        jacobians = self._chain_jacobians(chain)
-        if last is not None and last[1] is chain:
-            self._last_chain[0] = (last[0], chain, jacobians)
-        return jacobians
-
-    def _chain_jacobians(self, chain: _Chain) -> tuple[np.ndarray, np.ndarray]:
-        """The tip-frame Jacobians (N, 6, dof) in ``q`` and (N, 6, 6 dof) in the corrections.
-
-        Joint k's axis seen in the tip frame turns the tip by ``[a; p x a]`` (``p`` the
-        joint's origin in the tip frame); a right perturbation of its origin moves the tip by
-        ``Ad(T_origin_tip^-1) Jr(delta_k)`` (as :meth:`_tip_with_corrections`), whose rows are
-        ``R_c Jr_top`` and ``[p_c]x R_c Jr_top + R_c Jr_bottom``."""
-        R_tip, p_tip = chain.R_tip, chain.p_tip
-        n = len(R_tip)
-        R_tip_T = R_tip.transpose(0, 2, 1)
-        J_q = np.empty((n, 6, self.dof))
-        J_o = np.empty((n, 6, 6 * self.dof))
+    def _joint_jacobian(self, chain: _Chain) -> np.ndarray:
+        """The tip-frame Jacobian in ``q`` (N, 6, dof): joint k's axis ``a`` seen in the tip
+        frame turns the tip by ``[a; p x a]`` (``p`` its origin in the tip frame; a revolute
+        joint turns about its origin), a prismatic one moves it by ``[0; a]``."""
+        J_q = np.empty((len(chain.R_tip), 6, self.dof))
         for k, (_, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
-            R_o, p_o = chain.origins[k]
-            R_k = chain.motions[k][0]
-            # A revolute joint turns about its origin, a prismatic one does not move the
-            # axis: either way the origin's position and R_k's axis are what J_q needs.
-            p_c = np.einsum("nji,nj->ni", R_tip, p_o - p_tip)  # R_tip^T (p_o - p_tip)
-            axis_tip = np.einsum("nji,nj->ni", R_tip, _rotated(R_k, axis))
+            axis_tip = _in_tip(chain, _rotated(chain.motions[k][0], axis))
             if revolute:
+                p_c = _in_tip(chain, chain.origins[k][1] - chain.p_tip)
                 J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, cross_rows(p_c, axis_tip)
             else:
                 J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
+        J_q.setflags(write=False)
+        return J_q
+
+    def _origin_jacobian(self, chain: _Chain) -> np.ndarray:
+        """The tip-frame Jacobian in the corrections (N, 6, 6 dof): a right perturbation of
+        joint k's origin moves the tip by ``Ad(T_origin_tip^-1) Jr(delta_k)`` (as
+        :meth:`_tip_with_corrections`), whose rows are ``R_c Jr_top`` and
+        ``p_c x (R_c Jr_top) + R_c Jr_bottom`` (``R_c, p_c``: the origin in the tip frame)."""
+        R_tip_T = chain.R_tip.transpose(0, 2, 1)
+        J_o = np.empty((len(chain.R_tip), 6, 6 * self.dof))
+        for k in range(len(self._chain_geometry)):
+            api = self._from_pin_index[k]
+            R_o, p_o = chain.origins[k]
+            p_c = _in_tip(chain, p_o - chain.p_tip)
             R_c = R_tip_T @ R_o
             Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
             top = stack_times(R_c, Jr[:3])
             block = J_o[:, :, 6 * api : 6 * api + 6]
             block[:, :3] = top
-            block[:, 3:] = skew_rows(p_c) @ top + stack_times(R_c, Jr[3:])
-        J_q.setflags(write=False)
+            block[:, 3:] = cross_columns(p_c, top) + stack_times(R_c, Jr[3:])
         J_o.setflags(write=False)
-        return J_q, J_o
+        return J_o
 
     @functools.cached_property
     def _chain_geometry(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
@@ -306,7 +328,7 @@ class Robot:
 
     @functools.cached_property
     def _last_chain(self) -> list:
-        """``[(key, _Chain, its Jacobians or None) or None]``: the last chain walked."""
+        """``[(key, _Chain, its Jacobians by kind) or None]``: the last chain walked."""
         return [None]
 
     def _tip_with_corrections(
@@ -438,6 +460,11 @@ class Robot:
                 dq = _damped_step(np.where(blocked, 0.0, J), err, damping)
             q = self._into_limits(q + dq)
         return q, err_norm
+
+
+def _in_tip(chain: _Chain, v: np.ndarray) -> np.ndarray:
+    """``R_tip[i]^T v[i]``: vectors (N, 3) of the actual frame in the tip frame."""
+    return np.einsum("nji,nj->ni", chain.R_tip, v)
 
 
 def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:

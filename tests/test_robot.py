@@ -267,15 +267,19 @@ def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
 
 
 def test_the_remembered_chain_answers_only_its_own_point():
-    """The tips alone and then their Jacobians at one point are those of a fresh walk, and
-    another point's correction or configuration is walked anew (never served stale)."""
+    """The tips alone, then the Jacobian in the corrections alone, then both at one point
+    are those of a fresh walk, and another point's correction or configuration is walked
+    anew (never served stale)."""
     robot = Robot(ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0")
     rng = np.random.default_rng(5)
     Q = rng.uniform(-1.0, 1.0, (4, robot.dof))
     corrections = 0.01 * rng.normal(size=(robot.dof, 6))
     R, p, none_q, none_o = robot.tips_with_corrections(Q, corrections, jacobians=False)
     assert none_q is None and none_o is None
+    none_q, J_o_alone = robot.tip_jacobians(Q, corrections, joints=False)
+    assert none_q is None
     _, _, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+    assert J_o is J_o_alone  # remembered, and the Jacobian in q added to it
     for q_other, other in ((Q + 0.1, corrections), (Q, 2 * corrections)):
         R2, p2, J_q2, J_o2 = robot.tips_with_corrections(q_other, other)
         for i, q in enumerate(q_other):

@@ -353,22 +353,23 @@ class _TrackerBlock:
         return result
 
     def _tips(self, values: Mapping[str, Any], jacobians: bool = True):
+        """The tips (N, 4, 4) with the kinematic unknowns in ``values``, and the tip-frame
+        Jacobians in those of them there (by name; none when not ``jacobians``)."""
         offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
         if offsets is None and origins is None:
             return self._nominal_tips, {}
         Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
         corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections, jacobians=jacobians)
+        R, p, _, _ = self.robot.tips_with_corrections(Q, corrections, jacobians=False)
         tips = np.zeros((len(R), 4, 4))
         tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
-        J_tips = {}
         if not jacobians:
-            return tips, J_tips
-        if offsets is not None:
-            J_tips["joint-offsets"] = J_q
-        if origins is not None:
-            J_tips["joint-origins"] = J_o
-        return tips, J_tips
+            return tips, {}
+        J_q, J_o = self.robot.tip_jacobians(
+            Q, corrections, joints=offsets is not None, origins=origins is not None
+        )
+        named = {"joint-offsets": J_q, "joint-origins": J_o}
+        return tips, {name: J for name, J in named.items() if J is not None}
 
 
 def _bytes(value: Any) -> bytes | None:
