@@ -229,30 +229,28 @@ class Robot:
         last = self._last_chain[0]  # one read: replaced whole, never changed
         if last is not None and last[0] == key:
             return last[1]
-        n = len(Q)
-        R, p = None, np.zeros(3)
+        # Before the first motion the frame is the same for every configuration: (3, 3), (3,).
+        R, p = np.eye(3), np.zeros(3)
         origins, motions = [], []
         for k, (placement, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
             D = placement @ gtsam.Pose3.Expmap(corrections[api]).matrix()
-            if R is None:  # the first origin: the same for every configuration
-                R, p = np.broadcast_to(D[:3, :3], (n, 3, 3)), np.broadcast_to(D[:3, 3], (n, 3))
-            else:
-                R, p = stack_times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
+            R, p = _times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
             origins.append((R, p))
             q = Q[:, api]
             if revolute:  # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), Rodrigues
                 K = skew_rows(axis[None])[0]
                 R = (
                     R
-                    + np.sin(q)[:, None, None] * stack_times(R, K)
-                    + (1.0 - np.cos(q))[:, None, None] * stack_times(R, K @ K)
+                    + np.sin(q)[:, None, None] * _times(R, K)
+                    + (1.0 - np.cos(q))[:, None, None] * _times(R, K @ K)
                 )
             else:
                 p = p + _rotated(R, axis) * q[:, None]
             motions.append((R, p))
         F = self._tip_placement
-        R_tip, p_tip = stack_times(R, F[:3, :3]), p + _rotated(R, F[:3, 3])
+        R_tip = np.broadcast_to(_times(R, F[:3, :3]), (len(Q), 3, 3)).copy()
+        p_tip = np.broadcast_to(p + _rotated(R, F[:3, 3]), (len(Q), 3)).copy()
         chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
         self._last_chain[0] = (key, chain, {})
         return chain
@@ -284,7 +282,7 @@ class Robot:
             api = self._from_pin_index[k]
             R_o, p_o = chain.origins[k]
             p_c = _in_tip(chain, p_o - chain.p_tip)
-            R_c = R_tip_T @ R_o
+            R_c = R_tip_T @ R_o  # R_o (3, 3) before the first motion: broadcast
             Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
             top = stack_times(R_c, Jr[:3])
             block = J_o[:, :, 6 * api : 6 * api + 6]
@@ -463,20 +461,26 @@ class Robot:
 
 
 def _in_tip(chain: _Chain, v: np.ndarray) -> np.ndarray:
-    """``R_tip[i]^T v[i]``: vectors (N, 3) of the actual frame in the tip frame."""
-    return np.einsum("nji,nj->ni", chain.R_tip, v)
+    """``R_tip[i]^T v[i]``: vectors (N, 3) or one (3,) of the actual frame in the tip frame."""
+    return np.einsum("nji,nj->ni", chain.R_tip, np.broadcast_to(v, chain.p_tip.shape))
+
+
+def _times(R: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``R @ M`` for one frame's rotation (3, 3) or a stack of them (N, 3, 3)."""
+    return R @ M if R.ndim == 2 else stack_times(R, M)
 
 
 def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``R[i] @ v`` for a stack R (N, 3, 3) and one vector v (3,), as (N, 3)."""
-    return (R.reshape(-1, 3) @ v).reshape(len(R), 3)
+    """``R @ v`` for one rotation (3, 3) or a stack (N, 3, 3), as (3,) or (N, 3)."""
+    return R @ v if R.ndim == 2 else (R.reshape(-1, 3) @ v).reshape(len(R), 3)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Chain:
     """The frames of a chain walked at many configurations (:meth:`Robot._chain`): each
     joint's corrected origin and the frame after its motion, (R (N, 3, 3), p (N, 3)) in
-    the actual frame, and the tip (read-only)."""
+    the actual frame (one (3, 3), (3,) while no joint has moved yet), and the tip (N, ...,
+    read-only)."""
 
     corrections: np.ndarray
     origins: list[tuple[np.ndarray, np.ndarray]]

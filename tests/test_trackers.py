@@ -694,9 +694,9 @@ def test_a_block_remembers_only_its_last_point(zebra):
 @pytest.mark.parametrize("correlated", [False, True])
 def test_a_blocks_scaled_whitening_is_the_factor_of_its_scaled_covariances(zebra, correlated):
     """The graph's whitening of a block with variance factors (unstated readings scaled,
-    stated ones not) whitens exactly the covariances :func:`_covariance` gives, and the
-    row-scaling shortcut for diagonal noise is the matrix product."""
-    from fusion.estimators.joint import _block_whitening, _covariance, _Problem, _whitener
+    stated ones not) whitens exactly the covariances :func:`_covariance` gives, as a row
+    scaling for diagonal noise and a matrix product otherwise."""
+    from fusion.estimators.joint import _block_whitener, _covariance, _Problem
     from fusion.sensors.trackers import PoseTrackerBlock
 
     rng = np.random.default_rng(2)
@@ -717,11 +717,13 @@ def test_a_blocks_scaled_whitening_is_the_factor_of_its_scaled_covariances(zebra
     block = PoseTrackerBlock(models)
     sensor = models[0].sensor
     problem = _Problem(models, {}, {}, {(sensor, 0): 2.5, (sensor, 1): 0.3})
-    W = _block_whitening(problem, block)
+    whiten = _block_whitener(problem, block)
+    W = whiten(np.broadcast_to(np.eye(6), (5, 6, 6)))
     for i, model in enumerate(models):
         C = _covariance(problem, model, gtsam.Pose3())
         np.testing.assert_allclose(W[i] @ C @ W[i].T, np.eye(6), atol=1e-12)
         reference = np.linalg.inv(np.linalg.cholesky(C))
         np.testing.assert_allclose(W[i], reference, atol=1e-12 * np.abs(reference).max())
+    assert (block.whitening_diagonal is None) == correlated
     J = rng.normal(size=(5, 6, 4))
-    np.testing.assert_array_equal(_whitener(W)(J), W @ J)
+    np.testing.assert_array_equal(whiten(J), W @ J)

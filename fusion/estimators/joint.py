@@ -284,28 +284,25 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
     return covariance
 
 
-def _block_whitening(problem: _Problem, block) -> np.ndarray:
-    """The whitening ``W = chol(Sigma)^-1`` of every reading of a block (N, dim, dim), with
-    :func:`_covariance`'s variance factors: an unstated reading's covariance is scaled to
-    ``D Sigma D`` (D diagonal, positive), and ``chol(D Sigma D) = D chol(Sigma)``, so its
-    W is the block's stated whitening with its columns divided by D (no factorisation)."""
+def _block_whitener(problem: _Problem, block) -> Callable[[np.ndarray], np.ndarray]:
+    """``A -> W @ A`` over a block's readings (A (N, dim, k)), W each reading's whitening
+    ``chol(Sigma)^-1`` under :func:`_covariance`'s variance factors.
+
+    An unstated reading's covariance is scaled to ``D Sigma D`` (D diagonal, positive), and
+    ``chol(D Sigma D) = D chol(Sigma)``: its W is the block's stated whitening with its
+    columns divided by D, no factorisation per variance step. Where every W is diagonal
+    (uncorrelated noise, as trackers without stated noise have) it is a row scaling: the
+    same numbers, without NumPy's batched matrix product."""
+    divisors = np.ones((len(block), block.dim))
     unstated = block.noise_unstated
-    if not unstated.any():
-        return block.whitening
-    scales = [problem.scales[group] for group in _groups(block.models[0])]
-    W = block.whitening.copy()
-    W[unstated] /= np.sqrt(np.repeat(scales, 3))
-    return W
-
-
-def _whitener(W: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """``A -> W @ A`` over a block's readings (A (N, dim, k)); a row scaling when every W
-    is diagonal (uncorrelated noise, as trackers without stated noise have): the same
-    numbers, without NumPy's batched matrix product."""
-    diagonal = np.diagonal(W, axis1=1, axis2=2)
-    if np.array_equal(W, diagonal[:, :, None] * np.eye(W.shape[1])):
-        scale = diagonal[:, :, None]
+    if unstated.any():
+        scales = [problem.scales[group] for group in _groups(block.models[0])]
+        divisors[unstated] = np.sqrt(np.repeat(scales, 3))
+    diagonal = block.whitening_diagonal
+    if diagonal is not None:
+        scale = (diagonal / divisors)[:, :, None]
         return lambda A: scale * A
+    W = block.whitening / divisors[:, None, :]
     return lambda A: W @ A
 
 
@@ -362,7 +359,7 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         for name, J_u in J_unknowns.items():
             if name in offsets:
                 J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
-        whiten = _whitener(_block_whitening(problem, block))
+        whiten = _block_whitener(problem, block)
         whitened = whiten(r[:, :, None])[:, :, 0]
         blocks.append(whiten(J).reshape(block.dim * len(block), column))
         chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
@@ -481,7 +478,7 @@ def _factor_graph(
 def _block_factor(problem: _Problem, block, names: list[str]):
     """All readings of one tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
-    whiten = _whitener(_block_whitening(problem, block))
+    whiten = _block_whitener(problem, block)
     kinds = {u.name: u for u in block.models[0].unknowns}
     rows = block.dim * len(block)
 
@@ -557,7 +554,7 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     for sensor, members in trackers.items():
         block = _tracker_blocks(problem.models)[sensor]
         r = block.residuals(T, at)
-        whitened = _whitener(_block_whitening(problem, block))(r[:, :, None])[:, :, 0]
+        whitened = _block_whitener(problem, block)(r[:, :, None])[:, :, 0]
         for group in _groups(members[0]):
             part = whitened[:, _rows(members[0], group[1])]
             chi2[group] += float(np.sum(part * part))

@@ -330,6 +330,14 @@ class _TrackerBlock:
         return W
 
     @functools.cached_property
+    def whitening_diagonal(self) -> np.ndarray | None:
+        """The diagonals (N, dim) of :attr:`whitening` when every one is diagonal, else None."""
+        diagonal = np.diagonal(self.whitening, axis1=1, axis2=2)
+        if not np.array_equal(self.whitening, diagonal[:, :, None] * np.eye(self.dim)):
+            return None
+        return diagonal
+
+    @functools.cached_property
     def noise_unstated(self) -> np.ndarray:
         """Per reading, whether its noise is to be estimated (not stated), (N,)."""
         return np.array([not m.noise_stated for m in self.models])
