@@ -166,11 +166,11 @@ def _log_closed_forms(theta: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def cross_columns(a: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``[a[i]]x B[i]`` (N, 3, k): ``a[i]`` crossed with each column of ``B[i]``, without a
-    batched matrix product."""
-    a0, a1, a2 = (a[:, j, None] for j in range(3))
-    b0, b1, b2 = B[:, 0], B[:, 1], B[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+    """``[a]x B``: ``a`` crossed with each column of ``B``, for one (3,), (3, k) or a stack
+    (N, 3), (N, 3, k) (broadcast), without a batched matrix product."""
+    a0, a1, a2 = (a[..., j, None] for j in range(3))
+    b0, b1, b2 = B[..., 0, :], B[..., 1, :], B[..., 2, :]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-2)
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

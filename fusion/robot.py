@@ -27,6 +27,7 @@ from fusion.files import check_size
 from fusion.geometry import (
     cross_columns,
     cross_rows,
+    inverse_adjoints,
     pose_from_pin,
     pose_to_pin,
     skew_rows,
@@ -203,15 +204,24 @@ class Robot:
     ) -> tuple[np.ndarray | None, np.ndarray | None]:
         """:meth:`tips_with_corrections`' Jacobians in ``q`` (when ``joints``) and in the
         corrections (when ``origins``), None for the one not asked: a calibration that
-        estimates the origins alone needs no Jacobian in ``q``. Remembered with the chain."""
+        estimates the origins alone needs no Jacobian in ``q``. Read-only, remembered with
+        the chain.
+
+        Each joint moves the tip by its own twist in the actual frame (a left perturbation,
+        :meth:`_joint_twists`, :meth:`_origin_twists`: no product with the tip's frame per
+        joint, and the first joint's is the same for every configuration); the tip frame's
+        Jacobians are those twists seen from the tip, ``Ad(T_tip^-1) J``, one product."""
         chain = self._chain(Q, origin_corrections)
         last = self._last_chain[0]  # one read: replaced whole, never changed
         known = last[2] if last is not None and last[1] is chain else {}
         found = dict(known)
-        if joints and "joints" not in found:
-            found["joints"] = self._joint_jacobian(chain)
-        if origins and "origins" not in found:
-            found["origins"] = self._origin_jacobian(chain)
+        missing = {"joints": joints, "origins": origins}
+        if any(asked and kind not in found for kind, asked in missing.items()):
+            Ad = _tip_adjoint(chain)
+            if joints and "joints" not in found:
+                found["joints"] = _read_only(Ad @ self._joint_twists(chain))
+            if origins and "origins" not in found:
+                found["origins"] = _read_only(Ad @ self._origin_twists(chain))
         if len(found) > len(known) and last is not None and last[1] is chain:
             self._last_chain[0] = (last[0], chain, found)
         return (found["joints"] if joints else None, found["origins"] if origins else None)
@@ -255,40 +265,33 @@ class Robot:
         self._last_chain[0] = (key, chain, {})
         return chain
 
-    def _joint_jacobian(self, chain: _Chain) -> np.ndarray:
-        """The tip-frame Jacobian in ``q`` (N, 6, dof): joint k's axis ``a`` seen in the tip
-        frame turns the tip by ``[a; p x a]`` (``p`` its origin in the tip frame; a revolute
-        joint turns about its origin), a prismatic one moves it by ``[0; a]``."""
+    def _joint_twists(self, chain: _Chain) -> np.ndarray:
+        """The actual-frame Jacobian in ``q`` (N, 6, dof): joint k turns the tip by its twist
+        ``[a; p x a]`` (``a`` its axis, ``p`` its origin, in the actual frame: the twist of
+        a rotation about a line through p), a prismatic joint moves it by ``[0; a]``."""
         J_q = np.empty((len(chain.R_tip), 6, self.dof))
         for k, (_, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
-            axis_tip = _in_tip(chain, _rotated(chain.motions[k][0], axis))
-            if revolute:
-                p_c = _in_tip(chain, chain.origins[k][1] - chain.p_tip)
-                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, cross_rows(p_c, axis_tip)
-            else:
-                J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
-        J_q.setflags(write=False)
+            R_k, p_k = chain.motions[k]
+            a = _rotated(R_k, axis)
+            J_q[:, :3, api] = a if revolute else 0.0
+            J_q[:, 3:, api] = cross_rows(np.broadcast_to(p_k, a.shape), a) if revolute else a
         return J_q
 
-    def _origin_jacobian(self, chain: _Chain) -> np.ndarray:
-        """The tip-frame Jacobian in the corrections (N, 6, 6 dof): a right perturbation of
-        joint k's origin moves the tip by ``Ad(T_origin_tip^-1) Jr(delta_k)`` (as
-        :meth:`_tip_with_corrections`), whose rows are ``R_c Jr_top`` and
-        ``p_c x (R_c Jr_top) + R_c Jr_bottom`` (``R_c, p_c``: the origin in the tip frame)."""
-        R_tip_T = chain.R_tip.transpose(0, 2, 1)
+    def _origin_twists(self, chain: _Chain) -> np.ndarray:
+        """The actual-frame Jacobian in the corrections (N, 6, 6 dof): a right perturbation
+        of joint k's origin, ``origin Exp(delta + d) = origin Exp(delta) Exp(Jr(delta) d)``
+        (as :meth:`_tip_with_corrections`), moves the tip by ``Ad(T_origin) Jr(delta) d``,
+        whose rows are ``R_o Jr_top`` and ``p_o x (R_o Jr_top) + R_o Jr_bottom``. The first
+        origin is the same for every configuration: its columns are too."""
         J_o = np.empty((len(chain.R_tip), 6, 6 * self.dof))
         for k in range(len(self._chain_geometry)):
             api = self._from_pin_index[k]
             R_o, p_o = chain.origins[k]
-            p_c = _in_tip(chain, p_o - chain.p_tip)
-            R_c = R_tip_T @ R_o  # R_o (3, 3) before the first motion: broadcast
             Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
-            top = stack_times(R_c, Jr[:3])
-            block = J_o[:, :, 6 * api : 6 * api + 6]
-            block[:, :3] = top
-            block[:, 3:] = cross_columns(p_c, top) + stack_times(R_c, Jr[3:])
-        J_o.setflags(write=False)
+            top = _times(R_o, Jr[:3])
+            J_o[:, :3, 6 * api : 6 * api + 6] = top
+            J_o[:, 3:, 6 * api : 6 * api + 6] = cross_columns(p_o, top) + _times(R_o, Jr[3:])
         return J_o
 
     @functools.cached_property
@@ -460,9 +463,16 @@ class Robot:
         return q, err_norm
 
 
-def _in_tip(chain: _Chain, v: np.ndarray) -> np.ndarray:
-    """``R_tip[i]^T v[i]``: vectors (N, 3) or one (3,) of the actual frame in the tip frame."""
-    return np.einsum("nji,nj->ni", chain.R_tip, np.broadcast_to(v, chain.p_tip.shape))
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def _tip_adjoint(chain: _Chain) -> np.ndarray:
+    """``Ad(T_tip^-1)`` (N, 6, 6) of a chain's tips."""
+    H = np.zeros((len(chain.R_tip), 4, 4))
+    H[:, :3, :3], H[:, :3, 3], H[:, 3, 3] = chain.R_tip, chain.p_tip, 1.0
+    return inverse_adjoints(H)
 
 
 def _times(R: np.ndarray, M: np.ndarray) -> np.ndarray:

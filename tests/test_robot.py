@@ -266,6 +266,44 @@ def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
         np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    ("urdf", "tip"),
+    [
+        (ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0"),
+        (Path(__file__).parent / "data" / "scara6.urdf", "probe_tip"),  # a prismatic joint
+    ],
+)
+def test_batched_tip_jacobians_match_finite_differences(urdf, tip):
+    """The batched tip-frame Jacobians (each joint's twist in the actual frame, seen from
+    the tip) against central differences of the batched tips themselves:
+    ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``."""
+    robot = Robot(urdf, tip)
+    rng = np.random.default_rng(8)
+    Q = np.clip(rng.uniform(-1.0, 1.0, (3, robot.dof)), robot.lower, robot.upper)
+    corrections = 0.05 * rng.normal(size=(robot.dof, 6))
+    _, _, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+
+    def tangents(Q_at, corrections_at):
+        R, p, _, _ = robot.tips_with_corrections(Q_at, corrections_at, jacobians=False)
+        R0, p0, _, _ = robot.tips_with_corrections(Q, corrections, jacobians=False)
+        return np.array(
+            [
+                gtsam.Pose3.Logmap(
+                    gtsam.Pose3(gtsam.Rot3(a), b).between(gtsam.Pose3(gtsam.Rot3(c), d))
+                )
+                for a, b, c, d in zip(R0, p0, R, p, strict=True)
+            ]
+        ).ravel()
+
+    numeric_q = numerical_jacobian(lambda dq: tangents(Q + dq, corrections), np.zeros(robot.dof))
+    numeric_o = numerical_jacobian(
+        lambda d: tangents(Q, corrections + d.reshape(-1, 6)), np.zeros(6 * robot.dof)
+    )
+    for i in range(len(Q)):
+        assert_jacobian_close(J_q[i], numeric_q.reshape(len(Q), 6, -1)[i])
+        assert_jacobian_close(J_o[i], numeric_o.reshape(len(Q), 6, -1)[i])
+
+
 def test_the_remembered_chain_answers_only_its_own_point():
     """The tips alone, then the Jacobian in the corrections alone, then both at one point
     are those of a fresh walk, and another point's correction or configuration is walked
