@@ -423,14 +423,14 @@ class PoseTrackerBlock(_TrackerBlock):
         )
 
     def _jacobians(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point):
-        X, E, P, _, r = self._evaluated(T_planned_actual, values, point)
+        X, A, E, _, r = self._evaluated(T_planned_actual, values, point)
         _, J_tips = self._tips(values)  # the robot remembers the chain just walked
         J_log = pose_log_derivatives(r)
         jacobians = {}
         if self.target.name in values:
             jacobians[self.target.name] = J_log
         if self.registration.name in values:
-            jacobians[self.registration.name] = -J_log @ inverse_adjoints(P)
+            jacobians[self.registration.name] = -J_log @ inverse_adjoints(A @ E)
         if J_tips:
             J_target_frame = stack_times(J_log, X.inverse().AdjointMap())
             for name, J_tip in J_tips.items():
@@ -444,9 +444,10 @@ class PoseTrackerBlock(_TrackerBlock):
     def _evaluated(
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point: tuple | None = None
     ) -> tuple:
-        """The target on the tip ``X``, the target in the actual frame ``E``, what the
-        tracker should see ``P``, ``T_measured^-1 P`` and its log (the residuals), per
-        reading (N, 4, 4; N, 6), remembered for the last point."""
+        """The target on the tip ``X``, ``A = T_planned_tracker^-1 T_planned_actual``, the
+        target in the actual frame ``E`` (what the tracker should see is ``A E``),
+        ``T_measured^-1 A E`` and its log (the residuals), per reading (N, 4, 4; N, 6),
+        remembered for the last points."""
         point = self._point(T_planned_actual, values) if point is None else point
         return self._remembered(
             "residuals", point, lambda: self._evaluate(T_planned_actual, values)
@@ -457,10 +458,9 @@ class PoseTrackerBlock(_TrackerBlock):
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, _ = self._tips(values, jacobians=False)
         A = T_tracker.inverse().compose(T_planned_actual).matrix()
-        E = tips @ X.matrix()
-        P = A @ E
-        D = self._measured_inverse @ P
-        return X, E, P, D, pose_logs(D)
+        E = stack_times(tips, X.matrix())
+        D = stack_times(self._measured_inverse, A) @ E  # (T_measured^-1 A) E: A once per reading
+        return X, A, E, D, pose_logs(D)
 
     def differences(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """``T_measured^-1 T_predicted`` (N, 4, 4) with the unknowns at ``values``."""
