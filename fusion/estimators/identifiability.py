@@ -106,7 +106,7 @@ def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
     # Only s and V are needed: a tall Jacobian is first reduced to its triangular factor
     # (J = Q R: the same singular values and right vectors), whose SVD is small.
     if scaled.shape[0] > scaled.shape[1]:
-        scaled = np.linalg.qr(scaled, mode="r")
+        scaled = _triangular_factor(scaled)
     _, s, Vt = np.linalg.svd(scaled, full_matrices=scaled.shape[0] < scaled.shape[1])
     s_full = np.zeros(len(names))
     s_full[: len(s)] = s
@@ -122,6 +122,23 @@ def identifiability(J_whitened: np.ndarray, names: Sequence[str]) -> dict:
         "unobservable": [unobservable.to_dict()] if unobservable else [],
         "weak": [weak.to_dict()] if weak else [],
     }
+
+
+#: Rows per block of :func:`_triangular_factor`.
+QR_BLOCK_ROWS = 256
+
+
+def _triangular_factor(A: np.ndarray) -> np.ndarray:
+    """R of ``A = Q R`` (tall A), by blocks of rows: each block's R, then the R of those
+    stacked (tall-skinny QR, Demmel et al., SIAM J. Sci. Comput. 34(1), 2012), the same
+    factor up to the signs of its rows (so the same singular values and right vectors).
+    LAPACK on 1230 x 24 at once is slower than on these blocks (its threads cost more
+    than they share on a small problem)."""
+    if len(A) <= 2 * QR_BLOCK_ROWS:
+        return np.linalg.qr(A, mode="r")
+    blocks = [A[i : i + QR_BLOCK_ROWS] for i in range(0, len(A), QR_BLOCK_ROWS)]
+    stacked = np.vstack([np.linalg.qr(b, mode="r") for b in blocks])
+    return np.linalg.qr(stacked, mode="r")
 
 
 def _subspace(
