@@ -355,6 +355,23 @@ def one_configuration(zebra, seed: int = 4):
     return build_models(board_only, robot=zebra)
 
 
+@pytest.mark.parametrize("rows", [30, 700, 1230])
+def test_the_blockwise_triangular_factor_is_numpys(rows):
+    """R by blocks of rows equals NumPy's QR factor up to the signs of its rows; with a
+    column the others determine, the singular values are A's (round-off stays round-off)."""
+    from fusion.estimators.identifiability import _triangular_factor
+
+    rng = np.random.default_rng(rows)
+    A = rng.normal(size=(rows, 24))
+    R, R_numpy = _triangular_factor(A), np.linalg.qr(A, mode="r")
+    np.testing.assert_allclose(np.abs(R), np.abs(R_numpy), atol=1e-11 * np.abs(R_numpy).max())
+    A[:, 5] = A[:, 2] - 2.0 * A[:, 7]
+    s = np.linalg.svd(_triangular_factor(A), compute_uv=False)
+    s_A = np.linalg.svd(A, compute_uv=False)
+    np.testing.assert_allclose(s, s_A, rtol=1e-12, atol=1e-12 * s_A[0])
+    assert s[-1] < 1e-13 * s[0]
+
+
 def test_unobservable_directions_are_named_in_parameter_terms(zebra):
     estimate = graph(one_configuration(zebra), unknowns=("base", "target"))
     found = estimate.diagnostics["identifiability"]
