@@ -269,13 +269,14 @@ class Robot:
         """The actual-frame Jacobian in ``q`` (N, 6, dof): joint k turns the tip by its twist
         ``[a; p x a]`` (``a`` its axis, ``p`` its origin, in the actual frame: the twist of
         a rotation about a line through p), a prismatic joint moves it by ``[0; a]``."""
-        J_q = np.empty((len(chain.R_tip), 6, self.dof))
+        n = len(chain.R_tip)
+        J_q = np.empty((n, 6, self.dof))
         for k, (_, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
-            R_k, p_k = chain.motions[k]
-            a = _rotated(R_k, axis)
+            R_k, p_k = chain.motions[k]  # either may still be one frame's (before any turn)
+            a = np.broadcast_to(_rotated(R_k, axis), (n, 3))
             J_q[:, :3, api] = a if revolute else 0.0
-            J_q[:, 3:, api] = cross_rows(np.broadcast_to(p_k, a.shape), a) if revolute else a
+            J_q[:, 3:, api] = cross_rows(np.broadcast_to(p_k, (n, 3)), a) if revolute else a
         return J_q
 
     def _origin_twists(self, chain: _Chain) -> np.ndarray:

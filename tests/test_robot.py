@@ -266,17 +266,45 @@ def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
         np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
 
 
+SLIDE_FIRST_URDF = """<?xml version="1.0"?>
+<robot name="slide_first">
+  <link name="base"/>
+  <joint name="rail" type="prismatic">
+    <parent link="base"/><child link="l1"/>
+    <origin xyz="0.1 0 0.2" rpy="0.1 0 0"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="1"/>
+  </joint>
+  <link name="l1"/>
+  <joint name="turn" type="revolute">
+    <parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0.3 0" rpy="0 0.2 0"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="10" velocity="1"/>
+  </joint>
+  <link name="l2"/>
+  <joint name="flange" type="fixed">
+    <parent link="l2"/><child link="tip"/>
+    <origin xyz="0.2 0 0.05" rpy="0 0 0.3"/>
+  </joint>
+  <link name="tip"/>
+</robot>
+"""
+
+
 @pytest.mark.parametrize(
     ("urdf", "tip"),
     [
         (ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0"),
         (Path(__file__).parent / "data" / "scara6.urdf", "probe_tip"),  # a prismatic joint
+        (None, "tip"),  # a prismatic joint first: the frame turns only after it
     ],
 )
-def test_batched_tip_jacobians_match_finite_differences(urdf, tip):
+def test_batched_tip_jacobians_match_finite_differences(urdf, tip, tmp_path):
     """The batched tip-frame Jacobians (each joint's twist in the actual frame, seen from
     the tip) against central differences of the batched tips themselves:
-    ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``."""
+    ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``, and Pinocchio's."""
+    if urdf is None:
+        urdf = tmp_path / "slide_first.urdf"
+        urdf.write_text(SLIDE_FIRST_URDF)
     robot = Robot(urdf, tip)
     rng = np.random.default_rng(8)
     Q = np.clip(rng.uniform(-1.0, 1.0, (3, robot.dof)), robot.lower, robot.upper)
@@ -302,6 +330,9 @@ def test_batched_tip_jacobians_match_finite_differences(urdf, tip):
     for i in range(len(Q)):
         assert_jacobian_close(J_q[i], numeric_q.reshape(len(Q), 6, -1)[i])
         assert_jacobian_close(J_o[i], numeric_o.reshape(len(Q), 6, -1)[i])
+        _, jq, jo = robot.tip_with_corrections(Q[i], corrections)
+        np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
+        np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
 
 
 def test_the_remembered_chain_answers_only_its_own_point():
