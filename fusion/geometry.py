@@ -93,6 +93,12 @@ def skew_rows(p: np.ndarray) -> np.ndarray:
     return (p[:, _SKEW_COMPONENTS] * _SKEW_SIGNS).reshape(-1, 3, 3)
 
 
+def stack_times(A: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``A[i] @ M`` for a stack A (N, n, k) and one matrix M (k, m), as one matrix product
+    (NumPy's broadcast ``A @ M`` loops over the stack: several times slower for 3x3)."""
+    return (A.reshape(-1, A.shape[-1]) @ M).reshape(len(A), A.shape[1], M.shape[-1])
+
+
 def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:
     """``T * Exp(xi)``, xi = [omega, v] (right perturbation)."""
     return T.compose(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))
@@ -129,61 +135,122 @@ _NEAR_PI = 3.0
 
 def pose_logs(H: np.ndarray) -> np.ndarray:
     """``Pose3.Logmap`` of many 4x4 poses (N, 4, 4): ``[omega, v]`` (N, 6), where
-    ``omega = Log(R)`` and ``v = V(omega)^-1 t`` (the exact SE(3) log, GTSAM's)."""
+    ``omega = Log(R)`` and ``v = V(omega)^-1 t`` (the exact SE(3) log, GTSAM's).
+
+    ``V^-1 = I - K/2 + c K^2`` (``K = [omega]x``) is applied as vectors, with
+    ``K t = omega x t`` and ``K^2 t = omega (omega . t) - |omega|^2 t``: no stack of 3x3
+    matrices (half of what this cost)."""
     H = np.asarray(H, dtype=float)
     R, t = H[:, :3, :3], H[:, :3, 3]
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos)
     vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    small = theta < _SERIES_ANGLE
-    safe = np.where(small, 1.0, theta)
-    t2 = theta**2
-    scale = np.where(small, 0.5 + t2 / 12.0 + 7.0 * t2**2 / 720.0, safe / (2.0 * np.sin(safe)))
+    scale, c = _where_small(theta, _SERIES_ANGLE, _log_series, _log_closed_forms)
     omega = scale[:, None] * vee
-    K = skew_rows(omega)
-    # V^-1 = I - K/2 + c K^2, c = (1 - theta sin / (2 (1 - cos))) / theta^2
-    c = np.where(
-        small,
-        1.0 / 12.0 + t2 / 720.0 + t2**2 / 30240.0,
-        (1.0 - safe * np.sin(safe) / (2.0 * (1.0 - np.cos(safe)))) / safe**2,
-    )
-    V_inv = np.eye(3) - 0.5 * K + c[:, None, None] * (K @ K)
-    logs = np.concatenate([omega, (V_inv @ t[:, :, None])[:, :, 0]], axis=1)
+    dot = np.einsum("ij,ij->i", omega, t)
+    norm2 = np.einsum("ij,ij->i", omega, omega)
+    v = t - 0.5 * cross_rows(omega, t) + c[:, None] * (omega * dot[:, None] - norm2[:, None] * t)
+    logs = np.concatenate([omega, v], axis=1)
     for i in np.flatnonzero(theta > _NEAR_PI):
         logs[i] = gtsam.Pose3.Logmap(gtsam.Pose3(H[i]))
     return logs
 
 
+def _log_series(t2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`pose_logs`' ``theta / (2 sin theta)`` and ``c``, series in theta^2."""
+    return 0.5 + t2 / 12.0 + 7.0 * t2**2 / 720.0, 1.0 / 12.0 + t2 / 720.0 + t2**2 / 30240.0
+
+
+def _log_closed_forms(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The same in closed form, ``c = (1 - theta sin / (2 (1 - cos))) / theta^2``."""
+    s = np.sin(theta)
+    return theta / (2.0 * s), (1.0 - theta * s / (2.0 * (1.0 - np.cos(theta)))) / theta**2
+
+
+def cross_columns(a: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``[a]x B``: ``a`` crossed with each column of ``B``, for one (3,), (3, k) or a stack
+    (N, 3), (N, 3, k) (broadcast), without a batched matrix product."""
+    a0, a1, a2 = (a[..., j, None] for j in range(3))
+    b0, b1, b2 = B[..., 0, :], B[..., 1, :], B[..., 2, :]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-2)
+
+
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a[i] x b[i]`` (N, 3), without ``np.cross``'s axis handling."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
+
+
+def _jacobian_series(f2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`pose_log_derivatives`' coefficients q1, q2, q3 and c, series in phi^2."""
+    return (
+        1.0 / 6.0 - f2 / 120.0 + f2**2 / 5040.0,
+        -1.0 / 24.0 + f2 / 720.0 - f2**2 / 40320.0,
+        1.0 / 120.0 - f2 / 2520.0 + f2**2 / 120960.0,
+        1.0 / 12.0 + f2 / 720.0 + f2**2 / 30240.0 + f2**3 / 1209600.0,
+    )
+
+
+def _jacobian_closed_forms(p: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The same coefficients in closed form, at the angles ``p`` (not small)."""
+    s, cos = np.sin(p), np.cos(p)
+    quartic = (1.0 - p**2 / 2.0 - cos) / p**4
+    return (
+        (p - s) / p**3,
+        quartic,
+        -0.5 * (quartic - 3.0 * (p - s - p**3 / 6.0) / p**5),
+        (1.0 - p * s / (2.0 * (1.0 - cos))) / p**2,
+    )
+
+
+def _where_small(phi: np.ndarray, threshold: float, series, closed) -> tuple[np.ndarray, ...]:
+    """``series(phi^2)`` below ``threshold``, ``closed(phi)`` above, each evaluated only
+    when some angle needs it (residual rotations are mostly small)."""
+    small = phi < threshold
+    if small.all():
+        return series(phi**2)
+    if not small.any():
+        return closed(phi)
+    p = np.where(small, 1.0, phi)
+    return tuple(np.where(small, a, b) for a, b in zip(series(phi**2), closed(p), strict=True))
+
+
 def pose_log_derivatives(xi: np.ndarray) -> np.ndarray:
     """``Pose3.LogmapDerivative`` of many tangents (N, 6): the inverse of the right
-    Jacobian ``[[J_w, 0], [Q, J_w]]`` (GTSAM's ``ExpmapDerivative``, its Q)."""
+    Jacobian ``[[J_w, 0], [Q, J_w]]`` (GTSAM's ``ExpmapDerivative``, its Q), that is
+    ``[[J_w^-1, 0], [-J_w^-1 Q J_w^-1, J_w^-1]]``.
+
+    ``J_w^-1 = I + W/2 + c W^2`` in closed form (Barfoot, *State Estimation for Robotics*,
+    eq. 7.86; ``c`` as in :func:`pose_logs`), and GTSAM's Q with its products of skew
+    matrices reduced by ``[a]x [b]x = b a^T - (a.b) I`` to outer products: NumPy's
+    batched ``inv`` and 3x3 ``matmul`` calls were most of the 260 us this took on 205
+    readings."""
     xi = np.asarray(xi, dtype=float)
-    W, V = skew_rows(xi[:, :3]), skew_rows(xi[:, 3:])
-    phi = np.linalg.norm(xi[:, :3], axis=1)
-    small = phi < _SERIES_ANGLE_JACOBIAN
-    p = np.where(small, 1.0, phi)
-    s, c = np.sin(p), np.cos(p)
-    f2 = phi**2
-    a = np.where(small, 0.5 - f2 / 24.0 + f2**2 / 720.0, (1.0 - c) / p**2)
-    b = np.where(small, 1.0 / 6.0 - f2 / 120.0 + f2**2 / 5040.0, (p - s) / p**3)
-    q1 = b
-    q2 = np.where(small, -1.0 / 24.0 + f2 / 720.0 - f2**2 / 40320.0, (1.0 - p**2 / 2.0 - c) / p**4)
-    q3 = np.where(
-        small,
-        1.0 / 120.0 - f2 / 2520.0 + f2**2 / 120960.0,
-        -0.5 * ((1.0 - p**2 / 2.0 - c) / p**4 - 3.0 * (p - s - p**3 / 6.0) / p**5),
+    w, v = xi[:, :3], xi[:, 3:]
+    W, V = skew_rows(w), skew_rows(v)
+    f2 = np.einsum("ij,ij->i", w, w)
+    q1, q2, q3, c = _where_small(
+        np.sqrt(f2), _SERIES_ANGLE_JACOBIAN, _jacobian_series, _jacobian_closed_forms
     )
-    WW = W @ W
-    WV, VW, WVW = W @ V, V @ W, W @ V @ W
-    J_w = np.eye(3) - a[:, None, None] * W + b[:, None, None] * WW
+    d = np.einsum("ij,ij->i", w, v)
+    WW = w[:, :, None] * w[:, None, :] - f2[:, None, None] * np.eye(3)
+    # With d = w.v: WV + VW = v w^T + w v^T - 2d I, WVW = -d W, W^2 V + V W^2 = -d W - |w|^2 V
+    # and WVW W = W W V W = -d W^2, so GTSAM's
+    # Q = -V/2 + q1 (WV + VW - WVW) + q2 (W^2 V + V W^2 - 3 WVW) + q3 (WVW W + W W V W) is
     Q = (
-        -0.5 * V
-        + q1[:, None, None] * (WV + VW - WVW)
-        + q2[:, None, None] * (WW @ V + V @ WW - 3.0 * WVW)
-        + q3[:, None, None] * (WVW @ W + WW @ V @ W)
+        (-0.5 - q2 * f2)[:, None, None] * V
+        + (d * (q1 + 2.0 * q2))[:, None, None] * W
+        + q1[:, None, None] * (v[:, :, None] * w[:, None, :] + w[:, :, None] * v[:, None, :])
+        - (2.0 * q1 * d)[:, None, None] * np.eye(3)
+        - (2.0 * q3 * d)[:, None, None] * WW
     )
-    # [[J_w, 0], [Q, J_w]]^-1 = [[J_w^-1, 0], [-J_w^-1 Q J_w^-1, J_w^-1]]: one 3x3 inverse.
-    J_w_inv = np.linalg.inv(J_w)
+    J_w_inv = np.eye(3) + 0.5 * W + c[:, None, None] * WW
     J = np.zeros((len(xi), 6, 6))
     J[:, :3, :3] = J[:, 3:, 3:] = J_w_inv
     J[:, 3:, :3] = -J_w_inv @ Q @ J_w_inv

@@ -13,6 +13,7 @@ pose tangent.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,7 +24,15 @@ import pinocchio as pin
 
 from fusion.errors import FusionError, ModelError
 from fusion.files import check_size
-from fusion.geometry import pose_from_pin, pose_to_pin, skew_rows
+from fusion.geometry import (
+    cross_columns,
+    cross_rows,
+    inverse_adjoints,
+    pose_from_pin,
+    pose_to_pin,
+    skew_rows,
+    stack_times,
+)
 from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
@@ -172,56 +181,119 @@ class Robot:
         ``Q`` (N, dof) in ``joint_names`` order. Returns the tip rotations (N, 3, 3) and
         positions (N, 3) in the actual frame, and the tip-frame Jacobians in ``q``
         (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]`` (None, None
-        when ``jacobians`` is False: an error evaluation needs only the tips).
+        when ``jacobians`` is False: an error evaluation needs only the tips). The arrays
+        are read-only: the chain is remembered for the last ``(Q, corrections)``, since an
+        optimiser asks for the tips at a point and then linearises there.
 
         The chain is walked joint by joint, vectorised over the configurations:
         ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
         """
+        chain = self._chain(Q, origin_corrections)
+        if not jacobians:
+            return chain.R_tip, chain.p_tip, None, None
+        J_q, J_o = self.tip_jacobians(Q, origin_corrections)
+        return chain.R_tip, chain.p_tip, J_q, J_o
+
+    def tip_jacobians(
+        self,
+        Q: np.ndarray,
+        origin_corrections: np.ndarray | None = None,
+        *,
+        joints: bool = True,
+        origins: bool = True,
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """:meth:`tips_with_corrections`' Jacobians in ``q`` (when ``joints``) and in the
+        corrections (when ``origins``), None for the one not asked: a calibration that
+        estimates the origins alone needs no Jacobian in ``q``. Read-only, remembered with
+        the chain.
+
+        Each joint moves the tip by its own twist in the actual frame (a left perturbation,
+        :meth:`_joint_twists`, :meth:`_origin_twists`: no product with the tip's frame per
+        joint, and the first joint's is the same for every configuration); the tip frame's
+        Jacobians are those twists seen from the tip, ``Ad(T_tip^-1) J``, one product."""
+        chain = self._chain(Q, origin_corrections)
+        last = self._last_chain[0]  # one read: replaced whole, never changed
+        known = last[2] if last is not None and last[1] is chain else {}
+        found = dict(known)
+        missing = {"joints": joints, "origins": origins}
+        if any(asked and kind not in found for kind, asked in missing.items()):
+            Ad = _tip_adjoint(chain)
+            if joints and "joints" not in found:
+                found["joints"] = _read_only(Ad @ self._joint_twists(chain))
+            if origins and "origins" not in found:
+                found["origins"] = _read_only(Ad @ self._origin_twists(chain))
+        if len(found) > len(known) and last is not None and last[1] is chain:
+            self._last_chain[0] = (last[0], chain, found)
+        return (found["joints"] if joints else None, found["origins"] if origins else None)
+
+    def _chain(self, Q: np.ndarray, origin_corrections: np.ndarray | None) -> _Chain:
+        """The chain's frames at ``Q`` (N, dof) with the corrections (dof, 6), remembered
+        for the last pair asked (an error evaluation, then the linearisation there)."""
         Q = np.asarray(Q, dtype=float).reshape(-1, self.dof)
         corrections = (
             np.zeros((self.dof, 6))
             if origin_corrections is None
             else np.asarray(origin_corrections, float)
         )
-        n = len(Q)
-        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        p = np.zeros((n, 3))
-        after_motion, origins = [], []
+        key = (Q.tobytes(), corrections.tobytes())
+        last = self._last_chain[0]  # one read: replaced whole, never changed
+        if last is not None and last[0] == key:
+            return last[1]
+        # Before the first motion the frame is the same for every configuration: (3, 3), (3,).
+        R, p = np.eye(3), np.zeros(3)
+        origins, motions = [], []
         for k, (placement, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
             D = placement @ gtsam.Pose3.Expmap(corrections[api]).matrix()
-            p = p + R @ D[:3, 3]
-            R = R @ D[:3, :3]
+            R, p = _times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
             origins.append((R, p))
             q = Q[:, api]
-            if revolute:
-                R = R @ _rotations_about(axis, q)
+            if revolute:  # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), Rodrigues
+                K = skew_rows(axis[None])[0]
+                R = (
+                    R
+                    + np.sin(q)[:, None, None] * _times(R, K)
+                    + (1.0 - np.cos(q))[:, None, None] * _times(R, K @ K)
+                )
             else:
-                p = p + (R @ axis) * q[:, None]
-            after_motion.append((R, p))
+                p = p + _rotated(R, axis) * q[:, None]
+            motions.append((R, p))
         F = self._tip_placement
-        R_tip, p_tip = R @ F[:3, :3], p + R @ F[:3, 3]
-        if not jacobians:
-            return R_tip, p_tip, None, None
-        R_tip_T = R_tip.transpose(0, 2, 1)
+        R_tip = np.broadcast_to(_times(R, F[:3, :3]), (len(Q), 3, 3)).copy()
+        p_tip = np.broadcast_to(p + _rotated(R, F[:3, 3]), (len(Q), 3)).copy()
+        chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
+        self._last_chain[0] = (key, chain, {})
+        return chain
+
+    def _joint_twists(self, chain: _Chain) -> np.ndarray:
+        """The actual-frame Jacobian in ``q`` (N, 6, dof): joint k turns the tip by its twist
+        ``[a; p x a]`` (``a`` its axis, ``p`` its origin, in the actual frame: the twist of
+        a rotation about a line through p), a prismatic joint moves it by ``[0; a]``."""
+        n = len(chain.R_tip)
         J_q = np.empty((n, 6, self.dof))
-        J_o = np.empty((n, 6, 6 * self.dof))
         for k, (_, axis, revolute) in enumerate(self._chain_geometry):
             api = self._from_pin_index[k]
-            R_k, p_k = after_motion[k]
-            R_x, p_x = R_tip_T @ R_k, (R_tip_T @ (p_k - p_tip)[:, :, None])[:, :, 0]
-            axis_tip = R_x @ axis  # the joint's axis seen in the tip frame
-            if revolute:
-                J_q[:, :3, api], J_q[:, 3:, api] = axis_tip, np.cross(p_x, axis_tip)
-            else:
-                J_q[:, :3, api], J_q[:, 3:, api] = 0.0, axis_tip
-            R_o, p_o = origins[k]
-            R_c, p_c = R_tip_T @ R_o, (R_tip_T @ (p_o - p_tip)[:, :, None])[:, :, 0]
-            Ad = np.zeros((n, 6, 6))
-            Ad[:, :3, :3] = Ad[:, 3:, 3:] = R_c
-            Ad[:, 3:, :3] = skew_rows(p_c) @ R_c
-            J_o[:, :, 6 * api : 6 * api + 6] = Ad @ gtsam.Pose3.ExpmapDerivative(corrections[api])
-        return R_tip, p_tip, J_q, J_o
+            R_k, p_k = chain.motions[k]  # either may still be one frame's (before any turn)
+            a = np.broadcast_to(_rotated(R_k, axis), (n, 3))
+            J_q[:, :3, api] = a if revolute else 0.0
+            J_q[:, 3:, api] = cross_rows(np.broadcast_to(p_k, (n, 3)), a) if revolute else a
+        return J_q
+
+    def _origin_twists(self, chain: _Chain) -> np.ndarray:
+        """The actual-frame Jacobian in the corrections (N, 6, 6 dof): a right perturbation
+        of joint k's origin, ``origin Exp(delta + d) = origin Exp(delta) Exp(Jr(delta) d)``
+        (as :meth:`_tip_with_corrections`), moves the tip by ``Ad(T_origin) Jr(delta) d``,
+        whose rows are ``R_o Jr_top`` and ``p_o x (R_o Jr_top) + R_o Jr_bottom``. The first
+        origin is the same for every configuration: its columns are too."""
+        J_o = np.empty((len(chain.R_tip), 6, 6 * self.dof))
+        for k in range(len(self._chain_geometry)):
+            api = self._from_pin_index[k]
+            R_o, p_o = chain.origins[k]
+            Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
+            top = _times(R_o, Jr[:3])
+            J_o[:, :3, 6 * api : 6 * api + 6] = top
+            J_o[:, 3:, 6 * api : 6 * api + 6] = cross_columns(p_o, top) + _times(R_o, Jr[3:])
+        return J_o
 
     @functools.cached_property
     def _chain_geometry(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
@@ -255,6 +327,11 @@ class Robot:
     @functools.cached_property
     def _corrections_cache(self) -> dict:
         return {}
+
+    @functools.cached_property
+    def _last_chain(self) -> list:
+        """``[(key, _Chain, its Jacobians by kind) or None]``: the last chain walked."""
+        return [None]
 
     def _tip_with_corrections(
         self, q: np.ndarray, corrections: np.ndarray
@@ -387,11 +464,44 @@ class Robot:
         return q, err_norm
 
 
-def _rotations_about(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotations (N, 3, 3) by ``angles`` about the unit ``axis``."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def _tip_adjoint(chain: _Chain) -> np.ndarray:
+    """``Ad(T_tip^-1)`` (N, 6, 6) of a chain's tips."""
+    H = np.zeros((len(chain.R_tip), 4, 4))
+    H[:, :3, :3], H[:, :3, 3], H[:, 3, 3] = chain.R_tip, chain.p_tip, 1.0
+    return inverse_adjoints(H)
+
+
+def _times(R: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``R @ M`` for one frame's rotation (3, 3) or a stack of them (N, 3, 3)."""
+    return R @ M if R.ndim == 2 else stack_times(R, M)
+
+
+def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R @ v`` for one rotation (3, 3) or a stack (N, 3, 3), as (3,) or (N, 3)."""
+    return R @ v if R.ndim == 2 else (R.reshape(-1, 3) @ v).reshape(len(R), 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Chain:
+    """The frames of a chain walked at many configurations (:meth:`Robot._chain`): each
+    joint's corrected origin and the frame after its motion, (R (N, 3, 3), p (N, 3)) in
+    the actual frame (one (3, 3), (3,) while no joint has moved yet), and the tip (N, ...,
+    read-only)."""
+
+    corrections: np.ndarray
+    origins: list[tuple[np.ndarray, np.ndarray]]
+    motions: list[tuple[np.ndarray, np.ndarray]]
+    R_tip: np.ndarray
+    p_tip: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.R_tip.setflags(write=False)
+        self.p_tip.setflags(write=False)
 
 
 def _damped_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:

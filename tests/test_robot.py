@@ -264,3 +264,103 @@ def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
         np.testing.assert_allclose(p[i], T.translation(), atol=1e-12)
         np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
         np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
+
+
+SLIDE_FIRST_URDF = """<?xml version="1.0"?>
+<robot name="slide_first">
+  <link name="base"/>
+  <joint name="rail" type="prismatic">
+    <parent link="base"/><child link="l1"/>
+    <origin xyz="0.1 0 0.2" rpy="0.1 0 0"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="10" velocity="1"/>
+  </joint>
+  <link name="l1"/>
+  <joint name="turn" type="revolute">
+    <parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0.3 0" rpy="0 0.2 0"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="10" velocity="1"/>
+  </joint>
+  <link name="l2"/>
+  <joint name="flange" type="fixed">
+    <parent link="l2"/><child link="tip"/>
+    <origin xyz="0.2 0 0.05" rpy="0 0 0.3"/>
+  </joint>
+  <link name="tip"/>
+</robot>
+"""
+
+
+@pytest.mark.parametrize(
+    ("urdf", "tip"),
+    [
+        (ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0"),
+        (Path(__file__).parent / "data" / "scara6.urdf", "probe_tip"),  # a prismatic joint
+        (None, "tip"),  # a prismatic joint first: the frame turns only after it
+    ],
+)
+def test_batched_tip_jacobians_match_finite_differences(urdf, tip, tmp_path):
+    """The batched tip-frame Jacobians (each joint's twist in the actual frame, seen from
+    the tip) against central differences of the batched tips themselves:
+    ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``, and Pinocchio's."""
+    if urdf is None:
+        urdf = tmp_path / "slide_first.urdf"
+        urdf.write_text(SLIDE_FIRST_URDF)
+    robot = Robot(urdf, tip)
+    rng = np.random.default_rng(8)
+    Q = np.clip(rng.uniform(-1.0, 1.0, (3, robot.dof)), robot.lower, robot.upper)
+    corrections = 0.05 * rng.normal(size=(robot.dof, 6))
+    _, _, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+
+    def tangents(Q_at, corrections_at):
+        R, p, _, _ = robot.tips_with_corrections(Q_at, corrections_at, jacobians=False)
+        R0, p0, _, _ = robot.tips_with_corrections(Q, corrections, jacobians=False)
+        return np.array(
+            [
+                gtsam.Pose3.Logmap(
+                    gtsam.Pose3(gtsam.Rot3(a), b).between(gtsam.Pose3(gtsam.Rot3(c), d))
+                )
+                for a, b, c, d in zip(R0, p0, R, p, strict=True)
+            ]
+        ).ravel()
+
+    numeric_q = numerical_jacobian(lambda dq: tangents(Q + dq, corrections), np.zeros(robot.dof))
+    numeric_o = numerical_jacobian(
+        lambda d: tangents(Q, corrections + d.reshape(-1, 6)), np.zeros(6 * robot.dof)
+    )
+    for i in range(len(Q)):
+        assert_jacobian_close(J_q[i], numeric_q.reshape(len(Q), 6, -1)[i])
+        assert_jacobian_close(J_o[i], numeric_o.reshape(len(Q), 6, -1)[i])
+        _, jq, jo = robot.tip_with_corrections(Q[i], corrections)
+        np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
+        np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
+
+
+def test_the_remembered_chain_answers_only_its_own_point():
+    """The tips alone, then the Jacobian in the corrections alone, then both at one point
+    are those of a fresh walk, and another point's correction or configuration is walked
+    anew (never served stale)."""
+    robot = Robot(ZEBRA_URDF.parent / "two_axis_positioner.urdf", "tool0")
+    rng = np.random.default_rng(5)
+    Q = rng.uniform(-1.0, 1.0, (4, robot.dof))
+    corrections = 0.01 * rng.normal(size=(robot.dof, 6))
+    R, p, none_q, none_o = robot.tips_with_corrections(Q, corrections, jacobians=False)
+    assert none_q is None and none_o is None
+    none_q, J_o_alone = robot.tip_jacobians(Q, corrections, joints=False)
+    assert none_q is None
+    _, _, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+    assert J_o is J_o_alone  # remembered, and the Jacobian in q added to it
+    for q_other, other in ((Q + 0.1, corrections), (Q, 2 * corrections)):
+        R2, p2, J_q2, J_o2 = robot.tips_with_corrections(q_other, other)
+        for i, q in enumerate(q_other):
+            T, jq, jo = robot.tip_with_corrections(q, other)
+            np.testing.assert_allclose(R2[i], T.rotation().matrix(), atol=1e-12)
+            np.testing.assert_allclose(p2[i], T.translation(), atol=1e-12)
+            np.testing.assert_allclose(J_q2[i], jq, atol=1e-12)
+            np.testing.assert_allclose(J_o2[i], jo, atol=1e-12)
+    for i, q in enumerate(Q):
+        T, jq, jo = robot.tip_with_corrections(q, corrections)
+        np.testing.assert_allclose(R[i], T.rotation().matrix(), atol=1e-12)
+        np.testing.assert_allclose(p[i], T.translation(), atol=1e-12)
+        np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
+        np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
+    assert not R.flags.writeable and not J_o.flags.writeable

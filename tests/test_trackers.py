@@ -355,6 +355,23 @@ def one_configuration(zebra, seed: int = 4):
     return build_models(board_only, robot=zebra)
 
 
+@pytest.mark.parametrize("rows", [30, 700, 1230])
+def test_the_blockwise_triangular_factor_is_numpys(rows):
+    """R by blocks of rows equals NumPy's QR factor up to the signs of its rows; with a
+    column the others determine, the singular values are A's (round-off stays round-off)."""
+    from fusion.estimators.identifiability import _triangular_factor
+
+    rng = np.random.default_rng(rows)
+    A = rng.normal(size=(rows, 24))
+    R, R_numpy = _triangular_factor(A), np.linalg.qr(A, mode="r")
+    np.testing.assert_allclose(np.abs(R), np.abs(R_numpy), atol=1e-11 * np.abs(R_numpy).max())
+    A[:, 5] = A[:, 2] - 2.0 * A[:, 7]
+    s = np.linalg.svd(_triangular_factor(A), compute_uv=False)
+    s_A = np.linalg.svd(A, compute_uv=False)
+    np.testing.assert_allclose(s, s_A, rtol=1e-12, atol=1e-12 * s_A[0])
+    assert s[-1] < 1e-13 * s[0]
+
+
 def test_unobservable_directions_are_named_in_parameter_terms(zebra):
     estimate = graph(one_configuration(zebra), unknowns=("base", "target"))
     found = estimate.diagnostics["identifiability"]
@@ -654,3 +671,76 @@ def _assert_block_is_its_models(block, models, T, values):
         np.testing.assert_allclose(J_base[i], Ji, atol=1e-10)
         for name, J in Jui.items():
             np.testing.assert_allclose(J_unknowns[name][i], J, atol=1e-10)
+
+
+def test_a_block_remembers_only_its_last_point(zebra):
+    """Residuals, then Jacobians, then another point, then the first again, and the same
+    values with an unknown left out: each answer is the single models' at that point (a
+    block remembers its last point, never a neighbour's), and read-only."""
+    from fusion.sensors import joint_origins_of
+    from fusion.sensors.trackers import PoseTrackerBlock
+
+    rng = np.random.default_rng(11)
+    T_target = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+    models = []
+    for _ in range(4):
+        measured = gtsam.Pose3.Expmap(rng.normal(scale=0.3, size=6))
+        model = PoseTrackerMeasurement(
+            zebra, rng.uniform(-1, 1, 6), gtsam.Pose3(), measured, np.eye(6), pose_target(T_target)
+        )
+        model.with_kinematic_unknowns(joint_origins_of(zebra))
+        models.append(model)
+    block = PoseTrackerBlock(models)
+    T = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+    fixed = {"target:board": T_target, models[0].registration.name: gtsam.Pose3()}
+    first = {**fixed, "joint-origins": rng.normal(scale=0.01, size=36)}
+    second = {**first, "joint-origins": first["joint-origins"] + 1e-3}
+    moved = T.compose(gtsam.Pose3.Expmap(np.full(6, 1e-3)))
+    points = ((T, first), (T, first), (T, second), (T, first), (moved, first), (T, fixed))
+    for T_at, values in points:
+        r = block.residuals(T_at, values)
+        for i, model in enumerate(models):
+            np.testing.assert_allclose(
+                r[i], model.residual_and_jacobians(T_at, values)[0], atol=1e-12
+            )
+        _assert_block_is_its_models(block, models, T_at, values)
+        assert set(block.residuals_and_jacobians(T_at, values)[2]) == set(values)
+        assert not r.flags.writeable
+
+
+@pytest.mark.parametrize("correlated", [False, True])
+def test_a_blocks_scaled_whitening_is_the_factor_of_its_scaled_covariances(zebra, correlated):
+    """The graph's whitening of a block with variance factors (unstated readings scaled,
+    stated ones not) whitens exactly the covariances :func:`_covariance` gives, as a row
+    scaling for diagonal noise and a matrix product otherwise."""
+    from fusion.estimators.joint import _block_whitener, _covariance, _Problem
+    from fusion.sensors.trackers import PoseTrackerBlock
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(6, 6)) if correlated else np.diag(rng.uniform(0.5, 2.0, 6))
+    models = []
+    for i in range(5):
+        measured = gtsam.Pose3.Expmap(rng.normal(scale=0.1, size=6))
+        model = PoseTrackerMeasurement(
+            zebra,
+            rng.uniform(-1, 1, 6),
+            gtsam.Pose3(),
+            measured,
+            1e-6 * A @ A.T,
+            pose_target(gtsam.Pose3()),
+        )
+        model.noise_stated = i % 2 == 0
+        models.append(model)
+    block = PoseTrackerBlock(models)
+    sensor = models[0].sensor
+    problem = _Problem(models, {}, {}, {(sensor, 0): 2.5, (sensor, 1): 0.3})
+    whiten = _block_whitener(problem, block)
+    W = whiten(np.broadcast_to(np.eye(6), (5, 6, 6)))
+    for i, model in enumerate(models):
+        C = _covariance(problem, model, gtsam.Pose3())
+        np.testing.assert_allclose(W[i] @ C @ W[i].T, np.eye(6), atol=1e-12)
+        reference = np.linalg.inv(np.linalg.cholesky(C))
+        np.testing.assert_allclose(W[i], reference, atol=1e-12 * np.abs(reference).max())
+    assert (block.whitening_diagonal is None) == correlated
+    J = rng.normal(size=(5, 6, 4))
+    np.testing.assert_array_equal(whiten(J), W @ J)

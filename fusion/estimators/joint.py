@@ -34,8 +34,9 @@ rotation of ``T_predicted^-1 T_measured`` per reading (mean, sd, max).
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import gtsam
@@ -52,7 +53,6 @@ from fusion.estimators.identifiability import (
     parameter_names,
 )
 from fusion.estimators.registry import check_unknowns
-from fusion.geometry import inverse_cholesky
 from fusion.sensors.base import MeasurementModel, Unknown, derived
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
@@ -74,10 +74,51 @@ FIXED_SIGMA = 1e-9
 
 @dataclass
 class _Problem:
+    """The readings, the estimated unknowns and their keys, the variance factors, and how
+    the readings split into factors (fixed for a solve: asked once, not each re-solve)."""
+
     models: Sequence[MeasurementModel]
     unknowns: dict[str, Unknown]  # the estimated ones, by name
     keys: dict[str, int]
     scales: dict[tuple[str, int], float]  # (sensor, block) -> variance factor
+
+    @cached_property
+    def names(self) -> list[list[str]]:
+        """Per reading, the estimated unknowns it depends on."""
+        return [[u.name for u in m.unknowns if u.name in self.unknowns] for m in self.models]
+
+    @cached_property
+    def others(self) -> list[tuple[MeasurementModel, list[str]]]:
+        """The readings that are not trackers' (a factor each), with :attr:`names`."""
+        pairs = zip(self.models, self.names, strict=True)
+        return [(m, names) for m, names in pairs if not isinstance(m, _TRACKERS)]
+
+    @cached_property
+    def tracker_groups(self) -> dict[tuple[str, tuple[str, ...]], list[MeasurementModel]]:
+        """The trackers' readings by sensor and unknowns (one block factor each)."""
+        groups: dict[tuple[str, tuple[str, ...]], list[MeasurementModel]] = {}
+        for model, names in zip(self.models, self.names, strict=True):
+            if isinstance(model, _TRACKERS):
+                groups.setdefault((model.sensor, tuple(names)), []).append(model)
+        return groups
+
+    @cached_property
+    def n_rows(self) -> int:
+        return sum(m.dim for m in self.models)
+
+    @cached_property
+    def unstated(self) -> tuple[list[MeasurementModel], dict[str, list[MeasurementModel]]]:
+        """The readings whose noise is estimated: those with a factor each, and the
+        trackers' by sensor (their blocks are evaluated together)."""
+        singles, trackers = [], {}
+        for model in self.models:
+            if model.noise_stated:
+                continue
+            if isinstance(model, _TRACKERS):
+                trackers.setdefault(model.sensor, []).append(model)
+            else:
+                singles.append(model)
+        return singles, trackers
 
 
 def joint_graph(
@@ -243,15 +284,26 @@ def _covariance(problem: _Problem, model: MeasurementModel, T: gtsam.Pose3) -> n
     return covariance
 
 
-def _block_covariances(problem: _Problem, block) -> np.ndarray:
-    """:func:`_covariance` of every reading of a block (N, dim, dim), vectorised."""
-    covariances = block.covariances.copy()
-    unstated = np.array([not m.noise_stated for m in block.models])
+def _block_whitener(problem: _Problem, block) -> Callable[[np.ndarray], np.ndarray]:
+    """``A -> W @ A`` over a block's readings (A (N, dim, k)), W each reading's whitening
+    ``chol(Sigma)^-1`` under :func:`_covariance`'s variance factors.
+
+    An unstated reading's covariance is scaled to ``D Sigma D`` (D diagonal, positive), and
+    ``chol(D Sigma D) = D chol(Sigma)``: its W is the block's stated whitening with its
+    columns divided by D, no factorisation per variance step. Where every W is diagonal
+    (uncorrelated noise, as trackers without stated noise have) it is a row scaling: the
+    same numbers, without NumPy's batched matrix product."""
+    divisors = np.ones((len(block), block.dim))
+    unstated = block.noise_unstated
     if unstated.any():
         scales = [problem.scales[group] for group in _groups(block.models[0])]
-        d = np.sqrt(np.repeat(scales, 3))
-        covariances[unstated] *= d[:, None] * d[None, :]
-    return covariances
+        divisors[unstated] = np.sqrt(np.repeat(scales, 3))
+    diagonal = block.whitening_diagonal
+    if diagonal is not None:
+        scale = (diagonal / divisors)[:, :, None]
+        return lambda A: scale * A
+    W = block.whitening / divisors[:, None, :]
+    return lambda A: W @ A
 
 
 def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
@@ -307,9 +359,9 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
         for name, J_u in J_unknowns.items():
             if name in offsets:
                 J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
-        W = inverse_cholesky(_block_covariances(problem, block))
-        whitened = (W @ r[:, :, None])[:, :, 0]
-        blocks.append((W @ J).reshape(block.dim * len(block), column))
+        whiten = _block_whitener(problem, block)
+        whitened = whiten(r[:, :, None])[:, :, 0]
+        blocks.append(whiten(J).reshape(block.dim * len(block), column))
         chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
         rows_of[sensor] = rows_of.get(sensor, 0) + block.dim * len(block)
         estimated = any(not m.noise_stated for m in members)
@@ -398,12 +450,11 @@ def _factor_graph(
 ) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
     T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
-    blocks: dict[tuple, list] = {}
-    for model in problem.models:
-        names = [u.name for u in model.unknowns if u.name in problem.unknowns]
-        if robust == "none" and isinstance(model, _TRACKERS):
-            blocks.setdefault((model.sensor, tuple(names)), []).append(model)
-            continue
+    if robust == "none":  # a tracker's readings as one block
+        blocks, singles = problem.tracker_groups, problem.others
+    else:  # a robust loss weighs each reading: a factor each
+        blocks, singles = {}, zip(problem.models, problem.names, strict=True)
+    for model, names in singles:
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
         keys = [KEY, *(problem.keys[n] for n in names)]
         factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
@@ -427,20 +478,20 @@ def _factor_graph(
 def _block_factor(problem: _Problem, block, names: list[str]):
     """All readings of one tracker as one whitened factor (a robust loss weighs each
     reading, so it keeps one factor each): the same error as their single factors."""
-    W = inverse_cholesky(_block_covariances(problem, block))
+    whiten = _block_whitener(problem, block)
     kinds = {u.name: u for u in block.models[0].unknowns}
     rows = block.dim * len(block)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T, at = _unpacked(this.keys(), values, names, kinds)
         if jacobians is None:
-            return (W @ block.residuals(T, at)[:, :, None]).reshape(rows)
+            return whiten(block.residuals(T, at)[:, :, None]).reshape(rows)
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
-        jacobians[0] = (W @ J_base).reshape(rows, 6)
+        jacobians[0] = whiten(J_base).reshape(rows, 6)
         for i, name in enumerate(names, start=1):
             J = J_unknowns[name]
-            jacobians[i] = (W @ J).reshape(rows, J.shape[2])
-        return (W @ r[:, :, None]).reshape(rows)
+            jacobians[i] = whiten(J).reshape(rows, J.shape[2])
+        return whiten(r[:, :, None]).reshape(rows)
 
     keys = [KEY, *(problem.keys[n] for n in names)]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
@@ -487,16 +538,12 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
         return False
     T = values.atPose3(KEY)
     at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
-    n_rows = sum(m.dim for m in problem.models)
+    n_rows = problem.n_rows
     n_parameters = 6 + sum(u.dim for u in problem.unknowns.values())
     chi2 = dict.fromkeys(problem.scales, 0.0)
     rows = dict.fromkeys(problem.scales, 0)
-    unstated = [m for m in problem.models if not m.noise_stated]
-    trackers: dict[str, list] = {}
-    for model in unstated:
-        if isinstance(model, _TRACKERS):  # evaluated together, below
-            trackers.setdefault(model.sensor, []).append(model)
-            continue
+    singles, trackers = problem.unstated
+    for model in singles:
         r = model.residual_and_jacobians(T, at)[0]
         whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
         whitened = whitening @ r
@@ -507,8 +554,7 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     for sensor, members in trackers.items():
         block = _tracker_blocks(problem.models)[sensor]
         r = block.residuals(T, at)
-        whitening = inverse_cholesky(_block_covariances(problem, block))
-        whitened = (whitening @ r[:, :, None])[:, :, 0]
+        whitened = _block_whitener(problem, block)(r[:, :, None])[:, :, 0]
         for group in _groups(members[0]):
             part = whitened[:, _rows(members[0], group[1])]
             chi2[group] += float(np.sum(part * part))

@@ -28,13 +28,22 @@ point ``y`` becomes ``y + [y]x omega - v`` (Jacobian ``[[y]x, -I]``).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gtsam
 import numpy as np
 
-from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs, skew, skew_rows
+from fusion.geometry import (
+    inverse_adjoints,
+    inverse_cholesky,
+    pose_log_derivatives,
+    pose_logs,
+    skew,
+    skew_rows,
+    stack_times,
+)
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -280,10 +289,20 @@ class PoseTrackerMeasurement(_ToolTracker):
         return PointPair(p_planned, p_actual, sigma2 * np.eye(3))
 
 
+#: How many points a tracker block remembers what it computed at (:class:`_TrackerBlock`).
+REMEMBERED = 2
+
+
 class _TrackerBlock:
     """What the blocks of both tracker kinds share: the readings, the robot, the unknowns,
     the recorded joints, the covariances and the forward kinematics of every reading in
-    one numpy pass (:meth:`Robot.tips_with_corrections`)."""
+    one numpy pass (:meth:`Robot.tips_with_corrections`).
+
+    What a block computes at a point (the base and the unknowns) is remembered for the last
+    :data:`REMEMBERED` points, residuals and Jacobians apart, and returned read-only: an
+    optimiser evaluates the error at a point and then linearises there, and variance
+    components, covariances and statistics ask again at the same point (two: LM's last
+    trial step, rejected at convergence, comes between the solution and those questions)."""
 
     dim: int
 
@@ -297,27 +316,88 @@ class _TrackerBlock:
         self._nominal_tips = np.array([m.T_actual_tip.matrix() for m in models])
         #: Each reading's covariance (N, dim, dim) as the set states it (or provisional).
         self.covariances = np.array([m._covariance for m in models])
+        self._last: dict[str, tuple[tuple[tuple, Any], ...]] = {}
 
     def __len__(self) -> int:
         return len(self.models)
 
+    @functools.cached_property
+    def whitening(self) -> np.ndarray:
+        """``chol(Sigma)^-1`` of each reading's covariance as the set states it (N, dim,
+        dim), read-only: the factor graph scales it, it never changes."""
+        W = inverse_cholesky(self.covariances)
+        W.setflags(write=False)
+        return W
+
+    @functools.cached_property
+    def whitening_diagonal(self) -> np.ndarray | None:
+        """The diagonals (N, dim) of :attr:`whitening` when every one is diagonal, else None."""
+        diagonal = np.diagonal(self.whitening, axis1=1, axis2=2)
+        if not np.array_equal(self.whitening, diagonal[:, :, None] * np.eye(self.dim)):
+            return None
+        return diagonal
+
+    @functools.cached_property
+    def noise_unstated(self) -> np.ndarray:
+        """Per reading, whether its noise is to be estimated (not stated), (N,)."""
+        return np.array([not m.noise_stated for m in self.models])
+
+    def _point(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> tuple:
+        """What the readings depend on at a point, as bytes (a key of :meth:`_remembered`):
+        the base, and each unknown of theirs in ``values`` (or its absence)."""
+        names = (self.target.name, self.registration.name, "joint-offsets", "joint-origins")
+        return (T_planned_actual.matrix().tobytes(), *(_bytes(values.get(n)) for n in names))
+
+    def _remembered(self, what: str, point: tuple, compute):
+        """``compute()``, remembered as ``what`` for ``point`` (arrays read-only)."""
+        last = self._last.get(what, ())  # one read: replaced whole, never changed
+        for seen, result in last:
+            if seen == point:
+                return result
+        result = compute()
+        for array in _arrays(result):
+            array.setflags(write=False)
+        self._last[what] = ((point, result), *last[: REMEMBERED - 1])
+        return result
+
     def _tips(self, values: Mapping[str, Any], jacobians: bool = True):
+        """The tips (N, 4, 4) with the kinematic unknowns in ``values``, and the tip-frame
+        Jacobians in those of them there (by name; none when not ``jacobians``)."""
         offsets, origins = values.get("joint-offsets"), values.get("joint-origins")
         if offsets is None and origins is None:
             return self._nominal_tips, {}
         Q = self.joints + (0.0 if offsets is None else np.asarray(offsets, dtype=float))
         corrections = None if origins is None else np.asarray(origins, float).reshape(-1, 6)
-        R, p, J_q, J_o = self.robot.tips_with_corrections(Q, corrections, jacobians=jacobians)
+        R, p, _, _ = self.robot.tips_with_corrections(Q, corrections, jacobians=False)
         tips = np.zeros((len(R), 4, 4))
         tips[:, :3, :3], tips[:, :3, 3], tips[:, 3, 3] = R, p, 1.0
-        J_tips = {}
         if not jacobians:
-            return tips, J_tips
-        if offsets is not None:
-            J_tips["joint-offsets"] = J_q
-        if origins is not None:
-            J_tips["joint-origins"] = J_o
-        return tips, J_tips
+            return tips, {}
+        J_q, J_o = self.robot.tip_jacobians(
+            Q, corrections, joints=offsets is not None, origins=origins is not None
+        )
+        named = {"joint-offsets": J_q, "joint-origins": J_o}
+        return tips, {name: J for name, J in named.items() if J is not None}
+
+
+def _bytes(value: Any) -> bytes | None:
+    """A pose's or an array's value as bytes (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, gtsam.Pose3):
+        return value.matrix().tobytes()
+    return np.asarray(value, dtype=float).tobytes()
+
+
+def _arrays(result: Any) -> list[np.ndarray]:
+    """The arrays in a block's result: an array, or a tuple of arrays and dicts of them."""
+    if isinstance(result, np.ndarray):
+        return [result]
+    if isinstance(result, dict):
+        return [a for v in result.values() for a in _arrays(v)]
+    if isinstance(result, tuple):
+        return [a for v in result for a in _arrays(v)]
+    return []
 
 
 class PoseTrackerBlock(_TrackerBlock):
@@ -337,41 +417,54 @@ class PoseTrackerBlock(_TrackerBlock):
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Residuals (N, 6), Jacobians in the base (N, 6, 6) and in each unknown in
         ``values`` that the readings depend on (N, 6, dim), as the single models give."""
-        X, _, J_tips, E, P = self._predicted(T_planned_actual, values)
-        r = pose_logs(self._measured_inverse @ P)
+        point = self._point(T_planned_actual, values)
+        return self._remembered(
+            "jacobians", point, lambda: self._jacobians(T_planned_actual, values, point)
+        )
+
+    def _jacobians(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point):
+        X, A, E, _, r = self._evaluated(T_planned_actual, values, point)
+        _, J_tips = self._tips(values)  # the robot remembers the chain just walked
         J_log = pose_log_derivatives(r)
-        Ad_E, Ad_P = inverse_adjoints(E), inverse_adjoints(P)
         jacobians = {}
         if self.target.name in values:
             jacobians[self.target.name] = J_log
         if self.registration.name in values:
-            jacobians[self.registration.name] = -J_log @ Ad_P
-        J_target_frame = J_log @ X.inverse().AdjointMap()
-        for name, J_tip in J_tips.items():
-            jacobians[name] = J_target_frame @ J_tip
-        return r, J_log @ Ad_E, jacobians
+            jacobians[self.registration.name] = -J_log @ inverse_adjoints(A @ E)
+        if J_tips:
+            J_target_frame = stack_times(J_log, X.inverse().AdjointMap())
+            for name, J_tip in J_tips.items():
+                jacobians[name] = J_target_frame @ J_tip
+        return r, J_log @ inverse_adjoints(E), jacobians
 
     def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """The residuals (N, 6) alone (no Jacobians: an error evaluation)."""
-        return pose_logs(self.differences(T_planned_actual, values, jacobians=False))
+        return self._evaluated(T_planned_actual, values)[4]
 
-    def _predicted(
-        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = True
-    ):
-        """The target on the tip ``X``, the tips and their Jacobians, the target in the
-        actual frame ``E`` and what the tracker should see ``P`` (N, 4, 4), per reading."""
+    def _evaluated(
+        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], point: tuple | None = None
+    ) -> tuple:
+        """The target on the tip ``X``, ``A = T_planned_tracker^-1 T_planned_actual``, the
+        target in the actual frame ``E`` (what the tracker should see is ``A E``),
+        ``T_measured^-1 A E`` and its log (the residuals), per reading (N, 4, 4; N, 6),
+        remembered for the last points."""
+        point = self._point(T_planned_actual, values) if point is None else point
+        return self._remembered(
+            "residuals", point, lambda: self._evaluate(T_planned_actual, values)
+        )
+
+    def _evaluate(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> tuple:
         X = values.get(self.target.name, self.target.nominal)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
-        tips, J_tips = self._tips(values, jacobians)
+        tips, _ = self._tips(values, jacobians=False)
         A = T_tracker.inverse().compose(T_planned_actual).matrix()
-        E = tips @ X.matrix()
-        return X, tips, J_tips, E, A @ E
+        E = stack_times(tips, X.matrix())
+        D = stack_times(self._measured_inverse, A) @ E  # (T_measured^-1 A) E: A once per reading
+        return X, A, E, D, pose_logs(D)
 
-    def differences(
-        self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any], jacobians: bool = False
-    ) -> np.ndarray:
+    def differences(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """``T_measured^-1 T_predicted`` (N, 4, 4) with the unknowns at ``values``."""
-        return self._measured_inverse @ self._predicted(T_planned_actual, values, jacobians)[4]
+        return self._evaluated(T_planned_actual, values)[3]
 
     def squared_unit_residuals(
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
@@ -394,6 +487,13 @@ class PointTrackerBlock(_TrackerBlock):
         self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Residuals (N, 3) and Jacobians, as :meth:`PoseTrackerBlock.residuals_and_jacobians`."""
+        return self._remembered(
+            "jacobians",
+            self._point(T_planned_actual, values),
+            lambda: self._jacobians(T_planned_actual, values),
+        )
+
+    def _jacobians(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, J_tips = self._tips(values)
@@ -424,6 +524,13 @@ class PointTrackerBlock(_TrackerBlock):
 
     def residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         """The residuals (N, 3) alone (no Jacobians: an error evaluation)."""
+        return self._remembered(
+            "residuals",
+            self._point(T_planned_actual, values),
+            lambda: self._residuals(T_planned_actual, values),
+        )
+
+    def _residuals(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
         p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
         T_tracker = values.get(self.registration.name, self.T_planned_tracker)
         tips, _ = self._tips(values, jacobians=False)
