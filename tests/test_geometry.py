@@ -204,3 +204,17 @@ def test_skew_rows_are_gtsams_hat(rows):
     assert S.shape == (len(p), 3, 3)
     for p_i, S_i in zip(p, S, strict=True):
         np.testing.assert_array_equal(S_i, gtsam.Rot3.Hat(p_i))
+
+
+@pytest.mark.parametrize("gap", [1e-1, 1e-3, 4.7e-4, 1e-4, 1e-5])
+def test_pose_log_derivatives_hold_their_precision_near_180_degrees(gap):
+    """The inverse of the (well-conditioned) Exp derivative is the reference: the closed
+    form matches it to round-off within ``gap`` of pi. GTSAM's ``Pose3.LogmapDerivative``
+    is off by up to 5e-8 there, which is why the tracker models use the closed form."""
+    from fusion.geometry import pose_log_derivatives
+
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=3)
+    xi = np.concatenate([axis / np.linalg.norm(axis) * (np.pi - gap), rng.normal(size=3)])
+    reference = np.linalg.inv(gtsam.Pose3.ExpmapDerivative(xi))
+    np.testing.assert_allclose(pose_log_derivatives(xi[None])[0], reference, atol=1e-13)

@@ -265,7 +265,9 @@ class PoseTrackerMeasurement(_ToolTracker):
         T_tip, J_tips = self.tip_at(values)
         predicted = self.predicted(T_planned_actual, values)
         r = gtsam.Pose3.Logmap(self.T_tracker_target.between(predicted))
-        J_log = gtsam.Pose3.LogmapDerivative(r)  # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d
+        # Log(E Exp(d)) ~ Log E + Jr^-1(Log E) d; the block's closed form, not GTSAM's
+        # LogmapDerivative, which loses 1e-8 within 1e-3 rad of 180 degrees (tested).
+        J_log = pose_log_derivatives(r[None])[0]
         E = T_tip.compose(T_tip_target)
         J_base = J_log @ E.inverse().AdjointMap()
         jacobians = {
