@@ -20,6 +20,7 @@ import copy
 import json
 import math
 import re
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from functools import cache
 from pathlib import Path
@@ -324,9 +325,23 @@ def check_document(
     base: Parts = (),
 ) -> None:
     """Raise the first violation of schema ``name`` (or of its ``definition``) in document
-    order; valid input passes the compiled check (:func:`fast_validator`) alone."""
-    if not passes(fast_validator(name, definition), instance):
+    order; valid input passes the compiled check (:func:`fast_validator`) alone.
+
+    A whole document's compiled check costs ~60 ms to build, jsonschema's check of one
+    paper-size set ~10 ms, the compiled one 0.5 ms: the first document of a kind in a
+    process is checked by jsonschema, the later ones (a fleet's worker, a campaign) by the
+    compiled check. A reading's check is small and always compiled.
+    """
+    key = (name, definition)
+    if definition is None and _documents_checked[key] < 1:
+        _documents_checked[key] += 1
         check_schema(schema_validator(name, definition), instance, file, base)
+    elif not passes(fast_validator(name, definition), instance):
+        check_schema(schema_validator(name, definition), instance, file, base)
+
+
+#: Whole documents checked so far in this process, per schema (:func:`check_document`).
+_documents_checked: Counter[tuple[str, str | None]] = Counter()
 
 
 def passes(fast_check: Callable[[Any], Any], instance: Any) -> bool:
