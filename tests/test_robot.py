@@ -257,7 +257,13 @@ def test_batched_kinematics_equal_pinocchios_one_by_one(urdf, tip, scale):
     rng = np.random.default_rng(3)
     Q = np.clip(rng.uniform(-1.5, 1.5, (7, robot.dof)), robot.lower, robot.upper)
     corrections = scale * rng.normal(size=(robot.dof, 6))
-    R, p, J_q, J_o = robot.tips_with_corrections(Q, corrections)
+    _assert_batch_is_each(robot, Q, corrections, robot.tips_with_corrections(Q, corrections))
+
+
+def _assert_batch_is_each(robot, Q, corrections, batch) -> None:
+    """``tips_with_corrections``' rotations, positions and Jacobians are each
+    configuration's ``tip_with_corrections``."""
+    R, p, J_q, J_o = batch
     for i, q in enumerate(Q):
         T, jq, jo = robot.tip_with_corrections(q, corrections)
         np.testing.assert_allclose(R[i], T.rotation().matrix(), atol=1e-12)
@@ -350,17 +356,6 @@ def test_the_remembered_chain_answers_only_its_own_point():
     _, _, J_q, J_o = robot.tips_with_corrections(Q, corrections)
     assert J_o is J_o_alone  # remembered, and the Jacobian in q added to it
     for q_other, other in ((Q + 0.1, corrections), (Q, 2 * corrections)):
-        R2, p2, J_q2, J_o2 = robot.tips_with_corrections(q_other, other)
-        for i, q in enumerate(q_other):
-            T, jq, jo = robot.tip_with_corrections(q, other)
-            np.testing.assert_allclose(R2[i], T.rotation().matrix(), atol=1e-12)
-            np.testing.assert_allclose(p2[i], T.translation(), atol=1e-12)
-            np.testing.assert_allclose(J_q2[i], jq, atol=1e-12)
-            np.testing.assert_allclose(J_o2[i], jo, atol=1e-12)
-    for i, q in enumerate(Q):
-        T, jq, jo = robot.tip_with_corrections(q, corrections)
-        np.testing.assert_allclose(R[i], T.rotation().matrix(), atol=1e-12)
-        np.testing.assert_allclose(p[i], T.translation(), atol=1e-12)
-        np.testing.assert_allclose(J_q[i], jq, atol=1e-12)
-        np.testing.assert_allclose(J_o[i], jo, atol=1e-12)
+        _assert_batch_is_each(robot, q_other, other, robot.tips_with_corrections(q_other, other))
+    _assert_batch_is_each(robot, Q, corrections, (R, p, J_q, J_o))
     assert not R.flags.writeable and not J_o.flags.writeable
