@@ -170,7 +170,9 @@ def calibrate(
         typer.Option(
             min=1,
             help="Several sets: calibrate them on a local Dask cluster of this many processes "
-            "(default: one per core, at most one per set; 1: one after the other here).",
+            "(default: one per core, at most one per set; 1: one after the other here), a "
+            "few sets a task (about 8 tasks a process, at most 25 sets), each task's results "
+            "written as it finishes.",
         ),
     ] = None,
     scheduler: Annotated[
