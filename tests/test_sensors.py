@@ -242,3 +242,29 @@ def test_encoder_jacobians_in_the_joint_offsets_and_origins_match_finite_differe
         assert_jacobian_close(J[name], numerical_jacobian(residual, values[name]), rel=1e-5)
     zero = {"joint-offsets": np.zeros(6), "joint-origins": np.zeros(36)}
     np.testing.assert_allclose(model.residual_and_jacobians(T, zero)[0], model.residual(T))
+
+
+@pytest.mark.parametrize("name", ["paper-experiment", "ur5-tracker", "oriented"])
+def test_each_sensor_chi_square_is_the_sum_of_its_readings(name):
+    """A sensor class's vectorised chi-square equals its readings' whitened squares one
+    by one, away from the truth (encoders with and without orientation, camera, laser,
+    trackers)."""
+    import json
+
+    from fusion.data import datasets_dir
+    from fusion.format import calibration_set_from_dict, read_calibration_set
+
+    if name == "oriented":  # one encoder point with an orientation among plain ones
+        doc = json.loads((datasets_dir() / "paper-experiment.json").read_text())
+        doc["grid"][0]["orientation_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+        cs = calibration_set_from_dict(doc, base_dir=datasets_dir())
+    else:
+        cs = read_calibration_set(datasets_dir() / f"{name}.json")
+    models = build_models(cs)
+    T = cs.truth.pose3().compose(gtsam.Pose3.Expmap(np.array([2e-3, -1e-3, 3e-3, 1e-3, 0, -2e-3])))
+    groups = {}
+    for model in models:
+        groups.setdefault(model.sensor, []).append(model)
+    for sensor, group in groups.items():
+        one_by_one = sum(float(w @ w) for w in (m.whitened(T)[0] for m in group))
+        assert type(group[0]).chi_square(group, T) == pytest.approx(one_by_one, rel=1e-10), sensor

@@ -204,13 +204,13 @@ def sensor_adequacy(
     from fusion.estimators.identifiability import adequacy
 
     skip = set(exclude)
-    used = [m for m in models if m.index not in skip]
-    chi2_of: dict[str, float] = defaultdict(float)
-    rows_of: dict[str, int] = defaultdict(int)
-    for model in used:
-        r, _ = model.whitened(T)
-        chi2_of[model.sensor] += float(r @ r)
-        rows_of[model.sensor] += model.dim
+    groups: dict[str, list[MeasurementModel]] = defaultdict(list)
+    for model in models:
+        if model.index not in skip:
+            groups[model.sensor].append(model)
+    # Each sensor's readings are one model class, which sums their chi-square in one call.
+    chi2_of = {sensor: type(group[0]).chi_square(group, T) for sensor, group in groups.items()}
+    rows_of = {sensor: sum(m.dim for m in group) for sensor, group in groups.items()}
     n_rows = sum(rows_of.values())
     return {
         sensor: adequacy(

@@ -193,6 +193,17 @@ class MeasurementModel(ABC):
         return next((u for u in self.unknowns if u.name.startswith(prefix)), None)
 
     @classmethod
+    def chi_square(cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3) -> float:
+        """``sum r^T Sigma^-1 r`` over ``models`` (readings of this class) at
+        ``T_planned_actual``: their share of the fit's chi-square. A sensor type whose
+        readings can be evaluated together overrides this with one vectorised call."""
+        total = 0.0
+        for model in models:
+            w = model.whitening(T_planned_actual) @ model.residual(T_planned_actual)
+            total += float(w @ w)
+        return total
+
+    @classmethod
     def squared_unit_residuals(
         cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
     ) -> np.ndarray:

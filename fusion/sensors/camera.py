@@ -301,12 +301,19 @@ class CameraMeasurement(MeasurementModel):
     def squared_unit_residuals(
         cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
     ) -> np.ndarray:
-        by_camera: dict[int, list[CameraMeasurement]] = {}
-        for m in models:
-            by_camera.setdefault(id(m.camera), []).append(m)
         return np.concatenate(
-            [CameraBatch(ms).squared_unit_residuals(T_planned_actual) for ms in by_camera.values()]
+            [batch.squared_unit_residuals(T_planned_actual) for batch in _batches(models)]
         )
+
+    @classmethod
+    def chi_square(cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3) -> float:
+        total = 0.0
+        for batch in _batches(models):
+            whitened = np.einsum(
+                "nij,nj->ni", batch.whitening(T_planned_actual), batch.residuals(T_planned_actual)
+            )
+            total += float(np.sum(whitened * whitened))
+        return total
 
     def label(self) -> str:
         return self.point_id or super().label()
@@ -327,6 +334,14 @@ class CameraMeasurement(MeasurementModel):
         return PointPair(
             self.p_planned_grid, self.camera.T_actual_camera.transformFrom(p_camera), cov
         )
+
+
+def _batches(models: Sequence[CameraMeasurement]) -> list[CameraBatch]:
+    """The readings as one batch per camera."""
+    by_camera: dict[int, list[CameraMeasurement]] = {}
+    for m in models:
+        by_camera.setdefault(id(m.camera), []).append(m)
+    return [CameraBatch(ms) for ms in by_camera.values()]
 
 
 def _measurement_rows(d_pixel: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:

@@ -32,7 +32,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.geometry import skew
+from fusion.geometry import inverse_cholesky, skew
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -208,6 +208,21 @@ class EncoderMeasurement(MeasurementModel):
     ) -> np.ndarray:
         # The position residual is the point pair's, eq. (4): one call for all readings.
         return np.square(point_pair_residuals(models, T_planned_actual)).ravel()
+
+    @classmethod
+    def chi_square(cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3) -> float:
+        # Position only: r = T p_actual - p_planned with covariance R Sigma_actual R^T, so
+        # r^T Sigma^-1 r = |W R^T r|^2 with W = chol(Sigma_actual)^-1, for all at once.
+        points = [m for m in models if not m.has_orientation]
+        posed = [m for m in models if m.has_orientation]
+        total = super().chi_square(posed, T_planned_actual)
+        if points:
+            covariance_actual = np.array([m.point_pair().covariance_actual for m in points])
+            R = T_planned_actual.rotation().matrix()
+            in_actual = point_pair_residuals(points, T_planned_actual) @ R  # rows R^T r
+            whitened = np.einsum("nij,nj->ni", inverse_cholesky(covariance_actual), in_actual)
+            total += float(np.sum(whitened * whitened))
+        return total
 
     def label(self) -> str:
         return self.point_id or super().label()
