@@ -362,6 +362,23 @@ def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
         np.testing.assert_allclose(estimate.covariance, covariance_reference, rtol=1e-6)
 
 
+@pytest.mark.parametrize("n_points", [1, 3, 4, 5])
+def test_few_point_readings_with_the_cameras_equal_per_reading_gtsam_factors(
+    paper_experiment, n_points
+):
+    """Below, at and above the point count where the point rows are compressed (more than
+    13 rows), with the camera's readings: the estimate of one GTSAM factor per reading."""
+    models = build_models(paper_experiment.calibration_set)
+    lasers = [m for m in models if m.sensor == "laser"][:n_points]
+    readings = [m for m in models if m.sensor == "camera"] + lasers
+    _, solved = _per_reading_graph(readings, gtsam.noiseModel.Gaussian.Covariance)
+    estimate = graph(readings)
+    assert (
+        np.abs(tangent_error(estimate.T_planned_actual, solved.atPose3(gtsam.symbol("x", 0)))).max()
+        < 1e-9
+    )
+
+
 @pytest.mark.parametrize("robust", ["huber", "cauchy"])
 def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_reading(
     paper_experiment, robust

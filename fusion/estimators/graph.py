@@ -69,6 +69,8 @@ GNC_WEIGHT_TOL = 1e-4
 #: evaluated (encoder covariances turn with the base; a smaller move changes them by less
 #: than 0.1 %, far below what changes the estimate).
 NOISE_REEVALUATION_ANGLE = 1e-3
+#: Rows of the compressed point block (:func:`_compressed_point_block`): 12 and a constant.
+COMPRESSED_POINT_ROWS = 13
 
 
 @dataclass
@@ -196,8 +198,10 @@ def _factors(
         stack = stack.weighted(weights)
     factors = _Factors()
     factors.batches, others = derived(models, "graph:blocks", lambda: _blocks(models, stack))
-    # Without a loss the point rows can be compressed; a loss weighs each reading's own.
-    point_block = _compressed_point_block if robust == "none" else _point_block
+    # Without a loss the point rows can be compressed (worth it beyond 13 rows); a loss
+    # weighs each reading's own.
+    compressed = robust == "none" and 3 * len(stack.indices) > COMPRESSED_POINT_ROWS
+    point_block = _compressed_point_block if compressed else _point_block
     blocks = [point_block(stack, T)] if stack.indices else []
     blocks += [_camera_block(batch, T) for batch in factors.batches]
     if blocks:
@@ -211,7 +215,7 @@ def _factors(
         if weights is not None:  # GNC: each reading's information scaled by its weight
             position = {m.index: k for k, m in enumerate(models)}
             root = np.sqrt(np.repeat([weights[position[i]] for i in indices], 3))
-        point_rows = (13 if robust == "none" else 3 * len(stack.indices)) if stack.indices else 0
+        point_rows = COMPRESSED_POINT_ROWS if compressed else 3 * len(stack.indices)
         fused = _Fused(blocks, point_rows + 3 * len(camera_indices), root)
         factors.fused = (factors.graph.size(), fused)
         if robust in ("huber", "cauchy"):
@@ -429,7 +433,7 @@ for _b, _k, _j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
 
 def _compressed_point_block(stack: _PointStack, T_noise: gtsam.Pose3):
     """The point readings as 13 rows with the same cost and normal equations as their
-    3n rows of :func:`_point_block`, whatever n.
+    3n rows of :func:`_point_block`, for any n >= 4 (12 rows or fewer need no compression).
 
     Those rows are linear in ``x = vec([M | c])`` (12 numbers, ``[M | c] = R0^T [R | t]``):
     ``A x - y`` with ``A`` fixed per stack and ``y = L_actual R0^T p_planned``. With
