@@ -482,7 +482,8 @@ import os, sys
 class Watch:  # reports what NumPy will read when it loads
     def find_spec(self, name, path=None, target=None):
         if name == "numpy":
-            print("numpy loads with", os.environ.get("OPENBLAS_NUM_THREADS"), flush=True)
+            names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+            print("numpy loads with", *(os.environ.get(n) for n in names), flush=True)
             sys.meta_path.remove(self)
         return None
 
@@ -491,14 +492,20 @@ import fusion.cli
 """
 
 
-@pytest.mark.parametrize(("given", "expected"), [(None, "1"), ("3", "3")])
+@pytest.mark.parametrize(
+    ("given", "expected"),
+    [
+        ({}, "1 1 1"),
+        ({"OPENBLAS_NUM_THREADS": "3"}, "3 None None"),
+        ({"OMP_NUM_THREADS": "2"}, "None 2 None"),  # OpenBLAS would read its own first
+    ],
+)
 def test_the_command_runs_blas_on_one_thread_unless_told(given, expected):
-    """``fusion.cli`` sets OPENBLAS_NUM_THREADS before NumPy loads; a user's value stays."""
+    """``fusion.cli`` sets the BLAS threads to 1 before NumPy loads, unless the user set
+    any of the variables: then none is touched."""
     import os
 
-    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
-    if given is not None:
-        env["OPENBLAS_NUM_THREADS"] = given
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")} | given
     run = subprocess.run(
         [sys.executable, "-c", _NUMPY_WATCH], env=env, capture_output=True, text=True, check=True
     )

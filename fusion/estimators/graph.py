@@ -294,7 +294,7 @@ class _PointStack:
 
     @cached_property
     def compressed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The point rows reduced to 12 (:func:`_compressed_point_block`): ``Q`` (3n, 12)
+        """What reduces the point rows to 13 (:func:`_compressed_point_block`): ``Q`` (3n, 12)
         and ``Rq`` (12, 12) of the QR factorisation of the rows' coefficients of
         ``x = vec([M | c])``, ``A = [L_actual (x) [p_actual; 1]^T]``, and ``G`` (72, 9)
         with ``Rq dx/dxi = (G vec(M)).reshape(12, 6)``."""
@@ -426,14 +426,12 @@ def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
 
 
 #: ``eps[b, k, j]``, the Levi-Civita symbol: ``[e_b]x[k, j] = -eps[b, k, j]``.
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-for _b, _k, _j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _LEVI_CIVITA[_b, _k, _j], _LEVI_CIVITA[_b, _j, _k] = 1.0, -1.0
+_LEVI_CIVITA = -np.array([gtsam.Rot3.Hat(e) for e in np.eye(3)])
 
 
 def _compressed_point_block(stack: _PointStack, T_noise: gtsam.Pose3):
     """The point readings as 13 rows with the same cost and normal equations as their
-    3n rows of :func:`_point_block`, for any n >= 4 (12 rows or fewer need no compression).
+    3n rows of :func:`_point_block`, for any n >= 5 (fewer gain nothing and are not compressed).
 
     Those rows are linear in ``x = vec([M | c])`` (12 numbers, ``[M | c] = R0^T [R | t]``):
     ``A x - y`` with ``A`` fixed per stack and ``y = L_actual R0^T p_planned``. With
@@ -500,6 +498,8 @@ class _Fused:
         if self.scale is not None:
             r = r * self.scale
             J = J * self.scale[:, None]
+        r.setflags(write=False)  # shared by every caller at this pose
+        J.setflags(write=False)
         self._last = (key, r, J)
         return r, J
 
@@ -662,8 +662,8 @@ def _robust_weights(factors: _Factors, T: gtsam.Pose3, robust: str) -> list[np.n
 def _covariance(factors: _Factors, T: gtsam.Pose3, models, robust: str) -> np.ndarray:
     """The marginal covariance from the graph's linearisation at T (one variable: the
     inverse of its information), or DegenerateGrid when the readings leave a direction
-    open. A graph of the fused factor alone has the information ``J^T J`` of the
-    evaluation LM made at T, its last; other factors are linearised by GTSAM."""
+    open. A graph of the fused factor alone has the information ``J^T J`` of its
+    evaluation at T (the one LM made last, kept); other factors are linearised by GTSAM."""
     if factors.fused is not None and factors.graph.size() == 1:
         r, J = factors.fused[1](T)
         if robust in ("huber", "cauchy"):

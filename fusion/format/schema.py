@@ -328,18 +328,22 @@ def check_document(
     order; valid input passes the compiled check (:func:`fast_validator`) alone.
 
     A whole document's compiled check costs ~60 ms to build, jsonschema's check of one
-    paper-size set ~10 ms, the compiled one 0.5 ms: the first document of a kind in a
-    process is checked by jsonschema, the later ones (a fleet's worker, a campaign) by the
-    compiled check. A reading's check is small and always compiled.
+    paper-size set ~10 ms, the compiled one 0.5 ms: the first
+    :data:`DOCUMENTS_BEFORE_COMPILING` documents of a kind in a process are checked by
+    jsonschema, the later ones (a fleet's worker, a campaign) by the compiled check. A
+    reading's check is small and always compiled.
     """
     key = (name, definition)
-    if definition is None and _documents_checked[key] < 1:
+    if definition is None and _documents_checked[key] < DOCUMENTS_BEFORE_COMPILING:
         _documents_checked[key] += 1
         check_schema(schema_validator(name, definition), instance, file, base)
     elif not passes(fast_validator(name, definition), instance):
         check_schema(schema_validator(name, definition), instance, file, base)
 
 
+#: Whole documents of a kind a process checks with jsonschema before it builds the compiled
+#: check: where the ~60 ms of building it are repaid (~10 ms saved a document).
+DOCUMENTS_BEFORE_COMPILING = 6
 #: Whole documents checked so far in this process, per schema (:func:`check_document`).
 _documents_checked: Counter[tuple[str, str | None]] = Counter()
 

@@ -417,6 +417,8 @@ class CameraBatch:
         p_actual, p_camera = self._points(T_planned_actual)
         pixels, d_pixel = self._project(p_camera)
         view = _View(p_actual, p_camera, d_pixel, self._residuals(p_camera, pixels))
+        for array in view:
+            array.setflags(write=False)
         self._last_view = (key, view)
         return view
 

@@ -373,8 +373,8 @@ def calibrate_files(
     show = sys.stderr.isatty() if progress is None else progress
     with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
         client = runner.client
-        if scheduler is not None:  # the running cluster's size
-            n_workers = max(1, sum(client.nthreads().values()))
+        if scheduler is not None:  # the running cluster's size (none known: a set a task)
+            n_workers = sum(client.nthreads().values()) or len(paths)
         # absolute: a remote scheduler's workers start elsewhere
         items = [(i, Path(path).resolve()) for i, path in enumerate(paths)]
         size = _sets_per_task(len(items), n_workers)
