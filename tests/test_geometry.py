@@ -102,7 +102,10 @@ def test_paper_example_pose():
 @given(T=poses(2.0))
 def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
     """``pose_logs``, ``pose_log_derivatives`` and ``inverse_adjoints`` (the factor graph's
-    blocks) equal GTSAM's one by one, near identity, generic and beyond 170 degrees."""
+    blocks) equal GTSAM's one by one, near identity, generic and beyond 170 degrees. The
+    log's derivative is checked against the inverse of GTSAM's Exp derivative: GTSAM's own
+    ``LogmapDerivative`` is off by up to 5e-8 within 1e-3 rad of 180 degrees
+    (:func:`test_pose_log_derivatives_hold_their_precision_near_180_degrees`)."""
     from fusion.geometry import inverse_adjoints, pose_log_derivatives, pose_logs
 
     H = np.array([T.matrix(), T.inverse().matrix()])
@@ -111,7 +114,7 @@ def test_the_vectorised_se3_log_and_its_derivative_are_gtsams(T):
         np.testing.assert_allclose(logs[i], gtsam.Pose3.Logmap(pose), atol=1e-11)
         np.testing.assert_allclose(
             pose_log_derivatives(logs[i : i + 1])[0],
-            gtsam.Pose3.LogmapDerivative(logs[i]),
+            np.linalg.inv(gtsam.Pose3.ExpmapDerivative(logs[i])),
             atol=1e-9,
         )
         np.testing.assert_allclose(
