@@ -13,10 +13,11 @@ from the shared sensor models:
   model (:class:`~fusion.sensors.camera.CameraBatch`).
 
 The point readings and every camera's readings are evaluated vectorised, block by block,
-in one ``CustomFactor`` (one Python call per evaluation); readings with an orientation
-keep a factor each. Huber and Cauchy weigh each reading inside that factor as GTSAM's
-robust noise model would weigh its own factor; GNC scales each reading's rows by the
-square root of its weight between its steps.
+in one ``CustomFactor`` (one Python call per evaluation, each pose evaluated once);
+without a robust loss the point readings' rows are compressed to 13 with the same cost
+and normal equations. Readings with an orientation keep a factor each. Huber and Cauchy
+weigh each reading inside that factor as GTSAM's robust noise model would weigh its own
+factor; GNC scales each reading's rows by the square root of its weight between its steps.
 
 Noise comes from the models' covariances, evaluated at the linearisation pose; the
 graph is solved with Levenberg-Marquardt from the closed-form estimate (so it needs no
@@ -75,19 +76,17 @@ COMPRESSED_POINT_ROWS = 13
 
 @dataclass
 class _Factors:
-    """The graph, and for each factor the reading indices behind it (several for a batch)
-    and its dimension (kept as plain lists: building 10^4 factors must stay cheap)."""
+    """The graph, and for each factor the reading indices behind it (several for the
+    fused factor)."""
 
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
     indices: list[tuple[int, ...]] = field(default_factory=list)
-    dims: list[int] = field(default_factory=list)
     batches: list[CameraBatch] = field(default_factory=list)
     fused: tuple[int, _Fused] | None = None  # the fused factor: its position, its blocks
 
-    def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...], dim: int) -> None:
+    def add(self, factor: gtsam.NonlinearFactor, indices: tuple[int, ...]) -> None:
         self.graph.add(factor)
         self.indices.append(indices)
-        self.dims.append(dim)
 
 
 def graph(
@@ -219,15 +218,15 @@ def _factors(
         fused = _Fused(blocks, point_rows + 3 * len(camera_indices), root)
         factors.fused = (factors.graph.size(), fused)
         if robust in ("huber", "cauchy"):
-            factors.add(_robust_fused_factor(fused, robust), indices, fused.dim)
+            factors.add(_robust_fused_factor(fused, robust), indices)
         else:
-            factors.add(_fused_factor(fused), indices, fused.dim)
+            factors.add(_fused_factor(fused), indices)
     for i in others:
         model = models[i]
         weight = 1.0 if weights is None else weights[i]
         if weight > 0:
             factor = _custom_factor(model, _noise(model.covariance(T) / weight, robust))
-            factors.add(factor, (model.index,), model.dim)
+            factors.add(factor, (model.index,))
     return factors
 
 
