@@ -97,7 +97,8 @@ def test_the_jacobian_of_eq5_matches_central_differences_of_f(Phi):
     numeric = numerical_jacobian(lambda x: residual(x, p_planned, p_actual), x)
     J = jacobian(x, p_actual)
     assert_jacobian_close(J, numeric, rel=1e-7)
-    assert np.array_equal(J[:, :3], -np.tile(np.eye(3), (9, 1)))  # df/dp = -[I ... I]^T
+    # df/dp = -[I ... I]^T, exactly: each entry sums p * 0 and 1 * -1 (no round-off).
+    assert np.array_equal(J[:, :3], -np.tile(np.eye(3), (9, 1)))
 
 
 @pytest.mark.parametrize("Phi", ANGLES)
@@ -184,7 +185,9 @@ def test_the_estimate_records_the_iterates_and_the_unweighted_optimum(noisy_mode
     estimate = newton(noisy_models)
     assert estimate.estimator == "newton" and estimate.converged
     assert len(estimate.history) == estimate.iterations + 1
-    assert pose_difference(estimate.history[0], gtsam.Pose3()) == 0.0
+    # The identity guess through pose_from_rpy_zyx and a Logmap: round-off of a few ulp at
+    # most, where the first Newton step moves by ~0.3 (m or rad).
+    assert pose_difference(estimate.history[0], gtsam.Pose3()) <= 1e-12
     assert estimate.history[-1].equals(estimate.T_planned_actual, 0.0)
     assert pose_difference(estimate.T_planned_actual, pose_of(x_star)) <= 1e-6
     assert set(estimate.residuals) == {"encoders", "camera", "laser"}

@@ -185,11 +185,18 @@ def test_the_motion_carries_the_actual_grid_onto_the_planned_grid(encoders, cali
     np.testing.assert_allclose(x_T[:3], T_c.translation(), atol=1e-12)
 
 
+#: [m, rad] pose_distance of a pose to itself: R^T R and its Logmap leave a few ulp of
+#: round-off, CPU-dependent (3.9e-31 seen); one interval of the motion moves T_c by
+#: ~8e-3.
+SAME_POSE = 1e-12
+
+
 def test_transform_at_the_horizon_is_the_estimate(calibration):
     T = calibration.T_planned_actual
-    assert max(pose_distance(calibration.transform_at(calibration.horizon), T)) == 0.0
-    assert max(pose_distance(calibration.transform_at(7.0), T)) == 0.0
-    assert max(pose_distance(calibration.transform_at(0.0), gtsam.Pose3())) == 0.0
+    assert max(pose_distance(calibration.transform_at(calibration.horizon), T)) <= SAME_POSE
+    assert max(pose_distance(calibration.transform_at(7.0), T)) <= SAME_POSE
+    assert max(pose_distance(calibration.transform_at(0.0), gtsam.Pose3())) <= SAME_POSE
+    # Exact: outside [0, T) the twist is the literal zero vector, not a computed one.
     np.testing.assert_array_equal(calibration.twist_at(calibration.horizon), np.zeros(6))
     np.testing.assert_array_equal(calibration.twist_at(9.0), np.zeros(6))
     assert calibration.twists.shape == (50, 6) and calibration.horizon == 5.0

@@ -146,7 +146,15 @@ def test_shipped_datasets_regenerate_from_their_seeds(name, tmp_path):
     )
     regenerated = read_calibration_set(regenerated_path)
     assert regenerated.name == shipped.name
-    assert regenerated.grid == shipped.grid
+    # Grid points are computed (layout through the base error, survey noise): the shipped
+    # file's up to round-off, which differs between CPUs (1e-12: a few ulp of a metre or of
+    # a unit quaternion); ids and sigmas are copied, so exactly.
+    assert [(g.id, g.sigma) for g in regenerated.grid] == [(g.id, g.sigma) for g in shipped.grid]
+    for a, b in zip(regenerated.grid, shipped.grid, strict=True):
+        np.testing.assert_allclose(a.position, b.position, rtol=0, atol=1e-12)
+        assert (a.orientation_wxyz is None) == (b.orientation_wxyz is None)
+        if a.orientation_wxyz is not None:
+            np.testing.assert_allclose(a.orientation_wxyz, b.orientation_wxyz, rtol=0, atol=1e-12)
     assert regenerated.sensors == shipped.sensors
     assert len(regenerated.measurements) == len(shipped.measurements)
     for a, b in zip(regenerated.measurements, shipped.measurements, strict=True):
