@@ -70,6 +70,58 @@ class SetFormatError(FusionError):
     """A calibration set or result does not follow the file format (version 1)."""
 
 
+class JointReadingError(SetFormatError):
+    """A recorded joint value lies outside its joint's URDF limits, beyond the tolerance
+    (:meth:`fusion.robot.Robot.limit_violation`): degrees where radians are due, another
+    joint order, a reading the arm cannot give.
+
+    Attributes (besides FusionError's): ``joint`` (its name), ``joint_value``, ``lower`` and
+    ``upper`` (the range the value was held to, in ``unit``), ``tolerance`` (the margin
+    allowed beyond it, in ``unit``), ``limited`` (False: the URDF gives the joint no limits
+    and the range is a number of turns) and ``degrees`` (True when the readings look like
+    degrees).
+    """
+
+    def __init__(
+        self,
+        *,
+        joint: str,
+        value: float,
+        lower: float,
+        upper: float,
+        tolerance: float,
+        unit: str,
+        limited: bool = True,
+        degrees: bool = False,
+        note: str | None = None,
+        file: str | Path | None = None,
+        path: str | None = None,
+        turns: float | None = None,
+    ) -> None:
+        self.joint = joint
+        self.joint_value = float(value)
+        self.lower, self.upper, self.tolerance = float(lower), float(upper), float(tolerance)
+        self.unit = unit
+        self.limited = limited
+        self.degrees = degrees
+        where = f"[{self.lower:.6g}, {self.upper:.6g}] {unit}"
+        if limited:
+            problem = f"joint {joint!r} outside its URDF limits"
+            expected = f"a value within {where} (its URDF limits, to {tolerance:.3g} {unit})"
+        else:
+            problem = f"joint {joint!r} beyond {turns:g} turns"
+            expected = (
+                f"a value within {where} (the URDF gives no limits: at most {turns:g} turns "
+                f"either way, to {tolerance:.3g} {unit}; a reading a whole turn on is the "
+                "same pose, wrap it)"
+            )
+        if note:
+            expected += f"; {note}"
+        super().__init__(
+            problem, file=file, path=path, value=round(self.joint_value, 9), expected=expected
+        )
+
+
 class ModelError(FusionError):
     """A robot model (URDF, tip frame, joint names) cannot be used as given."""
 

@@ -22,7 +22,7 @@ import gtsam
 import numpy as np
 import pinocchio as pin
 
-from fusion.errors import FusionError, ModelError
+from fusion.errors import FusionError, JointReadingError, ModelError
 from fusion.files import check_size
 from fusion.geometry import (
     cross_columns,
@@ -37,6 +37,16 @@ from fusion.native import captured_stderr
 
 #: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
 CORRECTIONS_CACHE_SIZE = 4096
+#: How far a recorded joint value may pass its URDF limit: encoder noise and a controller's
+#: overshoot at a stop, never a reading in another unit [rad] (0.57 deg)...
+LIMIT_TOLERANCE_REVOLUTE = 0.01
+#: ... and [m] for a prismatic joint.
+LIMIT_TOLERANCE_PRISMATIC = 1e-3
+#: A revolute joint the URDF leaves without usable limits (none stated, so lower = upper, or
+#: limits beyond this many turns, a continuous joint's placeholder) is held to this many
+#: turns either way: its pose repeats every turn, so a reading beyond is another unit or a
+#: multi-turn count to wrap, not a pose.
+UNLIMITED_TURNS = 4
 
 
 class UnreachableError(FusionError):
@@ -373,6 +383,58 @@ class Robot:
         q = np.asarray(q, dtype=float)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
+    @functools.cached_property
+    def reading_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per joint (``joint_names`` order): the range a recorded value is held to —
+        ``lower``, ``upper`` [rad or m], the ``tolerance`` allowed beyond it
+        (:data:`LIMIT_TOLERANCE_REVOLUTE`, :data:`LIMIT_TOLERANCE_PRISMATIC`) and whether the
+        URDF ``limited`` it. A revolute joint without usable limits (lower >= upper, or
+        beyond :data:`UNLIMITED_TURNS` turns) gets +- that many turns; a prismatic one
+        without limits, none (+- inf)."""
+        prismatic = self.prismatic.astype(bool)
+        tolerance = np.where(prismatic, LIMIT_TOLERANCE_PRISMATIC, LIMIT_TOLERANCE_REVOLUTE)
+        bound = UNLIMITED_TURNS * 2 * np.pi
+        stated = self.lower < self.upper
+        lower = np.where(stated, self.lower, -np.inf)
+        upper = np.where(stated, self.upper, np.inf)
+        limited = stated & (prismatic | ((lower >= -bound) & (upper <= bound)))
+        lower = np.where(prismatic, lower, np.maximum(lower, -bound))
+        upper = np.where(prismatic, upper, np.minimum(upper, bound))
+        return lower, upper, tolerance, limited
+
+    def limit_violation(self, Q: np.ndarray) -> LimitViolation | None:
+        """The first joint value of the readings ``Q`` (N, dof), reading by reading then
+        joint by joint, outside :attr:`reading_limits` (beyond the tolerance); None when
+        every value is within. Its ``degrees`` says whether the readings look like degrees:
+        some revolute value outside its limits is beyond a full turn (2 pi), and every
+        revolute value, taken as degrees, is within its joint's limits."""
+        Q = np.asarray(Q, dtype=float).reshape(-1, self.dof)
+        lower, upper, tolerance, limited = self.reading_limits
+        outside = np.less(Q, lower - tolerance) | np.greater(Q, upper + tolerance)
+        if not outside.any():
+            return None
+        i, j = (int(k) for k in np.argwhere(outside)[0])
+        prismatic = self.prismatic.astype(bool)
+        revolute = ~prismatic
+        as_degrees = np.deg2rad(Q[:, revolute])
+        degrees = bool(
+            np.any(outside[:, revolute] & (np.abs(Q[:, revolute]) > 2 * np.pi))
+            and np.all(as_degrees >= (lower - tolerance)[revolute])
+            and np.all(as_degrees <= (upper + tolerance)[revolute])
+        )
+        return LimitViolation(
+            reading=i,
+            joint=j,
+            name=self.joint_names[j],
+            value=float(Q[i, j]),
+            lower=float(lower[j]),
+            upper=float(upper[j]),
+            tolerance=float(tolerance[j]),
+            prismatic=bool(prismatic[j]),
+            limited=bool(limited[j]),
+            degrees=degrees,
+        )
+
     def link_frames(self, q: Sequence[float]) -> np.ndarray:
         """Each joint's frame and the tip's, in the actual frame (Pinocchio's FK): (n + 1,
         4, 4) in chain order, for drawing the arm."""
@@ -462,6 +524,54 @@ class Robot:
                 dq = _damped_step(np.where(blocked, 0.0, J), err, damping)
             q = self._into_limits(q + dq)
         return q, err_norm
+
+
+@dataclasses.dataclass(frozen=True)
+class LimitViolation:
+    """A recorded joint value outside its joint's range (:meth:`Robot.limit_violation`):
+    ``reading`` (its row), ``joint`` (its column, ``joint_names`` order) and ``name``, the
+    ``value`` [rad or m], the range ``lower`` .. ``upper`` and ``tolerance`` it was held to,
+    whether the URDF ``limited`` the joint, and whether the readings look like ``degrees``."""
+
+    reading: int
+    joint: int
+    name: str
+    value: float
+    lower: float
+    upper: float
+    tolerance: float
+    prismatic: bool
+    limited: bool
+    degrees: bool
+
+    def error(
+        self,
+        *,
+        file: str | Path | None,
+        path: str,
+        degrees_note: str,
+        scale: float = 1.0,
+        unit: str | None = None,
+    ) -> JointReadingError:
+        """The error to raise, naming ``file`` and ``path``; ``degrees_note`` is added when
+        the readings look like degrees ("these look like degrees: ..."). ``scale``: SI
+        units per unit shown (``unit``, by default rad or m), for readings given in another
+        unit (a CSV in degrees): value, range and tolerance are shown in that unit."""
+        shown = unit or ("m" if self.prismatic else "rad")
+        return JointReadingError(
+            joint=self.name,
+            value=self.value / scale,
+            lower=self.lower / scale,
+            upper=self.upper / scale,
+            tolerance=self.tolerance / scale,
+            unit=shown,
+            limited=self.limited,
+            degrees=self.degrees,
+            note=f"these look like degrees: {degrees_note}" if self.degrees else None,
+            file=file,
+            path=path,
+            turns=UNLIMITED_TURNS,
+        )
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

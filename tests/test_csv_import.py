@@ -17,6 +17,11 @@ from fusion.format import read_calibration_set
 from tests.conftest import ZEBRA_URDF
 
 ZEBRA_JOINTS = ("waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll")
+#: The Zebra ZERO's limits [deg] (models/zebra_zero.urdf, written out here).
+ZEBRA_LOWER_DEG = np.array([-180.0, -30.0, -30.0, -180.0, -180.0, -180.0])
+ZEBRA_UPPER_DEG = np.array([180.0, 200.0, 100.0, 180.0, 180.0, 180.0])
+#: Joints drawn in [-1, 1] rad, within the limits (the shoulder and elbow stop at -30 deg).
+DRAW_LOW = np.maximum(-1.0, np.deg2rad(ZEBRA_LOWER_DEG))
 
 
 def write_table(path: Path, rows, *, mm: bool, deg: bool, pose: bool, shuffle: bool = False):
@@ -56,7 +61,7 @@ def rows_of(seed: int, n: int = 6):
         rows.append(
             (
                 0.5 * i,
-                rng.uniform(-1, 1, 6),
+                rng.uniform(DRAW_LOW, 1.0, 6),
                 rng.uniform(-1, 1, 3),
                 (q.w(), q.x(), q.y(), q.z()),
                 1e-4,
@@ -141,3 +146,74 @@ def test_an_excel_bom_is_read_and_a_header_alone_says_no_rows(tmp_path, capsys):
     argv[2] = str(header_only)
     assert main([*argv, *units, "-o", str(tmp_path / "x.json")]) == 2
     assert "no rows" in capsys.readouterr().err
+
+
+def csv_argv(table: Path, out: Path, angle_unit: str) -> list[str]:
+    argv = ["import", "csv", str(table), "--urdf", str(ZEBRA_URDF), "--tip", "tool_tip"]
+    return [*argv, "--length-unit", "m", "--angle-unit", angle_unit, "-o", str(out)]
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**16), pose=st.booleans())
+def test_a_table_in_degrees_read_as_radians_is_refused_naming_the_unit_option(
+    tmp_path_factory, seed, pose
+):
+    """Written in degrees, imported with --angle-unit rad: exit 2, one line naming the first
+    cell outside its joint's limits (line and column, found here from the URDF's degrees),
+    its value, that these look like degrees, and --angle-unit deg; nothing written."""
+    import io
+    from contextlib import redirect_stderr
+
+    tmp_path = tmp_path_factory.mktemp("deg")
+    table, out = tmp_path / "t.csv", tmp_path / "t.json"
+    rows = rows_of(seed)
+    write_table(table, rows, mm=False, deg=True, pose=pose)
+    lower = np.deg2rad(ZEBRA_LOWER_DEG) - 0.01  # the tolerance: 0.01 rad
+    upper = np.deg2rad(ZEBRA_UPPER_DEG) + 0.01
+    cells = [[float(repr(float(q * 180 / np.pi))) for q in row[1]] for row in rows]
+    line, column = next(
+        (k + 2, j)
+        for k, values in enumerate(cells)
+        for j, value in enumerate(values)
+        if not lower[j] <= value <= upper[j]
+    )
+    with redirect_stderr(io.StringIO()) as err:
+        assert main(csv_argv(table, out, "rad")) == 2
+    text = err.getvalue()
+    assert text.count("\n") == 1
+    assert f"{table}: line {line}, column {ZEBRA_JOINTS[column]}: " in text
+    assert f"got {round(cells[line - 2][column], 9)!r};" in text
+    assert text.endswith(
+        "these look like degrees: the file was read with --angle-unit rad; import it with "
+        "--angle-unit deg\n"
+    )
+    assert not out.exists()
+    assert main(csv_argv(table, out, "deg")) == 0  # as the message says
+
+
+@pytest.mark.parametrize(("elbow_deg", "code"), [(100.5, 0), (101.0, 2), (-30.5, 0), (-31.0, 2)])
+def test_a_joint_at_its_stop_in_degrees_is_held_to_the_tolerance_in_degrees(
+    tmp_path, capsys, elbow_deg, code
+):
+    """--angle-unit deg: the elbow (-30 .. 100 deg) 0.5 deg past a stop is within the
+    tolerance (0.01 rad = 0.573 deg), 1 deg past it is refused, value, limits and tolerance
+    in the file's degrees."""
+    rows = rows_of(0)
+    t, joints, position, wxyz, sigma = rows[2]
+    joints = joints.copy()
+    joints[2] = np.deg2rad(elbow_deg)
+    rows[2] = (t, joints, position, wxyz, sigma)
+    table = tmp_path / "t.csv"
+    write_table(table, rows, mm=False, deg=True, pose=False)
+    assert main(csv_argv(table, tmp_path / "t.json", "deg")) == code
+    err = capsys.readouterr().err
+    if code == 0:
+        assert err == ""
+        cs = read_calibration_set(tmp_path / "t.json")
+        assert cs.measurements[2].joints[2] == pytest.approx(np.deg2rad(elbow_deg), rel=1e-12)
+        return
+    assert err == (
+        f"fusion: error: {table}: line 4, column elbow: joint 'elbow' outside its URDF limits; "
+        f"got {elbow_deg!r}; expected a value within [-30, 100] deg (its URDF limits, to 0.573 "
+        "deg)\n"
+    )

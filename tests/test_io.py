@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -21,7 +22,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import fusion.files as files
@@ -33,6 +34,7 @@ from fusion.errors import (
     CheiralityError,
     FileRefused,
     FusionError,
+    JointReadingError,
     ModelError,
     OutputError,
     SetFormatError,
@@ -53,7 +55,7 @@ from fusion.format.records import (
     SensorResiduals,
 )
 from fusion.geometry import quaternion_wxyz_from_rot, rot_from_quaternion_wxyz, rot_from_rpy_zyx
-from fusion.sensors import load_robot
+from fusion.sensors import build_models, check_joints, load_robot
 
 JOINTS = ("waist", "shoulder", "elbow", "wrist_roll", "wrist_pitch", "tool_roll")
 
@@ -92,7 +94,7 @@ HAND_WRITTEN_SET = """
     }
   },
   "measurements": [
-    {"sensor": "encoders", "point": "g00", "joints": [0.1, 0.4, -0.9, 0.0, 0.5, 0.0]},
+    {"sensor": "encoders", "point": "g00", "joints": [0.1, 0.4, 0.9, 0.0, 0.5, 0.0]},
     {"sensor": "camera", "point": "g00", "pixel": [301.2, 255.7], "area": 1187.0},
     {"sensor": "camera", "point": "g01", "image": "images/g01.png"},
     {"sensor": "laser", "reflector": [0.05, 0.05, 0.02], "position": [-1.43, -0.11, -0.17]}
@@ -179,7 +181,7 @@ def test_hand_written_set_reads_every_value(set_path):
     assert laser == LaserSpec(PoseRecord((1.5, 0.0, 0.2), (0.0, 0.0, 0.0, 1.0)), 0.00005)
 
     assert cs.measurements == (
-        EncoderReading("encoders", "g00", (0.1, 0.4, -0.9, 0.0, 0.5, 0.0)),
+        EncoderReading("encoders", "g00", (0.1, 0.4, 0.9, 0.0, 0.5, 0.0)),
         CameraReading("camera", "g00", pixel=(301.2, 255.7), area=1187.0),
         CameraReading("camera", "g01", image="images/g01.png"),
         LaserReading("laser", (0.05, 0.05, 0.02), (-1.43, -0.11, -0.17)),
@@ -295,7 +297,7 @@ ENC = ("sensors", "encoders")
 PIX = ("measurements", 1)  # the pixel + area camera reading
 IMG = ("measurements", 2)  # the image camera reading
 BOTH = {"position": [0, 0, 0.9], "rpy_zyx": [0, 0, 0], "orientation_wxyz": [1, 0, 0, 0]}
-FIVE_JOINTS = [0.1, 0.4, -0.9, 0.0, 0.5]
+FIVE_JOINTS = [0.1, 0.4, 0.9, 0.0, 0.5]
 
 BAD_SETS = [
     # header
@@ -578,6 +580,21 @@ BAD_SETS = [
         "'hip'",
         ModelError,
     ),
+    # joints within the URDF's limits (the elbow stops at 100 deg = 1.745 rad)
+    Bad(
+        "joint-beyond-limit",
+        put("measurements", 0, "joints", 2, value=1.8),
+        "measurements[0].joints[2]",
+        "got 1.8;",
+        JointReadingError,
+    ),
+    Bad(
+        "joints-in-degrees",
+        put("measurements", 0, "joints", value=[10.0, 23.0, 52.0, 0.0, 29.0, 0.0]),
+        "measurements[0].joints[0]",
+        "got 10.0;",
+        JointReadingError,
+    ),
 ]
 
 
@@ -759,6 +776,205 @@ def test_cli_validate_malformed_json_exits_2_with_one_line(tmp_path, capsys):
 def test_cli_validate_good_set_exits_0(set_path, capsys):
     assert main(["validate", str(set_path)]) == 0
     assert capsys.readouterr().err == ""
+
+
+# -- joints within the URDF's limits ---------------------------------------------------------
+
+
+def urdf_limits(name: str = "zebra_zero.urdf") -> dict[str, tuple[float, float]]:
+    """Each moving joint's ``(lower, upper)`` as the URDF's XML writes them (not Pinocchio)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(models_dir() / name).getroot()
+    return {
+        joint.get("name"): (
+            float(joint.find("limit").get("lower")),
+            float(joint.find("limit").get("upper")),
+        )
+        for joint in root.iter("joint")
+        if joint.get("type") in ("revolute", "prismatic")
+    }
+
+
+ZEBRA_LIMITS = urdf_limits()
+#: A recorded value may pass a limit by 0.01 rad (docs/calibration-set-format.md).
+TOLERANCE = 0.01
+
+
+def paper_set(tmp_path: Path, change: Callable[[dict], None]) -> tuple[Path, list[int]]:
+    """The shipped paper experiment with ``change`` applied (given the document and the
+    indices of its encoder readings), written to ``tmp_path``; the encoder indices."""
+    from fusion.data import datasets_dir
+
+    doc = json.loads((datasets_dir() / "paper-experiment.json").read_text())
+    encoders = [i for i, m in enumerate(doc["measurements"]) if "joints" in m]
+    change(doc, encoders)
+    path = tmp_path / "set.json"
+    path.write_text(json.dumps(doc))
+    return path, encoders
+
+
+def limits_text(joint: str) -> str:
+    lower, upper = ZEBRA_LIMITS[joint]
+    return f"[{lower:.6g}, {upper:.6g}] rad"
+
+
+@pytest.mark.parametrize("command", ["validate", "calibrate"])
+def test_a_joint_beyond_its_limit_is_refused_naming_path_value_and_limits(
+    tmp_path, capsys, command
+):
+    """Issue 20: the 12th encoder reading's elbow at 1.8 rad (its limit is 100 deg): exit 2,
+    one line, exactly the reading's JSON path, the value, the joint and its limits; the
+    other readings being radians, nothing about degrees."""
+
+    def elbow_out(doc, encoders):
+        doc["measurements"][encoders[12]]["joints"][2] = 1.8
+
+    path, encoders = paper_set(tmp_path, elbow_out)
+    assert main([command, str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == (
+        f"fusion: error: {path}: measurements[{encoders[12]}].joints[2]: joint 'elbow' outside "
+        f"its URDF limits; got 1.8; expected a value within {limits_text('elbow')} (its URDF "
+        "limits, to 0.01 rad)\n"
+    )
+    assert limits_text("elbow") == "[-0.523599, 1.74533] rad"  # -30 .. 100 deg
+    assert captured.out == ""
+
+
+@pytest.mark.parametrize("command", ["validate", "calibrate"])
+def test_a_set_written_in_degrees_is_told_so(tmp_path, capsys, command):
+    """Every encoder reading converted to degrees: refused at the first value outside its
+    limits (found here from the URDF's own numbers), saying they look like degrees."""
+
+    def to_degrees(doc, encoders):
+        for i in encoders:
+            doc["measurements"][i]["joints"] = [
+                math.degrees(q) for q in doc["measurements"][i]["joints"]
+            ]
+
+    path, encoders = paper_set(tmp_path, to_degrees)
+    doc = json.loads(path.read_text())
+    names = doc["robot"]["joint_names"]
+    first = next(
+        (i, j)
+        for i in encoders
+        for j, q in enumerate(doc["measurements"][i]["joints"])
+        if not ZEBRA_LIMITS[names[j]][0] - TOLERANCE <= q <= ZEBRA_LIMITS[names[j]][1] + TOLERANCE
+    )
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    value = doc["measurements"][first[0]]["joints"][first[1]]
+    assert f"{path}: measurements[{first[0]}].joints[{first[1]}]: joint '{names[first[1]]}' " in err
+    assert f"got {round(value, 9)!r};" in err and limits_text(names[first[1]]) in err
+    assert err.endswith("; these look like degrees: the set's joints are in radians\n")
+
+
+@pytest.mark.parametrize(
+    ("joint", "side", "margin", "code"),
+    [
+        ("elbow", "upper", 0.009, 0),
+        ("shoulder", "lower", 0.009, 0),
+        ("elbow", "upper", 0.011, 2),
+        ("shoulder", "lower", 0.011, 2),
+    ],
+)
+def test_encoder_noise_at_a_limit_within_the_tolerance_is_accepted(
+    tmp_path, capsys, joint, side, margin, code
+):
+    """A reading at a joint's stop plus noise up to 0.01 rad is a real recording: accepted;
+    0.011 rad beyond is not."""
+    lower, upper = ZEBRA_LIMITS[joint]
+    value = upper + margin if side == "upper" else lower - margin
+
+    def at_the_stop(doc, encoders):
+        j = doc["robot"]["joint_names"].index(joint)
+        doc["measurements"][encoders[5]]["joints"][j] = value
+
+    path, encoders = paper_set(tmp_path, at_the_stop)
+    assert main(["validate", str(path)]) == code
+    captured = capsys.readouterr()
+    if code == 0:
+        assert captured.out.startswith(f"{path}: ok") and captured.err == ""
+        build_models(fio.read_calibration_set(path))  # and the estimators take it
+    else:
+        assert f"measurements[{encoders[5]}].joints[" in captured.err
+        assert f"got {round(value, 9)!r};" in captured.err
+
+
+@functools.cache
+def zebra() -> fusion.robot.Robot:
+    return fusion.robot.Robot(models_dir() / "zebra_zero.urdf", "tool_tip", JOINTS)
+
+
+def _edges() -> list[float]:
+    """Values just inside and just outside each joint's tolerance band."""
+    return [
+        bound + sign * (TOLERANCE + step)
+        for lower, upper in ZEBRA_LIMITS.values()
+        for bound, sign in ((lower, -1), (upper, 1))
+        for step in (-1e-6, 1e-6)
+    ]
+
+
+JOINT_VALUE = st.one_of(st.floats(-4.0, 4.0), st.sampled_from(_edges()))
+
+
+@settings(max_examples=150, deadline=None)
+@given(readings=st.lists(st.lists(JOINT_VALUE, min_size=6, max_size=6), min_size=1, max_size=4))
+def test_a_reading_is_refused_exactly_when_a_joint_leaves_its_urdf_limits(readings):
+    """Against the URDF's own numbers: the set is refused if and only if some value lies
+    beyond its joint's limit by more than the tolerance, naming the first such (reading by
+    reading, joint by joint) with its value."""
+    doc = json.loads(HAND_WRITTEN_SET)
+    doc["measurements"] = [
+        {"sensor": "encoders", "point": "g00", "joints": joints} for joints in readings
+    ]
+    cs = fio.calibration_set_from_dict(doc, file="set.json", base_dir=Path("."))
+    outside = [
+        (i, j)
+        for i, joints in enumerate(readings)
+        for j, q in enumerate(joints)
+        if not ZEBRA_LIMITS[JOINTS[j]][0] - TOLERANCE <= q <= ZEBRA_LIMITS[JOINTS[j]][1] + TOLERANCE
+    ]
+    if not outside:
+        check_joints(cs, zebra())
+        return
+    with pytest.raises(JointReadingError) as info:
+        check_joints(cs, zebra())
+    i, j = outside[0]
+    error = info.value
+    assert error.path == f"measurements[{i}].joints[{j}]" and error.joint == JOINTS[j]
+    assert error.joint_value == pytest.approx(readings[i][j], abs=1e-9)
+    assert (error.lower, error.upper) == ZEBRA_LIMITS[JOINTS[j]]
+    assert not error.degrees  # nothing beyond a full turn here
+    assert "\n" not in str(error) and str(error).startswith(f"set.json: {error.path}: ")
+
+
+def test_a_revolute_joint_without_urdf_limits_is_held_to_four_turns(tmp_path):
+    """No limits stated (lower = upper = 0) or placeholders of 1e9: +-4 turns (8 pi rad),
+    past which a value is another unit or a turn count to wrap, not a pose."""
+    urdf = tmp_path / "free.urdf"
+    urdf.write_text(
+        '<robot name="free"><link name="base"/><link name="l1"/><link name="l2"/>'
+        '<joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>'
+        '<axis xyz="0 0 1"/><limit effort="1" velocity="1"/></joint>'
+        '<joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>'
+        '<origin xyz="0.1 0 0"/><axis xyz="0 1 0"/>'
+        '<limit lower="-1e9" upper="1e9" effort="1" velocity="1"/></joint></robot>'
+    )
+    robot = fusion.robot.Robot(urdf, "l2")
+    bound = 8 * math.pi
+    assert robot.limit_violation([[bound + 0.0099, -bound - 0.0099]]) is None
+    for q, j in (([bound + 0.011, 0.0], 0), ([0.0, -bound - 0.011], 1)):
+        violation = robot.limit_violation([q])
+        assert (violation.joint, violation.lower, violation.upper) == (j, -bound, bound)
+        assert not violation.limited
+        error = violation.error(file="s.json", path="p", degrees_note="n")
+        assert "beyond 4 turns" in str(error) and "wrap it" in str(error)
+    # 90 "degrees" on both: a value beyond a turn, and both within the range as degrees
+    assert robot.limit_violation([[90.0, 90.0]]).degrees
 
 
 # -- 3. round trips ------------------------------------------------------------------

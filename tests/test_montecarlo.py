@@ -283,3 +283,29 @@ def test_the_redraw_is_the_simulators_own_noise(fraction):
         for field in ("joints", "pixel", "area", "position"):
             if hasattr(a, field):
                 np.testing.assert_allclose(getattr(a, field), getattr(b, field), atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [1.0, 100.0])
+def test_simulated_encoders_at_a_stop_read_no_further_than_the_set_format_admits(scale):
+    """Readings at the elbow's upper stop and the shoulder's lower one, every reading a gross
+    error (0.05 .. 0.15 rad on one joint): each stays within the URDF's limits to the
+    tolerance (0.01 rad) — a gross error that would leave them goes the other way, at its
+    full size — so a simulated set is never one ``fusion validate`` refuses; 100 times the
+    noise is held at the stop."""
+    from fusion.data import models_dir
+    from fusion.evaluation.synthesis import encoder_noise
+    from fusion.robot import Robot
+
+    robot = Robot(models_dir() / "zebra_zero.urdf", "tool_tip")
+    q_true = np.array([0.0, np.deg2rad(-30), np.deg2rad(100), 0.0, 0.5, 0.0])
+    lower = np.deg2rad([-180, -30, -30, -180, -180, -180]) - 0.01
+    upper = np.deg2rad([180, 200, 100, 180, 180, 180]) + 0.01
+    rng = np.random.default_rng(0)
+    sigmas = np.full(6, 5e-4)
+    for _ in range(300):
+        q, gross = encoder_noise(
+            q_true, sigmas, rng, outliers=Outliers(1.0), robot=robot, scale=scale
+        )
+        assert gross and np.all(q >= lower) and np.all(q <= upper)
+        if scale == 1.0:  # the gross error kept its size (to 5 sigma of the noise)
+            assert np.max(np.abs(q - q_true)) >= 0.05 - 5 * 5e-4

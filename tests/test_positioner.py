@@ -160,3 +160,52 @@ def _mean_after(out: str, prefix: str) -> float:
     """The 'position mean X mm' figure on the summary line starting with ``prefix``."""
     line = next(line for line in out.splitlines() if line.startswith(prefix))
     return float(line.split("position mean ")[1].split(" mm")[0])
+
+
+def test_the_recording_validates_its_joints_within_the_positioner_limits(imported, capsys):
+    """The real readings lie within the URDF's limits (j1 +-pi, j2 +-2 pi): ``ok``."""
+    assert main(["validate", str(imported)]) == 0
+    assert capsys.readouterr().out.startswith(f"{imported}: ok")
+
+
+def test_the_recording_in_degrees_is_refused_naming_the_observation(tmp_path, capsys):
+    """The same recording with target_joints in degrees: exit 2, one line naming the first
+    observation (sorted by key, as imported) with a joint outside the URDF's limits (read
+    here from the URDF's XML), its value, and that these look like degrees."""
+    import xml.etree.ElementTree as ET
+
+    import yaml
+
+    from fusion.data import models_dir
+
+    doc = yaml.safe_load((DATA / "measurements.yaml").read_text())
+    for entry in doc.values():
+        entry["target_joints"] = [float(np.rad2deg(q)) for q in entry["target_joints"]]
+    measurements = tmp_path / "measurements.yaml"
+    measurements.write_text(yaml.safe_dump(doc))
+    urdf = ET.parse(models_dir() / "two_axis_positioner.urdf").getroot()
+    limits = [
+        (float(j.find("limit").get("lower")), float(j.find("limit").get("upper")))
+        for name in ("j1", "j2")
+        for j in urdf.iter("joint")
+        if j.get("name") == name
+    ]
+    key, j = next(
+        (key, j)
+        for key in sorted(doc, key=str)
+        for j, q in enumerate(doc[key]["target_joints"])
+        if not limits[j][0] - 0.01 <= q <= limits[j][1] + 0.01
+    )
+    out = tmp_path / "positioner.json"
+    argv = ["import", "industrial-calibration", str(measurements)]
+    argv += ["--guesses", str(DATA / "pose_initial_guesses.yaml"), "-o", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    value = doc[key]["target_joints"][j]
+    assert err == (
+        f"fusion: error: {measurements}: [\"{key}\"].target_joints[{j}]: joint 'j{j + 1}' "
+        f"outside its URDF limits; got {round(value, 9)!r}; expected a value within "
+        f"[{limits[j][0]:.6g}, {limits[j][1]:.6g}] rad (its URDF limits, to 0.01 rad); these "
+        "look like degrees: industrial_calibration's target_joints are in radians\n"
+    )
+    assert not out.exists()

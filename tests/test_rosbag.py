@@ -178,6 +178,30 @@ def test_joints_the_urdf_lacks_give_both_name_lists(recorded, tmp_path, capsys):
     assert err.count("\n") == 1 and "shoulder_pan_joint" in err and "panda_joint1" in err
 
 
+def test_joint_states_in_degrees_are_refused_saying_so(ur5, tmp_path, capsys):
+    """A driver that publishes degrees: the import stops at the first paired reading with a
+    joint outside its limits, naming the joint topic and the reading's stamp, the joint, its
+    value (the pose's, in degrees, to the encoders' noise) and its limits in rad."""
+    plan = ur5_plan(ur5, n_poses=4, seed=3)
+    plan = replace(plan, poses=np.rad2deg(plan.poses), speed=60.0)
+    bag = write_recording(plan, ur5, tmp_path / "degrees", "mcap")
+    out = tmp_path / "degrees.json"
+    argv = ["import", "rosbag", str(bag), "--robot", "ur5", "--tip", "tool0"]
+    assert main([*argv, "--point-tracker", "/tracker/point", "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and not out.exists()
+    assert err.startswith(f"fusion: error: {bag}: /joint_states at ")
+    assert err.endswith(
+        "; these look like degrees: sensor_msgs/JointState positions are in radians\n"
+    )
+    joint = err.split("joint '")[1].split("'")[0]
+    j = ur5.joint_names.index(joint)
+    value = float(err.split("; got ")[1].split(";")[0])
+    assert np.min(np.abs(plan.poses[:, j] - value)) < 1e-3  # a pose's value, in degrees
+    assert not ur5.lower[j] - 0.01 <= value <= ur5.upper[j] + 0.01
+    assert f"[{ur5.lower[j]:.6g}, {ur5.upper[j]:.6g}] rad" in err
+
+
 def test_the_urdf_can_come_from_the_recording(ur5, tmp_path):
     plan = ur5_plan(ur5, n_poses=12, seed=9)
     bag = write_recording(

@@ -120,6 +120,8 @@ BAD_LINES = {
     "unknown sensor": '{"sensor": "sonar", "point": "g00"}',
     "unknown grid point": '{"sensor": "encoders", "point": "g99", "joints": [0, 0, 0, 0, 0, 0]}',
     "wrong joint count": '{"sensor": "encoders", "point": "g00", "joints": [0, 0]}',
+    "joint beyond its limit": '{"sensor": "encoders", "point": "g00", '
+    '"joints": [0, 0.5, 1.8, 0, 0.5, 0]}',
     "time going backwards": None,  # built from a good line below
     "not an object": "[1, 2, 3]",
     "bad time stamp": '{"t": "soon", "sensor": "laser", "reflector": [0, 0, 0], '
@@ -145,6 +147,18 @@ def test_a_bad_line_is_one_error_line_and_changes_nothing(kind, cs, lines, monke
         clean.update(reading)
     np.testing.assert_array_equal(
         rows[-1]["position"], clean.estimate.T_planned_actual.translation()
+    )
+
+
+def test_a_line_with_a_joint_beyond_its_limit_names_it(cs):
+    """The stream checks each line's joints as a set's: the elbow at 1.8 rad (its limit is
+    100 deg) is named by its reading's path, value and limits; the filter is as it was."""
+    calibrator = OnlineCalibrator(cs)
+    result = calibrator.take_line(BAD_LINES["joint beyond its limit"])
+    assert calibrator.readings_seen == 0 and result.error is not None
+    assert str(result.error) == (
+        f"{DATASET}: measurements[0].joints[2]: joint 'elbow' outside its URDF limits; got 1.8; "
+        "expected a value within [-0.523599, 1.74533] rad (its URDF limits, to 0.01 rad)"
     )
 
 

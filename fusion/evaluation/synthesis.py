@@ -509,7 +509,7 @@ def _encoder_reading(config, robot, point_id, q_true, rng) -> tuple[EncoderReadi
         q_true, sigmas, rng, outliers=config.outliers, robot=robot, scale=config.noise_scale
     )
     if config.joint_offsets is not None:  # the encoders read the true joints less their offset
-        q = q - np.asarray(config.joint_offsets, dtype=float)
+        q = readable(q - np.asarray(config.joint_offsets, dtype=float), robot)
     return EncoderReading("encoders", point_id, tuple(float(c) for c in q)), gross
 
 
@@ -554,7 +554,8 @@ def encoder_noise(
     Draws ``N(0, sigma_j)`` per joint, then a uniform for the outlier decision and, for an
     outlier, the joint (among those that move the tip by at least OUTLIER_MIN_LEVER), the
     sign and the offset in ``outliers.joint_offset`` [rad]. ``robot`` is needed for an
-    outlier only.
+    outlier only; given, the readings stay where an encoder can read (:func:`readable`):
+    an outlier that would leave its joint's limits goes the other way.
     """
     q = q_true + scale * np.asarray(sigmas) * rng.normal(size=len(q_true))
     gross = bool(rng.uniform() < outliers.fraction)
@@ -562,8 +563,23 @@ def encoder_noise(
         levers = np.linalg.norm(robot.position_jacobian(q_true), axis=0)
         candidates = np.flatnonzero(levers >= OUTLIER_MIN_LEVER)
         joint = candidates[rng.integers(len(candidates))]
-        q[joint] += rng.choice([-1.0, 1.0]) * rng.uniform(*outliers.joint_offset)
-    return q, gross
+        offset = rng.choice([-1.0, 1.0]) * rng.uniform(*outliers.joint_offset)
+        lower, upper, tolerance, _ = robot.reading_limits
+        low, high = lower[joint] - tolerance[joint], upper[joint] + tolerance[joint]
+        if not low <= q[joint] + offset <= high:
+            offset = -offset
+        q[joint] += offset
+    return readable(q, robot), gross
+
+
+def readable(q: np.ndarray, robot: Robot | None) -> np.ndarray:
+    """Simulated encoder readings held to what the set format admits: each joint within
+    its limits to the tolerance (:attr:`~fusion.robot.Robot.reading_limits`); an encoder at
+    its stop reads the stop. Unchanged without a robot, and wherever already within."""
+    if robot is None:
+        return q
+    lower, upper, tolerance, _ = robot.reading_limits
+    return np.clip(q, lower - tolerance, upper + tolerance)
 
 
 def camera_noise(

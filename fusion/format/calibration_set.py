@@ -12,8 +12,9 @@ shared steps of :mod:`fusion.format.schema` (file, header, values, JSON Schema),
    camera-measured point in front of its camera; in version 2, tool trackers only there,
    and reading covariances symmetric positive definite.
 
-Whether the robot's URDF loads, and has the tip frame and joints named, is checked when
-the robot is built (:func:`fusion.sensors.load_robot`): a file is read without Pinocchio.
+Whether the robot's URDF loads, and has the tip frame and joints named, and whether every
+reading's joints lie within its limits, is checked when the robot is built
+(:func:`fusion.sensors.load_robot`): a file is read without Pinocchio.
 
 Writing is atomic, floats are written with ``repr`` (exact round trip), and a set is
 validated before it is written, so this module never writes a file it would refuse to

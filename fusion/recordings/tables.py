@@ -15,7 +15,9 @@ Columns are found by their header name, in any order:
   reading's covariance, ``sigma^2`` per axis.
 
 Units are always stated by option, never guessed: a file in mm and degrees gives the same
-set as one in m and rad.
+set as one in m and rad. A joint read outside its URDF limits is refused by the import
+(:func:`fusion.tools.imports.csv_set`), naming ``--angle-unit deg`` when the values look
+like degrees read as radians.
 """
 
 from __future__ import annotations

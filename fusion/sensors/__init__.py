@@ -7,7 +7,7 @@ tracker. Camera images are reduced to pixel + area by the target detector.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -58,6 +58,7 @@ __all__ = [
     "Unknown",
     "build_models",
     "cameras_of",
+    "check_joints",
     "load_robot",
     "model_of",
     "registration_of",
@@ -66,14 +67,57 @@ __all__ = [
 
 
 def load_robot(cs: CalibrationSet) -> Robot:
-    """The set's robot: ``robot.urdf`` with its tip frame and joint order."""
-    return Robot(
+    """The set's robot: ``robot.urdf`` with its tip frame and joint order; the set's joint
+    readings are checked against its limits (:func:`check_joints`).
+
+    Raises:
+        ModelError: the URDF, tip frame or joint names cannot be used.
+        JointReadingError: a reading's joint outside its limits.
+    """
+    robot = Robot(
         cs.urdf_path(),
         cs.robot.tip_frame,
         cs.robot.joint_names,
         source=cs.source,
         locked=dict(cs.robot.locked_joints),
     )
+    check_joints(cs, robot)
+    return robot
+
+
+#: Readings that hold the robot's joints.
+JOINT_READINGS = (EncoderReading, PointTrackerReading, PoseTrackerReading)
+#: What a set's readings that look like degrees are told (:meth:`Robot.limit_violation`).
+DEGREES_IN_A_SET = "the set's joints are in radians"
+
+
+def check_joints(
+    cs: CalibrationSet, robot: Robot, readings: Sequence[tuple[int, Reading]] | None = None
+) -> None:
+    """Every reading's joints within the robot's URDF limits, to the tolerance
+    (:meth:`~fusion.robot.Robot.limit_violation`): the set's readings, or ``readings``
+    (``(index in measurements, reading)`` pairs: a stream's line).
+
+    Raises:
+        JointReadingError: naming the first value outside (``measurements[i].joints[j]``),
+            its joint, the limits in rad (m) and, when the readings look like degrees, so.
+    """
+    pairs = enumerate(cs.measurements) if readings is None else readings
+    held = [
+        (index, reading.joints)
+        for index, reading in pairs
+        if isinstance(reading, JOINT_READINGS) and len(reading.joints) == robot.dof
+    ]  # a wrong joint count is the model's error, with its own message
+    if not held:
+        return
+    violation = robot.limit_violation(np.array([joints for _, joints in held], dtype=float))
+    if violation is not None:
+        index = held[violation.reading][0]
+        raise violation.error(
+            file=cs.source,
+            path=f"measurements[{index}].joints[{violation.joint}]",
+            degrees_note=DEGREES_IN_A_SET,
+        )
 
 
 def build_models(
@@ -87,17 +131,21 @@ def build_models(
 
     Args:
         cs: the calibration set.
-        robot: the set's robot, if already loaded.
+        robot: the set's robot, if already loaded (the set's joints are checked against
+            its limits either way: :func:`check_joints`).
         sensors: sensor instance names or types to keep (all when None).
     """
     keep = _sensor_filter(cs, sensors)
-    robot = robot if robot is not None else load_robot(cs)
+    if robot is None:
+        robot = load_robot(cs)
+    else:
+        check_joints(cs, robot)
     cameras = cameras_of(cs)
     kinematics = (joint_offsets_of(robot, cs.robot), joint_origins_of(robot, cs.robot))
     models = []
     for index, reading in enumerate(cs.measurements):
         if reading.sensor in keep:
-            model = model_of(cs, reading, index, robot=robot, cameras=cameras)
+            model = _model(cs, robot, cameras, index, reading)
             if isinstance(
                 model, PointTrackerMeasurement | PoseTrackerMeasurement | EncoderMeasurement
             ):
@@ -169,7 +217,9 @@ def model_of(
     robot: Robot,
     cameras: dict[str, Camera],
 ) -> MeasurementModel:
-    """The model of one reading of the set (index: its place in the measurements)."""
+    """The model of one reading of the set (index: its place in the measurements); its
+    joints are checked against the robot's limits (:func:`check_joints`)."""
+    check_joints(cs, robot, [(index, reading)])
     return _model(cs, robot, cameras, index, reading)
 
 

@@ -16,6 +16,13 @@
   The camera's noise is not stated (the format has none): the factor graph estimates it.
   ``camera_mount_to_camera_guess`` is ``T_planned_actual^-1``'s guess; the estimators
   start from the closed form instead, so it is recorded in the set's description only.
+
+Every import checks each reading's joints against the URDF's limits
+(:meth:`fusion.robot.Robot.limit_violation`, docs/calibration-set-format.md "Joint
+vectors") before the set is written: a value outside is a
+:class:`~fusion.errors.JointReadingError` naming the source's field (a CSV's line and
+column, an observation's key, the joint topic and the reading's stamp), and saying when
+the values look like degrees.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from fusion.format.records import (
     PoseTrackerReading,
     PoseTrackerSpec,
     RobotSpec,
+    resolve_urdf,
 )
 from fusion.format.schema import json_path
 from fusion.geometry import rpy_zyx_from_rot
@@ -56,7 +64,7 @@ from fusion.recordings.rosbag import (
     read_recording,
     sensor_name,
 )
-from fusion.recordings.tables import read_tracker_csv
+from fusion.recordings.tables import ANGLE_UNITS, LENGTH_UNITS, read_tracker_csv
 from fusion.robot import Robot
 
 
@@ -165,11 +173,16 @@ def industrial_calibration_set(
     tip_frame: str = POSITIONER_TIP,
     joint_names: tuple[str, ...] = ("j1", "j2"),
     name: str | None = None,
+    base_dir: Path | None = None,
 ) -> CalibrationSet:
     """The calibration set of an industrial_calibration kinematic recording (module doc).
+    ``urdf`` is found as the set will find it: in ``base_dir`` (the folder the set is
+    written to; default the current one), else in the package's models/.
 
     Raises:
         SetFormatError: a file that is not such a recording (the message names the key).
+        JointReadingError: an observation's joint outside the URDF's limits.
+        ModelError: the URDF, tip frame or joint names cannot be used.
     """
     doc = read_yaml(Path(measurements))
     if not isinstance(doc, dict) or not doc:
@@ -186,7 +199,7 @@ def industrial_calibration_set(
     T_tip_target = _pose(
         guess_doc["target_mount_to_target_guess"], guesses, ("target_mount_to_target_guess",)
     )
-    readings, dof = [], None
+    readings, keys, dof = [], [], None
     for key in sorted(doc, key=str):
         entry = doc[key]
         parts = (str(key),)
@@ -205,11 +218,25 @@ def industrial_calibration_set(
         dof = len(joints)
         pose = _pose(entry.get("pose"), measurements, (*parts, "pose"))
         readings.append(PoseTrackerReading("camera", joints, PoseRecord.from_pose3(pose)))
+        keys.append(str(key))
     if dof != len(joint_names):
         raise SetFormatError(
             f"the observations have {dof} joints", file=measurements, value=dof,
             expected=f"{len(joint_names)} joints, one per {list(joint_names)}",
         )  # fmt: skip
+    chain = Robot(
+        resolve_urdf(urdf, Path(".") if base_dir is None else base_dir, trusted=True),
+        tip_frame,
+        joint_names,
+        source=measurements,
+    )
+    violation = chain.limit_violation(np.array([r.joints for r in readings]))
+    if violation is not None:
+        raise violation.error(
+            file=measurements,
+            path=json_path((keys[violation.reading], "target_joints", violation.joint)),
+            degrees_note="industrial_calibration's target_joints are in radians",
+        )
     spec = PoseTrackerSpec(
         T_planned_tracker=PoseRecord.from_pose3(gtsam.Pose3()),
         T_tip_target=PoseRecord.from_pose3(T_tip_target),
@@ -294,6 +321,7 @@ def rosbag_set(
         rules=rules or PairingRules(),
         laser=laser.topic if laser else None,
     )
+    _check_bag_joints(chain, recording, bags[0], joint_topic)
     T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
     sensors, readings, lines = {}, [], []
     for topic, kind in trackers.items():
@@ -341,6 +369,25 @@ def rosbag_set(
         base_dir=output.parent,
     )
     return cs, lines
+
+
+#: What a recording's joints that look like degrees are told (:meth:`Robot.limit_violation`).
+DEGREES_IN_A_BAG = "sensor_msgs/JointState positions are in radians"
+
+
+def _check_bag_joints(chain: Robot, recording, bag: Path, joint_topic: str) -> None:
+    """Every paired reading's joints (the mean over its static window) within the chain's
+    limits; a value outside is named by the joint topic and the reading's stamp."""
+    paired = [r for readings in recording.readings.values() for r in readings]
+    if not paired:
+        return
+    violation = chain.limit_violation(np.array([r.joints for r in paired]))
+    if violation is not None:
+        raise violation.error(
+            file=bag,
+            path=f"{joint_topic} at {paired[violation.reading].stamp:.9f} s",
+            degrees_note=DEGREES_IN_A_BAG,
+        )
 
 
 @dataclass(frozen=True)
@@ -417,6 +464,28 @@ def _recording_urdf(sources, output: Path, urdf: Path | None, robot: str | None)
 # -- tracker exports (CSV) -------------------------------------------------------------------
 
 
+def _check_csv_joints(
+    chain: Robot, rows: list[dict], table: Path, length_unit: str, angle_unit: str
+) -> None:
+    """Every row's joints within the chain's limits (:meth:`Robot.limit_violation`), the
+    value, limits and tolerance shown in the file's units; rows are lines 2, 3, ..."""
+    if not rows:
+        return
+    violation = chain.limit_violation(np.array([row["joints"] for row in rows]))
+    if violation is None:
+        return
+    unit = length_unit if violation.prismatic else angle_unit
+    scale = LENGTH_UNITS[unit] if violation.prismatic else ANGLE_UNITS[unit]
+    note = f"the file was read with --angle-unit {angle_unit}"
+    raise violation.error(
+        file=table,
+        path=f"line {violation.reading + 2}, column {violation.name}",
+        degrees_note=note + ("; import it with --angle-unit deg" if angle_unit == "rad" else ""),
+        scale=scale,
+        unit=unit,
+    )
+
+
 @_copy_removed_on_failure
 def csv_set(
     table: Path,
@@ -446,6 +515,7 @@ def csv_set(
     kind, rows = read_tracker_csv(
         table, chain.joint_names, chain.prismatic, length_unit=length_unit, angle_unit=angle_unit
     )
+    _check_csv_joints(chain, rows, table, length_unit, angle_unit)
     T_planned_tracker = PoseRecord.from_pose3(tracker_frame_pose or gtsam.Pose3())
     spec = (
         PointTrackerSpec(T_planned_tracker)

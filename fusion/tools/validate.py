@@ -1,8 +1,9 @@
 """``fusion validate``: a set checked as every estimator will use it, and summarised.
 
 The file format (:mod:`fusion.format`) and then the robot (:func:`fusion.sensors.load_robot`:
-the URDF loads, the tip frame and joint names exist), so a set that validates is one
-``fusion calibrate`` can start on.
+the URDF loads, the tip frame and joint names exist, every reading's joints lie within the
+URDF's limits to the tolerance), so a set that validates is one ``fusion calibrate`` can
+start on.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def validate_set(path: str | Path) -> str:
     Raises:
         SetFormatError, CheiralityError: the file does not follow the format.
         ModelError: the robot cannot be loaded as the set describes it.
+        JointReadingError: a reading's joint outside its URDF limits.
     """
     cs = read_calibration_set(path)
     load_robot(cs)
