@@ -39,6 +39,81 @@ def rpy_zyx_from_rot(R: gtsam.Rot3) -> np.ndarray:
     return np.asarray(R.ypr(), dtype=float)
 
 
+#: Gimbal lock of the ZYX angles: below this ``|cos theta|`` (pitch within about 1e-6 rad
+#: of +-90 deg) :func:`rpy_zyx_jacobian` raises and :func:`rpy_zyx_covariance` gives NaN.
+#: The Jacobian's entries are ``1 / cos theta`` there: a 1 urad body rotation would move
+#: phi and psi by a radian, and at the lock itself only ``phi -+ psi`` is determined.
+GIMBAL_LOCK_COS = 1e-6
+
+
+class GimbalLock(ValueError):
+    """The ZYX angles have no derivative: the pitch theta is at +-90 deg (gimbal lock)."""
+
+
+def rpy_zyx_jacobian(R: gtsam.Rot3) -> np.ndarray:
+    """``d[phi, theta, psi] / d omega`` (3x3) of the ZYX angles of ``R * Exp(omega)`` at
+    ``omega = 0``: omega [rad] is the right (body-frame) rotation perturbation, the angles
+    [rad] are :func:`rpy_zyx_from_rot`'s.
+
+    The body rates of ``R = Rz(phi) Ry(theta) Rx(psi)`` are
+    ``omega = E [phi', theta', psi']`` with E's columns ``Rx(psi)^T Ry(theta)^T e_z``,
+    ``Rx(psi)^T e_y`` and ``e_x`` (``R^T R' = [omega]x``); this is ``E^-1``::
+
+        [[0, sin psi / cos theta, cos psi / cos theta],
+         [0, cos psi,             -sin psi           ],
+         [1, sin psi tan theta,   cos psi tan theta  ]]
+
+    (``det E = -cos theta``). At ``theta = psi = 0`` it swaps omega_x and omega_z: phi is
+    the rotation about the body z axis, psi the one about x.
+
+    Raises:
+        GimbalLock: ``|cos theta| <`` :data:`GIMBAL_LOCK_COS`, where E is singular.
+    """
+    _, theta, psi = rpy_zyx_from_rot(R)
+    cos_theta = math.cos(theta)
+    if abs(cos_theta) < GIMBAL_LOCK_COS:
+        raise GimbalLock(
+            f"the ZYX angles have no derivative at pitch theta = {math.degrees(theta):.6f} deg "
+            "(gimbal lock: only phi -+ psi is determined)"
+        )
+    s, c, t = math.sin(psi), math.cos(psi), math.tan(theta)
+    return np.array(
+        [
+            [0.0, s / cos_theta, c / cos_theta],
+            [0.0, c, -s],
+            [1.0, s * t, c * t],
+        ]
+    )
+
+
+def rpy_zyx_covariance(R: gtsam.Rot3, covariance: np.ndarray) -> np.ndarray:
+    """Covariance [rad^2] of the ZYX angles ``[phi, theta, psi]`` of ``R * Exp(omega)``,
+    first order: ``J Sigma_omega J^T`` with ``J =`` :func:`rpy_zyx_jacobian` ``(R)``.
+
+    Args:
+        R: the rotation (e.g. of ``T_planned_actual``).
+        covariance: over the body-frame rotation tangent omega [rad^2] (3x3), or a pose's
+            6x6 over ``[omega (rad), v (m)]`` (its omega block is used; the translation
+            does not enter the angles).
+
+    Returns:
+        The 3x3 covariance; all NaN at gimbal lock (``|cos theta| <``
+        :data:`GIMBAL_LOCK_COS`), where the angles have no covariance (phi and psi are not
+        separately determined): their sigmas are then NaN (``null`` in results.json).
+
+    Raises:
+        ValueError: the covariance is neither 3x3 nor 6x6.
+    """
+    S = np.asarray(covariance, dtype=float)
+    if S.shape not in ((3, 3), (6, 6)):
+        raise ValueError(f"a 3x3 or 6x6 tangent covariance was expected, not {S.shape}")
+    try:
+        J = rpy_zyx_jacobian(R)
+    except GimbalLock:
+        return np.full((3, 3), np.nan)
+    return J @ S[:3, :3] @ J.T
+
+
 def rot_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> gtsam.Rot3:
     """Rotation from a quaternion ``[w, x, y, z]``; the caller has checked it is unit."""
     w, x, y, z = (float(c) for c in q_wxyz)

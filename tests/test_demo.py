@@ -116,7 +116,7 @@ def test_the_html_has_every_named_table_with_numbers(demo):
     columns = {name: " | ".join(parser.tables[name]["columns"]) for name in TABLES}
     for name, wanted in {
         "estimates": ("Iterations", "Runtime [ms]", "x [mm]", "φ [deg]", "Outliers"),
-        "bounds": ("3σ x [mm]", "3σ ωz [mrad]"),
+        "bounds": ("3σ x [mm]", "3σ φ [deg]", "3σ ψ [deg]", "3σ ωz [mrad]"),
         "residuals": ("Sensor", "RMS", "Unit"),
         "truth-errors": ("Position error [mm]", "Rotation error [mrad]"),
         "montecarlo": ("Failures", "Mean NEES", "Verdict"),
@@ -171,7 +171,7 @@ def test_estimate_tables_match_results_json(demo):
     for row, bound, (entry, run) in zip(rows, bounds, runs, strict=True):
         check_estimate_row(row, bound, entry, run)
         if run["pose"] is None:
-            assert bound[3:] == ["—"] * 6
+            assert bound[3:] == ["—"] * 9
 
 
 def test_residual_and_error_tables_match_results_json(demo):
@@ -433,6 +433,19 @@ def test_the_first_screen_holds_the_first_sets_headline_and_its_numbers_are_the_
     np.testing.assert_allclose(shown, expected, atol=0.0005 + 1e-12)
     sigma = [float(v) for v in re.findall(r"± (\d+\.\d+) mm", position)]
     np.testing.assert_allclose(sigma, np.array(head["sigma3_position_m"]) * 1e3, atol=0.0005)
+    # The orientation: each ZYX angle in degrees beside its own 3 sigma in degrees (those
+    # of phi, theta, psi, not of the body axes), as results.json's headline states them.
+    orientation = rows["Orientation (rpy_zyx, ± 3σ of φ, θ, ψ)"]
+    shown = [float(v) for v in re.findall(r"[φθψ] (-?\d+\.\d+)° ±", orientation)]
+    np.testing.assert_allclose(shown, np.rad2deg(head["pose"]["rpy_zyx_rad"]), atol=5e-6 + 1e-12)
+    sigma = [float(v) for v in re.findall(r"± (\d+\.\d+)°", orientation)]
+    assert len(shown) == len(sigma) == 3, orientation
+    np.testing.assert_allclose(sigma, np.rad2deg(head["sigma3_rpy_zyx_rad"]), atol=5e-6 + 1e-12)
+    # On the paper's experiment (theta = psi = 0) phi turns about the body z axis, psi about
+    # x: the body-axis bounds would stand beside the wrong angles.
+    np.testing.assert_allclose(
+        head["sigma3_rpy_zyx_rad"], head["sigma3_rotation_rad"][::-1], rtol=0.02
+    )
     assert rows["Recommended"].startswith(f"{head['estimator']} [{head['sensors_requested']}]")
     assert head["estimator"] == "graph" and head["sensors_requested"] == "all"
 

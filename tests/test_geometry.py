@@ -9,6 +9,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fusion.geometry import (
+    GIMBAL_LOCK_COS,
+    GimbalLock,
     adjoint_v_omega,
     local,
     pose_from_pin,
@@ -18,9 +20,12 @@ from fusion.geometry import (
     retract,
     rot_from_quaternion_wxyz,
     rot_from_rpy_zyx,
+    rpy_zyx_covariance,
     rpy_zyx_from_rot,
+    rpy_zyx_jacobian,
 )
 from tests.conftest import poses, rotations
+from tests.jacobians import assert_jacobian_close
 
 
 def _rz(a):
@@ -221,3 +226,115 @@ def test_pose_log_derivatives_hold_their_precision_near_180_degrees(gap):
     xi = np.concatenate([axis / np.linalg.norm(axis) * (np.pi - gap), rng.normal(size=3)])
     reference = np.linalg.inv(gtsam.Pose3.ExpmapDerivative(xi))
     np.testing.assert_allclose(pose_log_derivatives(xi[None])[0], reference, atol=1e-13)
+
+
+# -- the ZYX angles' Jacobian and covariance ----------------------------------------------------
+
+
+def _wrapped(a: np.ndarray) -> np.ndarray:
+    """Angles [rad] into [-pi, pi): a difference across the +-pi cut of phi or psi."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _numerical_rpy_jacobian(R: gtsam.Rot3, step: float = 1e-6) -> np.ndarray:
+    """Central differences of the ZYX angles of ``R * Exp(omega)`` along each body axis."""
+    columns = []
+    for e in np.eye(3):
+        plus = rpy_zyx_from_rot(R.compose(gtsam.Rot3.Expmap(step * e)))
+        minus = rpy_zyx_from_rot(R.compose(gtsam.Rot3.Expmap(-step * e)))
+        columns.append(_wrapped(plus - minus) / (2 * step))
+    return np.column_stack(columns)
+
+
+def _rates_matrix(theta: float, psi: float) -> np.ndarray:
+    """E with body rates ``omega = E [phi', theta', psi']``, from its stated columns."""
+    e_x, e_y, e_z = np.eye(3)
+    return np.column_stack([_rx(psi).T @ _ry(theta).T @ e_z, _rx(psi).T @ e_y, e_x])
+
+
+@pytest.mark.parametrize(
+    "rpy",
+    [
+        (0.0, 0.0, 0.0),
+        (1e-4, -2e-4, 3e-4),
+        (0.38, 0.0, 0.0),  # the paper's experiment
+        (2.5, -1.2, -2.9),
+        (-3.1, 1.5, 3.1),  # 4 deg from gimbal lock, both angles near the +-pi cut
+        (0.7, -1.5707, 0.4),  # 1e-4 rad from gimbal lock
+    ],
+)
+def test_rpy_zyx_jacobian_is_the_finite_difference_on_the_manifold(rpy):
+    R = rot_from_rpy_zyx(rpy)
+    J = rpy_zyx_jacobian(R)
+    step = 1e-6 if abs(np.cos(rpy[1])) > 1e-2 else 1e-9  # the curvature grows as 1/cos^3
+    assert_jacobian_close(J, _numerical_rpy_jacobian(R, step), rel=1e-6)
+    np.testing.assert_allclose(J @ _rates_matrix(rpy[1], rpy[2]), np.eye(3), atol=1e-9)
+    H = np.zeros((3, 3), order="F")  # GTSAM's own derivative of Rot3.ypr, another reference
+    R.ypr(H)
+    assert_jacobian_close(J, H, rel=1e-9)
+
+
+def test_rpy_zyx_jacobian_at_identity_swaps_the_x_and_z_axes():
+    """phi is the rotation about the body z axis, psi the one about x: at the paper's
+    orientation (theta = psi = 0) the body-axis sigmas beside phi and psi are swapped."""
+    expected = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(rpy_zyx_jacobian(gtsam.Rot3()), expected, atol=1e-15)
+    np.testing.assert_allclose(
+        rpy_zyx_jacobian(rot_from_rpy_zyx([0.38, 0, 0])), expected, atol=1e-15
+    )
+
+
+@given(rpy=angles)
+def test_rpy_zyx_jacobian_is_the_finite_difference_anywhere_away_from_gimbal_lock(rpy):
+    R = rot_from_rpy_zyx(rpy)
+    J = rpy_zyx_jacobian(R)
+    step = 1e-6 if abs(np.cos(rpy[1])) > 1e-2 else 1e-8
+    assert_jacobian_close(J, _numerical_rpy_jacobian(R, step), rel=1e-5)
+    np.testing.assert_allclose(J @ _rates_matrix(*rpy_zyx_from_rot(R)[1:]), np.eye(3), atol=1e-9)
+
+
+@given(R=rotations())
+def test_rpy_zyx_jacobian_of_any_rotation_or_gimbal_lock(R):
+    """Any rotation (hypothesis draws axes and angles, pitches of +-90 deg included): the
+    derivative, or GimbalLock exactly where ``|cos theta|`` is below the threshold."""
+    theta = rpy_zyx_from_rot(R)[1]
+    if abs(np.cos(theta)) < GIMBAL_LOCK_COS:
+        with pytest.raises(GimbalLock, match="gimbal lock"):
+            rpy_zyx_jacobian(R)
+        return
+    J = rpy_zyx_jacobian(R)
+    np.testing.assert_allclose(J @ _rates_matrix(*rpy_zyx_from_rot(R)[1:]), np.eye(3), atol=1e-9)
+    if abs(np.cos(theta)) > 1e-2:
+        assert_jacobian_close(J, _numerical_rpy_jacobian(R), rel=1e-5)
+
+
+@pytest.mark.parametrize("theta", [np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-7])
+def test_at_gimbal_lock_the_jacobian_raises_and_the_covariance_is_nan(theta):
+    R = rot_from_rpy_zyx([0.3, theta, -0.2])
+    with pytest.raises(GimbalLock, match="gimbal lock"):
+        rpy_zyx_jacobian(R)
+    assert np.isnan(rpy_zyx_covariance(R, np.eye(6))).all()
+    just_outside = rot_from_rpy_zyx([0.3, np.sign(theta) * (np.pi / 2 - 1e-4), -0.2])
+    assert np.isfinite(rpy_zyx_covariance(just_outside, np.eye(3))).all()
+
+
+def test_rpy_zyx_covariance_is_the_spread_of_the_angles_of_perturbed_rotations():
+    """``J Sigma J^T`` against the sample covariance of the ZYX angles of ``R Exp(omega)``,
+    omega ~ N(0, Sigma) (small: the first order holds); the 6x6 form reads its omega block."""
+    rng = np.random.default_rng(20)
+    rpy = np.array([2.0, 0.9, -1.0])
+    R = rot_from_rpy_zyx(rpy)
+    A = rng.normal(size=(3, 3))
+    Sigma = 1e-6 * (A @ A.T + 0.1 * np.eye(3))
+    omegas = rng.multivariate_normal(np.zeros(3), Sigma, size=20000)
+    angles_drawn = np.array([rpy_zyx_from_rot(R.compose(gtsam.Rot3.Expmap(w))) for w in omegas])
+    sample = np.cov(_wrapped(angles_drawn - rpy).T)
+    expected = rpy_zyx_covariance(R, Sigma)
+    scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
+    np.testing.assert_allclose(sample / scale, expected / scale, atol=0.04)  # 20000 draws
+    six = np.zeros((6, 6))
+    six[:3, :3], six[3:, 3:], six[:3, 3:] = Sigma, np.eye(3), 1e-4
+    six[3:, :3] = 1e-4
+    np.testing.assert_array_equal(rpy_zyx_covariance(R, six), expected)
+    with pytest.raises(ValueError, match="3x3 or 6x6"):
+        rpy_zyx_covariance(R, np.eye(4))

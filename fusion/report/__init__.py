@@ -50,7 +50,13 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
           "converged": bool, "iterations": int, "elapsed_s": s,
           "pose": POSE, "covariance": 6x6,
           "sigma3_position_m": [3],    # 3 sigma on the planned axes
-          "sigma3_rotation_rad": [3],  # 3 sigma on the body axes
+          "sigma3_rotation_rad": [3],  # 3 sigma on the body axes omega_x, omega_y,
+                                       # omega_z (kept for compatibility; they are not
+                                       # the sigmas of phi, theta, psi)
+          "sigma3_rpy_zyx_rad": [3],   # 3 sigma of the ZYX angles [phi, theta, psi] of
+                                       # "pose", rad (the covariance carried to the angles:
+                                       # fusion.geometry.rpy_zyx_covariance); each null at
+                                       # gimbal lock (theta = +-90 deg)
           "residuals": {"camera": {"n": 50, "rms": 0.49, "unit": "px"}, ...},
           "outliers": [reading indices],
           "error_vs_truth": {"position_m": m, "rotation_rad": rad, "tangent": [6]} | null,
@@ -65,6 +71,8 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
         "headline": null | {           # fusion.report.headline: can it be used?
           "estimator": "graph", "sensors_requested": "all", "why": "...",
           "pose": POSE, "sigma3_position_m": [3], "sigma3_rotation_rad": [3],
+          "sigma3_rpy_zyx_rad": [3],   # the run's: what the report shows beside phi,
+                                       # theta, psi (absent from earlier documents)
           "agreement": {"estimators": {"sigma": s, "with": "newton [all]"} | null,
                         "sensor_subsets": {...} | null},   # largest, in combined sigmas
           "adequacy": {...}, "cross_validation": {...} | null,
