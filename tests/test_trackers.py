@@ -140,6 +140,7 @@ def tracker_set(zebra, seed: int, *, stated: bool = True, n: int = 40) -> Calibr
     readings = []
     for _ in range(n):
         q = rng.uniform(-1.0, 1.0, size=6) + np.array([0, 0.6, 0.9, 0, 0.5, 0])
+        q = np.clip(q, zebra.lower, zebra.upper)  # readings the arm can give (elbow <= 100 deg)
         T_tip = zebra.T_actual_tip(q)
         seen = T_tracker.between(T_TRUE.compose(T_tip).compose(TARGET_TRUE))
         noise = np.concatenate([SIGMA_R * rng.normal(size=3), SIGMA_P * rng.normal(size=3)])
@@ -504,30 +505,28 @@ def test_tracker_jacobians_in_the_joint_origins_match_finite_differences(
 # -- export ----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("form", ["urdf", "tf-yaml"])
-def test_the_exported_description_predicts_what_the_calibrated_model_does(zebra, tmp_path, form):
-    """FK of the exported URDF (from the new 'planned' root to each target frame) at the
-    recorded joints equals the calibrated model's prediction to 1e-9: base, encoder
-    offsets, origin corrections and targets all folded in."""
+def exported_result(zebra, tmp_path, unknowns):
+    """The graph's estimate of ``unknowns`` from a tracker set, written as ``r.json`` with
+    the Zebra's URDF beside it: ``(estimate, models, result path, export argv without
+    --format)``."""
     cs = replace(tracker_set(zebra, 9), base_dir=tmp_path)
     (tmp_path / "zebra_zero.urdf").write_text((models_dir() / "zebra_zero.urdf").read_text())
-    unknowns = ("base", "target", "joint-offsets", "joint-origins")
     models = build_models(cs, robot=zebra)
     estimate = graph(models, unknowns=unknowns)
     result_path = tmp_path / "r.json"
     write_calibration_result(estimate.to_result(cs), result_path)
-    out = tmp_path / f"calibrated.{'urdf' if form == 'urdf' else 'yaml'}"
-    argv = ["export", str(result_path), "--urdf", str(tmp_path / "zebra_zero.urdf"), "-o", str(out)]
-    assert main([*argv, "--format", form]) == 0
-    if form == "tf-yaml":
-        doc = yaml.safe_load(out.read_text())
-        base = doc["transforms"][0]
-        assert (base["parent"], base["child"]) == ("planned", "base_link")
-        p = base["translation"]
-        np.testing.assert_allclose(
-            [p["x"], p["y"], p["z"]], estimate.T_planned_actual.translation()
-        )
-        return
+    argv = ["export", str(result_path), "--urdf", str(tmp_path / "zebra_zero.urdf")]
+    return estimate, models, result_path, argv
+
+
+def test_the_exported_description_predicts_what_the_calibrated_model_does(zebra, tmp_path):
+    """FK of the exported URDF (from the new 'planned' root to each target frame) at the
+    recorded joints equals the calibrated model's prediction to 1e-9: base, encoder
+    offsets, origin corrections and targets all folded in."""
+    unknowns = ("base", "target", "joint-offsets", "joint-origins")
+    estimate, models, _, argv = exported_result(zebra, tmp_path, unknowns)
+    out = tmp_path / "calibrated.urdf"
+    assert main([*argv, "-o", str(out), "--format", "urdf"]) == 0
     values = {name: u.value for name, u in estimate.unknowns.items()}
     for sensor in ("board", "laser"):
         exported = Robot(out, f"{sensor}_target", ZEBRA_JOINTS)
@@ -542,6 +541,50 @@ def test_the_exported_description_predicts_what_the_calibrated_model_does(zebra,
                 r = model.residual_and_jacobians(estimate.T_planned_actual, values)[0]
                 seen = model.T_planned_tracker.transformFrom(r + model.position_tracker)
                 np.testing.assert_allclose(T_planned_target.translation(), seen, atol=1e-9)
+
+
+@pytest.mark.parametrize("unknowns", [("base",), ("base", "target")])
+def test_tf_yaml_exports_a_base_and_target_result(zebra, tmp_path, unknowns):
+    """No joint corrections: the base from 'planned' to the URDF's root and each estimated
+    target on the tip, at the estimate."""
+    estimate, _, _, argv = exported_result(zebra, tmp_path, unknowns)
+    out = tmp_path / "calibrated.yaml"
+    assert main([*argv, "-o", str(out), "--format", "tf-yaml"]) == 0
+    transforms = {t["child"]: t for t in yaml.safe_load(out.read_text())["transforms"]}
+    expected = {"base_link": ("planned", estimate.T_planned_actual.translation())}
+    if "target" in unknowns:
+        board, laser = estimate.unknowns["target:board"], estimate.unknowns["target:laser"]
+        expected["board_target"] = ("tool_tip", board.value.translation())
+        expected["laser_target"] = ("tool_tip", laser.value)
+    assert set(transforms) == set(expected)
+    for child, (parent, position) in expected.items():
+        t = transforms[child]
+        assert t["parent"] == parent
+        # 1e-12 m: the round trip through the result file and YAML (repr of each float)
+        # loses at most a few ulp of a metre-scale position.
+        found = [t["translation"][k] for k in "xyz"]
+        np.testing.assert_allclose(found, position, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "unknowns",
+    [("base", "joint-offsets"), ("base", "joint-origins"), ("base", "target", "joint-origins")],
+)
+def test_tf_yaml_refuses_a_result_with_joint_corrections(zebra, tmp_path, capsys, unknowns):
+    """Static transforms cannot hold joint corrections: exit 2, one line naming the result,
+    the unknown's JSON path and --format urdf, and no output written."""
+    _, _, result_path, argv = exported_result(zebra, tmp_path, unknowns)
+    out = tmp_path / "calibrated.yaml"
+    assert main([*argv, "-o", str(out), "--format", "tf-yaml"]) == 2
+    err = capsys.readouterr().err
+    names = [u["name"] for u in json.loads(result_path.read_text())["unknowns"]]
+    first = next(i for i, name in enumerate(names) if name.startswith("joint-"))
+    assert err.count("\n") == 1 and err.startswith("fusion: error: ")
+    assert str(result_path) in err
+    assert f"unknowns[{first}].name" in err and repr(names[first]) in err
+    assert "--format urdf" in err
+    assert not out.exists()
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["r.json", "zebra_zero.urdf"]
 
 
 def test_export_refuses_a_result_without_a_robot(tmp_path, capsys):

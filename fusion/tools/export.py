@@ -11,7 +11,10 @@
   planned link (lasers, trackers) or on the robot's root link (a camera on the base).
 - ``tf-yaml``: the static transforms (parent, child, translation, quaternion ``x y z w``
   as tf2 writes them) of the base, the targets and the sensors, for a stack that keeps
-  its URDF.
+  its URDF. Static transforms cannot hold joint corrections (they act between moving
+  links), so a result with ``joint-offsets`` or ``joint-origins`` is refused
+  (:class:`~fusion.errors.UsageError`, pointing at ``urdf``) before anything is written,
+  rather than exported without them.
 
 Round trip: FK of the exported URDF at the recorded joints equals the calibrated model's
 prediction (tested to 1e-9).
@@ -29,6 +32,7 @@ import yaml
 from fusion.errors import ModelError, UsageError
 from fusion.files import write_text_atomic
 from fusion.format.records import CalibrationResult, PoseRecord, UnknownRecord
+from fusion.format.schema import json_path
 from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
 
 #: The name of the new root link: the planned frame.
@@ -72,16 +76,45 @@ def export_urdf(result: CalibrationResult, urdf: Path, *, planned_link: str = PL
 
 
 def export_tf_yaml(
-    result: CalibrationResult, root_link: str, *, planned_link: str = PLANNED_LINK
+    result: CalibrationResult,
+    root_link: str,
+    *,
+    planned_link: str = PLANNED_LINK,
+    file: str | Path | None = None,
 ) -> str:
     """The static transforms of the base, the targets and the sensors as YAML (tf2's
-    fields)."""
+    fields).
+
+    Raises:
+        UsageError: the result holds joint corrections, which tf has no place for
+            (``file`` is the result's path, for the message).
+    """
+    _refuse_joint_corrections(result, file)
     transforms = [_transform(planned_link, root_link, result.T_planned_actual.pose3())]
     transforms += [
         _transform(parent, child, T)
         for parent, child, T in _fixed_frames(result, root_link, planned_link)
     ]
     return yaml.safe_dump({"transforms": transforms}, sort_keys=False)
+
+
+#: Unknowns that correct the kinematic chain itself: only a URDF can carry them.
+JOINT_CORRECTIONS = ("joint-offsets", "joint-origins")
+
+
+def _refuse_joint_corrections(result: CalibrationResult, file: str | Path | None) -> None:
+    # Writing the other transforms alone would silently give a robot stack a base
+    # estimated together with corrections it then never applies.
+    for i, unknown in enumerate(result.unknowns):
+        if unknown.name in JOINT_CORRECTIONS:
+            raise UsageError(
+                "--format tf-yaml cannot write joint corrections (static transforms only)",
+                file=file,
+                path=json_path(("unknowns", i, "name")),
+                value=unknown.name,
+                expected="--format urdf, which writes joint offsets and origin corrections "
+                "into the robot description",
+            )
 
 
 def _fixed_frames(
