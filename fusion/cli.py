@@ -179,6 +179,17 @@ def calibrate(
         str | None,
         typer.Option(help="Several sets: a running Dask scheduler (tcp://host:port) to use."),
     ] = None,
+    expected_noise: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--expected-noise",
+            metavar="SENSOR=VALUE",
+            help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
+            "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
+            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable. Default: the sensor "
+            "kind's plausible range (docs/calibration-set-format.md, Verdicts).",
+        ),
+    ] = None,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -195,6 +206,7 @@ def calibrate(
     converged: false); 2 on bad input.
     """
     from fusion.format import write_calibration_result
+    from fusion.sensors.plausible import parse_expected_noise
     from fusion.tools.calibrate import calibrate_files, result_paths
 
     chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
@@ -204,6 +216,7 @@ def calibrate(
         "robust": robust,
         "unknowns": [u.strip() for u in unknowns.split(",") if u.strip()],
         "unobservable": unobservable.value,
+        "expected_noise": parse_expected_noise(expected_noise or []),
     }
     targets = result_paths(sets, output)
     all_converged = True
@@ -523,6 +536,17 @@ def compare(
             "over K folds (seeded by --seed); 0: none.",
         ),
     ] = 0,
+    expected_noise: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--expected-noise",
+            metavar="SENSOR=VALUE",
+            help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
+            "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
+            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable. Default: the sensor "
+            "kind's plausible range (docs/calibration-set-format.md, Verdicts).",
+        ),
+    ] = None,
     progress: Annotated[
         bool | None,
         typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
@@ -539,6 +563,7 @@ def compare(
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
     from fusion.report import text_summary
+    from fusion.sensors.plausible import parse_expected_noise
     from fusion.tools.compare import compare_files
 
     comparison, written = compare_files(
@@ -554,6 +579,7 @@ def compare(
         progress=progress,
         unknowns=tuple(u.strip() for u in unknowns.split(",") if u.strip()),
         cross_validate=cross_validate,
+        expected_noise=parse_expected_noise(expected_noise or []),
     )
     typer.echo(text_summary(comparison))
     typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
@@ -603,6 +629,7 @@ def import_industrial_calibration(
         tip_frame=tip_frame,
         joint_names=tuple(j.strip() for j in joints.split(",") if j.strip()),
         name=output.stem,
+        base_dir=output.parent,
     )
     write_calibration_set(cs, output)
     typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
@@ -790,7 +817,8 @@ def export(
         ExportFormat,
         typer.Option(
             help="urdf: the URDF with the base, joint corrections, targets and sensor poses "
-            "folded in; tf-yaml: the base, targets and sensors as static transforms."
+            "folded in; tf-yaml: the base, targets and sensors as static transforms (a result "
+            "with joint offsets or origin corrections is refused: use urdf)."
         ),
     ] = ExportFormat.urdf,
     force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
@@ -822,7 +850,7 @@ def export(
     if format.value == "urdf":
         text = export_urdf(calibration, urdf)
     else:
-        text = export_tf_yaml(calibration, root_link(urdf))
+        text = export_tf_yaml(calibration, root_link(urdf), file=result)
     write_export(text, output)
     typer.echo(f"wrote {output}")
 

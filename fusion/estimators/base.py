@@ -124,6 +124,7 @@ class Estimate:
             fit={"in_sample": self.diagnostics["fit"]} if self.diagnostics.get("fit") else {},
             identifiability=_finite(self.diagnostics.get("identifiability")),
             adequacy=self.diagnostics.get("adequacy", {}),
+            verdict=self.diagnostics.get("verdict"),
             base_dir=cs.base_dir,
         )
 
@@ -199,9 +200,11 @@ def _statistics(n: int, squares: np.ndarray) -> SensorResiduals:
 def sensor_adequacy(
     models: Sequence[MeasurementModel], T: gtsam.Pose3, exclude: Sequence[int] = ()
 ) -> dict[str, dict]:
-    """Per sensor, the chi-square test of its whitened residuals at ``T`` over its share
-    of the degrees of freedom (:func:`fusion.estimators.identifiability.adequacy`)."""
-    from fusion.estimators.identifiability import adequacy
+    """Per sensor, the two-sided chi-square test of its whitened residuals at ``T`` over
+    its degrees of freedom: its rows less its leverage ``trace(N^-1 F_s)`` (``F_s`` its
+    Fisher information over the base, ``N`` the sum; one sensor alone has leverage 6)
+    (:func:`fusion.estimators.identifiability.adequacy`). Every noise is stated here."""
+    from fusion.estimators.identifiability import adequacy, leverages
 
     skip = set(exclude)
     groups: dict[str, list[MeasurementModel]] = defaultdict(list)
@@ -211,13 +214,16 @@ def sensor_adequacy(
     # Each sensor's readings are one model class, which sums their chi-square in one call.
     chi2_of = {sensor: type(group[0]).chi_square(group, T) for sensor, group in groups.items()}
     rows_of = {sensor: sum(m.dim for m in group) for sensor, group in groups.items()}
-    n_rows = sum(rows_of.values())
+    if len(groups) == 1:
+        leverage_of = dict.fromkeys(groups, 6.0)
+    else:
+        information_of = {
+            sensor: type(group[0]).information(group, T) for sensor, group in groups.items()
+        }
+        leverage_of = leverages(sum(information_of.values()), information_of)
     return {
         sensor: adequacy(
-            chi2_of[sensor],
-            rows_of[sensor],
-            6 * rows_of[sensor] / n_rows,
-            noise_estimated=False,
+            chi2_of[sensor], rows_of[sensor], leverage_of[sensor], noise_estimated=False
         )
         for sensor in chi2_of
     }

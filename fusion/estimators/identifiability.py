@@ -10,17 +10,27 @@ direction is named by the parameters that carry it ("target:camera.omega_z and
 base.omega_z: only a combination is determined"), so a user learns *which* parameters the
 calibration could not separate — and that their values there come from the priors.
 
-**Adequacy.** Per sensor, the whitened residual sum of squares over its degrees of
-freedom (its residual rows less its share of the parameters) is ``chi2_ratio``; the model
-explains the sensor's data when that sum is within the chi-square 99 % quantile
-(``consistent``). A noise estimated from these residuals (variance components) makes the
-ratio 1 by construction: the test then cannot judge, and says so.
+**Adequacy.** Per sensor, the whitened residual sum of squares ``chi2`` over its degrees of
+freedom is ``chi2_ratio``. A sensor's degrees of freedom are its residual rows less its
+*leverage*: the trace of its block of the hat matrix ``H = J N^-1 J^T`` (``J`` the readings'
+whitened Jacobian, ``N = J^T J + priors`` the information), i.e. ``trace(N^-1 J_s^T J_s)``
+(Förstner's redundancy numbers). The leverages of all sensors add up to the number of
+directions the readings determine — a direction only a prior holds costs no reading a
+degree of freedom, where a row share of the parameter count would charge every sensor
+for it. The test is two-sided at :data:`ADEQUACY_PROBABILITY`: ``chi2`` above the upper
+``0.5 %`` chi-square quantile means the residuals are larger than the stated noise allows
+(the noise is understated or the model is wrong), below the lower ``0.5 %`` quantile
+that the stated noise is larger than the scatter ("noise overstated by about
+``1 / sqrt(chi2_ratio)``x"). A noise estimated from these residuals (variance
+components) makes the ratio 1 by construction, and a sensor with (almost) no degrees of
+freedom has nothing to test: the test then says it did not judge (``tested`` false).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import chdtri
@@ -31,8 +41,11 @@ UNOBSERVABLE = 1e-8
 WEAK = 1e-4
 #: A parameter takes part in a subspace when its unit axis projects onto it by at least this.
 CARRIES = 0.1
-#: The adequacy test's probability: residuals beyond the 99 % chi-square quantile fail.
+#: The adequacy test's probability: chi2 outside the central 99 % of the chi-square
+#: distribution fails (0.5 % in each tail).
 ADEQUACY_PROBABILITY = 0.99
+#: Fewer degrees of freedom than this leave nothing to test.
+MIN_TEST_DOF = 0.5
 
 BASE_AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
 POINT_AXES = ("x", "y", "z")
@@ -169,15 +182,46 @@ def correlations(covariance: np.ndarray, names: Sequence[str], limit: float = 0.
     return pairs
 
 
-def adequacy(chi2_sum: float, rows: int, parameter_share: float, *, noise_estimated: bool) -> dict:
-    """The chi-square test of one sensor's whitened residuals (module docstring)."""
-    dof = max(rows - parameter_share, 1.0)
-    # chi2.ppf(p, dof), from scipy.special: scipy.stats takes half a second to import.
-    limit = float(chdtri(dof, 1.0 - ADEQUACY_PROBABILITY))
+def adequacy(chi2_sum: float, rows: int, leverage: float, *, noise_estimated: bool) -> dict:
+    """The two-sided chi-square test of one sensor's whitened residuals (module docstring).
+
+    Args:
+        chi2_sum: the sensor's whitened residual sum of squares.
+        rows: its residual rows.
+        leverage: its share of the determined directions, ``trace(N^-1 J_s^T J_s)``.
+        noise_estimated: whether its noise was estimated from these residuals.
+
+    Returns ``chi2``, ``dof`` (rows less leverage), ``leverage``, ``chi2_ratio``,
+    ``tested``, ``consistent`` (true where not tested), ``finding`` (``ok``,
+    ``too large``, ``too small`` or ``not tested``), ``noise_factor`` (the scatter over
+    the stated noise, ``sqrt(chi2_ratio)``) and ``noise_estimated``.
+    """
+    dof = max(float(rows) - float(leverage), 0.0)
+    ratio = chi2_sum / dof if dof > 0 else float("nan")
+    tested = not noise_estimated and dof >= MIN_TEST_DOF
+    finding = "not tested"
+    if tested:
+        # chi2.ppf(p, dof), from scipy.special: scipy.stats takes half a second to import.
+        tail = (1.0 - ADEQUACY_PROBABILITY) / 2.0
+        low, high = float(chdtri(dof, 1.0 - tail)), float(chdtri(dof, tail))
+        finding = "too large" if chi2_sum > high else "too small" if chi2_sum < low else "ok"
     return {
         "chi2": float(chi2_sum),
-        "dof": float(dof),
-        "chi2_ratio": float(chi2_sum / dof),
-        "consistent": bool(chi2_sum <= limit),
+        "dof": dof,
+        "leverage": float(leverage),
+        "chi2_ratio": float(ratio) if dof > 0 else None,
+        "tested": tested,
+        "consistent": finding in ("ok", "not tested"),
+        "finding": finding,
+        "noise_factor": float(np.sqrt(ratio)) if dof > 0 else None,
         "noise_estimated": noise_estimated,
     }
+
+
+def leverages(
+    information: np.ndarray, group_information: dict[Any, np.ndarray]
+) -> dict[Any, float]:
+    """Each group's leverage ``trace(N^-1 F_g)``: ``N`` the whole information (readings and
+    priors, p x p), ``F_g = J_g^T J_g`` the group's own (p x p, from its whitened rows)."""
+    covariance = np.linalg.inv(0.5 * (information + information.T))
+    return {group: float(np.sum(covariance * F)) for group, F in group_information.items()}

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
@@ -45,14 +45,16 @@ import numpy as np
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate, EstimatedUnknown, residual_statistics, sensors_of
 from fusion.estimators.closed_form import closed_form_pose
-from fusion.estimators.graph import KEY, _robust
+from fusion.estimators.graph import KEY, NOISE_REEVALUATION_ANGLE, _robust
 from fusion.estimators.identifiability import (
     adequacy,
     correlations,
     identifiability,
+    leverages,
     parameter_names,
 )
 from fusion.estimators.registry import check_unknowns
+from fusion.geometry import rotation_angle
 from fusion.sensors.base import MeasurementModel, Unknown, derived
 from fusion.sensors.trackers import (
     PointTrackerMeasurement,
@@ -66,6 +68,8 @@ _TRACKERS = (PointTrackerMeasurement, PoseTrackerMeasurement)
 #: Variance components are re-estimated until every factor changes by less than this.
 VARIANCE_TOLERANCE = 1e-4
 VARIANCE_STEPS = 20
+#: A noise group with less redundancy than this cannot estimate its variance.
+MIN_REDUNDANCY = 1.0
 #: What ``--unobservable`` may say.
 UNOBSERVABLE_POLICIES = ("prior", "fix", "error")
 #: ``fix`` holds an unknown at its prior by shrinking the prior's sigma by this factor.
@@ -81,6 +85,11 @@ class _Problem:
     unknowns: dict[str, Unknown]  # the estimated ones, by name
     keys: dict[str, int]
     scales: dict[tuple[str, int], float]  # (sensor, block) -> variance factor
+    #: (sensor, block) -> redundancy of an estimated group (rows less leverage)
+    redundancy: dict[tuple[str, int], float] = field(default_factory=dict)
+    #: The base the readings' noise is evaluated at: an encoder's point covariance turns
+    #: with the base's rotation (a tracker's does not).
+    T_noise: gtsam.Pose3 = field(default_factory=gtsam.Pose3)
 
     @cached_property
     def names(self) -> list[list[str]]:
@@ -167,6 +176,7 @@ def joint_graph(
         )
     values = _initial_values(problem, initial)
     iterations, history, fixed = 0, [values.atPose3(KEY)], ()
+    problem.T_noise = values.atPose3(KEY)
     while True:
         for _ in range(VARIANCE_STEPS):
             factor_graph = _factor_graph(problem, robust, fixed)
@@ -175,9 +185,10 @@ def joint_graph(
             )
             iterations += steps
             history.append(values.atPose3(KEY))
-            if not _rescale(problem, values):
+            moved = _noise_moved(problem, values.atPose3(KEY))
+            if not _rescale(problem, values, factor_graph) and not moved:
                 break
-        analysis = _analyse(problem, values)
+        analysis = _analyse(problem, values, factor_graph)
         found = analysis["identifiability"]["unobservable"]
         if not found or unobservable == "prior" or fixed:
             break
@@ -239,6 +250,7 @@ def information_at(
     Cramér-Rao bound there. The readings' noise is taken as stated."""
     chosen = _chosen(models, unknowns)
     problem = _Problem(models, chosen, {n: gtsam.symbol("u", i) for i, n in enumerate(chosen)}, {})
+    problem.T_noise = T_planned_actual
     at = gtsam.Values()
     at.insert(KEY, T_planned_actual)
     for name, unknown in chosen.items():
@@ -324,59 +336,79 @@ def _names(problem: _Problem) -> list[str]:
     return names
 
 
-def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
-    """Identifiability of the whitened Jacobian and each sensor's chi-square, at ``values``."""
+def _whitened_groups(
+    problem: _Problem, values: gtsam.Values, *, unstated_only: bool = False
+) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
+    """Per noise group ``(sensor, block)`` (:func:`_groups`), the whitened residual rows and
+    the whitened Jacobian rows over ``[base, unknowns...]`` at ``values``, under the
+    current variance factors; only the groups whose noise is estimated when asked."""
     T = values.atPose3(KEY)
     at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
     offsets, column = {}, 6
     for name, unknown in problem.unknowns.items():
         offsets[name] = column
         column += unknown.dim
-    blocks, chi2_of, rows_of, estimated_of = [], {}, {}, {}
-    trackers: dict[str, list] = {}
-    for model in problem.models:
-        if isinstance(model, _TRACKERS):  # evaluated together, below
-            trackers.setdefault(model.sensor, []).append(model)
-            continue
+    parts: dict[tuple[str, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def add(model: MeasurementModel, r: np.ndarray, J: np.ndarray) -> None:
+        for group in _groups(model):
+            rows = _rows(model, group[1])
+            parts.setdefault(group, []).append((r[..., rows].ravel(), _rows_of(J, rows, column)))
+
+    singles, trackers = problem.unstated
+    for model in singles if unstated_only else (m for m, _ in problem.others):
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
-        L = np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3()))
-        J = np.zeros((model.dim, column))
-        J[:, :6] = J_base
-        for name, J_u in J_unknowns.items():
-            if name in offsets:
-                J[:, offsets[name] : offsets[name] + J_u.shape[1]] = J_u
-        whitened = np.linalg.solve(L, r)
-        blocks.append(np.linalg.solve(L, J))
-        chi2_of[model.sensor] = chi2_of.get(model.sensor, 0.0) + float(whitened @ whitened)
-        rows_of[model.sensor] = rows_of.get(model.sensor, 0) + model.dim
-        estimated_of[model.sensor] = estimated_of.get(model.sensor, False) or not model.noise_stated
-    for sensor in trackers:
+        W = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, problem.T_noise)))
+        add(model, W @ r, W @ _columns(J_base[None], J_unknowns, offsets, column, 1)[0])
+    sensors = trackers if unstated_only else {g[0]: None for g in problem.tracker_groups}
+    for sensor in sensors:
         block = _tracker_blocks(problem.models)[sensor]
-        members = block.models
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
-        J = np.zeros((len(block), block.dim, column))
-        J[:, :, :6] = J_base
-        for name, J_u in J_unknowns.items():
-            if name in offsets:
-                J[:, :, offsets[name] : offsets[name] + J_u.shape[2]] = J_u
+        J = _columns(J_base, J_unknowns, offsets, column, 2)
         whiten = _block_whitener(problem, block)
-        whitened = whiten(r[:, :, None])[:, :, 0]
-        blocks.append(whiten(J).reshape(block.dim * len(block), column))
-        chi2_of[sensor] = chi2_of.get(sensor, 0.0) + float(np.sum(whitened * whitened))
-        rows_of[sensor] = rows_of.get(sensor, 0) + block.dim * len(block)
-        estimated = any(not m.noise_stated for m in members)
-        estimated_of[sensor] = estimated_of.get(sensor, False) or estimated
-    n_rows = sum(rows_of.values())
+        add(block.models[0], whiten(r[:, :, None])[:, :, 0], whiten(J))
     return {
-        "identifiability": identifiability(np.vstack(blocks), _names(problem)),
+        group: (np.concatenate([r for r, _ in found]), np.vstack([J for _, J in found]))
+        for group, found in parts.items()
+    }
+
+
+def _columns(J_base, J_unknowns, offsets, column: int, axis: int) -> np.ndarray:
+    """A reading's (or a block's, ``axis`` 2) Jacobians laid out over every parameter."""
+    J = np.zeros((*J_base.shape[:-1], column))
+    J[..., :6] = J_base
+    for name, J_u in J_unknowns.items():
+        if name in offsets:
+            J[..., offsets[name] : offsets[name] + J_u.shape[axis]] = J_u
+    return J
+
+
+def _rows_of(J: np.ndarray, rows: slice, column: int) -> np.ndarray:
+    """The rows ``rows`` of each reading's (..., dim, column) Jacobian, stacked."""
+    return J[..., rows, :].reshape(-1, column)
+
+
+def _analyse(problem: _Problem, values: gtsam.Values, factor_graph) -> dict:
+    """Identifiability of the whitened Jacobian and each sensor's chi-square over its
+    degrees of freedom (rows less leverage, :func:`leverages`), at ``values``."""
+    groups = _whitened_groups(problem, values)
+    by_sensor: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for (sensor, _), part in groups.items():
+        by_sensor.setdefault(sensor, []).append(part)
+    J_all = np.vstack([J for _, J in groups.values()])
+    information_of = {sensor: sum(J.T @ J for _, J in parts) for sensor, parts in by_sensor.items()}
+    leverage_of = leverages(_information(factor_graph, values, problem), information_of)
+    estimated = {m.sensor for m in problem.models if not m.noise_stated}
+    return {
+        "identifiability": identifiability(J_all, _names(problem)),
         "adequacy": {
             sensor: adequacy(
-                chi2_of[sensor],
-                rows_of[sensor],
-                column * rows_of[sensor] / n_rows,
-                noise_estimated=estimated_of[sensor],
+                float(sum(r @ r for r, _ in parts)),
+                sum(r.size for r, _ in parts),
+                leverage_of[sensor],
+                noise_estimated=sensor in estimated,
             )
-            for sensor in chi2_of
+            for sensor, parts in by_sensor.items()
         },
     }
 
@@ -449,7 +481,7 @@ def _factor_graph(
     problem: _Problem, robust: str, fixed: Sequence[str] = ()
 ) -> gtsam.NonlinearFactorGraph:
     factor_graph = gtsam.NonlinearFactorGraph()
-    T0 = gtsam.Pose3()  # the noise of the models here does not turn with the base
+    T0 = problem.T_noise
     if robust == "none":  # a tracker's readings as one block
         blocks, singles = problem.tracker_groups, problem.others
     else:  # a robust loss weighs each reading: a factor each
@@ -532,38 +564,37 @@ def _solve(factor_graph, values, max_iterations, relative_tolerance):
     return result, optimizer.iterations(), converged
 
 
-def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
-    """One variance-component step; False when no group changed by VARIANCE_TOLERANCE."""
+def _noise_moved(problem: _Problem, T: gtsam.Pose3) -> bool:
+    """Move where the noise is evaluated to ``T`` when its rotation is further than
+    :data:`~fusion.estimators.graph.NOISE_REEVALUATION_ANGLE` (the graph then re-solves)."""
+    if rotation_angle(problem.T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
+        return False
+    problem.T_noise = T
+    return True
+
+
+def _rescale(problem: _Problem, values: gtsam.Values, factor_graph) -> bool:
+    """One variance-component step; False when no group changed by VARIANCE_TOLERANCE.
+
+    Each estimated group's variance factor is multiplied by its whitened residual sum of
+    squares over its redundancy, its rows less its leverage ``trace(N^-1 J_g^T J_g)``
+    (Förstner's estimator: its expectation at the solution is the redundancy, so the
+    estimate is unbiased, and directions only the priors hold charge no group). A group
+    with less than :data:`MIN_REDUNDANCY` cannot estimate its noise: its factor stays, and
+    :attr:`_Problem.redundancy` says so."""
     if not problem.scales:
         return False
-    T = values.atPose3(KEY)
-    at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
-    n_rows = problem.n_rows
-    n_parameters = 6 + sum(u.dim for u in problem.unknowns.values())
-    chi2 = dict.fromkeys(problem.scales, 0.0)
-    rows = dict.fromkeys(problem.scales, 0)
-    singles, trackers = problem.unstated
-    for model in singles:
-        r = model.residual_and_jacobians(T, at)[0]
-        whitening = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, gtsam.Pose3())))
-        whitened = whitening @ r
-        for group in _groups(model):
-            block = whitened[_rows(model, group[1])]
-            chi2[group] += float(block @ block)
-            rows[group] += block.size
-    for sensor, members in trackers.items():
-        block = _tracker_blocks(problem.models)[sensor]
-        r = block.residuals(T, at)
-        whitened = _block_whitener(problem, block)(r[:, :, None])[:, :, 0]
-        for group in _groups(members[0]):
-            part = whitened[:, _rows(members[0], group[1])]
-            chi2[group] += float(np.sum(part * part))
-            rows[group] += part.size
+    groups = _whitened_groups(problem, values, unstated_only=True)
+    information = _information(factor_graph, values, problem)
+    leverage_of = leverages(information, {g: J.T @ J for g, (_, J) in groups.items()})
     changed = False
-    for group, scale in problem.scales.items():
-        redundancy = rows[group] - n_parameters * rows[group] / n_rows
-        factor = chi2[group] / max(redundancy, 1.0)
-        problem.scales[group] = scale * factor
+    for group, (r, _) in groups.items():
+        redundancy = r.size - leverage_of[group]
+        problem.redundancy[group] = redundancy
+        if redundancy < MIN_REDUNDANCY:
+            continue
+        factor = float(r @ r) / redundancy
+        problem.scales[group] *= factor
         changed |= abs(factor - 1.0) > VARIANCE_TOLERANCE
     return changed
 
@@ -612,13 +643,19 @@ def _value(values: gtsam.Values, key: int, unknown: Unknown):
 
 
 def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:
-    """Per sensor: the 1-sigma used (estimated or stated) [m, rad]."""
+    """Per tracker: the 1-sigma used (estimated or stated) [m, rad]; for an estimated one,
+    the redundancy it was estimated from and whether that sufficed (``determined``)."""
     noise: dict[str, dict[str, float | bool]] = {}
     for model in problem.models:
         if model.sensor in noise or not isinstance(model, _TRACKERS):
             continue
-        C = _covariance(problem, model, gtsam.Pose3())
+        C = _covariance(problem, model, problem.T_noise)
         entry: dict[str, float | bool] = {"estimated": not model.noise_stated}
+        redundancy = [r for (sensor, _), r in problem.redundancy.items() if sensor == model.sensor]
+        if entry["estimated"] and redundancy:
+            # The smallest of its groups': the noise is only as determined as its worst part.
+            entry["redundancy"] = float(max(min(redundancy), 0.0))
+            entry["determined"] = bool(min(redundancy) >= MIN_REDUNDANCY)
         if model.dim == 6:
             entry["sigma_rotation"] = float(np.sqrt(np.trace(C[:3, :3]) / 3))
             entry["sigma_position"] = float(np.sqrt(np.trace(C[3:, 3:]) / 3))

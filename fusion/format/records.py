@@ -367,6 +367,7 @@ class CalibrationResult:
     fit: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     identifiability: Mapping[str, Any] | None = None
     adequacy: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    verdict: Mapping[str, Any] | None = None
     base_dir: Path = field(default=Path("."), compare=False)
 
     def urdf_path(self) -> Path | None:

@@ -159,6 +159,7 @@ def calibration_result_from_dict(
         fit={k: dict(v) for k, v in doc.get("fit", {}).items()},
         identifiability=doc.get("identifiability"),
         adequacy={k: dict(v) for k, v in doc.get("adequacy", {}).items()},
+        verdict=doc.get("verdict"),
         base_dir=Path(base_dir) if base_dir is not None else _folder(file),
     )
 
@@ -231,7 +232,7 @@ def _folder(file: str | Path | None) -> Path:
 
 
 #: The keys version 2 added.
-VERSION_2_KEYS = ("robot", "unknowns", "noise", "fit", "identifiability", "adequacy")
+VERSION_2_KEYS = ("robot", "unknowns", "noise", "fit", "identifiability", "adequacy", "verdict")
 
 
 def _robot(doc: dict, file: str | Path | None) -> RobotSpec | None:
@@ -306,6 +307,8 @@ def calibration_result_to_dict(
         doc["identifiability"] = result.identifiability
     if result.adequacy:
         doc["adequacy"] = {k: dict(v) for k, v in result.adequacy.items()}
+    if result.verdict is not None:
+        doc["verdict"] = dict(result.verdict)
     if result.robot is not None:
         urdf = result.robot.urdf
         if base_dir is not None:

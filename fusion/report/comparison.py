@@ -9,8 +9,8 @@ and campaigns the figures are drawn from.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gtsam
@@ -25,6 +25,7 @@ from fusion.estimators.registry import (
     check_subsets,
     run_estimator,
 )
+from fusion.estimators.verdict import assess
 from fusion.evaluation.crossval import cross_validate
 from fusion.evaluation.montecarlo import (
     AXES,
@@ -41,7 +42,7 @@ from fusion.evaluation.montecarlo import (
 )
 from fusion.evaluation.synthesis import Outliers
 from fusion.format.records import CalibrationSet, PoseRecord, PoseTrackerReading
-from fusion.geometry import rotation_angle, rpy_zyx_from_rot
+from fusion.geometry import rotation_angle, rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.report.headline import headline
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
@@ -84,6 +85,7 @@ def compare_sets(
     monte_carlo_sets: Collection[int] | None = None,
     unknowns: Sequence[str] = ("base",),
     cross_validate: int = 0,
+    expected_noise: Mapping[str, tuple[float, float]] | None = None,
 ) -> Comparison:
     """Estimate each set with every estimator on every sensor subset; Monte Carlo if asked.
 
@@ -107,6 +109,8 @@ def compare_sets(
         cross_validate: K >= 2: each estimate of a set with pose-tracker readings is
             cross-validated over K folds (seeded by ``seed``,
             :func:`~fusion.evaluation.crossval.cross_validate`); 0: none.
+        expected_noise: plausible noise ranges by ``SENSOR`` or ``SENSOR.QUANTITY``
+            (:mod:`fusion.sensors.plausible`) for the verdicts.
 
     Raises:
         UsageError: bad options, or a sensor name no set knows.
@@ -136,7 +140,7 @@ def compare_sets(
     header = _header(estimators, subsets, trials, seed, outliers)
     header |= {"unknowns": list(unknowns), "cross_validate": int(cross_validate)}
     comparison = Comparison(header, list(sets))
-    options = _RunOptions(tuple(unknowns), int(cross_validate), int(seed))
+    options = _RunOptions(tuple(unknowns), int(cross_validate), int(seed), expected_noise)
     for i, cs in enumerate(sets):
         comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i, options))
     chosen = set(range(len(sets))) if monte_carlo_sets is None else set(monte_carlo_sets)
@@ -196,6 +200,8 @@ class _RunOptions:
     unknowns: tuple[str, ...] = ("base",)
     folds: int = 0
     seed: int = 0
+    #: ``--expected-noise`` ranges (:mod:`fusion.sensors.plausible`), for the verdicts.
+    expected_noise: Mapping[str, tuple[float, float]] | None = None
 
 
 def _set_entry(
@@ -262,6 +268,7 @@ def _single_run(
         "covariance": None,
         "sigma3_position_m": None,
         "sigma3_rotation_rad": None,
+        "sigma3_rpy_zyx_rad": None,
         "residuals": {},
         "outliers": [],
         "error_vs_truth": None,
@@ -269,6 +276,7 @@ def _single_run(
         "cross_validation": None,
         "adequacy": {},
         "identifiability": [],
+        "verdict": None,
     }
     missing = subset.missing(cs)
     if missing:
@@ -299,6 +307,11 @@ def _single_run(
         return run, None
     T = estimate.T_planned_actual
     R = T.rotation().matrix()
+    adequacy = estimate.diagnostics.get("adequacy") or sensor_adequacy(
+        models, T, exclude=estimate.outliers
+    )
+    estimate = replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
+    verdict = assess(estimate, cs, robot, expected_noise=options.expected_noise)
     run.update(
         sensors=list(estimate.sensors),
         status="ok" if estimate.converged else "not-converged",
@@ -307,10 +320,14 @@ def _single_run(
         elapsed_s=float(estimate.elapsed_s),
         pose=_pose_entry(T),
         covariance=_floats(estimate.covariance),
-        # The position bound on the planned axes, the rotation on the body axes (as
-        # ``fusion calibrate`` prints them).
+        # The position bound on the planned axes; the rotation's on the body axes (kept
+        # for older readers) and that of the ZYX angles themselves (what the headline and
+        # ``fusion calibrate`` show beside phi, theta, psi; null at gimbal lock).
         sigma3_position_m=_floats(3 * np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))),
         sigma3_rotation_rad=_floats(3 * np.sqrt(np.diag(estimate.covariance[:3, :3]))),
+        sigma3_rpy_zyx_rad=_floats(
+            3 * np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), estimate.covariance)))
+        ),
         residuals={
             name: {"n": int(r.n), "rms": float(r.rms), "unit": _unit(cs, name)}
             for name, r in estimate.residuals.items()
@@ -318,8 +335,9 @@ def _single_run(
         outliers=[int(i) for i in estimate.outliers],
         fit=(estimate.diagnostics.get("fit") or None),
         cross_validation=_cross_validation(models, estimator, options),
-        adequacy=_adequacy(estimate, models),
+        adequacy=_adequacy(adequacy),
         identifiability=_identifiability_warnings(estimate),
+        verdict=verdict.to_dict(),
     )
     if cs.truth is not None:
         T_true = cs.truth.pose3()
@@ -331,17 +349,14 @@ def _single_run(
     return run, estimate
 
 
-def _adequacy(estimate: Estimate, models: Sequence[MeasurementModel]) -> dict[str, Any]:
-    """Per sensor, the chi-square verdict of its whitened residuals at the estimate."""
-    found = estimate.diagnostics.get("adequacy") or sensor_adequacy(
-        models, estimate.T_planned_actual, exclude=estimate.outliers
-    )
+def _adequacy(found: dict[str, dict]) -> dict[str, Any]:
+    """Per sensor, the chi-square test of its whitened residuals at the estimate
+    (:func:`fusion.estimators.identifiability.adequacy`), as plain JSON values."""
     return {
         sensor: {
-            "chi2_ratio": float(a["chi2_ratio"]),
-            "dof": float(a["dof"]),
-            "consistent": bool(a["consistent"]),
-            "noise_estimated": bool(a["noise_estimated"]),
+            key: (float(v) if isinstance(v, float | np.floating) else v)
+            for key, v in a.items()
+            if key != "chi2"
         }
         for sensor, a in found.items()
     }

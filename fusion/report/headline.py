@@ -2,21 +2,25 @@
 
 From the runs of a results document (:mod:`fusion.report`): the recommended estimate (the
 fused graph, ``graph`` on ``all``, unless it failed: then the first graph run that
-succeeded, then any), its 3-sigma bounds, how far the other estimators and the other
-sensor subsets lie from it (the largest, in sigmas: the Mahalanobis length of
-``Log(T_rec^-1 T_other)`` under the sum of the two covariances), the per-sensor
-model-adequacy verdicts, the cross-validated accuracy where it was run, identifiability
-warnings and outliers; and a verdict: ``use`` when the sensors are consistent, the others
-agree within :data:`AGREEMENT_SIGMA` and nothing is unidentifiable, else ``check`` with
-the reasons.
+succeeded, then any), its 3-sigma bounds (widened where the noise is estimated from few
+degrees of freedom), how far the other estimators and the other sensor subsets lie from
+it (the largest, in sigmas: the Mahalanobis length of ``Log(T_rec^-1 T_other)`` under the
+sum of the two covariances), the per-sensor model-adequacy tests, the cross-validated
+accuracy where it was run, identifiability warnings and outliers; and the verdict —
+``use``, ``check`` or ``not determined`` — of :mod:`fusion.estimators.verdict` (the one
+place it is decided), with estimators or subsets further apart than
+:data:`AGREEMENT_SIGMA` as one more reason to check.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gtsam
 import numpy as np
+
+from fusion.estimators.verdict import NOT_DETERMINED, Verdict, combined, decide
 
 #: Estimates further apart than this many sigmas disagree.
 AGREEMENT_SIGMA = 3.0
@@ -30,38 +34,63 @@ def headline(entry: dict[str, Any]) -> dict[str, Any] | None:
     best = _recommended(ok)
     estimators = [r for r in ok if r["sensors_requested"] == best["sensors_requested"]]
     subsets = [r for r in ok if r["estimator"] == best["estimator"]]
-    reasons = []
     agreement = {
         "estimators": _largest_disagreement(best, estimators),
         "sensor_subsets": _largest_disagreement(best, subsets),
     }
-    for what, found in agreement.items():
-        if found is not None and found["sigma"] > AGREEMENT_SIGMA:
-            reasons.append(
-                f"{what.replace('_', ' ')} disagree: {found['with']} lies "
-                f"{found['sigma']:.1f} sigma away"
-            )
-    inconsistent = [s for s, a in (best.get("adequacy") or {}).items() if not a["consistent"]]
-    if inconsistent:
-        reasons.append(f"the model does not explain {', '.join(inconsistent)}")
-    warnings = list(best.get("identifiability") or [])
-    if warnings:
-        reasons.append("some parameters are not identifiable")
+    disagreements = [
+        f"{what.replace('_', ' ')} disagree: {found['with']} lies {found['sigma']:.1f} sigma away"
+        for what, found in agreement.items()
+        if found is not None and found["sigma"] > AGREEMENT_SIGMA
+    ]
+    verdict = combined(_verdict_of(best), disagreements)
+    factor = verdict.interval_factor
     return {
         "estimator": best["estimator"],
         "sensors_requested": best["sensors_requested"],
         "why": _why(best, ok),
         "pose": best["pose"],
-        "sigma3_position_m": best["sigma3_position_m"],
-        "sigma3_rotation_rad": best["sigma3_rotation_rad"],
+        "sigma3_position_m": _widened(best["sigma3_position_m"], factor),
+        "sigma3_rotation_rad": _widened(best["sigma3_rotation_rad"], factor),
+        "sigma3_rpy_zyx_rad": _widened(best.get("sigma3_rpy_zyx_rad"), factor),
+        "interval_factor": factor if math.isfinite(factor) else None,
         "agreement": agreement,
         "adequacy": best.get("adequacy") or {},
         "cross_validation": best.get("cross_validation"),
-        "identifiability": warnings,
+        "identifiability": list(best.get("identifiability") or []),
         "outliers": best["outliers"],
-        "verdict": "check" if reasons else "use",
-        "reasons": reasons,
+        "verdict": verdict.status,
+        "reasons": list(verdict.reasons),
+        "notes": list(verdict.notes),
     }
+
+
+def _verdict_of(run: dict) -> Verdict:
+    """The run's own verdict (older results documents have none: their adequacy and
+    identifiability decide, as they did)."""
+    found = run.get("verdict")
+    if found:
+        factor = found.get("interval_factor")
+        undetermined = found["reasons"] if found["status"] == NOT_DETERMINED else []
+        checks = [] if found["status"] == NOT_DETERMINED else found["reasons"]
+        return decide(
+            undetermined, checks, found.get("notes", []), math.inf if factor is None else factor
+        )
+    checks = [
+        f"the model does not explain {sensor}"
+        for sensor, test in (run.get("adequacy") or {}).items()
+        if not test["consistent"]
+    ]
+    if run.get("identifiability"):
+        checks.append("some parameters are not identifiable")
+    return decide([], checks)
+
+
+def _widened(sigma3: list | None, factor: float) -> list | None:
+    """3-sigma bounds times the verdict's Student-t factor; None when not determined."""
+    if sigma3 is None or not math.isfinite(factor):
+        return None
+    return [None if v is None else v * factor for v in sigma3]
 
 
 def _recommended(ok: list[dict]) -> dict:

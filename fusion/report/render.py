@@ -39,6 +39,7 @@ import jinja2
 import numpy as np
 
 from fusion.errors import OutputError
+from fusion.estimators.verdict import VERDICT_RULES
 from fusion.files import check_folder, write_bytes_atomic, write_json_atomic, write_text_atomic
 from fusion.format.records import CalibrationSet
 from fusion.report.comparison import Comparison
@@ -172,6 +173,7 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
                 (
                     *_key(entry, run),
                     *_fixed_vector(run["sigma3_position_m"], 3, scale=1e3, decimals=4),
+                    *_fixed_vector(run.get("sigma3_rpy_zyx_rad"), 3, scale=180 / np.pi, decimals=5),
                     *_fixed_vector(run["sigma3_rotation_rad"], 3, scale=1e3, decimals=4),
                 )
             )
@@ -210,10 +212,11 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
         Table(
             "bounds",
             "3-sigma bounds",
-            "From the estimator's covariance: position on the planned axes, rotation on the "
-            "body axes.",
-            (*ident, "3σ x [mm]", "3σ y [mm]", "3σ z [mm]", "3σ ωx [mrad]", "3σ ωy [mrad]",
-             "3σ ωz [mrad]"),
+            "From the estimator's covariance: position on the planned axes; the ZYX angles "
+            "φ, θ, ψ of the estimates table (their own 3σ, in degrees; — at gimbal lock); "
+            "the rotation on the body axes.",
+            (*ident, "3σ x [mm]", "3σ y [mm]", "3σ z [mm]", "3σ φ [deg]", "3σ θ [deg]",
+             "3σ ψ [deg]", "3σ ωx [mrad]", "3σ ωy [mrad]", "3σ ωz [mrad]"),
             tuple(bounds),
             _left_out(doc),
         ),
@@ -565,33 +568,43 @@ class Headline:
     verdict: str
     reasons: tuple[str, ...]
     rows: tuple[tuple[str, str], ...]
-    values: dict[str, float]  # the numbers shown, by key (the browser test reads them)
+    values: dict[str, float | None]  # the numbers shown, by key (None: shown missing)
 
 
 def headline_view(entry: dict[str, Any], index: int) -> Headline | None:
-    """The rows of a set's headline: the estimate with 3 sigma [mm, mrad], agreement,
-    adequacy per sensor, cross-validation, identifiability, outliers."""
+    """The rows of a set's headline: the estimate with 3 sigma (position [mm]; the ZYX
+    angles [deg] with their own 3 sigma [deg]), agreement, adequacy per sensor,
+    cross-validation, identifiability, outliers."""
     head = entry.get("headline")  # absent from documents written before it
     if head is None:
         return None
     position, rpy = head["pose"]["position_m"], head["pose"]["rpy_zyx_rad"]
-    s_p, s_r = head["sigma3_position_m"], head["sigma3_rotation_rad"]
+    # The angles' own 3 sigma (absent from documents written before it; null at gimbal lock)
+    # Both null when the verdict is "not determined": no interval holds.
+    s_p = head["sigma3_position_m"] or [None] * 3
+    s_rpy = head.get("sigma3_rpy_zyx_rad") or [None] * 3
     values = {f"position_mm_{a}": 1e3 * v for a, v in zip("xyz", position, strict=True)}
-    values |= {f"sigma3_mm_{a}": 1e3 * v for a, v in zip("xyz", s_p, strict=True)}
+    values |= {
+        f"sigma3_mm_{a}": None if v is None else 1e3 * v for a, v in zip("xyz", s_p, strict=True)
+    }
     values |= {f"rpy_deg_{a}": np.rad2deg(v) for a, v in zip("φθψ", rpy, strict=True)}
-    values |= {f"sigma3_mrad_{a}": 1e3 * v for a, v in zip("xyz", s_r, strict=True)}
+    values |= {
+        f"sigma3_deg_{a}": None if v is None else float(np.rad2deg(v))
+        for a, v in zip("φθψ", s_rpy, strict=True)
+    }
     rows = (
         ("Recommended", f"{head['estimator']} [{head['sensors_requested']}]: {head['why']}"),
         ("Position (planned frame, ± 3σ)", _position_text(position, s_p)),
-        ("Orientation (rpy_zyx, ± 3σ on the body axes)", _orientation_text(rpy, s_r)),
+        ("Orientation (rpy_zyx, ± 3σ of φ, θ, ψ)", _orientation_text(rpy, s_rpy)),
         ("Estimators agree", _agreement(head["agreement"]["estimators"])),
         ("Sensor subsets agree", _agreement(head["agreement"]["sensor_subsets"])),
-        ("Model adequacy (χ²/dof, 99 %)", _adequacy_text(head["adequacy"])),
+        ("Model adequacy (χ²/dof, two-sided 1 %)", _adequacy_text(head["adequacy"])),
         ("Cross-validated accuracy", _cross_validated(head["cross_validation"])),
         ("Identifiability", "; ".join(head["identifiability"]) or "every parameter determined"),
         ("Outliers", _outliers_text(head["outliers"])),
+        *((("Intervals", "; ".join(head["notes"])),) if head.get("notes") else ()),
     )
-    verdict = "use this calibration" if head["verdict"] == "use" else "check before use"
+    verdict = VERDICT_TEXT.get(head["verdict"], head["verdict"])
     return Headline(
         f"headline-set{index + 1}",
         entry["name"],
@@ -610,21 +623,37 @@ def _position_text(position, sigma3) -> str:
 
 
 def _orientation_text(rpy, sigma3) -> str:
+    """``φ 21.77240° ± 0.00963°``: each ZYX angle beside its own 3 sigma, in degrees."""
+    degrees = 180 / np.pi
     return "   ".join(
-        f"{a} {fixed(r, scale=180 / np.pi, decimals=4)}° ± {fixed(e, scale=1e3, decimals=3)} mrad"
+        f"{a} {fixed(r, scale=degrees, decimals=5)}° ± {fixed(e, scale=degrees, decimals=5)}°"
         for a, r, e in zip("φθψ", rpy, sigma3, strict=True)
     )
 
 
+#: How the page says each verdict (:mod:`fusion.estimators.verdict`).
+VERDICT_TEXT = {
+    "use": "use this calibration",
+    "check": "check before use",
+    "not determined": "not determined",
+}
+
+
 def _adequacy_text(adequacy: dict) -> str:
-    return (
-        "; ".join(
-            f"{sensor} {'✓' if a['consistent'] else '✗'} {a['chi2_ratio']:.2f}"
-            + (" (noise estimated)" if a["noise_estimated"] else "")
-            for sensor, a in adequacy.items()
-        )
-        or MISSING
-    )
+    return "; ".join(_one_adequacy(sensor, a) for sensor, a in adequacy.items()) or MISSING
+
+
+def _one_adequacy(sensor: str, test: dict) -> str:
+    """``encoders ✓ 1.02``; ``laser ✗ 0.00 (noise overstated)``; ``tracker (noise
+    estimated)``: the two-sided test at 1 %, or why it did not judge."""
+    ratio = test.get("chi2_ratio")
+    shown = f" {ratio:.2f}" if ratio is not None else ""
+    if test["noise_estimated"]:
+        return f"{sensor}{shown} (noise estimated: not tested)"
+    if test.get("finding") == "not tested":
+        return f"{sensor} (no degrees of freedom: not tested)"
+    why = {"too large": " (residuals too large)", "too small": " (noise overstated)"}
+    return f"{sensor} {'✓' if test['consistent'] else '✗'}{shown}{why.get(test.get('finding'), '')}"
 
 
 def _outliers_text(outliers: list[int]) -> str:
@@ -750,6 +779,7 @@ def _render(template: str, doc: dict[str, Any], tables, figures) -> str:
             tables=tables,
             figures=figures,
             beside=_placed(figures, headlines, tables),
+            verdict_rules=VERDICT_RULES,
             css=_CSS,
         )
     )

@@ -245,6 +245,13 @@ class MeasurementModel(ABC):
         _, Jw = self.whitened(T_planned_actual)
         return Jw.T @ Jw
 
+    @classmethod
+    def information(
+        cls, models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3
+    ) -> np.ndarray:
+        """The Fisher information of readings of this class over the base (6x6)."""
+        return sum((m.fisher_information(T_planned_actual) for m in models), np.zeros((6, 6)))
+
 
 def point_pair_residuals(
     models: Sequence[MeasurementModel], T_planned_actual: gtsam.Pose3

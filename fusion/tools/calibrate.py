@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,14 +17,16 @@ import numpy as np
 from fusion.errors import FusionError, UsageError
 from fusion.estimators import registry
 from fusion.estimators.base import Estimate, sensor_adequacy
+from fusion.estimators.verdict import NOT_DETERMINED, assess
 from fusion.evaluation.crossval import cross_validate
 from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format import read_calibration_set
 from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
-from fusion.geometry import rpy_zyx_from_rot
+from fusion.geometry import rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import unknown_option
 from fusion.sensors.encoders import kinematic_warnings
+from fusion.sensors.plausible import check_expected_noise
 
 
 def estimate_set(
@@ -35,6 +37,7 @@ def estimate_set(
     robust: str = "none",
     unknowns: Sequence[str] = ("base",),
     unobservable: str = "prior",
+    expected_noise: Mapping[str, tuple[float, float]] | None = None,
 ) -> Estimate:
     """Estimate ``T_planned_actual`` of a set with one estimator of the registry.
 
@@ -48,8 +51,11 @@ def estimate_set(
             ``joint-origins``, ``sensors`` (:data:`registry.UNKNOWNS`).
         unobservable: ``prior``, ``fix`` or ``error`` for directions the readings do not
             determine (:func:`fusion.estimators.joint.joint_graph`).
+        expected_noise: plausible noise ranges by ``SENSOR`` or ``SENSOR.QUANTITY``
+            (:mod:`fusion.sensors.plausible`), beside the sensor kinds' own.
 
-    The estimate's ``diagnostics["adequacy"]`` holds each sensor's chi-square test.
+    The estimate's ``diagnostics["adequacy"]`` holds each sensor's chi-square test, and
+    ``diagnostics["verdict"]`` whether to use it (:mod:`fusion.estimators.verdict`).
 
     Raises:
         UsageError: an unknown estimator, a robust loss for one that takes none, or
@@ -59,11 +65,12 @@ def estimate_set(
     estimate = registry.run_estimator(
         models, spec, unknowns=unknowns, unobservable=str(unobservable)
     )
-    if "adequacy" in estimate.diagnostics:
-        return estimate
-    # Base-only estimators leave the test to us (it would cost their benchmarks a pass).
-    adequacy = sensor_adequacy(models, estimate.T_planned_actual, exclude=estimate.outliers)
-    return replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
+    if "adequacy" not in estimate.diagnostics:
+        # Base-only estimators leave the test to us (it would cost their benchmarks a pass).
+        adequacy = sensor_adequacy(models, estimate.T_planned_actual, exclude=estimate.outliers)
+        estimate = replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
+    verdict = assess(estimate, cs, load_robot(cs), expected_noise=expected_noise)
+    return replace(estimate, diagnostics={**estimate.diagnostics, "verdict": verdict.to_dict()})
 
 
 def cross_validate_set(
@@ -76,9 +83,11 @@ def cross_validate_set(
     robust: str = "none",
     unknowns: Sequence[str] = ("base",),
     unobservable: str = "prior",
+    expected_noise: Mapping[str, tuple[float, float]] | None = None,
 ) -> dict:
     """:func:`fusion.evaluation.crossval.cross_validate` of the calibration
-    :func:`estimate_set` makes with the same options."""
+    :func:`estimate_set` makes with the same options (``expected_noise`` only shapes
+    the verdict)."""
     models, spec, unknowns = _prepared(cs, estimator, sensors, robust, unknowns)
     return cross_validate(
         models, spec, folds=folds, seed=seed, unknowns=unknowns, unobservable=str(unobservable)
@@ -105,15 +114,17 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
     T = estimate.T_planned_actual
     R = T.rotation().matrix()
     sigma_position = np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))
-    sigma_rotation = np.sqrt(np.diag(estimate.covariance[:3, :3]))
+    sigma_rpy = np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), estimate.covariance)))
     status = "converged" if estimate.converged else "NOT CONVERGED"
+    verdict = estimate.diagnostics.get("verdict") or {}
+    factor = verdict.get("interval_factor", 1.0) if verdict else 1.0
     lines = [
         f"{cs.name}: {estimate.estimator} ({', '.join(estimate.sensors)}), {status} after "
         f"{estimate.iterations} iterations, {estimate.elapsed_s * 1e3:.1f} ms",
         f"  position  {_vector(np.asarray(T.translation()) * 1e3, 3)} mm"
-        f"   3-sigma {_vector(3e3 * sigma_position, 3)} mm",
+        f"   3-sigma {_bound(3e3 * sigma_position, 3, factor)} mm",
         f"  rpy_zyx   {_vector(np.rad2deg(rpy_zyx_from_rot(T.rotation())), 4)} deg"
-        f"   3-sigma (body axes) {_vector(np.rad2deg(3 * sigma_rotation), 4)} deg",
+        f"   3-sigma of phi, theta, psi {_bound(np.rad2deg(3 * sigma_rpy), 4, factor)} deg",
         "  residuals "
         + ", ".join(
             f"{name} {_rms(name, cs, stats.rms)} ({stats.n})"
@@ -133,7 +144,26 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         result = estimate.to_result(cs)
         position_error, rotation_error = result.error_vs_truth
         lines.append(f"  vs truth  {position_error * 1e3:.4f} mm, {rotation_error * 1e3:.4f} mrad")
-    return "\n".join(lines)
+    return "\n".join([*lines, *verdict_lines(verdict)])
+
+
+def verdict_lines(verdict: dict) -> list[str]:
+    """The verdict (:mod:`fusion.estimators.verdict`), each reason and note on a line."""
+    if not verdict:
+        return []
+    return [
+        f"  verdict   {verdict['status'].upper()}",
+        *(f"  because   {reason}" for reason in verdict["reasons"]),
+        *(f"  note      {note}" for note in verdict["notes"]),
+    ]
+
+
+def _bound(values: np.ndarray, decimals: int, factor: float | None) -> str:
+    """3-sigma bounds widened by the verdict's factor; none when it is not determined."""
+    if factor is None:
+        return f"{NOT_DETERMINED} (the noise is not)"
+    widened = _vector(values * factor, decimals)
+    return widened if factor == 1.0 else f"{widened} (x{factor:.2f}, Student-t)"
 
 
 def _kinematic_warnings(cs: CalibrationSet) -> list[str]:
@@ -181,7 +211,9 @@ def _noise_lines(estimate: Estimate) -> list[str]:
     parts = []
     for sensor, noise in estimate.diagnostics.get("noise", {}).items():
         how = "estimated" if noise["estimated"] else "stated"
-        if "sigma_position" in noise:
+        if not noise.get("determined", True):
+            parts.append(f"{sensor} not determined (no redundancy)")
+        elif "sigma_position" in noise:
             parts.append(
                 f"{sensor} {noise['sigma_position'] * 1e3:.4f} mm, "
                 f"{noise['sigma_rotation'] * 1e3:.4f} mrad ({how})"
@@ -223,7 +255,13 @@ def _adequacy_lines(estimate: Estimate, cs: CalibrationSet) -> list[str]:
     for sensor, test in estimate.diagnostics.get("adequacy", {}).items():
         if test["noise_estimated"]:
             continue  # the ratio is 1 by construction: the test cannot judge
-        if not test["consistent"]:
+        if test.get("finding") == "too small":
+            lines.append(
+                f"  ADEQUACY  {sensor}: residuals {np.sqrt(test['chi2_ratio']):.3g}x the stated "
+                f"noise (chi2/dof {test['chi2_ratio']:.3g}): the noise is overstated by about "
+                f"{1 / np.sqrt(test['chi2_ratio']):.3g}x"
+            )
+        elif not test["consistent"]:
             lines.append(
                 f"  ADEQUACY  {sensor}: residuals {np.sqrt(test['chi2_ratio']):.1f}x the stated "
                 f"noise (chi2/dof {test['chi2_ratio']:.3g}): unmodelled error; "
@@ -328,6 +366,7 @@ def calibrate_file(
     caller's file ``policy`` (a worker process does not share the command's)."""
     with using_file_policy(policy or file_policy()):
         cs = read_calibration_set(path)
+        check_expected_noise(options.get("expected_noise") or {}, [cs.sensors])
         estimate = estimate_set(cs, **options)
         cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None
     result = estimate.to_result(cs)

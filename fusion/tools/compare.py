@@ -7,7 +7,7 @@ sets read, compared (with a Monte Carlo campaign when asked) and the report writ
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from fusion.estimators.registry import check_unknowns, parse_estimators, parse_subsets
@@ -15,6 +15,7 @@ from fusion.evaluation.synthesis import Outliers
 from fusion.files import check_folder
 from fusion.format import read_calibration_set
 from fusion.report import Comparison, compare_sets, write_report
+from fusion.sensors.plausible import check_expected_noise
 
 
 def compare_files(
@@ -31,6 +32,7 @@ def compare_files(
     progress: bool | None = None,
     unknowns: Sequence[str] = ("base",),
     cross_validate: int = 0,
+    expected_noise: Mapping[str, tuple[float, float]] | None = None,
 ) -> tuple[Comparison, list[Path]]:
     """Compare the sets at ``paths`` and write the report into ``report``.
 
@@ -43,8 +45,10 @@ def compare_files(
     check_folder(report, option="--report", what="the report folder")
     specs = parse_estimators(estimators)
     subsets = parse_subsets(sensors)
+    sets = [read_calibration_set(path) for path in paths]
+    check_expected_noise(expected_noise or {}, [cs.sensors for cs in sets])
     comparison = compare_sets(
-        [read_calibration_set(path) for path in paths],
+        sets,
         estimators=specs,
         subsets=subsets,
         trials=trials,
@@ -55,5 +59,6 @@ def compare_files(
         progress=progress,
         unknowns=check_unknowns(unknowns),
         cross_validate=cross_validate,
+        expected_noise=expected_noise,
     )
     return comparison, write_report(comparison, report, protected=paths)

@@ -1,0 +1,321 @@
+"""Whether to act on a calibration: "use", "check" or "not determined", decided here only.
+
+An estimate is only as good as what the readings can say about it. The verdict is
+
+- **not determined** when the readings cannot say how good the estimate is: a sensor's
+  noise is estimated from the residuals but the readings leave it no redundancy (as many
+  residual rows as parameters they determine): its noise, and so every interval, is
+  unknown. The verdict gives the number of poses to add;
+- **check** when something says the answer may be wrong: the estimator did not converge;
+  a sensor's two-sided chi-square test fails (residuals larger than its stated noise
+  allows: the noise is understated or the model is wrong; or smaller: the noise is
+  overstated by about ``1 / sqrt(chi2_ratio)``x, so the intervals are that much too wide)
+  (:func:`fusion.estimators.identifiability.adequacy`, degrees of freedom = rows less the
+  sensor's leverage); a noise, stated or estimated, outside its sensor kind's plausible
+  range (:mod:`fusion.sensors.plausible`; the likely causes named in order: wrong robot
+  model, wrong units, readings taken while moving, wrong tip frame); the base or a tool
+  target out of the scene (a base further than :data:`SCENE_FACTOR` times the scene's
+  size from the planned origin, a target further than :data:`REACH_FACTOR` times the
+  arm's reach from the flange: a unit error); parameters the readings cannot determine;
+  and, in a report, estimators or sensor subsets that disagree beyond 3 sigma;
+- **use** otherwise. With little redundancy the noise estimate itself is uncertain: the
+  3-sigma intervals are then widened by the Student-t factor
+  ``t_r(Phi(3)) / 3`` of the smallest redundancy ``r`` among the estimated noises
+  (:func:`interval_factor`), and a note says so and how many poses would bring them
+  within 10 % of the known-noise ones.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.special import ndtr, stdtrit
+
+from fusion.format.records import CalibrationSet
+from fusion.robot import Robot
+from fusion.sensors.plausible import plausible_range, stated_noise
+
+USE, CHECK, NOT_DETERMINED = "use", "check", "not determined"
+#: What each verdict requires, as the report's help text says it.
+VERDICT_RULES = (
+    (
+        USE,
+        "every sensor's noise is determined (stated, or estimated with redundancy left); "
+        "every stated noise passes its two-sided chi-square test at 1 % (degrees of "
+        "freedom: its rows less its leverage); every noise lies in its sensor kind's "
+        "plausible range (or --expected-noise's); the base and targets lie in the scene; "
+        "every parameter is identifiable; the estimator converged; other estimators and "
+        "sensor subsets agree within 3 sigma. The 3-sigma bounds are widened by the "
+        "Student-t factor where a noise is estimated from few degrees of freedom.",
+    ),
+    (
+        CHECK,
+        "any of those tests failed: the reasons name it and the likely causes (a wrong "
+        "robot model, wrong units, readings taken while moving, a wrong tip frame; a "
+        "noise overstated by about N x).",
+    ),
+    (
+        NOT_DETERMINED,
+        "an estimated noise has no redundancy (as many residual rows as parameters the "
+        "readings determine): no interval can be given; the reasons say how many poses "
+        "to add.",
+    ),
+)
+#: The 3-sigma interval's probability under a normal law.
+P_3SIGMA = float(ndtr(3.0))
+#: Widening beyond this is said (the factor applies all the same)...
+WIDENING_SAID = 1.05
+#: ...and beyond this, with the poses that would bring it back.
+WIDENING_NOTED = 1.1
+#: A base further from the planned origin than this many times the scene's size.
+SCENE_FACTOR = 10.0
+#: A tool target further from the flange than this many times the arm's reach.
+REACH_FACTOR = 2.0
+#: The likely causes of an implausible noise or a failed fit, most likely first.
+CAUSES = (
+    "a wrong robot model (the set's robot.urdf, import --robot)",
+    "wrong units (import --length-unit / --angle-unit; a set is in m and rad)",
+    "readings taken while the arm moved (import --max-joint-speed)",
+    "a wrong tip frame (robot.tip_frame, import --tip)",
+)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The decision and why: ``reasons`` make it (none for "use"), ``notes`` are said
+    beside it; ``interval_factor`` multiplies the 3-sigma bounds (inf: not determined)."""
+
+    status: str
+    reasons: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
+    interval_factor: float = 1.0
+    undetermined: tuple[str, ...] = field(default=(), repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        factor = self.interval_factor
+        return {
+            "status": self.status,
+            "reasons": list(self.reasons),
+            "notes": list(self.notes),
+            "interval_factor": factor if math.isfinite(factor) else None,
+        }
+
+
+def decide(
+    undetermined: Sequence[str], check: Sequence[str], notes: Sequence[str] = (), factor=1.0
+) -> Verdict:
+    """The verdict of the reasons found: any that leaves the answer undetermined wins,
+    then any that asks for a check."""
+    if undetermined:
+        status = NOT_DETERMINED
+    elif check:
+        status = CHECK
+    else:
+        status = USE
+    return Verdict(
+        status, (*undetermined, *check), tuple(notes), factor, undetermined=tuple(undetermined)
+    )
+
+
+def combined(verdict: Verdict, more_checks: Sequence[str]) -> Verdict:
+    """The verdict with further reasons to check (a report's disagreements)."""
+    return decide(
+        verdict.undetermined,
+        [r for r in verdict.reasons if r not in verdict.undetermined] + list(more_checks),
+        verdict.notes,
+        verdict.interval_factor,
+    )
+
+
+def interval_factor(redundancy: float) -> float:
+    """How much wider a 3-sigma interval is when the noise is estimated from
+    ``redundancy`` degrees of freedom: ``t_r(Phi(3)) / 3`` (inf below 1e-9)."""
+    if redundancy <= 1e-9:
+        return math.inf
+    return float(stdtrit(redundancy, P_3SIGMA)) / 3.0
+
+
+def redundancy_for(factor: float) -> int:
+    """The least whole redundancy whose :func:`interval_factor` is at most ``factor``."""
+    r = 1
+    while interval_factor(r) > factor:
+        r += 1
+    return r
+
+
+def assess(
+    estimate,
+    cs: CalibrationSet,
+    robot: Robot,
+    *,
+    expected_noise: Mapping[str, tuple[float, float]] | None = None,
+) -> Verdict:
+    """The verdict on one estimate of a set (module docstring), before any comparison
+    with other estimators.
+
+    Args:
+        estimate: an :class:`~fusion.estimators.base.Estimate` with its diagnostics
+            (``adequacy``, and from the joint graph ``noise`` and ``identifiability``).
+        cs: the set it was computed from; robot: its robot.
+        expected_noise: ``--expected-noise`` ranges by ``SENSOR`` or ``SENSOR.QUANTITY``.
+    """
+    undetermined, check, notes = [], [], []
+    diagnostics = estimate.diagnostics
+    noise = diagnostics.get("noise") or {}
+    factor = _redundancy(noise, cs, undetermined, notes)
+    if not estimate.converged:
+        check.append(f"{estimate.estimator} did not converge")
+    check += _adequacy_reasons(diagnostics.get("adequacy") or {})
+    check += _noise_reasons(noise, cs, expected_noise)
+    check += _scene_reasons(estimate, cs, robot)
+    identifiability = diagnostics.get("identifiability") or {}
+    if identifiability.get("unobservable") or identifiability.get("weak"):
+        check.append(
+            "some parameters are not identifiable (the identifiability report names them): "
+            "their values come from the priors"
+        )
+    return decide(undetermined, check, notes, factor)
+
+
+def _redundancy(noise: Mapping, cs: CalibrationSet, undetermined: list, notes: list) -> float:
+    """Each estimated noise's redundancy: none left -> undetermined, with the poses to
+    add; little -> the interval factor and a note. Returns the factor."""
+    factor = 1.0
+    for sensor, entry in noise.items():
+        if not entry.get("estimated") or "redundancy" not in entry:
+            continue
+        r = float(entry["redundancy"])
+        per_pose = 6 if cs.sensors[sensor].type == "pose-tracker" else 3
+        per_group = 3  # a pose tracker's rotation and position are estimated apart
+        if not entry.get("determined", True):
+            more = max(1, math.ceil((1.0 - r) / per_group))
+            undetermined.append(
+                f"the noise of {sensor} cannot be estimated: its readings leave no "
+                f"redundancy (r = {r:.2f}; as many residual rows as parameters they "
+                f"determine), so no interval can be given; record at least {more} more "
+                f"pose{'s' if more > 1 else ''} ({per_pose} rows each), or state the "
+                "sensor's sigma"
+            )
+            factor = math.inf
+            continue
+        widening = interval_factor(r)
+        factor = max(factor, widening)
+        if widening > WIDENING_SAID:
+            more = max(0, math.ceil((redundancy_for(WIDENING_NOTED) - r) / per_group))
+            notes.append(
+                f"the 3-sigma bounds are widened x{widening:.2f} (Student-t): the noise of "
+                f"{sensor} is estimated from {r:.1f} degrees of freedom"
+                + (
+                    f"; about {more} more poses bring them within 10 % of the known-noise ones"
+                    if widening > WIDENING_NOTED
+                    else ""
+                )
+            )
+    return factor
+
+
+def _adequacy_reasons(adequacy: Mapping[str, Mapping]) -> list[str]:
+    reasons = []
+    for sensor, test in adequacy.items():
+        finding, ratio = test.get("finding"), test.get("chi2_ratio")
+        if finding == "too large" or (finding is None and not test.get("consistent", True)):
+            reasons.append(
+                f"the model does not explain {sensor}: its residuals are "
+                f"{_times(test)} its stated noise (chi2/dof {ratio:.3g} on "
+                f"{test.get('dof', 0):.1f} dof); the noise is understated, or: " + "; ".join(CAUSES)
+            )
+        elif finding == "too small":
+            reasons.append(
+                f"the noise of {sensor} is overstated by about {1 / test['noise_factor']:.3g}x "
+                f"(chi2/dof {ratio:.3g} on {test['dof']:.1f} dof): its residuals are far "
+                "smaller than its stated sigma, so every interval is that much too wide"
+            )
+    return reasons
+
+
+def _times(test: Mapping) -> str:
+    factor = test.get("noise_factor")
+    return f"{factor:.3g}x" if factor else "larger than"
+
+
+def _noise_reasons(
+    noise: Mapping, cs: CalibrationSet, expected: Mapping[str, tuple[float, float]] | None
+) -> list[str]:
+    reasons = []
+    for sensor, spec in cs.sensors.items():
+        values = {q: (v, False) for q, v in stated_noise(spec).items()}
+        entry = noise.get(sensor) or {}
+        if entry.get("estimated") and entry.get("determined", True):
+            values |= {
+                q: (float(entry[q]), True)
+                for q in ("sigma", "sigma_position", "sigma_rotation")
+                if q in entry
+            }
+        for quantity, (value, estimated) in values.items():
+            bounds = plausible_range(sensor, spec.type, quantity, expected)
+            if bounds is None or bounds.admits(value):
+                continue
+            how = "estimated" if estimated else "stated"
+            side = "above" if value > bounds.high else "below"
+            reasons.append(
+                f"{sensor}'s {how} {quantity} {value:.3g} {bounds.unit} is {side} "
+                f"{bounds.source} plausible {bounds.low:.3g}..{bounds.high:.3g} "
+                f"{bounds.unit}: likely "
+                + "; or ".join(CAUSES if side == "above" else CAUSES[1:2])
+                + " (--expected-noise overrides the range)"
+            )
+    return reasons
+
+
+def _scene_reasons(estimate, cs: CalibrationSet, robot: Robot) -> list[str]:
+    """A base or a target far outside the scene: a unit error, not a misplacement."""
+    reach = _reach(cs, robot)
+    scene = max(reach, _scene_size(cs))
+    reasons = []
+    distance = float(np.linalg.norm(estimate.T_planned_actual.translation()))
+    if distance > SCENE_FACTOR * scene:
+        reasons.append(
+            f"the base lies {distance:.4g} m from the planned origin, {distance / scene:.3g}x "
+            f"the scene's {scene:.3g} m (the sensors' placements, the grid, the arm's reach): a "
+            "unit "
+            "error, not a misplacement — check the import's --length-unit and "
+            "--angle-unit (a set is in m and rad)"
+        )
+    for name, unknown in (estimate.unknowns or {}).items():
+        if not name.startswith("target:"):
+            continue
+        value = unknown.value
+        offset = value.translation() if hasattr(value, "translation") else value
+        length = float(np.linalg.norm(offset))
+        if reach > 0 and length > REACH_FACTOR * reach:
+            reasons.append(
+                f"{name} lies {length:.4g} m from the flange, {length / reach:.3g}x the arm's "
+                f"reach of {reach:.3g} m: a unit error or a wrong tip frame"
+            )
+    return reasons
+
+
+def _reach(cs: CalibrationSet, robot: Robot) -> float:
+    """The largest tip distance from the base over the readings' joints [m]."""
+    joints = [r.joints for r in cs.measurements if getattr(r, "joints", None) is not None]
+    if not joints:
+        return 0.0
+    sample = joints[:: max(1, len(joints) // 50)]
+    return max(float(np.linalg.norm(robot.p_actual_tip(np.asarray(q)))) for q in sample)
+
+
+def _scene_size(cs: CalibrationSet) -> float:
+    """The largest distance of a grid point or a sensor's stated placement from its
+    frame's origin [m] (not the readings': in a wrong unit they would scale the scene
+    with them)."""
+    sizes = [float(np.linalg.norm(p.position)) for p in cs.grid]
+    for spec in cs.sensors.values():
+        for name in ("T_planned_tracker", "T_planned_laser", "T_actual_camera"):
+            placement = getattr(spec, name, None)
+            if placement is not None:
+                sizes.append(float(np.linalg.norm(placement.position)))
+    return max(sizes, default=0.0)

@@ -1,0 +1,143 @@
+"""What noise each sensor kind can plausibly have, and the noise a set's sensors state.
+
+A noise far outside its kind's range is no property of the sensor but a sign that
+something else is wrong: the robot model, the units, readings taken while the arm moved,
+the tip frame. The ranges are wide on purpose (from the best instrument of the kind to a
+poor one), so that only such mistakes leave them:
+
+=============  ==================  ===================  =================================
+sensor type    quantity            range                from .. to
+=============  ==================  ===================  =================================
+encoders       ``sigma`` [rad]     1e-7 .. 1e-2         a 24-bit encoder .. 0.6 deg play
+camera         ``sigma_pixel``     0.005 .. 5 px        a sub-pixel board corner .. blur
+laser          ``sigma`` [m]       1e-6 .. 2e-3         a laser tracker .. a total station
+point-tracker  ``sigma`` [m]       1e-6 .. 5e-3         a laser tracker .. a depth camera
+pose-tracker   ``sigma_position``  1e-6 .. 1e-2 m       motion capture .. a depth camera
+pose-tracker   ``sigma_rotation``  1e-5 .. 5e-2 rad     motion capture .. a small board
+=============  ==================  ===================  =================================
+
+A user who knows better states the expected noise: ``fusion calibrate --expected-noise
+SENSOR=VALUE`` (or ``SENSOR.QUANTITY=VALUE``, ``=LOW:HIGH``): a value ``v`` means the
+range ``v / EXPECTED_FACTOR .. v * EXPECTED_FACTOR``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.errors import UsageError
+from fusion.format.records import SensorSpec
+
+#: Per sensor type, per noise quantity: (low, high, unit).
+PLAUSIBLE_NOISE: dict[str, dict[str, tuple[float, float, str]]] = {
+    "encoders": {"sigma": (1e-7, 1e-2, "rad")},
+    "camera": {"sigma_pixel": (5e-3, 5.0, "px")},
+    "laser": {"sigma": (1e-6, 2e-3, "m")},
+    "point-tracker": {"sigma": (1e-6, 5e-3, "m")},
+    "pose-tracker": {
+        "sigma_position": (1e-6, 1e-2, "m"),
+        "sigma_rotation": (1e-5, 5e-2, "rad"),
+    },
+}
+#: ``--expected-noise S=v`` admits ``v / 3 .. 3 v``.
+EXPECTED_FACTOR = 3.0
+
+
+@dataclass(frozen=True)
+class NoiseRange:
+    """The plausible range of one noise quantity [its unit], and where it comes from."""
+
+    low: float
+    high: float
+    unit: str
+    source: str  # which range: the sensor type's or the user's
+
+    def admits(self, value: float) -> bool:
+        return self.low <= value <= self.high
+
+
+def stated_noise(spec: SensorSpec) -> dict[str, float]:
+    """The noise quantities a sensor's spec states (:data:`PLAUSIBLE_NOISE`'s names); an
+    encoder's per-joint sigmas by their largest."""
+    found = {}
+    for quantity in PLAUSIBLE_NOISE.get(spec.type, {}):
+        value = getattr(spec, quantity, None)
+        if value is not None:
+            found[quantity] = float(np.max(np.atleast_1d(value)))
+    return found
+
+
+def plausible_range(
+    sensor: str,
+    sensor_type: str,
+    quantity: str,
+    expected: Mapping[str, tuple[float, float]] | None = None,
+) -> NoiseRange | None:
+    """The range a noise quantity of ``sensor`` should lie in: the user's expectation
+    (keyed ``SENSOR.QUANTITY`` or ``SENSOR``), else its type's; None when neither says."""
+    default = PLAUSIBLE_NOISE.get(sensor_type, {}).get(quantity)
+    if default is None:
+        return None
+    for key in (f"{sensor}.{quantity}", sensor):
+        if expected and key in expected:
+            low, high = expected[key]
+            return NoiseRange(low, high, default[2], "the range --expected-noise gives")
+    return NoiseRange(*default, source=f"a {sensor_type}'s plausible range")
+
+
+def parse_expected_noise(items: list[str] | tuple[str, ...]) -> dict[str, tuple[float, float]]:
+    """``["tracker=5e-5", "board.sigma_rotation=1e-3:5e-3"]`` to ranges by key.
+
+    Raises:
+        UsageError: an item that is not ``SENSOR[.QUANTITY]=VALUE`` or ``=LOW:HIGH``
+            with positive numbers.
+    """
+    ranges = {}
+    for item in items:
+        key, _, text = item.partition("=")
+        try:
+            bounds = [float(v) for v in text.split(":")]
+        except ValueError:
+            bounds = []
+        valid = len(bounds) in (1, 2) and all(np.isfinite(b) and b > 0 for b in bounds)
+        if not key or not valid or (len(bounds) == 2 and bounds[0] > bounds[1]):
+            raise UsageError(
+                "not an expected noise",
+                path="--expected-noise",
+                value=item,
+                expected="SENSOR=VALUE, SENSOR.QUANTITY=VALUE or SENSOR=LOW:HIGH "
+                "(positive numbers in SI units: m, rad, px)",
+            )
+        if len(bounds) == 1:
+            bounds = [bounds[0] / EXPECTED_FACTOR, bounds[0] * EXPECTED_FACTOR]
+        ranges[key] = (bounds[0], bounds[1])
+    return ranges
+
+
+def check_expected_noise(
+    expected: Mapping[str, tuple[float, float]], sensors: Sequence[Mapping[str, SensorSpec]]
+) -> None:
+    """Every ``--expected-noise`` key names a sensor (and quantity) of some set.
+
+    Raises:
+        UsageError: a key no set's sensor has (a typo would silently check nothing).
+    """
+    for key in expected:
+        name, _, quantity = key.partition(".")
+        types = {specs[name].type for specs in sensors if name in specs}
+        known = {q for t in types for q in PLAUSIBLE_NOISE.get(t, {})}
+        if not types or (quantity and quantity not in known):
+            choices = sorted(
+                {n for specs in sensors for n in specs}
+                | {f"{n}.{q}" for specs in sensors for n, spec in specs.items()
+                   for q in PLAUSIBLE_NOISE.get(spec.type, {})}
+            )  # fmt: skip
+            raise UsageError(
+                "no such sensor or noise quantity",
+                path="--expected-noise",
+                value=key,
+                expected=f"one of {choices}",
+            )
