@@ -209,3 +209,27 @@ def test_the_recording_in_degrees_is_refused_naming_the_observation(tmp_path, ca
         "look like degrees: industrial_calibration's target_joints are in radians\n"
     )
     assert not out.exists()
+
+
+def test_the_verdicts_on_the_recording(imported, tmp_path):
+    """Base + target: use (the camera's estimated noise, 0.27 mm and 0.54 mrad, is a depth
+    camera's; 205 poses leave ~400 degrees of freedom, so the bounds are not widened);
+    with the joint origins: check, since 10 combinations are held by the priors (the fit
+    itself is the reference's: in sample <= 0.38 mm). The guessed target alone: check,
+    naming the target first."""
+    verdicts = {}
+    for unknowns in ("base,target", "base,target,joint-origins", "base"):
+        path = tmp_path / f"{unknowns}.json"
+        assert main(["calibrate", str(imported), "--unknowns", unknowns, "-o", str(path)]) == 0
+        verdicts[unknowns] = json.loads(path.read_text())
+    use = verdicts["base,target"]["verdict"]
+    assert use["status"] == "use" and not use["reasons"]
+    assert 1.0 <= use["interval_factor"] < 1.01
+    assert verdicts["base,target"]["noise"]["camera"]["redundancy"] > 350
+    origins = verdicts["base,target,joint-origins"]
+    assert origins["verdict"]["status"] == "check"
+    assert any("not identifiable" in r for r in origins["verdict"]["reasons"])
+    assert origins["fit"]["in_sample"]["position_mean_m"] <= 0.38e-3
+    (guessed,) = verdicts["base"]["verdict"]["reasons"]
+    assert verdicts["base"]["verdict"]["status"] == "check"
+    assert "sigma_rotation" in guessed and guessed.index("tool target") < guessed.index("robot")

@@ -11,9 +11,11 @@ An estimate is only as good as what the readings can say about it. The verdict i
   allows: the noise is understated or the model is wrong; or smaller: the noise is
   overstated by about ``1 / sqrt(chi2_ratio)``x, so the intervals are that much too wide)
   (:func:`fusion.estimators.identifiability.adequacy`, degrees of freedom = rows less the
-  sensor's leverage); a noise, stated or estimated, outside its sensor kind's plausible
-  range (:mod:`fusion.sensors.plausible`; the likely causes named in order: wrong robot
-  model, wrong units, readings taken while moving, wrong tip frame); the base or a tool
+  sensor's leverage); a noise, stated or estimated, outside its plausible range (the
+  command line's ``--expected-noise``, else the set's ``expected_noise``, else its sensor
+  kind's: :func:`fusion.sensors.plausible.plausible_range`; the likely causes named in
+  order: wrong robot model, wrong units, readings taken while moving, wrong tip frame);
+  the base or a tool
   target out of the scene (a base further than :data:`SCENE_FACTOR` times the scene's
   size from the planned origin, a target further than :data:`REACH_FACTOR` times the
   arm's reach from the flange: a unit error); parameters the readings cannot determine;
@@ -35,9 +37,9 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtr, stdtrit
 
-from fusion.format.records import CalibrationSet
+from fusion.format.records import TRACKER_TYPES, CalibrationSet
 from fusion.robot import Robot
-from fusion.sensors.plausible import plausible_range, stated_noise
+from fusion.sensors.plausible import FROM_COMMAND_LINE, plausible_range, stated_noise
 
 USE, CHECK, NOT_DETERMINED = "use", "check", "not determined"
 #: What each verdict requires, as the report's help text says it.
@@ -47,7 +49,8 @@ VERDICT_RULES = (
         "every sensor's noise is determined (stated, or estimated with redundancy left); "
         "every stated noise passes its two-sided chi-square test at 1 % (degrees of "
         "freedom: its rows less its leverage); every noise lies in its sensor kind's "
-        "plausible range (or --expected-noise's); the base and targets lie in the scene; "
+        "plausible range (or the set's expected_noise, or --expected-noise's); the base "
+        "and targets lie in the scene; "
         "every parameter is identifiable; the estimator converged; other estimators and "
         "sensor subsets agree within 3 sigma. The 3-sigma bounds are widened by the "
         "Student-t factor where a noise is estimated from few degrees of freedom.",
@@ -161,7 +164,10 @@ def assess(
         estimate: an :class:`~fusion.estimators.base.Estimate` with its diagnostics
             (``adequacy``, and from the joint graph ``noise`` and ``identifiability``).
         cs: the set it was computed from; robot: its robot.
-        expected_noise: ``--expected-noise`` ranges by ``SENSOR`` or ``SENSOR.QUANTITY``.
+        expected_noise: ``--expected-noise`` ranges by ``SENSOR`` or ``SENSOR.QUANTITY``;
+            where one gives a range for a noise quantity, it overrides the set's
+            ``expected_noise`` (:attr:`CalibrationSet.expected_noise`), which overrides the
+            sensor kind's.
     """
     undetermined, check, notes = [], [], []
     diagnostics = estimate.diagnostics
@@ -169,8 +175,9 @@ def assess(
     factor = _redundancy(noise, cs, undetermined, notes)
     if not estimate.converged:
         check.append(f"{estimate.estimator} did not converge")
-    check += _adequacy_reasons(diagnostics.get("adequacy") or {})
-    check += _noise_reasons(noise, cs, expected_noise)
+    causes = _causes(cs, diagnostics.get("unknowns") or ["base"])
+    check += _adequacy_reasons(diagnostics.get("adequacy") or {}, causes)
+    check += _noise_reasons(noise, cs, expected_noise, causes)
     check += _scene_reasons(estimate, cs, robot)
     identifiability = diagnostics.get("identifiability") or {}
     if identifiability.get("unobservable") or identifiability.get("weak"):
@@ -218,7 +225,19 @@ def _redundancy(noise: Mapping, cs: CalibrationSet, undetermined: list, notes: l
     return factor
 
 
-def _adequacy_reasons(adequacy: Mapping[str, Mapping]) -> list[str]:
+def _causes(cs: CalibrationSet, unknowns: Sequence[str]) -> tuple[str, ...]:
+    """:data:`CAUSES`, after a tool target taken as stated where trackers read one."""
+    trackers = [s for s, spec in cs.sensors.items() if spec.type in TRACKER_TYPES]
+    if trackers and not any(u.startswith("target") for u in unknowns):
+        return (
+            "a tool target not where the set states it (estimate it: --unknowns "
+            "base,target)",
+            *CAUSES,
+        )
+    return CAUSES
+
+
+def _adequacy_reasons(adequacy: Mapping[str, Mapping], causes: Sequence[str]) -> list[str]:
     reasons = []
     for sensor, test in adequacy.items():
         finding, ratio = test.get("finding"), test.get("chi2_ratio")
@@ -243,8 +262,14 @@ def _times(test: Mapping) -> str:
 
 
 def _noise_reasons(
-    noise: Mapping, cs: CalibrationSet, expected: Mapping[str, tuple[float, float]] | None
+    noise: Mapping,
+    cs: CalibrationSet,
+    expected: Mapping[str, tuple[float, float]] | None,
+    causes: Sequence[str],
 ) -> list[str]:
+    """Each noise, stated or estimated, outside its range: the command line's
+    (``expected``), else the set's ``expected_noise``, else its kind's; the reason names
+    which."""
     reasons = []
     for sensor, spec in cs.sensors.items():
         values = {q: (v, False) for q, v in stated_noise(spec).items()}
@@ -256,17 +281,22 @@ def _noise_reasons(
                 if q in entry
             }
         for quantity, (value, estimated) in values.items():
-            bounds = plausible_range(sensor, spec.type, quantity, expected)
+            bounds = plausible_range(
+                sensor, spec.type, quantity, expected, in_set=cs.expected_noise
+            )
             if bounds is None or bounds.admits(value):
                 continue
             how = "estimated" if estimated else "stated"
             side = "above" if value > bounds.high else "below"
             reasons.append(
                 f"{sensor}'s {how} {quantity} {value:.3g} {bounds.unit} is {side} "
-                f"{bounds.source} plausible {bounds.low:.3g}..{bounds.high:.3g} "
-                f"{bounds.unit}: likely "
-                + "; or ".join(CAUSES if side == "above" else CAUSES[1:2])
-                + " (--expected-noise overrides the range)"
+                f"{bounds.source} {bounds.low:.3g}..{bounds.high:.3g} {bounds.unit}: likely "
+                + "; or ".join(causes if side == "above" else CAUSES[1:2])
+                + (
+                    " (--expected-noise overrides the range)"
+                    if bounds.source != FROM_COMMAND_LINE
+                    else ""
+                )
             )
     return reasons
 

@@ -871,7 +871,8 @@ def write_report(
 
 
 def text_summary(comparison: Comparison) -> str:
-    """A few lines per set for the terminal: status, error vs truth, run time, Monte Carlo."""
+    """A few lines per set for the terminal: status, error vs truth, run time, the
+    headline's verdict with its reasons, Monte Carlo."""
     lines = []
     for entry in comparison.doc["sets"]:
         lines.append(f"{entry['name']}:")
@@ -900,6 +901,11 @@ def text_summary(comparison: Comparison) -> str:
                 )
         if entry.get("cross_validation_note"):
             lines.append(f"  cross-validation: {entry['cross_validation_note']}")
+        head = entry.get("headline")
+        if head is not None:
+            lines.append(f"  verdict: {VERDICT_TEXT.get(head['verdict'], head['verdict'])}")
+            lines += [f"    because {reason}" for reason in head["reasons"]]
+            lines += [f"    note: {note}" for note in head.get("notes", [])]
         mc = entry["montecarlo"]
         if entry["montecarlo_note"]:
             lines.append(f"  Monte Carlo: {entry['montecarlo_note']}")

@@ -133,7 +133,7 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
         *_locked_lines(cs),
         *(f"  warning   {w}" for w in _kinematic_warnings(cs)),
-        *_unknown_lines(estimate),
+        *_unknown_lines(estimate, factor),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
         *_cross_validation_lines(cross_validation),
@@ -163,7 +163,7 @@ def _bound(values: np.ndarray, decimals: int, factor: float | None) -> str:
     if factor is None:
         return f"{NOT_DETERMINED} (the noise is not)"
     widened = _vector(values * factor, decimals)
-    return widened if factor == 1.0 else f"{widened} (x{factor:.2f}, Student-t)"
+    return widened if factor < 1.005 else f"{widened} (x{factor:.2f}, Student-t)"
 
 
 def _kinematic_warnings(cs: CalibrationSet) -> list[str]:
@@ -181,28 +181,31 @@ def _locked_lines(cs: CalibrationSet) -> list[str]:
     return [f"  locked    {values} (off the chain to {cs.robot.tip_frame})"]
 
 
-def _unknown_lines(estimate: Estimate) -> list[str]:
+def _unknown_lines(estimate: Estimate, factor: float | None = 1.0) -> list[str]:
+    """Each estimated unknown with its 3-sigma (a pose's ZYX angles with their own),
+    widened by the verdict's ``factor`` (None: not determined)."""
     lines = []
     for name, unknown in estimate.unknowns.items():
         sigma = unknown.sigma()
         if unknown.kind == "pose":
             T = unknown.value
+            sigma_rpy = np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), unknown.covariance)))
             lines.append(
                 f"  {name}  position {_vector(np.asarray(T.translation()) * 1e3, 3)} mm "
-                f"(3-sigma {_vector(3e3 * sigma[3:], 3)}), rpy_zyx "
+                f"(3-sigma {_bound(3e3 * sigma[3:], 3, factor)}), rpy_zyx "
                 f"{_vector(np.rad2deg(rpy_zyx_from_rot(T.rotation())), 4)} deg "
-                f"(3-sigma {_vector(np.rad2deg(3 * sigma[:3]), 4)})"
+                f"(3-sigma of phi, theta, psi {_bound(np.rad2deg(3 * sigma_rpy), 4, factor)})"
             )
         elif unknown.kind == "vector":
             values = _vector(np.asarray(unknown.value) * 1e3, 3)
             lines.append(
                 f"  {name}  {', '.join(unknown.axes)} {values} mrad "
-                f"(3-sigma {_vector(3e3 * sigma, 3)})"
+                f"(3-sigma {_bound(3e3 * sigma, 3, factor)})"
             )
         else:
             lines.append(
                 f"  {name}  {_vector(np.asarray(unknown.value) * 1e3, 3)} mm "
-                f"(3-sigma {_vector(3e3 * sigma, 3)})"
+                f"(3-sigma {_bound(3e3 * sigma, 3, factor)})"
             )
     return lines
 

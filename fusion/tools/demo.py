@@ -165,7 +165,8 @@ def run_demo(
 
 def demo_summary(result: DemoResult) -> str:
     """A short summary for the terminal: per set the fused estimates against the truth,
-    the Monte Carlo headline, the replanned runs, and where the report is."""
+    the headline's verdict, the Monte Carlo headline, the replanned runs, and where the
+    report is."""
     doc = result.comparison.doc
     lines = []
     for entry in doc["sets"]:
@@ -184,6 +185,10 @@ def demo_summary(result: DemoResult) -> str:
                 )
             parts.append(shown)
         lines.append(f"{entry['name']}: {len(entry['runs'])} runs; vs truth: " + ", ".join(parts))
+        head = entry.get("headline")
+        if head is not None:
+            reasons = f": {'; '.join(head['reasons'])}" if head["reasons"] else ""
+            lines.append(f"  verdict {head['verdict']}{reasons}")
         mc = entry["montecarlo"]
         if mc is not None:
             ok = {(r["estimator"], r["sensors_requested"]): r for r in mc["runs"]}
