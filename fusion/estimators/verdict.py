@@ -230,8 +230,7 @@ def _causes(cs: CalibrationSet, unknowns: Sequence[str]) -> tuple[str, ...]:
     trackers = [s for s, spec in cs.sensors.items() if spec.type in TRACKER_TYPES]
     if trackers and not any(u.startswith("target") for u in unknowns):
         return (
-            "a tool target not where the set states it (estimate it: --unknowns "
-            "base,target)",
+            "a tool target not where the set states it (estimate it: --unknowns base,target)",
             *CAUSES,
         )
     return CAUSES
