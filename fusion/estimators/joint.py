@@ -90,6 +90,8 @@ class _Problem:
     #: The base the readings' noise is evaluated at: an encoder's point covariance turns
     #: with the base's rotation (a tracker's does not).
     T_noise: gtsam.Pose3 = field(default_factory=gtsam.Pose3)
+    #: The unknowns ``--unobservable fix`` holds at their priors.
+    fixed: tuple[str, ...] = ()
 
     @cached_property
     def names(self) -> list[list[str]]:
@@ -114,20 +116,6 @@ class _Problem:
     @cached_property
     def n_rows(self) -> int:
         return sum(m.dim for m in self.models)
-
-    @cached_property
-    def unstated(self) -> tuple[list[MeasurementModel], dict[str, list[MeasurementModel]]]:
-        """The readings whose noise is estimated: those with a factor each, and the
-        trackers' by sensor (their blocks are evaluated together)."""
-        singles, trackers = [], {}
-        for model in self.models:
-            if model.noise_stated:
-                continue
-            if isinstance(model, _TRACKERS):
-                trackers.setdefault(model.sensor, []).append(model)
-            else:
-                singles.append(model)
-        return singles, trackers
 
 
 def joint_graph(
@@ -186,9 +174,9 @@ def joint_graph(
             iterations += steps
             history.append(values.atPose3(KEY))
             moved = _noise_moved(problem, values.atPose3(KEY))
-            if not _rescale(problem, values, factor_graph) and not moved:
+            if not _rescale(problem, values) and not moved:
                 break
-        analysis = _analyse(problem, values, factor_graph)
+        analysis = _analyse(problem, values)
         found = analysis["identifiability"]["unobservable"]
         if not found or unobservable == "prior" or fixed:
             break
@@ -200,7 +188,7 @@ def joint_graph(
                 expected="readings that separate them, fewer --unknowns, or "
                 "--unobservable prior|fix",
             )
-        fixed = _to_fix(found, problem)
+        fixed = problem.fixed = _to_fix(found, problem)
         if not fixed:
             break
     T = values.atPose3(KEY)
@@ -337,11 +325,11 @@ def _names(problem: _Problem) -> list[str]:
 
 
 def _whitened_groups(
-    problem: _Problem, values: gtsam.Values, *, unstated_only: bool = False
+    problem: _Problem, values: gtsam.Values
 ) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
     """Per noise group ``(sensor, block)`` (:func:`_groups`), the whitened residual rows and
     the whitened Jacobian rows over ``[base, unknowns...]`` at ``values``, under the
-    current variance factors; only the groups whose noise is estimated when asked."""
+    current variance factors (a robust loss's weights left out)."""
     T = values.atPose3(KEY)
     at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
     offsets, column = {}, 6
@@ -355,13 +343,11 @@ def _whitened_groups(
             rows = _rows(model, group[1])
             parts.setdefault(group, []).append((r[..., rows].ravel(), _rows_of(J, rows, column)))
 
-    singles, trackers = problem.unstated
-    for model in singles if unstated_only else (m for m, _ in problem.others):
+    for model, _ in problem.others:
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
         W = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, problem.T_noise)))
         add(model, W @ r, W @ _columns(J_base[None], J_unknowns, offsets, column, 1)[0])
-    sensors = trackers if unstated_only else {g[0]: None for g in problem.tracker_groups}
-    for sensor in sensors:
+    for sensor in dict.fromkeys(sensor for sensor, _ in problem.tracker_groups):
         block = _tracker_blocks(problem.models)[sensor]
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
         J = _columns(J_base, J_unknowns, offsets, column, 2)
@@ -388,7 +374,7 @@ def _rows_of(J: np.ndarray, rows: slice, column: int) -> np.ndarray:
     return J[..., rows, :].reshape(-1, column)
 
 
-def _analyse(problem: _Problem, values: gtsam.Values, factor_graph) -> dict:
+def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
     """Identifiability of the whitened Jacobian and each sensor's chi-square over its
     degrees of freedom (rows less leverage, :func:`leverages`), at ``values``."""
     groups = _whitened_groups(problem, values)
@@ -397,7 +383,7 @@ def _analyse(problem: _Problem, values: gtsam.Values, factor_graph) -> dict:
         by_sensor.setdefault(sensor, []).append(part)
     J_all = np.vstack([J for _, J in groups.values()])
     information_of = {sensor: sum(J.T @ J for _, J in parts) for sensor, parts in by_sensor.items()}
-    leverage_of = leverages(_information(factor_graph, values, problem), information_of)
+    leverage_of = leverages(_information_of(problem, values, groups), information_of)
     estimated = {m.sensor for m in problem.models if not m.noise_stated}
     return {
         "identifiability": identifiability(J_all, _names(problem)),
@@ -494,17 +480,40 @@ def _factor_graph(
         block = _tracker_blocks(problem.models)[sensor]
         assert len(block) == len(members)  # a tracker's readings share their unknowns
         factor_graph.add(_block_factor(problem, block, list(names)))
+    for prior in _priors(problem, fixed).values():
+        factor_graph.add(prior)
+    return factor_graph
+
+
+def _priors(problem: _Problem, fixed: Sequence[str] = ()) -> dict[str, Any]:
+    """Each estimated unknown's prior factor, by name (``fixed`` ones held tight)."""
+    priors = {}
     for name, unknown in problem.unknowns.items():
         prior_sigma = unknown.prior_sigma * (FIXED_SIGMA if name in fixed else 1.0)
         sigmas = gtsam.noiseModel.Diagonal.Sigmas(prior_sigma, False)  # never "constrained"
         key = problem.keys[name]
         if unknown.kind == "pose":
-            factor_graph.add(gtsam.PriorFactorPose3(key, unknown.nominal, sigmas))
+            priors[name] = gtsam.PriorFactorPose3(key, unknown.nominal, sigmas)
         elif unknown.kind == "vector":
-            factor_graph.add(gtsam.PriorFactorVector(key, np.asarray(unknown.nominal), sigmas))
+            priors[name] = gtsam.PriorFactorVector(key, np.asarray(unknown.nominal), sigmas)
         else:
-            factor_graph.add(gtsam.PriorFactorPoint3(key, np.asarray(unknown.nominal), sigmas))
-    return factor_graph
+            priors[name] = gtsam.PriorFactorPoint3(key, np.asarray(unknown.nominal), sigmas)
+    return priors
+
+
+def _information_of(problem: _Problem, values: gtsam.Values, groups: dict) -> np.ndarray:
+    """The information over ``[base, unknowns...]``: the whitened rows of every reading
+    (``groups``, :func:`_whitened_groups`) and each prior's block at ``values`` — the
+    graph's Gaussian information, without linearising its factors again."""
+    information = sum(J.T @ J for _, J in groups.values())
+    start = 6
+    for name, prior in _priors(problem, problem.fixed).items():
+        dim = problem.unknowns[name].dim
+        information[start : start + dim, start : start + dim] += prior.linearize(
+            values
+        ).information()
+        start += dim
+    return information
 
 
 def _block_factor(problem: _Problem, block, names: list[str]):
@@ -573,7 +582,7 @@ def _noise_moved(problem: _Problem, T: gtsam.Pose3) -> bool:
     return True
 
 
-def _rescale(problem: _Problem, values: gtsam.Values, factor_graph) -> bool:
+def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
     """One variance-component step; False when no group changed by VARIANCE_TOLERANCE.
 
     Each estimated group's variance factor is multiplied by its whitened residual sum of
@@ -584,11 +593,13 @@ def _rescale(problem: _Problem, values: gtsam.Values, factor_graph) -> bool:
     :attr:`_Problem.redundancy` says so."""
     if not problem.scales:
         return False
-    groups = _whitened_groups(problem, values, unstated_only=True)
-    information = _information(factor_graph, values, problem)
-    leverage_of = leverages(information, {g: J.T @ J for g, (_, J) in groups.items()})
+    groups = _whitened_groups(problem, values)
+    estimated = {g: part for g, part in groups.items() if g in problem.scales}
+    leverage_of = leverages(
+        _information_of(problem, values, groups), {g: J.T @ J for g, (_, J) in estimated.items()}
+    )
     changed = False
-    for group, (r, _) in groups.items():
+    for group, (r, _) in estimated.items():
         redundancy = r.size - leverage_of[group]
         problem.redundancy[group] = redundancy
         if redundancy < MIN_REDUNDANCY:
