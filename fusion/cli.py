@@ -186,8 +186,9 @@ def calibrate(
             metavar="SENSOR=VALUE",
             help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
             "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable. Default: the sensor "
-            "kind's plausible range (docs/calibration-set-format.md, Verdicts).",
+            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
+            "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
+            "plausible range (docs/calibration-set-format.md, Verdicts).",
         ),
     ] = None,
     output: Annotated[
@@ -543,8 +544,9 @@ def compare(
             metavar="SENSOR=VALUE",
             help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
             "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable. Default: the sensor "
-            "kind's plausible range (docs/calibration-set-format.md, Verdicts).",
+            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
+            "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
+            "plausible range (docs/calibration-set-format.md, Verdicts).",
         ),
     ] = None,
     progress: Annotated[

@@ -40,6 +40,7 @@ from fusion.errors import (
     SetFormatError,
 )
 from fusion.format.records import (
+    NOISE_QUANTITIES,
     CalibrationResult,
     CalibrationSet,
     CameraReading,
@@ -50,7 +51,9 @@ from fusion.format.records import (
     HistoryEntry,
     LaserReading,
     LaserSpec,
+    PointTrackerSpec,
     PoseRecord,
+    PoseTrackerSpec,
     RobotSpec,
     SensorResiduals,
 )
@@ -279,6 +282,16 @@ def rename(*path: str | int, to: str) -> Callable[[dict], None]:
 
 def replace_doc(value: Any) -> Callable[[dict], Any]:
     return lambda doc: value
+
+
+def expecting(sensor: str, value: Any, *, version: int = 2) -> Callable[[dict], None]:
+    """The set at ``version`` with ``sensors.<sensor>.expected_noise = value``."""
+
+    def mutate(doc: dict) -> None:
+        doc["version"] = version
+        doc["sensors"][sensor]["expected_noise"] = value
+
+    return mutate
 
 
 class Bad(NamedTuple):
@@ -595,6 +608,62 @@ BAD_SETS = [
         "got 10.0;",
         JointReadingError,
     ),
+    # expected_noise (version 2): the quantities of the sensor's type, v > 0 or [low, high]
+    Bad(
+        "expected-noise-in-v1",
+        expecting("laser", {"sigma": 1e-4}, version=1),
+        "sensors.laser.expected_noise",
+        None,
+    ),
+    Bad(
+        "expected-noise-key",
+        expecting("camera", {"sigma": 0.5}),
+        "sensors.camera.expected_noise.sigma",
+        "'sigma'",
+    ),
+    Bad(
+        "expected-noise-negative",
+        expecting("laser", {"sigma": -1e-4}),
+        "sensors.laser.expected_noise.sigma",
+        "-0.0001",
+    ),
+    Bad(
+        "expected-noise-zero",
+        expecting("laser", {"sigma": 0}),
+        "sensors.laser.expected_noise.sigma",
+        "got 0;",
+    ),
+    Bad(
+        "expected-noise-low-above-high",
+        expecting("encoders", {"sigma": [2e-3, 1e-3]}),
+        "sensors.encoders.expected_noise.sigma",
+        "[0.002, 0.001]",
+    ),
+    Bad(
+        "expected-noise-zero-low",
+        expecting("laser", {"sigma": [0, 1e-4]}),
+        "sensors.laser.expected_noise.sigma[0]",
+        "got 0;",
+    ),
+    Bad(
+        "expected-noise-three-numbers",
+        expecting("laser", {"sigma": [1e-5, 1e-4, 1e-3]}),
+        "sensors.laser.expected_noise.sigma",
+        "[1e-05, 0.0001, 0.001]",
+    ),
+    Bad(
+        "expected-noise-string",
+        expecting("laser", {"sigma": "1e-4"}),
+        "sensors.laser.expected_noise.sigma",
+        "'1e-4'",
+    ),
+    Bad("expected-noise-empty", expecting("laser", {}), "sensors.laser.expected_noise", "{}"),
+    Bad(
+        "expected-noise-not-an-object",
+        expecting("laser", 1e-4),
+        "sensors.laser.expected_noise",
+        "0.0001",
+    ),
 ]
 
 
@@ -632,6 +701,87 @@ def test_bad_set_is_refused_with_path_and_value(set_dir, mutation, error, path, 
         assert value in message or (len(repr(exc.value)) > 80 and value in repr(exc.value))
     assert exc.expected and exc.expected in message
     assert "\n" not in message
+
+
+def test_an_expected_noise_needs_version_2_and_the_quantities_of_its_type(set_dir):
+    """The messages say what to do: the version, the allowed keys, low <= high."""
+    file = set_dir / "set.json"
+    cases = [
+        (
+            expecting("laser", {"sigma": 1e-4}, version=1),
+            "an expected noise needs format version 2",
+        ),
+        (expecting("camera", {"sigma": 0.5}), "one of the keys ['sigma_pixel']"),
+        (expecting("laser", {"sigma_position": 1e-4}), "one of the keys ['sigma']"),
+        (expecting("encoders", {"sigma": [2e-3, 1e-3]}), "low above high"),
+        (expecting("laser", {"sigma": -1e-4}), "[low, high] with 0 < low <= high"),
+    ]
+    for mutation, fragment in cases:
+        with pytest.raises(SetFormatError) as info:
+            fio.calibration_set_from_dict(bad_doc(mutation), file=file, base_dir=set_dir)
+        assert fragment in str(info.value) and "\n" not in str(info.value)
+    version_1 = bad_doc(expecting("laser", {"sigma": 1e-4}, version=1))
+    with pytest.raises(SetFormatError, match='"version": 2, or no expected_noise'):
+        fio.calibration_set_from_dict(version_1, file=file, base_dir=set_dir)
+
+
+def test_an_expected_noise_is_read_as_written(set_dir):
+    """Keyed "<sensor>.<quantity>", a number as a number, a pair as (low, high); the
+    ranges: v / 3 .. 3 v, or the pair itself. The set is then version 2."""
+    doc = bad_doc(expecting("laser", {"sigma": 1e-4}))
+    doc["sensors"]["encoders"]["expected_noise"] = {"sigma": [1e-4, 1e-3]}
+    doc["sensors"]["camera"]["expected_noise"] = {"sigma_pixel": 1}
+    cs = fio.calibration_set_from_dict(doc, base_dir=set_dir)
+    assert cs.expected_noise == {
+        "encoders.sigma": (1e-4, 1e-3),
+        "camera.sigma_pixel": 1.0,
+        "laser.sigma": 1e-4,
+    }
+    ranges = cs.expected_ranges()
+    assert ranges["encoders.sigma"] == (1e-4, 1e-3)
+    assert ranges["camera.sigma_pixel"] == pytest.approx((1 / 3, 3.0), rel=1e-15)
+    assert ranges["laser.sigma"] == pytest.approx((1e-4 / 3, 3e-4), rel=1e-15)
+    assert cs.version == 2
+    assert dataclasses.replace(cs, expected_noise={}).version == 1  # the rest is version 1
+
+
+def test_the_compiled_check_agrees_on_expected_noise():
+    """The fast path accepts a good expected_noise and refuses what jsonschema refuses."""
+    from fusion.format.schema import fast_validator, passes, schema_validator
+
+    fast, full = fast_validator("calibration-set"), schema_validator("calibration-set")
+    good = bad_doc(expecting("laser", {"sigma": [1e-5, 1e-4]}))
+    assert passes(fast, good) and full.is_valid(good)
+    refused = 0
+    for case in BAD_SETS:
+        if case.id.startswith("expected-noise-"):
+            doc = bad_doc(case.mutate)
+            assert passes(fast, doc) == full.is_valid(doc), case.id
+            refused += not full.is_valid(doc)
+    assert refused == 8  # all but version 1 and low > high, which the reader refuses
+
+
+def test_the_schema_gives_each_type_its_noise_quantities():
+    schema = fio.json_schema("calibration-set")["$defs"]
+    for kind, quantities in NOISE_QUANTITIES.items():
+        sensor = schema[f"{kind}_sensor"]["properties"]
+        assert sensor["expected_noise"] == {"$ref": f"#/$defs/{kind}_expected_noise"}
+        assert tuple(schema[f"{kind}_expected_noise"]["properties"]) == quantities
+
+
+def test_the_documented_expected_noise_example_reads_as_the_document_says(set_dir):
+    """docs/calibration-set-format.md's example: the tracker expected at 1.7e-5..1.5e-4 m,
+    the board's position in 0.1..0.5 mm and its rotation in 6.7e-4..6e-3 rad."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "calibration-set-format.md").read_text()
+    blocks = [b.split("```")[0] for b in text.split("```json")[1:]]
+    (example,) = [b for b in blocks if '"expected_noise"' in b]
+    doc = json.loads(HAND_WRITTEN_SET)
+    doc["version"] = 2
+    doc["sensors"] |= json.loads("{" + example + "}")
+    ranges = fio.calibration_set_from_dict(doc, base_dir=set_dir).expected_ranges()
+    assert ranges["tracker.sigma"] == pytest.approx((1.7e-5, 1.5e-4), rel=0.02)
+    assert ranges["board.sigma_position"] == (1e-4, 5e-4)
+    assert ranges["board.sigma_rotation"] == pytest.approx((6.7e-4, 6e-3), rel=0.01)
 
 
 def test_reading_a_set_builds_no_robot(set_dir, monkeypatch):
@@ -1185,6 +1335,79 @@ def test_generated_sets_round_trip_exactly(cs):
                     assert os.path.samefile(moved.image_path(a), cs.image_path(b))
                 else:
                     assert a == b
+
+
+EXPECTED_VALUES = POSITIVE | st.tuples(POSITIVE, POSITIVE).map(lambda p: (min(p), max(p)))
+TRACKER_SPECS = {
+    "point-tracker": st.builds(
+        PointTrackerSpec, st.builds(PoseRecord, vec(FINITE, 3), QUATERNIONS)
+    ),
+    "pose-tracker": st.builds(PoseTrackerSpec, st.builds(PoseRecord, vec(FINITE, 3), QUATERNIONS)),
+}
+
+
+@st.composite
+def sets_with_expected_noise(draw) -> CalibrationSet:
+    """A generated set, maybe with tool trackers, stating an expected noise for some of
+    its sensors' quantities: one number, or a pair low <= high."""
+    cs = draw(calibration_sets())
+    sensors = dict(cs.sensors)
+    for kind in draw(st.lists(st.sampled_from(sorted(TRACKER_SPECS)), max_size=2)):
+        name = draw(st.text(min_size=1, max_size=8).filter(lambda n: n not in sensors))
+        sensors[name] = draw(TRACKER_SPECS[kind])
+    keys = [f"{n}.{q}" for n, spec in sensors.items() for q in NOISE_QUANTITIES[spec.type]]
+    chosen = draw(st.lists(st.sampled_from(keys), min_size=1, unique=True))
+    expected = {key: draw(EXPECTED_VALUES) for key in chosen}
+    return dataclasses.replace(cs, sensors=sensors, expected_noise=expected)
+
+
+@given(sets_with_expected_noise())
+def test_generated_expected_noise_round_trips_as_written(cs):
+    """Each value comes back as written, in its sensor's object: a number stays a number, a
+    pair a pair; the set says version 2."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        for image in IMAGES:
+            _, png = cv2.imencode(".png", np.full((4, 4), 200, np.uint8))
+            files.write_bytes_atomic(png.tobytes(), folder / image)
+        cs = dataclasses.replace(cs, base_dir=folder)
+        fio.write_calibration_set(cs, folder / "set.json")
+        again = fio.read_calibration_set(folder / "set.json")
+        assert again == cs and again.expected_noise == cs.expected_noise
+        doc = json.loads((folder / "set.json").read_text())
+        assert doc["version"] == again.version == 2
+        written = {
+            f"{name}.{quantity}": value
+            for name, sensor in doc["sensors"].items()
+            for quantity, value in sensor.get("expected_noise", {}).items()
+        }
+        assert written == {
+            k: list(v) if isinstance(v, tuple) else v for k, v in cs.expected_noise.items()
+        }
+        for key, value in again.expected_noise.items():
+            low, high = again.expected_ranges()[key]
+            if isinstance(value, tuple):
+                assert (low, high) == value
+            else:
+                assert type(value) is float and (low, high) == (value / 3, value * 3)
+        fio.write_calibration_set(again, folder / "again.json")
+        assert (folder / "again.json").read_bytes() == (folder / "set.json").read_bytes()
+
+
+def test_an_expected_noise_the_set_cannot_hold_is_not_written(set_path):
+    """In memory: a key of no sensor quantity (it would be lost), a pair low > high."""
+    cs = fio.read_calibration_set(set_path)
+    out = set_path.parent / "out.json"
+    for key in ("lidar.sigma", "camera.sigma", "laser"):
+        with pytest.raises(SetFormatError) as info:
+            fio.write_calibration_set(dataclasses.replace(cs, expected_noise={key: 1e-4}), out)
+        assert info.value.path == "expected_noise" and info.value.value == key
+        assert "'camera.sigma_pixel'" in info.value.expected
+    with pytest.raises(SetFormatError) as info:
+        backwards = dataclasses.replace(cs, expected_noise={"laser.sigma": (2e-4, 1e-4)})
+        fio.write_calibration_set(backwards, out)
+    assert info.value.path == "sensors.laser.expected_noise.sigma"
+    assert not out.exists()
 
 
 def test_a_quaternion_normalised_on_read_is_stable_afterwards(set_path):

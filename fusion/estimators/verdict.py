@@ -15,11 +15,11 @@ An estimate is only as good as what the readings can say about it. The verdict i
   command line's ``--expected-noise``, else the set's ``expected_noise``, else its sensor
   kind's: :func:`fusion.sensors.plausible.plausible_range`; the likely causes named in
   order: wrong robot model, wrong units, readings taken while moving, wrong tip frame);
-  the base or a tool
-  target out of the scene (a base further than :data:`SCENE_FACTOR` times the scene's
-  size from the planned origin, a target further than :data:`REACH_FACTOR` times the
-  arm's reach from the flange: a unit error); parameters the readings cannot determine;
-  and, in a report, estimators or sensor subsets that disagree beyond 3 sigma;
+  the base or a tool target out of the scene (a base further than :data:`SCENE_FACTOR`
+  times the scene's size from the planned origin, a target further than
+  :data:`REACH_FACTOR` times the arm's reach from the flange: a unit error); parameters
+  the readings cannot determine; and, in a report, estimators or sensor subsets that
+  disagree beyond 3 sigma;
 - **use** otherwise. With little redundancy the noise estimate itself is uncertain: the
   3-sigma intervals are then widened by the Student-t factor
   ``t_r(Phi(3)) / 3`` of the smallest redundancy ``r`` among the estimated noises
@@ -50,10 +50,10 @@ VERDICT_RULES = (
         "every stated noise passes its two-sided chi-square test at 1 % (degrees of "
         "freedom: its rows less its leverage); every noise lies in its sensor kind's "
         "plausible range (or the set's expected_noise, or --expected-noise's); the base "
-        "and targets lie in the scene; "
-        "every parameter is identifiable; the estimator converged; other estimators and "
-        "sensor subsets agree within 3 sigma. The 3-sigma bounds are widened by the "
-        "Student-t factor where a noise is estimated from few degrees of freedom.",
+        "and targets lie in the scene; every parameter is identifiable; the estimator "
+        "converged; other estimators and sensor subsets agree within 3 sigma. The 3-sigma "
+        "bounds are widened by the Student-t factor where a noise is estimated from few "
+        "degrees of freedom.",
     ),
     (
         CHECK,

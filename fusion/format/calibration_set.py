@@ -10,7 +10,8 @@ shared steps of :mod:`fusion.format.schema` (file, header, values, JSON Schema),
 5. meaning: unit quaternions, unique grid ids, known grid points, joint counts (against
    ``robot.joint_names``), pixels inside the image, images on disk, under ``truth`` every
    camera-measured point in front of its camera; in version 2, tool trackers only there,
-   and reading covariances symmetric positive definite.
+   reading covariances symmetric positive definite, and each ``expected_noise`` pair
+   ``[low, high]`` with ``low <= high``.
 
 Whether the robot's URDF loads, and has the tip frame and joints named, and whether every
 reading's joints lie within its limits, is checked when the robot is built
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from fusion.data import ROBOT_SCHEME, models_dir
-from fusion.errors import CheiralityError, OutputError
+from fusion.errors import CheiralityError, OutputError, SetFormatError
 from fusion.files import (
     check_size,
     file_policy,
@@ -46,12 +47,14 @@ from fusion.files import (
     write_json_atomic,
 )
 from fusion.format.records import (
+    NOISE_QUANTITIES,
     TRACKER_TYPES,
     CalibrationSet,
     CameraReading,
     CameraSpec,
     EncoderReading,
     EncoderSpec,
+    ExpectedNoise,
     GridPoint,
     LaserReading,
     LaserSpec,
@@ -161,12 +164,17 @@ def _check_reading_keys(
         _check_camera_keys(reading, parts, file)
 
 
-def _needs_version_2(file: str | Path | None, parts: Parts) -> None:
+def _needs_version_2(
+    file: str | Path | None,
+    parts: Parts,
+    what: str = "a prior or a locked joint",
+    otherwise: str = "no prior (the documented defaults)",
+) -> None:
     raise format_error(
-        "a prior or a locked joint needs format version 2",
+        f"{what} needs format version 2",
         file,
         parts,
-        expected='"version": 2, or no prior (the documented defaults)',
+        expected=f'"version": 2, or {otherwise}',
         show_value=False,
     )
 
@@ -188,6 +196,10 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
             )
         if "registration" in sensor and doc["version"] == 1:
             _needs_version_2(file, ("sensors", name, "registration"))
+        if "expected_noise" in sensor and doc["version"] == 1:
+            parts = ("sensors", name, "expected_noise")
+            otherwise = "no expected_noise (the sensor kinds' plausible ranges)"
+            _needs_version_2(file, parts, "an expected noise", otherwise)
         target = sensor.get("target", {})
         if "T_tip_target" in target:
             parts = ("sensors", name, "target", "T_tip_target")
@@ -381,6 +393,29 @@ def _pose_tracker(obj: dict, parts: Parts, ctx: _Context) -> PoseTrackerSpec:
         target_sigma_rotation=_optional(target, "sigma_rotation"),
         **_registration(obj),
     )
+
+
+def _expected_noise(sensors: dict, file: str | Path | None) -> dict[str, ExpectedNoise]:
+    """The sensors' ``expected_noise`` as :attr:`CalibrationSet.expected_noise`: keyed
+    ``"<sensor>.<quantity>"``, each value as written (a number, or a ``(low, high)`` pair
+    with ``low <= high``)."""
+    found: dict[str, ExpectedNoise] = {}
+    for name, obj in sensors.items():
+        for quantity, value in obj.get("expected_noise", {}).items():
+            if not isinstance(value, list):
+                found[f"{name}.{quantity}"] = float(value)
+                continue
+            low, high = floats(value)
+            if not low <= high:
+                raise format_error(
+                    "expected noise range with low above high",
+                    file,
+                    ("sensors", name, "expected_noise", quantity),
+                    value,
+                    "[low, high] with 0 < low <= high, or one number v > 0 (v/3 .. 3 v)",
+                )
+            found[f"{name}.{quantity}"] = (low, high)
+    return found
 
 
 _SENSOR_BUILDERS: dict[str, Callable[[dict, Parts, _Context], SensorSpec]] = {
@@ -598,6 +633,7 @@ def _build_set(doc: dict, ctx: _Context) -> CalibrationSet:
         name: _SENSOR_BUILDERS[obj["type"]](obj, ("sensors", name), ctx)
         for name, obj in doc["sensors"].items()
     }
+    expected_noise = _expected_noise(doc["sensors"], ctx.file)
     ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names, frozenset(p.id for p in grid))
     measurements = _readings(doc["measurements"], sensors, ctx)
     truth = None
@@ -615,6 +651,7 @@ def _build_set(doc: dict, ctx: _Context) -> CalibrationSet:
         truth=truth,
         base_dir=ctx.base_dir,
         source=Path(ctx.file) if ctx.file is not None else None,
+        expected_noise=expected_noise,
     )
     if truth is not None:
         _check_cheirality(cs, ctx.file)
@@ -724,14 +761,44 @@ def _with_optional(obj: dict[str, Any], **values: float | None) -> dict[str, Any
     return obj | {key: float(value) for key, value in values.items() if value is not None}
 
 
-def _sensor_to_dict(spec: SensorSpec) -> dict[str, Any]:
+def _sensor_to_dict(spec: SensorSpec, expected: dict[str, Any] | None = None) -> dict[str, Any]:
     obj = _sensor_fields_to_dict(spec)
     if getattr(spec, "registration_sigma_position", None) is not None:
         obj["registration"] = {
             "sigma_position": float(spec.registration_sigma_position),
             "sigma_rotation": float(spec.registration_sigma_rotation),
         }
+    if expected:
+        obj["expected_noise"] = expected
     return obj
+
+
+def _expected_noise_by_sensor(cs: CalibrationSet) -> dict[str, dict[str, Any]]:
+    """:attr:`CalibrationSet.expected_noise` as each sensor's ``expected_noise`` object,
+    the values as they were given (a number stays a number, a pair a pair).
+
+    Raises:
+        SetFormatError: a key that is no ``"<sensor>.<quantity>"`` of the set's sensors
+            (it could not be written anywhere).
+    """
+    where = {
+        f"{name}.{quantity}": (name, quantity)
+        for name, spec in cs.sensors.items()
+        for quantity in NOISE_QUANTITIES.get(spec.type, ())
+    }
+    by_sensor: dict[str, dict[str, Any]] = {}
+    for key, value in cs.expected_noise.items():
+        if key not in where:
+            raise SetFormatError(
+                "an expected noise for no sensor quantity of the set",
+                path="expected_noise",
+                value=key,
+                expected=f"one of {sorted(where)}",
+            )
+        name, quantity = where[key]
+        written = list(floats(value)) if isinstance(value, tuple | list) else float(value)
+        by_sensor.setdefault(name, {})[quantity] = written
+    return by_sensor
 
 
 def _sensor_fields_to_dict(spec: SensorSpec) -> dict[str, Any]:
@@ -827,6 +894,7 @@ def calibration_set_to_dict(
     urdf = cs.robot.urdf
     if base_dir is not None:
         urdf = relocated_path(urdf, cs.urdf_path(), Path(base_dir), models_dir())
+    expected = _expected_noise_by_sensor(cs)
     doc: dict[str, Any] = {
         "format": SET_FORMAT,
         "version": cs.version,
@@ -834,7 +902,9 @@ def calibration_set_to_dict(
         "description": cs.description,
         "robot": _robot_to_dict(cs.robot, urdf),
         "grid": [_grid_point_to_dict(point) for point in cs.grid],
-        "sensors": {name: _sensor_to_dict(spec) for name, spec in cs.sensors.items()},
+        "sensors": {
+            name: _sensor_to_dict(spec, expected.get(name)) for name, spec in cs.sensors.items()
+        },
         "measurements": [
             _reading_to_dict(r, cs, Path(base_dir) if base_dir is not None else None)
             for r in cs.measurements

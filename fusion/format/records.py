@@ -28,6 +28,30 @@ Vector = tuple[float, ...]
 #: tool trackers need format version 2.
 SENSOR_TYPES = ("encoders", "camera", "laser", "point-tracker", "pose-tracker")
 TRACKER_TYPES = ("point-tracker", "pose-tracker")
+#: The noise quantities of each sensor type (its spec's fields of those names): those a
+#: set's ``sensors.<name>.expected_noise`` (format version 2) may give a range for, and
+#: those :data:`fusion.sensors.plausible.PLAUSIBLE_NOISE` gives each type's range of.
+NOISE_QUANTITIES = {
+    "encoders": ("sigma",),
+    "camera": ("sigma_pixel",),
+    "laser": ("sigma",),
+    "point-tracker": ("sigma",),
+    "pose-tracker": ("sigma_position", "sigma_rotation"),
+}
+#: An expected noise ``v`` (a set's ``expected_noise``, ``--expected-noise S=v``) admits
+#: ``v / EXPECTED_FACTOR .. v * EXPECTED_FACTOR``.
+EXPECTED_FACTOR = 3.0
+
+#: An expected noise as written: one number ``v`` (``v / 3 .. 3 v``) or ``(low, high)``.
+ExpectedNoise = float | tuple[float, float]
+
+
+def expected_range(value: ExpectedNoise) -> tuple[float, float]:
+    """The ``(low, high)`` range an expected noise admits: ``value`` itself when a pair,
+    else ``value / EXPECTED_FACTOR .. value * EXPECTED_FACTOR``."""
+    if isinstance(value, tuple):
+        return (float(value[0]), float(value[1]))
+    return (float(value) / EXPECTED_FACTOR, float(value) * EXPECTED_FACTOR)
 
 
 @dataclass(frozen=True)
@@ -262,6 +286,12 @@ class CalibrationSet:
     ``base_dir`` is the folder relative paths (URDF, images) resolve against: the set
     file's folder, or the current one for a set built in memory. ``source`` is the file
     it was read from, if any; neither takes part in equality.
+
+    ``expected_noise`` (format version 2; the sensors' ``expected_noise`` objects) is
+    keyed ``"<sensor>.<quantity>"`` (a quantity of :data:`NOISE_QUANTITIES`) and holds each
+    value as written: one number ``v`` [SI: m, rad, px], or ``(low, high)``. It is kept
+    so, not expanded, so that a set writes back what its author wrote;
+    :meth:`expected_ranges` (and :func:`expected_range`) give the ranges they admit.
     """
 
     name: str
@@ -273,6 +303,11 @@ class CalibrationSet:
     truth: PoseRecord | None = None
     base_dir: Path = field(default=Path("."), compare=False)
     source: Path | None = field(default=None, compare=False)
+    expected_noise: Mapping[str, ExpectedNoise] = field(default_factory=dict)
+
+    def expected_ranges(self) -> dict[str, tuple[float, float]]:
+        """:attr:`expected_noise` as ``(low, high)`` ranges, by ``"<sensor>.<quantity>"``."""
+        return {key: expected_range(value) for key, value in self.expected_noise.items()}
 
     def grid_point(self, point_id: str) -> GridPoint:
         """The grid point with this id (KeyError if none)."""
@@ -295,13 +330,15 @@ class CalibrationSet:
 
     @property
     def version(self) -> int:
-        """The format version the set needs: 2 with a tool tracker or a stated prior, else 1."""
+        """The format version the set needs: 2 with a tool tracker, a stated prior or an
+        expected noise, else 1."""
         trackers = any(s.type in TRACKER_TYPES for s in self.sensors.values())
         registration = any(
             getattr(s, "registration_sigma_position", None) is not None
             for s in self.sensors.values()
         )
-        return 2 if trackers or registration or self.robot.states_priors else 1
+        v2 = trackers or registration or self.robot.states_priors or bool(self.expected_noise)
+        return 2 if v2 else 1
 
     def sensors_of_type(self, sensor_type: str) -> list[str]:
         """Names of the sensor instances of one type, in file order."""

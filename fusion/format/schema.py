@@ -389,6 +389,7 @@ def _schema_error(error: Any, file: str | Path | None, base: Parts) -> FusionErr
         "exclusiveMinimum": "out of range",
         "minimum": "out of range",
         "minLength": "empty string",
+        "minProperties": "empty object",
     }
     problem = problems.get(keyword, f"invalid value ({keyword})")
     return format_error(

@@ -16,9 +16,12 @@ pose-tracker   ``sigma_position``  1e-6 .. 1e-2 m       motion capture .. a dept
 pose-tracker   ``sigma_rotation``  1e-5 .. 5e-2 rad     motion capture .. a small board
 =============  ==================  ===================  =================================
 
-A user who knows better states the expected noise: ``fusion calibrate --expected-noise
-SENSOR=VALUE`` (or ``SENSOR.QUANTITY=VALUE``, ``=LOW:HIGH``): a value ``v`` means the
-range ``v / EXPECTED_FACTOR .. v * EXPECTED_FACTOR``.
+A user who knows better states the expected noise: in the set, a sensor's
+``expected_noise`` (format version 2: ``{"sigma": v}`` or ``{"sigma": [low, high]}``,
+:attr:`~fusion.format.records.CalibrationSet.expected_noise`), or on the command line
+``fusion calibrate --expected-noise SENSOR=VALUE`` (or ``SENSOR.QUANTITY=VALUE``,
+``=LOW:HIGH``), which overrides the set's. A value ``v`` means the range
+``v / EXPECTED_FACTOR .. v * EXPECTED_FACTOR``.
 """
 
 from __future__ import annotations
@@ -29,7 +32,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion.errors import UsageError
-from fusion.format.records import SensorSpec
+from fusion.format.records import (
+    EXPECTED_FACTOR,
+    ExpectedNoise,
+    SensorSpec,
+    expected_range,
+)
 
 #: Per sensor type, per noise quantity: (low, high, unit).
 PLAUSIBLE_NOISE: dict[str, dict[str, tuple[float, float, str]]] = {
@@ -42,8 +50,22 @@ PLAUSIBLE_NOISE: dict[str, dict[str, tuple[float, float, str]]] = {
         "sigma_rotation": (1e-5, 5e-2, "rad"),
     },
 }
-#: ``--expected-noise S=v`` admits ``v / 3 .. 3 v``.
-EXPECTED_FACTOR = 3.0
+# EXPECTED_FACTOR (``S=v`` admits ``v / 3 .. 3 v``) is the format layer's, which a set's
+# expected_noise needs too; it is re-exported here.
+__all__ = [
+    "EXPECTED_FACTOR",
+    "FROM_COMMAND_LINE",
+    "FROM_SET",
+    "PLAUSIBLE_NOISE",
+    "NoiseRange",
+    "check_expected_noise",
+    "parse_expected_noise",
+    "plausible_range",
+    "stated_noise",
+]
+#: Where a range comes from, as the verdict's reasons say it.
+FROM_COMMAND_LINE = "the range --expected-noise gives"
+FROM_SET = "the set's expected_noise"
 
 
 @dataclass(frozen=True)
@@ -75,16 +97,26 @@ def plausible_range(
     sensor_type: str,
     quantity: str,
     expected: Mapping[str, tuple[float, float]] | None = None,
+    *,
+    in_set: Mapping[str, ExpectedNoise] | None = None,
 ) -> NoiseRange | None:
-    """The range a noise quantity of ``sensor`` should lie in: the user's expectation
-    (keyed ``SENSOR.QUANTITY`` or ``SENSOR``), else its type's; None when neither says."""
+    """The range a noise quantity of ``sensor`` should lie in; None when its type has none.
+
+    First the command line's (``expected``, :func:`parse_expected_noise`'s ranges keyed
+    ``SENSOR.QUANTITY``, or ``SENSOR`` for each of its quantities), then the set's
+    (``in_set``, :attr:`~fusion.format.records.CalibrationSet.expected_noise`, keyed
+    ``SENSOR.QUANTITY``, a value as written), then its type's (:data:`PLAUSIBLE_NOISE`).
+    """
     default = PLAUSIBLE_NOISE.get(sensor_type, {}).get(quantity)
     if default is None:
         return None
     for key in (f"{sensor}.{quantity}", sensor):
         if expected and key in expected:
             low, high = expected[key]
-            return NoiseRange(low, high, default[2], "the range --expected-noise gives")
+            return NoiseRange(low, high, default[2], FROM_COMMAND_LINE)
+    key = f"{sensor}.{quantity}"
+    if in_set and key in in_set:
+        return NoiseRange(*expected_range(in_set[key]), default[2], FROM_SET)
     return NoiseRange(*default, source=f"a {sensor_type}'s plausible range")
 
 
@@ -111,9 +143,7 @@ def parse_expected_noise(items: list[str] | tuple[str, ...]) -> dict[str, tuple[
                 expected="SENSOR=VALUE, SENSOR.QUANTITY=VALUE or SENSOR=LOW:HIGH "
                 "(positive numbers in SI units: m, rad, px)",
             )
-        if len(bounds) == 1:
-            bounds = [bounds[0] / EXPECTED_FACTOR, bounds[0] * EXPECTED_FACTOR]
-        ranges[key] = (bounds[0], bounds[1])
+        ranges[key] = expected_range(bounds[0] if len(bounds) == 1 else (bounds[0], bounds[1]))
     return ranges
 
 
