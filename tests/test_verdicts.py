@@ -59,9 +59,12 @@ def test_three_poses_leave_the_noise_and_every_interval_not_determined(tmp_path,
     capsys.readouterr()
     markdown = (report / "report.md").read_text()
     assert "ur5-tracker: not determined" in markdown and "use this calibration" not in markdown
-    head = json.loads((report / "results.json").read_text())["sets"][0]["headline"]
+    entry = json.loads((report / "results.json").read_text())["sets"][0]
+    head = entry["headline"]
     assert head["verdict"] == "not determined"
     assert head["sigma3_position_m"] is None and head["sigma3_rpy_zyx_rad"] is None
+    graph = next(r for r in entry["runs"] if r["estimator"] == "graph")
+    assert graph["sigma3_position_m"] is None  # the tables show no bound either
 
 
 def test_a_fourth_pose_determines_the_noise_and_widens_the_bounds_by_student_t(tmp_path):
@@ -115,6 +118,59 @@ def test_an_encoder_sigma_stated_1000_times_too_large_is_said_so(paper_experimen
     factor = float(overstated.split("overstated by about ")[1].split("x")[0])
     assert 500 < factor < 2000  # the truth: 1000
     assert any("encoders's stated sigma" in r and "above" in r for r in verdict["reasons"])
+
+
+def test_no_redundancy_with_the_noise_stated_cannot_say_use():
+    """3 poses, the tracker's sigma stated: nothing left to test the model with. With the
+    right robot: check ("no sensor's fit can be tested"); with a UR10's model for the UR5
+    (a base ~0.3 m off, residuals 1000 sigmas): check, the fit failed however few the dof."""
+    cs = ur5_tracker(3, stated=True).calibration_set
+    verdict = estimate_set(cs, unknowns=("base", "target")).diagnostics["verdict"]
+    assert verdict["status"] == "check"
+    assert any("no sensor's fit can be tested" in r for r in verdict["reasons"])
+    wrong = replace(cs, robot=replace(cs.robot, urdf="robot:ur10"))
+    estimate = estimate_set(wrong, unknowns=("base", "target"))
+    assert estimate.diagnostics["adequacy"]["tracker"]["finding"] == "too large"
+    verdict = estimate.diagnostics["verdict"]
+    assert verdict["status"] == "check"
+    assert any("does not explain tracker" in r and "robot model" in r for r in verdict["reasons"])
+
+
+@pytest.mark.parametrize("estimator", ["newton", "velocity-space"])
+def test_estimators_that_do_not_weigh_the_readings_test_nothing(paper_experiment, estimator):
+    """Newton (unweighted) and the velocity-space calibration (encoders only, unweighted)
+    leave residuals that are no chi-square: untested, said so, never "the model does not
+    explain" a correct set; the weighted ones say use on the same set."""
+    cs = paper_experiment.calibration_set
+    estimate = estimate_set(cs, estimator=estimator)
+    assert all(t["finding"] == "not tested" for t in estimate.diagnostics["adequacy"].values())
+    verdict = estimate.diagnostics["verdict"]
+    assert verdict["status"] == "check"
+    (reason,) = verdict["reasons"]
+    assert "does not weigh the readings" in reason and "--estimator graph" in reason
+    for weighted in ("graph", "closed-form", "ekf"):
+        assert estimate_set(cs, estimator=weighted).diagnostics["verdict"]["status"] == "use"
+
+
+def test_a_robust_loss_leaves_its_outliers_out_of_the_noise_estimate():
+    """Two tracker readings 10 mm off, the noise estimated (truth 0.05 mm): with Cauchy or
+    Huber both are named outliers and the noise comes out within 30 % of the truth;
+    without a robust loss they inflate it (the bounds then still cover the truth)."""
+    simulated = ur5_tracker(40)
+    cs = simulated.calibration_set
+    readings = list(cs.measurements)
+    for i in (3, 17):
+        readings[i] = replace(readings[i], position=tuple(np.asarray(readings[i].position) + 0.01))
+    cs = replace(cs, measurements=tuple(readings))
+    for robust in ("cauchy", "huber"):
+        estimate = estimate_set(cs, unknowns=("base", "target"), robust=robust)
+        assert estimate.outliers == (3, 17)
+        sigma = estimate.diagnostics["noise"]["tracker"]["sigma"]
+        assert abs(sigma / PointTrackerSetup().sigma - 1.0) < 0.3
+    plain = estimate_set(cs, unknowns=("base", "target"))
+    assert plain.diagnostics["noise"]["tracker"]["sigma"] > 10 * PointTrackerSetup().sigma
+    error = gtsam.Pose3.Logmap(plain.T_planned_actual.between(cs.truth.pose3()))
+    assert np.all(np.abs(error) <= 3 * np.sqrt(np.diag(plain.covariance)))
 
 
 def test_a_correct_set_says_use(paper_experiment):

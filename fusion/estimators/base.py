@@ -198,12 +198,18 @@ def _statistics(n: int, squares: np.ndarray) -> SensorResiduals:
 
 
 def sensor_adequacy(
-    models: Sequence[MeasurementModel], T: gtsam.Pose3, exclude: Sequence[int] = ()
+    models: Sequence[MeasurementModel],
+    T: gtsam.Pose3,
+    exclude: Sequence[int] = (),
+    *,
+    weighted: bool = True,
 ) -> dict[str, dict]:
     """Per sensor, the two-sided chi-square test of its whitened residuals at ``T`` over
     its degrees of freedom: its rows less its leverage ``trace(N^-1 F_s)`` (``F_s`` its
     Fisher information over the base, ``N`` the sum; one sensor alone has leverage 6)
-    (:func:`fusion.estimators.identifiability.adequacy`). Every noise is stated here."""
+    (:func:`fusion.estimators.identifiability.adequacy`). Every noise is stated here.
+    ``models``: the readings the estimator consumed. An estimate that is not ``weighted``
+    least squares leaves residuals that are not chi-square: nothing is tested then."""
     from fusion.estimators.identifiability import adequacy, leverages
 
     skip = set(exclude)
@@ -214,6 +220,12 @@ def sensor_adequacy(
     # Each sensor's readings are one model class, which sums their chi-square in one call.
     chi2_of = {sensor: type(group[0]).chi_square(group, T) for sensor, group in groups.items()}
     rows_of = {sensor: sum(m.dim for m in group) for sensor, group in groups.items()}
+    if not weighted:
+        return {
+            sensor: adequacy(chi2_of[sensor], rows_of[sensor], 6.0, noise_estimated=False)
+            | {"tested": False, "consistent": True, "finding": "not tested"}
+            for sensor in chi2_of
+        }
     if len(groups) == 1:
         leverage_of = dict.fromkeys(groups, 6.0)
     else:

@@ -198,13 +198,17 @@ def adequacy(chi2_sum: float, rows: int, leverage: float, *, noise_estimated: bo
     """
     dof = max(float(rows) - float(leverage), 0.0)
     ratio = chi2_sum / dof if dof > 0 else float("nan")
+    tail = (1.0 - ADEQUACY_PROBABILITY) / 2.0
     tested = not noise_estimated and dof >= MIN_TEST_DOF
     finding = "not tested"
     if tested:
         # chi2.ppf(p, dof), from scipy.special: scipy.stats takes half a second to import.
-        tail = (1.0 - ADEQUACY_PROBABILITY) / 2.0
         low, high = float(chdtri(dof, 1.0 - tail)), float(chdtri(dof, tail))
         finding = "too large" if chi2_sum > high else "too small" if chi2_sum < low else "ok"
+    elif not noise_estimated and chi2_sum > float(chdtri(1.0, tail)):
+        # Almost no dof: a right model leaves (almost) nothing, so a sum beyond one degree
+        # of freedom's upper quantile still says the model is wrong.
+        tested, finding = True, "too large"
     return {
         "chi2": float(chi2_sum),
         "dof": dof,

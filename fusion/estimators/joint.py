@@ -45,7 +45,7 @@ import numpy as np
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate, EstimatedUnknown, residual_statistics, sensors_of
 from fusion.estimators.closed_form import closed_form_pose
-from fusion.estimators.graph import KEY, NOISE_REEVALUATION_ANGLE, _robust
+from fusion.estimators.graph import KEY, NOISE_REEVALUATION_ANGLE, OUTLIER_WEIGHT, _robust
 from fusion.estimators.identifiability import (
     adequacy,
     correlations,
@@ -92,6 +92,10 @@ class _Problem:
     T_noise: gtsam.Pose3 = field(default_factory=gtsam.Pose3)
     #: The unknowns ``--unobservable fix`` holds at their priors.
     fixed: tuple[str, ...] = ()
+    #: The robust loss, and the readings (by index) whose weight under it is below
+    #: OUTLIER_WEIGHT at the last evaluation: outliers, left out of the statistics.
+    robust: str = "none"
+    outliers: set[int] = field(default_factory=set)
 
     @cached_property
     def names(self) -> list[list[str]]:
@@ -154,6 +158,7 @@ def joint_graph(
         chosen,
         {name: gtsam.symbol("u", i) for i, name in enumerate(chosen)},
         {group: 1.0 for m in models if not m.noise_stated for group in _groups(m)},
+        robust=robust,
     )
     if unobservable not in UNOBSERVABLE_POLICIES:
         raise UsageError(
@@ -212,6 +217,7 @@ def joint_graph(
         iterations=iterations,
         history=tuple(history),
         residuals=_residual_statistics(models, T, {n: e.value for n, e in estimated.items()}),
+        outliers=tuple(sorted(problem.outliers)),
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
         unknowns=estimated,
@@ -338,25 +344,42 @@ def _whitened_groups(
         column += unknown.dim
     parts: dict[tuple[str, int], list[tuple[np.ndarray, np.ndarray]]] = {}
 
-    def add(model: MeasurementModel, r: np.ndarray, J: np.ndarray) -> None:
-        for group in _groups(model):
-            rows = _rows(model, group[1])
-            parts.setdefault(group, []).append((r[..., rows].ravel(), _rows_of(J, rows, column)))
+    outliers = problem.outliers = set()
+
+    def add(models: Sequence[MeasurementModel], r: np.ndarray, J: np.ndarray) -> None:
+        """Readings' whitened rows r (N, dim), J (N, dim, column), a robust loss's
+        outliers left out (as the base graph's statistics leave them)."""
+        keep = _robust_weights(problem.robust, r) >= OUTLIER_WEIGHT
+        outliers.update(m.index for m, kept in zip(models, keep, strict=True) if not kept)
+        for group in _groups(models[0]):
+            rows = _rows(models[0], group[1])
+            part = (r[keep][:, rows].ravel(), _rows_of(J[keep], rows, column))
+            parts.setdefault(group, []).append(part)
 
     for model, _ in problem.others:
         r, J_base, J_unknowns = model.residual_and_jacobians(T, at)
         W = np.linalg.inv(np.linalg.cholesky(_covariance(problem, model, problem.T_noise)))
-        add(model, W @ r, W @ _columns(J_base[None], J_unknowns, offsets, column, 1)[0])
+        add([model], (W @ r)[None], W @ _columns(J_base[None], J_unknowns, offsets, column, 1))
     for sensor in dict.fromkeys(sensor for sensor, _ in problem.tracker_groups):
         block = _tracker_blocks(problem.models)[sensor]
         r, J_base, J_unknowns = block.residuals_and_jacobians(T, at)
         J = _columns(J_base, J_unknowns, offsets, column, 2)
         whiten = _block_whitener(problem, block)
-        add(block.models[0], whiten(r[:, :, None])[:, :, 0], whiten(J))
+        add(block.models, whiten(r[:, :, None])[:, :, 0], whiten(J))
+    parts = {group: found for group, found in parts.items() if any(r.size for r, _ in found)}
     return {
         group: (np.concatenate([r for r, _ in found]), np.vstack([J for _, J in found]))
         for group, found in parts.items()
     }
+
+
+def _robust_weights(robust: str, whitened: np.ndarray) -> np.ndarray:
+    """Each reading's weight under the robust loss (1 without one), from its whitened
+    residual (N, dim): the IRLS weight of its norm."""
+    if robust in ("none", "gnc"):
+        return np.ones(len(whitened))
+    loss = _robust(gtsam.noiseModel.Unit.Create(1), robust).robust()
+    return np.array([loss.weight(float(np.linalg.norm(r))) for r in whitened])
 
 
 def _columns(J_base, J_unknowns, offsets, column: int, axis: int) -> np.ndarray:

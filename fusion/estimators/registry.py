@@ -55,6 +55,10 @@ class EstimatorEntry:
         iterative: whether it iterates (has a convergence history, paper Fig. 4).
         beyond_base: whether it estimates unknowns beyond the base and noise the set does
             not state (the graph); the others take the set's values and sigmas as known.
+        weighted: whether its estimate minimises the readings' whitened residuals (weighted
+            least squares: maximum likelihood, or its sequential form), so that the
+            residuals' chi-square tests the model; the paper's Newton baseline and the
+            velocity-space calibration do not weigh the readings by their noise.
     """
 
     name: str
@@ -64,6 +68,7 @@ class EstimatorEntry:
     sensor_types: tuple[str, ...] | None = None
     iterative: bool = True
     beyond_base: bool = False
+    weighted: bool = True
 
     @property
     def run(self) -> Callable[..., Estimate]:
@@ -80,6 +85,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
             "newton",
             "fusion.estimators.newton:newton",
             "the paper's Newton baseline (§3.1, eq. 4-6)",
+            weighted=False,
         ),
         EstimatorEntry(
             "closed-form",
@@ -102,6 +108,7 @@ ESTIMATORS: dict[str, EstimatorEntry] = {
             "fusion.estimators.velocity_space:velocity_space",
             "the paper's §5.2 calibration in the velocity space (encoders only)",
             sensor_types=("encoders",),
+            weighted=False,
         ),
     )
 }

@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtr, stdtrit
 
+from fusion.estimators.identifiability import MIN_TEST_DOF
+from fusion.estimators.registry import ESTIMATORS
 from fusion.format.records import TRACKER_TYPES, CalibrationSet
 from fusion.robot import Robot
 from fusion.sensors.plausible import FROM_COMMAND_LINE, plausible_range, stated_noise
@@ -76,6 +78,8 @@ WIDENING_SAID = 1.05
 WIDENING_NOTED = 1.1
 #: A base further from the planned origin than this many times the scene's size.
 SCENE_FACTOR = 10.0
+#: The scene is at least this large [m] (a set may place everything at its origin).
+MIN_SCENE = 1.0
 #: A tool target further from the flange than this many times the arm's reach.
 REACH_FACTOR = 2.0
 #: The likely causes of an implausible noise or a failed fit, most likely first.
@@ -176,7 +180,9 @@ def assess(
     if not estimate.converged:
         check.append(f"{estimate.estimator} did not converge")
     causes = _causes(cs, diagnostics.get("unknowns") or ["base"])
-    check += _adequacy_reasons(diagnostics.get("adequacy") or {}, causes)
+    adequacy = diagnostics.get("adequacy") or {}
+    check += _untested_reasons(estimate.estimator, adequacy)
+    check += _adequacy_reasons(adequacy, causes)
     check += _noise_reasons(noise, cs, expected_noise, causes)
     check += _scene_reasons(estimate, cs, robot)
     identifiability = diagnostics.get("identifiability") or {}
@@ -236,15 +242,41 @@ def _causes(cs: CalibrationSet, unknowns: Sequence[str]) -> tuple[str, ...]:
     return CAUSES
 
 
+def _untested_reasons(estimator: str, adequacy: Mapping[str, Mapping]) -> list[str]:
+    """Where no stated noise could test the model: say why (the tool cannot know)."""
+    stated = {s: t for s, t in adequacy.items() if not t.get("noise_estimated")}
+    if not stated or any(t.get("tested", True) for t in stated.values()):
+        return []
+    entry = ESTIMATORS.get(estimator)
+    if entry is not None and not entry.weighted:
+        return [
+            f"{estimator} does not weigh the readings by their noise, so its residuals "
+            "cannot test the model (--estimator graph does)"
+        ]
+    return [
+        "no sensor's fit can be tested: the readings leave no redundancy (as many residual "
+        "rows as parameters they determine); record more poses"
+    ]
+
+
 def _adequacy_reasons(adequacy: Mapping[str, Mapping], causes: Sequence[str]) -> list[str]:
     reasons = []
     for sensor, test in adequacy.items():
         finding, ratio = test.get("finding"), test.get("chi2_ratio")
         if finding == "too large" or (finding is None and not test.get("consistent", True)):
+            if test.get("dof", 0.0) >= MIN_TEST_DOF:
+                how = (
+                    f"{_times(test)} its stated noise (chi2/dof {ratio:.3g} on "
+                    f"{test['dof']:.1f} dof)"
+                )
+            else:
+                how = (
+                    f"far beyond its stated noise (chi2 {test['chi2']:.3g} where a right model "
+                    "leaves almost nothing: no redundancy)"
+                )
             reasons.append(
-                f"the model does not explain {sensor}: its residuals are "
-                f"{_times(test)} its stated noise (chi2/dof {ratio:.3g} on "
-                f"{test.get('dof', 0):.1f} dof); the noise is understated, or: " + "; ".join(CAUSES)
+                f"the model does not explain {sensor}: its residuals are {how}; the noise is "
+                "understated, or: " + "; ".join(causes)
             )
         elif finding == "too small":
             reasons.append(
@@ -303,7 +335,7 @@ def _noise_reasons(
 def _scene_reasons(estimate, cs: CalibrationSet, robot: Robot) -> list[str]:
     """A base or a target far outside the scene: a unit error, not a misplacement."""
     reach = _reach(cs, robot)
-    scene = max(reach, _scene_size(cs))
+    scene = max(reach, _scene_size(cs), MIN_SCENE)
     reasons = []
     distance = float(np.linalg.norm(estimate.T_planned_actual.translation()))
     if distance > SCENE_FACTOR * scene:

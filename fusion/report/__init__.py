@@ -49,6 +49,8 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
                                                        # estimator does not use it)
           "converged": bool, "iterations": int, "elapsed_s": s,
           "pose": POSE, "covariance": 6x6,
+          # Every sigma3 is widened by the verdict's interval_factor (Student-t, where a
+          # noise is estimated from few dof) and null when the verdict is not determined.
           "sigma3_position_m": [3],    # 3 sigma on the planned axes
           "sigma3_rotation_rad": [3],  # 3 sigma on the body axes omega_x, omega_y,
                                        # omega_z (kept for compatibility; they are not
@@ -64,9 +66,15 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
                                        # fields of a result's fit.in_sample
           "cross_validation": null | {...}, # --cross-validate: a result's
                                        # fit.cross_validation (folds, seed, per_fold, ...)
-          "adequacy": {"encoders": {"chi2_ratio": r, "dof": d, "consistent": bool,
-                                    "noise_estimated": bool}, ...},  # per sensor, 99 %
-          "identifiability": ["...explanation...", ...]  # unobservable, then weak
+          "adequacy": {"encoders": {"dof": d, "leverage": l, "chi2_ratio": r | null,
+                                    "tested": bool, "consistent": bool,
+                                    "finding": "ok" | "too large" | "too small" |
+                                               "not tested",
+                                    "noise_factor": f | null, "noise_estimated": bool},
+                       ...},           # per sensor, two-sided at 1 % (a result's adequacy)
+          "identifiability": ["...explanation...", ...],  # unobservable, then weak
+          "verdict": {"status": "use" | "check" | "not determined", "reasons": [...],
+                      "notes": [...], "interval_factor": f | null}  # a result's verdict
         }],                            # fields after "message" are null unless ok/not-converged
         "headline": null | {           # fusion.report.headline: can it be used?
           "estimator": "graph", "sensors_requested": "all", "why": "...",
@@ -77,7 +85,9 @@ does not exist (a degenerate subset, a failed estimator; JSON has no NaN)::
                         "sensor_subsets": {...} | null},   # largest, in combined sigmas
           "adequacy": {...}, "cross_validation": {...} | null,
           "identifiability": [...], "outliers": [...],
-          "verdict": "use" | "check", "reasons": ["..."]
+          "interval_factor": f | null,  # the recommended run's
+          "verdict": "use" | "check" | "not determined",  # fusion.estimators.verdict,
+          "reasons": ["..."], "notes": ["..."]  # with disagreements beyond 3 sigma
         },
         "montecarlo": null | {
           "trials": N, "seed": S, "runner": "serial" | "dask",

@@ -308,7 +308,10 @@ def _single_run(
     T = estimate.T_planned_actual
     R = T.rotation().matrix()
     adequacy = estimate.diagnostics.get("adequacy") or sensor_adequacy(
-        models, T, exclude=estimate.outliers
+        [m for m in models if m.sensor in estimate.sensors],
+        T,
+        exclude=estimate.outliers,
+        weighted=estimator.entry.weighted,
     )
     estimate = replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
     verdict = assess(estimate, cs, robot, expected_noise=options.expected_noise)
@@ -323,10 +326,12 @@ def _single_run(
         # The position bound on the planned axes; the rotation's on the body axes (kept
         # for older readers) and that of the ZYX angles themselves (what the headline and
         # ``fusion calibrate`` show beside phi, theta, psi; null at gimbal lock).
-        sigma3_position_m=_floats(3 * np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T))),
-        sigma3_rotation_rad=_floats(3 * np.sqrt(np.diag(estimate.covariance[:3, :3]))),
-        sigma3_rpy_zyx_rad=_floats(
-            3 * np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), estimate.covariance)))
+        sigma3_position_m=_widened(
+            3 * np.sqrt(np.diag(R @ estimate.covariance[3:, 3:] @ R.T)), verdict
+        ),
+        sigma3_rotation_rad=_widened(3 * np.sqrt(np.diag(estimate.covariance[:3, :3])), verdict),
+        sigma3_rpy_zyx_rad=_widened(
+            3 * np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), estimate.covariance))), verdict
         ),
         residuals={
             name: {"n": int(r.n), "rms": float(r.rms), "unit": _unit(cs, name)}
@@ -347,6 +352,12 @@ def _single_run(
             "tangent": _floats(estimate.error_to(T_true)),
         }
     return run, estimate
+
+
+def _widened(sigma3: np.ndarray, verdict) -> list | None:
+    """3-sigma bounds times the verdict's Student-t factor; None where not determined."""
+    factor = verdict.interval_factor
+    return _floats(sigma3 * factor) if np.isfinite(factor) else None
 
 
 def _adequacy(found: dict[str, dict]) -> dict[str, Any]:

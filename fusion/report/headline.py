@@ -50,9 +50,10 @@ def headline(entry: dict[str, Any]) -> dict[str, Any] | None:
         "sensors_requested": best["sensors_requested"],
         "why": _why(best, ok),
         "pose": best["pose"],
-        "sigma3_position_m": _widened(best["sigma3_position_m"], factor),
-        "sigma3_rotation_rad": _widened(best["sigma3_rotation_rad"], factor),
-        "sigma3_rpy_zyx_rad": _widened(best.get("sigma3_rpy_zyx_rad"), factor),
+        # The run's bounds are widened by its verdict's factor already (fusion.report).
+        "sigma3_position_m": best["sigma3_position_m"],
+        "sigma3_rotation_rad": best["sigma3_rotation_rad"],
+        "sigma3_rpy_zyx_rad": best.get("sigma3_rpy_zyx_rad"),
         "interval_factor": factor if math.isfinite(factor) else None,
         "agreement": agreement,
         "adequacy": best.get("adequacy") or {},
@@ -84,13 +85,6 @@ def _verdict_of(run: dict) -> Verdict:
     if run.get("identifiability"):
         checks.append("some parameters are not identifiable")
     return decide([], checks)
-
-
-def _widened(sigma3: list | None, factor: float) -> list | None:
-    """3-sigma bounds times the verdict's Student-t factor; None when not determined."""
-    if sigma3 is None or not math.isfinite(factor):
-        return None
-    return [None if v is None else v * factor for v in sigma3]
 
 
 def _recommended(ok: list[dict]) -> dict:

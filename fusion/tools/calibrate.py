@@ -67,7 +67,10 @@ def estimate_set(
     )
     if "adequacy" not in estimate.diagnostics:
         # Base-only estimators leave the test to us (it would cost their benchmarks a pass).
-        adequacy = sensor_adequacy(models, estimate.T_planned_actual, exclude=estimate.outliers)
+        used = [m for m in models if m.sensor in estimate.sensors]
+        adequacy = sensor_adequacy(
+            used, estimate.T_planned_actual, exclude=estimate.outliers, weighted=spec.entry.weighted
+        )
         estimate = replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
     verdict = assess(estimate, cs, load_robot(cs), expected_noise=expected_noise)
     return replace(estimate, diagnostics={**estimate.diagnostics, "verdict": verdict.to_dict()})
