@@ -75,7 +75,11 @@ def test_a_fourth_pose_determines_the_noise_and_widens_the_bounds_by_student_t(t
     noise = estimate.diagnostics["noise"]["tracker"]
     assert noise["determined"] and noise["redundancy"] == pytest.approx(3.0, abs=0.05)
     verdict = estimate.diagnostics["verdict"]
-    expected = stdtrit(noise["redundancy"], ndtr(3.0)) / 3.0
+    # One estimated noise carries (almost) all of the base: Welch-Satterthwaite's dof is
+    # its redundancy (the priors' share, a few 1e-5, adds a little).
+    dof = estimate.diagnostics["intervals"]["quantities"]["base"]["dof"]
+    assert dof == pytest.approx(noise["redundancy"], rel=1e-3)
+    expected = stdtrit(dof, ndtr(3.0)) / 3.0
     assert verdict["interval_factor"] == pytest.approx(expected, rel=1e-9)
     assert 2.9 < verdict["interval_factor"] < 3.3
     assert any("Student-t" in note and "more poses" in note for note in verdict["notes"])
@@ -171,6 +175,42 @@ def test_a_robust_loss_leaves_its_outliers_out_of_the_noise_estimate():
     assert plain.diagnostics["noise"]["tracker"]["sigma"] > 10 * PointTrackerSetup().sigma
     error = gtsam.Pose3.Logmap(plain.T_planned_actual.between(cs.truth.pose3()))
     assert np.all(np.abs(error) <= 3 * np.sqrt(np.diag(plain.covariance)))
+
+
+def test_a_sensor_without_redundancy_leaves_open_only_what_it_carries():
+    """The zebra design (board and laser stated) with one or two reflector readings whose
+    noise is estimated: one reading leaves the reflector's noise undetermined, but it
+    carries almost none of the base (the base's bounds stay, its own target's open); two
+    widen the base by Welch-Satterthwaite's effective dof (x1.1), not the reflector's 3
+    dof alone (x5.5)."""
+    from fusion.evaluation.kinematic import remeasure
+    from fusion.robot import Robot
+    from tests.test_kinematic_campaign import ARMS, T_TRUE, observable_design
+
+    urdf, tip, centre = ARMS["zebra"]
+    robot = Robot(urdf, tip)
+    cs = remeasure(
+        observable_design(robot, str(urdf), tip, centre),
+        robot,
+        T_TRUE,
+        {},
+        np.random.default_rng(0),
+    )
+    reflector = [i for i, r in enumerate(cs.measurements) if r.sensor == "reflector"]
+    factors = {}
+    for kept in (1, 2):
+        dropped = set(reflector[kept:])
+        readings = tuple(r for i, r in enumerate(cs.measurements) if i not in dropped)
+        few = _unstated(replace(cs, measurements=readings), ["reflector"])
+        estimate = estimate_set(few, unknowns=("base", "target"))
+        verdict = estimate.diagnostics["verdict"]
+        assert verdict["status"] == "use", verdict["reasons"]
+        factors[kept] = estimate.diagnostics["intervals"]["quantities"]
+    assert (
+        factors[1]["base"]["factor"] == 1.0 and factors[1]["target:reflector"]["factor"] == np.inf
+    )
+    assert 1.0 < factors[2]["base"]["factor"] < 1.3
+    assert factors[2]["target:reflector"]["factor"] > factors[2]["base"]["factor"]
 
 
 def test_a_correct_set_says_use(paper_experiment):

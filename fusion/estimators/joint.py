@@ -70,6 +70,9 @@ VARIANCE_TOLERANCE = 1e-4
 VARIANCE_STEPS = 20
 #: A noise group with less redundancy than this cannot estimate its variance.
 MIN_REDUNDANCY = 1.0
+#: ...and leaves a parameter's bound open only where it carries more than this share of
+#: the parameter's variance (:func:`_intervals`).
+NEGLIGIBLE_SHARE = 0.01
 #: What ``--unobservable`` may say.
 UNOBSERVABLE_POLICIES = ("prior", "fix", "error")
 #: ``fix`` holds an unknown at its prior by shrinking the prior's sigma by this factor.
@@ -203,6 +206,7 @@ def joint_graph(
     analysis["identifiability"]["correlations"] = correlations(joint_covariance, names)
     analysis["identifiability"]["covariance"] = joint_covariance.tolist()
     analysis["identifiability"]["held_at_prior"] = list(fixed)
+    intervals = _intervals(problem, values, joint_covariance)
     estimated = {
         name: EstimatedUnknown(
             name, u.kind, _value(values, problem.keys[name], u), covariances[name], u.axes, u.frame
@@ -228,6 +232,7 @@ def joint_graph(
             "fit": pose_fit(models, T, {n: e.value for n, e in estimated.items()}),
             "identifiability": analysis["identifiability"],
             "adequacy": analysis["adequacy"],
+            "intervals": intervals,
         },
     )
 
@@ -657,6 +662,51 @@ def _information(factor_graph, values: gtsam.Values, problem: _Problem) -> np.nd
         ordering.push_back(key)
     information, _ = factor_graph.linearize(values).hessian(ordering)
     return 0.5 * (information + information.T)
+
+
+def _intervals(problem: _Problem, values: gtsam.Values, covariance: np.ndarray) -> dict:
+    """How far an estimated noise leaves each estimate's bounds open (none: every noise
+    stated), per quantity (``base`` and each unknown) and per estimated noise group.
+
+    A parameter's variance is a sum over the readings' groups, ``diag(C F_g C)`` with
+    ``F_g = J_g^T J_g`` (and the priors'); a group's *share* is its part of it. With each
+    estimated variance on ``r_g`` degrees of freedom, the parameter's variance has the
+    Welch-Satterthwaite effective dof ``1 / sum_g (share_g^2 / r_g)`` (stated noise: none
+    lost), which sets the Student-t factor of its 3-sigma bounds
+    (:func:`~fusion.estimators.verdict.interval_factor`); where a group without
+    redundancy (< :data:`MIN_REDUNDANCY`) carries more than :data:`NEGLIGIBLE_SHARE` of
+    it, the bound is not determined (inf). A quantity takes its parameters' worst.
+
+    Returns ``{"quantities": {name: {"factor", "dof"}}, "shares": {sensor: largest share
+    of a base variance}}``; empty when no noise is estimated."""
+    from fusion.estimators.verdict import interval_factor
+
+    if not problem.scales:
+        return {}
+    groups = _whitened_groups(problem, values)
+    variances = np.diag(covariance)
+    inverse_dof = np.zeros(len(variances))
+    undetermined = np.zeros(len(variances), dtype=bool)
+    base_shares: dict[str, float] = {}
+    for group in problem.scales:
+        if group not in groups:
+            continue
+        share = np.sum(np.square(covariance @ groups[group][1].T), axis=1) / variances
+        base_shares[group[0]] = max(base_shares.get(group[0], 0.0), float(share[:6].max()))
+        redundancy = problem.redundancy.get(group, 0.0)
+        if redundancy < MIN_REDUNDANCY:
+            undetermined |= share > NEGLIGIBLE_SHARE
+        else:
+            inverse_dof += np.square(share) / redundancy
+    dof = np.where(inverse_dof > 0, 1.0 / np.maximum(inverse_dof, 1e-300), np.inf)
+    factors = np.array([interval_factor(d) if np.isfinite(d) else 1.0 for d in dof])
+    factors[undetermined] = np.inf
+    quantities, start = {}, 0
+    for name, dim in [("base", 6), *((n, u.dim) for n, u in problem.unknowns.items())]:
+        part = slice(start, start + dim)
+        quantities[name] = {"factor": float(factors[part].max()), "dof": float(dof[part].min())}
+        start += dim
+    return {"quantities": quantities, "shares": base_shares}
 
 
 def _marginals(covariance: np.ndarray, problem: _Problem) -> dict[str, np.ndarray]:

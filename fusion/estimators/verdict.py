@@ -4,8 +4,9 @@ An estimate is only as good as what the readings can say about it. The verdict i
 
 - **not determined** when the readings cannot say how good the estimate is: a sensor's
   noise is estimated from the residuals but the readings leave it no redundancy (as many
-  residual rows as parameters they determine): its noise, and so every interval, is
-  unknown. The verdict gives the number of poses to add;
+  residual rows as parameters they determine), and it carries more than 1 % of a base
+  parameter's variance: that bound is unknown. The verdict gives the number of poses to
+  add. (One that carries less leaves only its own unknowns' bounds open: a note says so.)
 - **check** when something says the answer may be wrong: the estimator did not converge;
   a sensor's two-sided chi-square test fails (residuals larger than its stated noise
   allows: the noise is understated or the model is wrong; or smaller: the noise is
@@ -21,10 +22,10 @@ An estimate is only as good as what the readings can say about it. The verdict i
   the readings cannot determine; and, in a report, estimators or sensor subsets that
   disagree beyond 3 sigma;
 - **use** otherwise. With little redundancy the noise estimate itself is uncertain: the
-  3-sigma intervals are then widened by the Student-t factor
-  ``t_r(Phi(3)) / 3`` of the smallest redundancy ``r`` among the estimated noises
-  (:func:`interval_factor`), and a note says so and how many poses would bring them
-  within 10 % of the known-noise ones.
+  3-sigma intervals are then widened by the Student-t factor ``t_nu(Phi(3)) / 3``, ``nu``
+  the Welch-Satterthwaite effective degrees of freedom of each parameter's variance over
+  the estimated noises' shares of it (:func:`fusion.estimators.joint._intervals`), and a
+  note says so and how many poses would bring them within 10 % of the known-noise ones.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import numpy as np
 from scipy.special import ndtr, stdtrit
 
 from fusion.estimators.identifiability import MIN_TEST_DOF
+from fusion.estimators.joint import NEGLIGIBLE_SHARE
 from fusion.estimators.registry import ESTIMATORS
 from fusion.format.records import TRACKER_TYPES, CalibrationSet
 from fusion.robot import Robot
@@ -66,8 +68,8 @@ VERDICT_RULES = (
     (
         NOT_DETERMINED,
         "an estimated noise has no redundancy (as many residual rows as parameters the "
-        "readings determine): no interval can be given; the reasons say how many poses "
-        "to add.",
+        "readings determine) and carries more than 1 % of the base's variance: no "
+        "interval can be given; the reasons say how many poses to add.",
     ),
 )
 #: The 3-sigma interval's probability under a normal law.
@@ -78,6 +80,9 @@ WIDENING_SAID = 1.05
 WIDENING_NOTED = 1.1
 #: A base further from the planned origin than this many times the scene's size.
 SCENE_FACTOR = 10.0
+#: Residual rows a pose adds to each estimated noise group (a pose tracker's rotation and
+#: position are two groups of 3).
+ROWS_PER_GROUP = 3
 #: The scene is at least this large [m] (a set may place everything at its origin).
 MIN_SCENE = 1.0
 #: A tool target further from the flange than this many times the arm's reach.
@@ -176,7 +181,7 @@ def assess(
     undetermined, check, notes = [], [], []
     diagnostics = estimate.diagnostics
     noise = diagnostics.get("noise") or {}
-    factor = _redundancy(noise, cs, undetermined, notes)
+    factor = _redundancy(noise, diagnostics.get("intervals") or {}, cs, undetermined, notes)
     if not estimate.converged:
         check.append(f"{estimate.estimator} did not converge")
     causes = _causes(cs, diagnostics.get("unknowns") or ["base"])
@@ -194,41 +199,56 @@ def assess(
     return decide(undetermined, check, notes, factor)
 
 
-def _redundancy(noise: Mapping, cs: CalibrationSet, undetermined: list, notes: list) -> float:
-    """Each estimated noise's redundancy: none left -> undetermined, with the poses to
-    add; little -> the interval factor and a note. Returns the factor."""
-    factor = 1.0
+def _redundancy(
+    noise: Mapping, intervals: Mapping, cs: CalibrationSet, undetermined: list, notes: list
+) -> float:
+    """The base's interval factor (:func:`fusion.estimators.joint._intervals`): an
+    estimated noise without redundancy that carries the base -> undetermined, with the
+    poses to add; one that does not -> a note; few dof -> the widening and a note."""
+    shares = intervals.get("shares", {})
     for sensor, entry in noise.items():
-        if not entry.get("estimated") or "redundancy" not in entry:
+        if not entry.get("estimated") or entry.get("determined", True):
             continue
-        r = float(entry["redundancy"])
-        per_pose = 6 if cs.sensors[sensor].type == "pose-tracker" else 3
-        per_group = 3  # a pose tracker's rotation and position are estimated apart
-        if not entry.get("determined", True):
-            more = max(1, math.ceil((1.0 - r) / per_group))
+        r, share = float(entry.get("redundancy", 0.0)), shares.get(sensor, 1.0)
+        more = max(1, math.ceil((1.0 - r) / ROWS_PER_GROUP))
+        what = (
+            f"the noise of {sensor} cannot be estimated: its readings leave no redundancy "
+            f"(r = {r:.2f}; as many residual rows as parameters they determine)"
+        )
+        if share > NEGLIGIBLE_SHARE:
             undetermined.append(
-                f"the noise of {sensor} cannot be estimated: its readings leave no "
-                f"redundancy (r = {r:.2f}; as many residual rows as parameters they "
-                f"determine), so no interval can be given; record at least {more} more "
-                f"pose{'s' if more > 1 else ''} ({per_pose} rows each), or state the "
-                "sensor's sigma"
+                f"{what}, and it carries {100 * share:.0f} % of the base's variance, so no "
+                f"interval can be given; record at least {more} more "
+                f"pose{'s' if more > 1 else ''} ({_rows_per_pose(cs, sensor)} rows each), or "
+                "state the sensor's sigma"
             )
-            factor = math.inf
-            continue
-        widening = interval_factor(r)
-        factor = max(factor, widening)
-        if widening > WIDENING_SAID:
-            more = max(0, math.ceil((redundancy_for(WIDENING_NOTED) - r) / per_group))
+        else:
             notes.append(
-                f"the 3-sigma bounds are widened x{widening:.2f} (Student-t): the noise of "
-                f"{sensor} is estimated from {r:.1f} degrees of freedom"
-                + (
-                    f"; about {more} more poses bring them within 10 % of the known-noise ones"
-                    if widening > WIDENING_NOTED
-                    else ""
-                )
+                f"{what}; it carries under {100 * NEGLIGIBLE_SHARE:.0f} % of the base's "
+                "variance, so the base's bounds hold without it (its own unknowns' do not)"
             )
+    base = intervals.get("quantities", {}).get("base")
+    if base is None:
+        return 1.0
+    factor, dof = base["factor"], base["dof"]
+    if math.isfinite(factor) and factor > WIDENING_SAID:
+        more = max(0, math.ceil((redundancy_for(WIDENING_NOTED) - dof) / ROWS_PER_GROUP))
+        estimated = [s for s, e in noise.items() if e.get("estimated")]
+        notes.append(
+            f"the 3-sigma bounds are widened x{factor:.2f} (Student-t on {dof:.1f} effective "
+            f"degrees of freedom): the noise of {', '.join(estimated)} is estimated from "
+            "the residuals"
+            + (
+                f"; about {more} more poses bring them within 10 % of the known-noise ones"
+                if factor > WIDENING_NOTED
+                else ""
+            )
+        )
     return factor
+
+
+def _rows_per_pose(cs: CalibrationSet, sensor: str) -> int:
+    return 6 if cs.sensors[sensor].type == "pose-tracker" else 3
 
 
 def _causes(cs: CalibrationSet, unknowns: Sequence[str]) -> tuple[str, ...]:

@@ -136,7 +136,7 @@ def summary(estimate: Estimate, cs: CalibrationSet, cross_validation: dict | Non
         f"  outliers  {list(estimate.outliers) if estimate.outliers else 'none'}",
         *_locked_lines(cs),
         *(f"  warning   {w}" for w in _kinematic_warnings(cs)),
-        *_unknown_lines(estimate, factor),
+        *_unknown_lines(estimate, _factors(estimate, factor)),
         *_noise_lines(estimate),
         *_fit_lines(estimate),
         *_cross_validation_lines(cross_validation),
@@ -184,12 +184,23 @@ def _locked_lines(cs: CalibrationSet) -> list[str]:
     return [f"  locked    {values} (off the chain to {cs.robot.tip_frame})"]
 
 
-def _unknown_lines(estimate: Estimate, factor: float | None = 1.0) -> list[str]:
+def _factors(estimate: Estimate, base_factor: float | None) -> dict[str, float | None]:
+    """Each unknown's interval factor (the joint graph's, None: not determined), else the
+    base's."""
+    quantities = (estimate.diagnostics.get("intervals") or {}).get("quantities", {})
+    found = {}
+    for name in estimate.unknowns:
+        factor = quantities.get(name, {}).get("factor", base_factor)
+        found[name] = None if factor is None or not math.isfinite(factor) else factor
+    return found
+
+
+def _unknown_lines(estimate: Estimate, factors: dict[str, float | None]) -> list[str]:
     """Each estimated unknown with its 3-sigma (a pose's ZYX angles with their own),
-    widened by the verdict's ``factor`` (None: not determined)."""
+    widened by its interval factor (None: not determined)."""
     lines = []
     for name, unknown in estimate.unknowns.items():
-        sigma = unknown.sigma()
+        sigma, factor = unknown.sigma(), factors.get(name, 1.0)
         if unknown.kind == "pose":
             T = unknown.value
             sigma_rpy = np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), unknown.covariance)))
