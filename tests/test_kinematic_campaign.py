@@ -102,6 +102,7 @@ SEEDS = 1000
 NEES_SEEDS = 200
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arm", sorted(ARMS))
 def test_the_reported_covariance_of_every_unknown_is_true(arm):
     """One campaign per arm (about a minute and a half; one test so that one worker runs

@@ -127,6 +127,7 @@ def test_the_counts_are_printed_and_written_into_the_set(recorded, tmp_path, cap
     assert cs.robot.urdf == "robot:ur5" and cs.version == 2
 
 
+@pytest.mark.slow
 def test_calibrating_the_import_recovers_the_truth_over_50_seeds(ur5, tmp_path):
     """``--unknowns base,target`` on the imported recording (the tracker's noise not
     stated: estimated): the base error's NEES over 50 recordings is inside the chi-square
