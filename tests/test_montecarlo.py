@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 import psutil
 import pytest
@@ -15,6 +16,8 @@ from fusion.evaluation import montecarlo
 from fusion.evaluation.montecarlo import (
     DaskRunner,
     SerialRunner,
+    combo_statistics,
+    nees_interval,
     noise_free_set,
     redraw_noise,
     run_campaign,
@@ -309,3 +312,55 @@ def test_simulated_encoders_at_a_stop_read_no_further_than_the_set_format_admits
         assert gross and np.all(q >= lower) and np.all(q <= upper)
         if scale == 1.0:  # the gross error kept its size (to 5 sigma of the noise)
             assert np.max(np.abs(q - q_true)) >= 0.05 - 5 * 5e-4
+
+
+# -- tool trackers ----------------------------------------------------------------------------
+
+
+def test_a_point_tracker_campaign_is_consistent_at_200_trials():
+    """The shipped UR5 tracker preset (a point tracker only; the campaign estimates the base
+    at the stated target): it ran into an internal error (exit 70) before. At 200 trials
+    the mean NEES lies in its chi-square 95 % interval, and the graph is efficient."""
+    pytest.importorskip("cmeel", reason="the UR5 comes from example-robot-data")
+    cs = simulate(preset("ur5-tracker")).calibration_set
+    campaign = run_campaign(cs, [GRAPH_ALL], 200, seed=3)
+    stats = combo_statistics(campaign, 0)
+    low, high = nees_interval(200)
+    assert stats.failures == 0 and low <= stats.mean_nees <= high, stats.mean_nees
+    assert np.all(np.asarray(stats.efficiency) > 0.85), stats.efficiency
+
+
+def test_a_pose_tracker_campaign_draws_from_the_stated_sigmas_and_refuses_unstated(zebra):
+    """Pose and point trackers (the Zebra ZERO's tracker set, targets as stated): each
+    trial's pose readings scatter by the stated sigmas around the truth's prediction, the
+    NEES over 100 trials is consistent; a set that leaves a tracker's noise to be
+    estimated is refused in one line naming the sensor."""
+    from dataclasses import replace
+
+    from tests.test_trackers import SIGMA_P, SIGMA_R, tracker_set
+
+    cs = tracker_set(zebra, 0)
+    clean = noise_free_set(cs)
+    noisy = redraw_noise(clean, np.random.default_rng(1)).calibration_set
+    steps = [
+        gtsam.Pose3.Logmap(a.pose.pose3().between(b.pose.pose3()))
+        for a, b in zip(clean.measurements, noisy.measurements, strict=True)
+        if a.sensor == "board"
+    ]
+    spread = np.std(np.array(steps), axis=0)
+    np.testing.assert_allclose(spread[:3], SIGMA_R, rtol=0.3)
+    np.testing.assert_allclose(spread[3:], SIGMA_P, rtol=0.3)
+    campaign = run_campaign(cs, [GRAPH_ALL], 100, seed=2)
+    stats = combo_statistics(campaign, 0)
+    low, high = nees_interval(100)
+    assert stats.failures == 0 and low <= stats.mean_nees <= high, stats.mean_nees
+    unstated = replace(
+        cs,
+        sensors={
+            **cs.sensors,
+            "board": replace(cs.sensors["board"], sigma_position=None, sigma_rotation=None),
+        },
+    )
+    with pytest.raises(UsageError, match="stated sigma") as raised:
+        run_campaign(unstated, [GRAPH_ALL], 2)
+    assert "sensors.board" in str(raised.value)

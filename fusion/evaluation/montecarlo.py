@@ -14,6 +14,10 @@ own sigmas (:func:`redraw_noise`):
   as images become pixel + area readings), plus ``N(0, sigma_pixel)`` [px] per pixel
   axis and ``N(0, sigma_area)`` [px^2];
 - laser: the reflector seen at the truth, plus ``N(0, sigma)`` [m] per axis;
+- point tracker: its reflector (at the set's target) seen at the truth, plus
+  ``N(0, sigma)`` [m] per axis; pose tracker: its target's pose at the truth,
+  ``T Exp(n)`` with ``n ~ N(0, diag(sigma_rotation^2, sigma_position^2))`` — both from
+  the sigmas the set states (a tracker whose noise is left to be estimated is refused);
 - surveyed grid points (``sigma > 0``): the recorded position is taken as the true one
   and each trial records it with ``N(0, sigma)`` [m] per axis.
 
@@ -63,7 +67,10 @@ from fusion.format.records import (
     CameraReading,
     EncoderReading,
     GridPoint,
+    LaserReading,
+    PointTrackerReading,
     PoseRecord,
+    PoseTrackerReading,
     Reading,
 )
 from fusion.format.schema import floats
@@ -109,6 +116,7 @@ def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
         )
     T_true = cs.truth.pose3()
     robot = load_robot(cs)
+    _check_simulated(cs)
     models = build_models(cs, robot=robot)
     readings = [
         _noise_free(cs, reading, model, T_true, robot)
@@ -128,7 +136,55 @@ def _noise_free(
         u, v, depth = model.predict(T_true)
         area = model.camera.area_at_depth(depth)
         return CameraReading(reading.sensor, reading.point, pixel=(float(u), float(v)), area=area)
-    return replace(reading, position=floats(model.predict(T_true)))
+    if isinstance(reading, PoseTrackerReading):
+        # At the set's target (the campaign estimates the base; the target is as stated).
+        seen = model.predict(T_true, model.target.nominal)
+        return replace(reading, pose=PoseRecord.from_pose3(seen))
+    if isinstance(reading, PointTrackerReading):
+        seen = model.predict(T_true, model.target.nominal)
+        return replace(reading, position=floats(seen))
+    if isinstance(reading, LaserReading):
+        return replace(reading, position=floats(model.predict(T_true)))
+    raise _not_simulated(cs, reading)
+
+
+#: The reading types a campaign simulates (module docstring).
+SIMULATED = (EncoderReading, CameraReading, LaserReading, PointTrackerReading, PoseTrackerReading)
+
+
+def _not_simulated(cs: CalibrationSet, reading: Reading) -> UsageError:
+    return UsageError(
+        "a Monte Carlo campaign cannot simulate this reading",
+        file=cs.source,
+        path=f"sensors.{reading.sensor}",
+        value=type(reading).__name__,
+        expected="encoders, camera, laser, point-tracker or pose-tracker readings",
+    )
+
+
+def _check_simulated(cs: CalibrationSet) -> None:
+    """Every reading is of a simulated type, and every tracker states the sigma its
+    noise is drawn from (a campaign cannot draw a noise the set leaves to be estimated).
+
+    Raises:
+        UsageError: naming the sensor.
+    """
+    for reading in cs.measurements:
+        if not isinstance(reading, SIMULATED):
+            raise _not_simulated(cs, reading)
+    for name, spec in cs.sensors.items():
+        sigma = getattr(spec, "sigma_position", getattr(spec, "sigma", 0.0))
+        if spec.type not in ("point-tracker", "pose-tracker") or sigma is not None:
+            continue
+        reported = all(r.covariance is not None for r in cs.measurements if r.sensor == name)
+        if not reported:
+            raise UsageError(
+                "a Monte Carlo campaign draws a tracker's noise from its stated sigma",
+                file=cs.source,
+                path=f"sensors.{name}",
+                value=None,
+                expected="a tracker with its sigma(s), or no --trials",
+            )
 
 
 def _touch_in_actual(T_true: gtsam.Pose3, point: GridPoint) -> gtsam.Pose3 | np.ndarray:
@@ -196,12 +252,31 @@ def redraw_noise(
                 outliers=gross_errors,
             )
             reading = replace(reading, pixel=floats(pixel), area=area)
-        else:
+        elif isinstance(reading, PoseTrackerReading):
+            # T_measured = T_true Exp(n), n from the reading's covariance, else the sigmas.
+            n = _tracker_noise(reading, [spec.sigma_rotation] * 3 + [spec.sigma_position] * 3, rng)
+            noisy = reading.pose.pose3().compose(gtsam.Pose3.Expmap(n))
+            reading, is_gross = replace(reading, pose=PoseRecord.from_pose3(noisy)), False
+        elif isinstance(reading, PointTrackerReading):
+            position = np.asarray(reading.position) + _tracker_noise(reading, [spec.sigma] * 3, rng)
+            reading, is_gross = replace(reading, position=floats(position)), False
+        elif isinstance(reading, LaserReading):
             position = np.asarray(reading.position) + laser_noise(spec.sigma, rng)
             reading, is_gross = replace(reading, position=floats(position)), False
+        else:
+            raise _not_simulated(clean, reading)
         readings.append(reading)
         gross += [index] if is_gross else []
     return RedrawnSet(replace(clean, grid=grid, measurements=tuple(readings)), tuple(gross))
+
+
+def _tracker_noise(reading, sigmas: list, rng: np.random.Generator) -> np.ndarray:
+    """A tracker reading's error: ``chol(covariance) z`` where the reading reports a
+    covariance, else ``sigmas * z`` (``z`` standard normal)."""
+    z = rng.normal(size=len(sigmas))
+    if reading.covariance is not None:
+        return np.linalg.cholesky(np.asarray(reading.covariance, dtype=float)) @ z
+    return np.asarray(sigmas, dtype=float) * z
 
 
 def trial_rng(seed: int, trial: int) -> np.random.Generator:
