@@ -166,11 +166,20 @@ def test_a_robust_loss_leaves_its_outliers_out_of_the_noise_estimate():
     for i in (3, 17):
         readings[i] = replace(readings[i], position=tuple(np.asarray(readings[i].position) + 0.01))
     cs = replace(cs, measurements=tuple(readings))
+    plain_dof = estimate_set(simulated.calibration_set, unknowns=("base", "target"))
+    plain_dof = plain_dof.diagnostics["intervals"]["quantities"]["base"]["dof"]
     for robust in ("cauchy", "huber"):
         estimate = estimate_set(cs, unknowns=("base", "target"), robust=robust)
         assert estimate.outliers == (3, 17)
         sigma = estimate.diagnostics["noise"]["tracker"]["sigma"]
         assert abs(sigma / PointTrackerSetup().sigma - 1.0) < 0.3
+        # what the statistics say leaves the outliers out, as the noise estimate does
+        assert estimate.residuals["tracker"].n == 38
+        assert estimate.residuals["tracker"].rms < 3 * PointTrackerSetup().sigma
+        # the shares of the base's variance add up to 1 (the robust weights left out):
+        # 38 readings, 114 - 9 rows of redundancy, as the clean set's 120 - 9 less 6
+        dof = estimate.diagnostics["intervals"]["quantities"]["base"]["dof"]
+        assert dof == pytest.approx(plain_dof - 6.0, abs=0.1)
     plain = estimate_set(cs, unknowns=("base", "target"))
     assert plain.diagnostics["noise"]["tracker"]["sigma"] > 10 * PointTrackerSetup().sigma
     error = gtsam.Pose3.Logmap(plain.T_planned_actual.between(cs.truth.pose3()))

@@ -206,7 +206,8 @@ def joint_graph(
     analysis["identifiability"]["correlations"] = correlations(joint_covariance, names)
     analysis["identifiability"]["covariance"] = joint_covariance.tolist()
     analysis["identifiability"]["held_at_prior"] = list(fixed)
-    intervals = _intervals(problem, values, joint_covariance)
+    intervals = _intervals(problem, values)
+    kept = _kept(models, problem.outliers)
     estimated = {
         name: EstimatedUnknown(
             name, u.kind, _value(values, problem.keys[name], u), covariances[name], u.axes, u.frame
@@ -220,7 +221,7 @@ def joint_graph(
         converged=converged,
         iterations=iterations,
         history=tuple(history),
-        residuals=_residual_statistics(models, T, {n: e.value for n, e in estimated.items()}),
+        residuals=_residual_statistics(kept, T, {n: e.value for n, e in estimated.items()}),
         outliers=tuple(sorted(problem.outliers)),
         elapsed_s=time.perf_counter() - start,
         sensors=sensors_of(models),
@@ -229,7 +230,7 @@ def joint_graph(
             "robust": robust,
             "unknowns": ["base", *chosen],
             "noise": _noise(problem),
-            "fit": pose_fit(models, T, {n: e.value for n, e in estimated.items()}),
+            "fit": pose_fit(kept, T, {n: e.value for n, e in estimated.items()}),
             "identifiability": analysis["identifiability"],
             "adequacy": analysis["adequacy"],
             "intervals": intervals,
@@ -464,6 +465,12 @@ def _residual_statistics(models, T: gtsam.Pose3, values: dict):
     return residual_statistics(moved, T, batches=batches)
 
 
+def _kept(models: Sequence[MeasurementModel], outliers: set[int]) -> Sequence[MeasurementModel]:
+    """The readings a robust loss did not reject (the same sequence when it rejected
+    none, so what was derived from it is reused)."""
+    return [m for m in models if m.index not in outliers] if outliers else models
+
+
 def _to_fix(directions: list[dict], problem: _Problem) -> tuple[str, ...]:
     """For each unobservable direction, the unknown (not the base) that carries most of it."""
     fixed = []
@@ -627,6 +634,9 @@ def _rescale(problem: _Problem, values: gtsam.Values) -> bool:
         _information_of(problem, values, groups), {g: J.T @ J for g, (_, J) in estimated.items()}
     )
     changed = False
+    for group in problem.scales:
+        if group not in estimated:  # every reading of it rejected by the robust loss
+            problem.redundancy[group] = 0.0
     for group, (r, _) in estimated.items():
         redundancy = r.size - leverage_of[group]
         problem.redundancy[group] = redundancy
@@ -664,7 +674,7 @@ def _information(factor_graph, values: gtsam.Values, problem: _Problem) -> np.nd
     return 0.5 * (information + information.T)
 
 
-def _intervals(problem: _Problem, values: gtsam.Values, covariance: np.ndarray) -> dict:
+def _intervals(problem: _Problem, values: gtsam.Values) -> dict:
     """How far an estimated noise leaves each estimate's bounds open (none: every noise
     stated), per quantity (``base`` and each unknown) and per estimated noise group.
 
@@ -677,30 +687,35 @@ def _intervals(problem: _Problem, values: gtsam.Values, covariance: np.ndarray) 
     redundancy (< :data:`MIN_REDUNDANCY`) carries more than :data:`NEGLIGIBLE_SHARE` of
     it, the bound is not determined (inf). A quantity takes its parameters' worst.
 
-    Returns ``{"quantities": {name: {"factor", "dof"}}, "shares": {sensor: largest share
-    of a base variance}}``; empty when no noise is estimated."""
+    Returns ``{"quantities": {name: {"factor", "dof"}}, "shares": {sensor: the largest
+    share of a base variance of its groups without redundancy}}``; empty when no noise
+    is estimated."""
     from fusion.estimators.verdict import interval_factor
 
     if not problem.scales:
         return {}
     groups = _whitened_groups(problem, values)
+    # The shares of the same (unweighted, outliers out) information add up to 1; the
+    # graph's covariance carries a robust loss's weights.
+    covariance = np.linalg.inv(_information_of(problem, values, groups))
     variances = np.diag(covariance)
     inverse_dof = np.zeros(len(variances))
     undetermined = np.zeros(len(variances), dtype=bool)
     base_shares: dict[str, float] = {}
     for group in problem.scales:
-        if group not in groups:
+        if group not in groups:  # every reading of it rejected: it carries nothing
+            base_shares.setdefault(group[0], 0.0)
             continue
         share = np.sum(np.square(covariance @ groups[group][1].T), axis=1) / variances
-        base_shares[group[0]] = max(base_shares.get(group[0], 0.0), float(share[:6].max()))
         redundancy = problem.redundancy.get(group, 0.0)
         if redundancy < MIN_REDUNDANCY:
             undetermined |= share > NEGLIGIBLE_SHARE
+            base_shares[group[0]] = max(base_shares.get(group[0], 0.0), float(share[:6].max()))
         else:
             inverse_dof += np.square(share) / redundancy
     dof = np.where(inverse_dof > 0, 1.0 / np.maximum(inverse_dof, 1e-300), np.inf)
     factors = np.array([interval_factor(d) if np.isfinite(d) else 1.0 for d in dof])
-    factors[undetermined] = np.inf
+    factors[undetermined], dof[undetermined] = np.inf, 0.0
     quantities, start = {}, 0
     for name, dim in [("base", 6), *((n, u.dim) for n, u in problem.unknowns.items())]:
         part = slice(start, start + dim)
