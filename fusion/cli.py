@@ -109,6 +109,21 @@ def _size_limit(item: str) -> tuple[str, int]:
     return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
 
 
+#: ``--expected-noise`` of calibrate and compare (fusion.sensors.plausible).
+ExpectedNoise = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--expected-noise",
+        metavar="SENSOR=VALUE",
+        help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
+        "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
+        "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
+        "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
+        "plausible range (docs/calibration-set-format.md, Verdicts).",
+    ),
+]
+
+
 @app.command()
 def validate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON) to check.")],
@@ -179,18 +194,7 @@ def calibrate(
         str | None,
         typer.Option(help="Several sets: a running Dask scheduler (tcp://host:port) to use."),
     ] = None,
-    expected_noise: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--expected-noise",
-            metavar="SENSOR=VALUE",
-            help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
-            "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
-            "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
-            "plausible range (docs/calibration-set-format.md, Verdicts).",
-        ),
-    ] = None,
+    expected_noise: ExpectedNoise = None,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -537,18 +541,7 @@ def compare(
             "over K folds (seeded by --seed); 0: none.",
         ),
     ] = 0,
-    expected_noise: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--expected-noise",
-            metavar="SENSOR=VALUE",
-            help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
-            "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-            "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
-            "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
-            "plausible range (docs/calibration-set-format.md, Verdicts).",
-        ),
-    ] = None,
+    expected_noise: ExpectedNoise = None,
     progress: Annotated[
         bool | None,
         typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),

@@ -158,6 +158,7 @@ def test_hand_written_set_reads_every_value(set_path):
     g00, g01, g02 = cs.grid
     assert g00 == GridPoint("g00", (0.30, -0.10, 0.05), None, 0.0)
     assert g01 == GridPoint("g01", (0.30, 0.0, 0.05), (0.0, 1.0, 0.0, 0.0), 0.0001)
+    # Parsed from the file's decimal text: the same doubles on every CPU, so exact.
     assert g02.id == "g02" and g02.position == (0.35, 0.10, 0.04) and g02.sigma == 0.0
     np.testing.assert_allclose(R_of(g02.orientation_wxyz), R_zyx(0.5, -0.25, 3.0), atol=1e-14)
     assert all(isinstance(c, float) for c in g00.position)
@@ -1217,6 +1218,14 @@ NONNEGATIVE = st.floats(min_value=0.0, allow_infinity=False)
 IMAGES = ("a.png", "img/b.png", "img/deep/c d.png")
 
 
+def _in_folder_with_images(cs: CalibrationSet, folder: Path) -> CalibrationSet:
+    """``cs`` based in ``folder``, with a small image at each of :data:`IMAGES`."""
+    for image in IMAGES:
+        _, png = cv2.imencode(".png", np.full((4, 4), 200, np.uint8))
+        files.write_bytes_atomic(png.tobytes(), folder / image)
+    return dataclasses.replace(cs, base_dir=folder)
+
+
 def small(bound: float):
     return st.floats(-bound, bound, allow_nan=False)
 
@@ -1315,10 +1324,7 @@ def calibration_sets(draw) -> CalibrationSet:
 def test_generated_sets_round_trip_exactly(cs):
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        for image in IMAGES:
-            _, png = cv2.imencode(".png", np.full((4, 4), 200, np.uint8))
-            files.write_bytes_atomic(png.tobytes(), folder / image)
-        cs = dataclasses.replace(cs, base_dir=folder)
+        cs = _in_folder_with_images(cs, folder)
         fio.write_calibration_set(cs, folder / "set.json")
         again = fio.read_calibration_set(folder / "set.json")
         assert again == cs
@@ -1367,10 +1373,7 @@ def test_generated_expected_noise_round_trips_as_written(cs):
     pair a pair; the set says version 2."""
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        for image in IMAGES:
-            _, png = cv2.imencode(".png", np.full((4, 4), 200, np.uint8))
-            files.write_bytes_atomic(png.tobytes(), folder / image)
-        cs = dataclasses.replace(cs, base_dir=folder)
+        cs = _in_folder_with_images(cs, folder)
         fio.write_calibration_set(cs, folder / "set.json")
         again = fio.read_calibration_set(folder / "set.json")
         assert again == cs and again.expected_noise == cs.expected_noise

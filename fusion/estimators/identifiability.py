@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.special import chdtri
+from scipy.special import chdtri, ndtr, stdtrit
 
 #: Relative singular value below which a direction is unobservable (round-off level).
 UNOBSERVABLE = 1e-8
@@ -46,6 +46,8 @@ CARRIES = 0.1
 ADEQUACY_PROBABILITY = 0.99
 #: Fewer degrees of freedom than this leave nothing to test.
 MIN_TEST_DOF = 0.5
+#: The 3-sigma interval's probability under a normal law.
+P_3SIGMA = float(ndtr(3.0))
 
 BASE_AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
 POINT_AXES = ("x", "y", "z")
@@ -229,3 +231,19 @@ def leverages(
     priors, p x p), ``F_g = J_g^T J_g`` the group's own (p x p, from its whitened rows)."""
     covariance = np.linalg.inv(0.5 * (information + information.T))
     return {group: float(np.sum(covariance * F)) for group, F in group_information.items()}
+
+
+def interval_factor(redundancy: float) -> float:
+    """How much wider a 3-sigma interval is when the noise is estimated from
+    ``redundancy`` degrees of freedom: ``t_r(Phi(3)) / 3`` (inf below 1e-9)."""
+    if redundancy <= 1e-9:
+        return float("inf")
+    return float(stdtrit(redundancy, P_3SIGMA)) / 3.0
+
+
+def redundancy_for(factor: float) -> int:
+    """The least whole redundancy whose :func:`interval_factor` is at most ``factor``."""
+    r = 1
+    while interval_factor(r) > factor:
+        r += 1
+    return r

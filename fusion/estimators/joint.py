@@ -50,6 +50,7 @@ from fusion.estimators.identifiability import (
     adequacy,
     correlations,
     identifiability,
+    interval_factor,
     leverages,
     parameter_names,
 )
@@ -683,15 +684,13 @@ def _intervals(problem: _Problem, values: gtsam.Values) -> dict:
     estimated variance on ``r_g`` degrees of freedom, the parameter's variance has the
     Welch-Satterthwaite effective dof ``1 / sum_g (share_g^2 / r_g)`` (stated noise: none
     lost), which sets the Student-t factor of its 3-sigma bounds
-    (:func:`~fusion.estimators.verdict.interval_factor`); where a group without
+    (:func:`~fusion.estimators.identifiability.interval_factor`); where a group without
     redundancy (< :data:`MIN_REDUNDANCY`) carries more than :data:`NEGLIGIBLE_SHARE` of
     it, the bound is not determined (inf). A quantity takes its parameters' worst.
 
     Returns ``{"quantities": {name: {"factor", "dof"}}, "shares": {sensor: the largest
     share of a base variance of its groups without redundancy}}``; empty when no noise
     is estimated."""
-    from fusion.estimators.verdict import interval_factor
-
     if not problem.scales:
         return {}
     groups = _whitened_groups(problem, values)

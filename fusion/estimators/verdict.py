@@ -36,9 +36,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtr, stdtrit
 
-from fusion.estimators.identifiability import MIN_TEST_DOF
+from fusion.estimators.identifiability import MIN_TEST_DOF, redundancy_for
 from fusion.estimators.joint import NEGLIGIBLE_SHARE
 from fusion.estimators.registry import ESTIMATORS
 from fusion.format.records import TRACKER_TYPES, CalibrationSet
@@ -72,8 +71,6 @@ VERDICT_RULES = (
         "interval can be given; the reasons say how many poses to add.",
     ),
 )
-#: The 3-sigma interval's probability under a normal law.
-P_3SIGMA = float(ndtr(3.0))
 #: Widening beyond this is said (the factor applies all the same)...
 WIDENING_SAID = 1.05
 #: ...and beyond this, with the poses that would bring it back.
@@ -141,22 +138,6 @@ def combined(verdict: Verdict, more_checks: Sequence[str]) -> Verdict:
         verdict.notes,
         verdict.interval_factor,
     )
-
-
-def interval_factor(redundancy: float) -> float:
-    """How much wider a 3-sigma interval is when the noise is estimated from
-    ``redundancy`` degrees of freedom: ``t_r(Phi(3)) / 3`` (inf below 1e-9)."""
-    if redundancy <= 1e-9:
-        return math.inf
-    return float(stdtrit(redundancy, P_3SIGMA)) / 3.0
-
-
-def redundancy_for(factor: float) -> int:
-    """The least whole redundancy whose :func:`interval_factor` is at most ``factor``."""
-    r = 1
-    while interval_factor(r) > factor:
-        r += 1
-    return r
 
 
 def assess(
