@@ -536,7 +536,7 @@ def test_unreachable_start_is_refused(zebra):
     circle = CircleTrajectory(centre=(0.0, 0.47, 0.155))
     with pytest.raises(UnreachableTrajectoryError, match="start pose") as info:
         simulate_replan(zebra, circle, PoseLaw(T_PAPER), T_PAPER, q_guess=HOME)
-    assert info.value.time == 0.0
+    assert abs(info.value.time) <= 1e-12  # the plan's first sample, before any motion
 
 
 def test_singularity_is_crossed_damped_and_reported(zebra):

@@ -14,8 +14,7 @@ import pytest
 from scipy.special import ndtr, stdtrit
 
 from fusion.cli import main
-from fusion.estimators.identifiability import adequacy
-from fusion.estimators.verdict import interval_factor, redundancy_for
+from fusion.estimators.identifiability import adequacy, interval_factor, redundancy_for
 from fusion.evaluation.synthesis import PointTrackerSetup, preset, simulate, write_simulated_set
 from fusion.tools.calibrate import estimate_set, summary
 
@@ -482,3 +481,44 @@ def test_the_joint_graph_weighs_encoders_at_the_base_it_estimates(paper_experime
     joint, base = joint_graph(models, unknowns=("base",)), graph(models)
     assert pose_difference(joint.T_planned_actual, base.T_planned_actual) <= 1e-9
     np.testing.assert_allclose(joint.covariance, base.covariance, rtol=1e-6, atol=1e-18)
+
+
+def test_results_written_before_the_verdicts_still_read(tmp_path):
+    """A version 2 result as the library wrote it before (no verdict; adequacy without
+    leverage, finding, tested or noise_factor; noise without redundancy) reads and writes
+    back unchanged; a results document's run without a verdict gets its headline from its
+    adequacy and identifiability, as before."""
+    from fusion.format import read_calibration_result, write_calibration_result
+    from fusion.report.headline import headline
+
+    path = write_simulated_set(ur5_tracker(20), tmp_path / "s.json")
+    assert (
+        main(["calibrate", str(path), "--unknowns", "base,target", "-o", str(tmp_path / "r.json")])
+        == 0
+    )
+    doc = json.loads((tmp_path / "r.json").read_text())
+    del doc["verdict"]
+    for test in doc["adequacy"].values():
+        for key in ("leverage", "tested", "finding", "noise_factor"):
+            del test[key]
+    for noise in doc["noise"].values():
+        del noise["redundancy"], noise["determined"]
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(doc))
+    result = read_calibration_result(old)
+    assert result.verdict is None and result.adequacy["tracker"]["consistent"]
+    write_calibration_result(result, tmp_path / "again.json")
+    assert json.loads((tmp_path / "again.json").read_text())["adequacy"] == doc["adequacy"]
+
+    run = {
+        "status": "ok", "estimator": "graph", "sensors_requested": "all",
+        "pose": {"position_m": [0, 0, 0], "quaternion_wxyz": [1, 0, 0, 0],
+                 "rpy_zyx_rad": [0, 0, 0]},
+        "covariance": np.eye(6).tolist(), "sigma3_position_m": [3e-3] * 3,
+        "sigma3_rotation_rad": [3e-3] * 3, "outliers": [], "identifiability": [],
+        "adequacy": {"laser": {"chi2_ratio": 40.0, "dof": 30.0, "consistent": False}},
+    }  # fmt: skip
+    head = headline({"runs": [run]})
+    assert head["verdict"] == "check" and head["reasons"] == ["the model does not explain laser"]
+    run["adequacy"]["laser"]["consistent"] = True
+    assert headline({"runs": [run]})["verdict"] == "use"
