@@ -18,10 +18,11 @@ from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import fisher_information
 from fusion.estimators.closed_form import closed_form
 from fusion.estimators.ekf import PoseErrorStateEKF, ekf, gtsam_ekf, initial_state
-from fusion.evaluation.synthesis import Outliers, preset, simulate
+from fusion.evaluation.synthesis import preset, simulate
 from fusion.format.records import PoseRecord
 from fusion.geometry import local, retract
 from fusion.sensors import build_models
+from fusion.sensors.noise import Outliers
 from tests.poses import pose_difference
 
 #: Monte Carlo seeds (the acceptance runs over >= 200).

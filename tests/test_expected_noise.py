@@ -18,7 +18,8 @@ import pytest
 from fusion.cli import main
 from fusion.data import datasets_dir
 from fusion.format import calibration_set_from_dict, read_calibration_set
-from fusion.format.records import EXPECTED_FACTOR, NOISE_QUANTITIES
+from fusion.format.records import EXPECTED_FACTOR
+from fusion.format.sensor_types import NOISE_QUANTITIES
 from fusion.sensors import plausible
 from fusion.sensors.plausible import PLAUSIBLE_NOISE, parse_expected_noise, plausible_range
 from fusion.tools.calibrate import estimate_set

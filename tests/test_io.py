@@ -40,7 +40,6 @@ from fusion.errors import (
     SetFormatError,
 )
 from fusion.format.records import (
-    NOISE_QUANTITIES,
     CalibrationResult,
     CalibrationSet,
     CameraReading,
@@ -57,6 +56,7 @@ from fusion.format.records import (
     RobotSpec,
     SensorResiduals,
 )
+from fusion.format.sensor_types import NOISE_QUANTITIES
 from fusion.geometry import quaternion_wxyz_from_rot, rot_from_quaternion_wxyz, rot_from_rpy_zyx
 from fusion.sensors import build_models, check_joints, load_robot
 

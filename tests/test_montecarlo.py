@@ -24,9 +24,10 @@ from fusion.evaluation.montecarlo import (
     trial_rng,
     trial_runner,
 )
-from fusion.evaluation.synthesis import Outliers, preset, simulate
+from fusion.evaluation.synthesis import preset, simulate
 from fusion.format.records import CameraReading, EncoderReading, LaserReading
 from fusion.sensors import build_models
+from fusion.sensors.noise import Outliers
 from tests.conftest import check_sources_unchanged
 
 GRAPH_ALL = (EstimatorSpec("graph"), SensorSubset())
@@ -296,8 +297,8 @@ def test_simulated_encoders_at_a_stop_read_no_further_than_the_set_format_admits
     full size — so a simulated set is never one ``fusion validate`` refuses; 100 times the
     noise is held at the stop."""
     from fusion.data import models_dir
-    from fusion.evaluation.synthesis import encoder_noise
     from fusion.robot import Robot
+    from fusion.sensors.noise import encoder_noise
 
     robot = Robot(models_dir() / "zebra_zero.urdf", "tool_tip")
     q_true = np.array([0.0, np.deg2rad(-30), np.deg2rad(100), 0.0, 0.5, 0.0])

@@ -50,9 +50,7 @@ from fusion.estimators.closed_form import closed_form_pose, stack_pairs
 from fusion.estimators.registry import ROBUST_LOSSES
 from fusion.geometry import inverse_cholesky, rotation_angle
 from fusion.sensors.base import MeasurementModel, derived
-from fusion.sensors.camera import CameraBatch, CameraMeasurement
-from fusion.sensors.encoders import EncoderMeasurement
-from fusion.sensors.laser import LaserMeasurement
+from fusion.sensors.camera import CameraBatch
 
 KEY = gtsam.symbol("x", 0)
 #: Readings down-weighted below this fraction are outliers (the result format's rule).
@@ -230,25 +228,18 @@ def _factors(
     return factors
 
 
-def _blocks(
-    models: Sequence[MeasurementModel], stack: _PointStack
-) -> tuple[list[CameraBatch], list[int]]:
-    """Each camera's readings as a batch, and the indices of the readings in no block."""
-    cameras: dict[int, list[CameraMeasurement]] = {}
+def _blocks(models: Sequence[MeasurementModel], stack: _PointStack) -> tuple[list, list[int]]:
+    """The readings this graph evaluates in blocks (``block_graph == "base"``: a camera's)
+    as one block per :attr:`~MeasurementModel.block_key`, and the indices of the readings
+    in no block and not in the point stack."""
+    groups: dict = {}
     in_stack, others = set(stack.indices), []
     for i, model in enumerate(models):
-        if isinstance(model, CameraMeasurement):
-            cameras.setdefault(id(model.camera), []).append(model)
+        if model.block_graph == "base":
+            groups.setdefault(model.block_key, []).append(model)
         elif i not in in_stack:
             others.append(i)
-    return [CameraBatch(group) for group in cameras.values()], others
-
-
-def _is_point_factor(model: MeasurementModel) -> bool:
-    """Readings whose residual is ``GPSFactorArm``'s error ``T p_actual - p_planned``."""
-    if isinstance(model, EncoderMeasurement):
-        return not model.has_orientation
-    return isinstance(model, LaserMeasurement)
+    return [type(group[0]).block(group) for group in groups.values()], others
 
 
 @dataclass(frozen=True)
@@ -267,7 +258,7 @@ class _PointStack:
     @classmethod
     def of(cls, models: Sequence[MeasurementModel], indices=None) -> _PointStack:
         if indices is None:
-            indices = [i for i, m in enumerate(models) if _is_point_factor(m)]
+            indices = [i for i, m in enumerate(models) if m.point_factor]
         pairs = [models[i].point_pair() for i in indices]
         if not pairs:
             return cls(models, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))

@@ -57,14 +57,6 @@ from fusion.estimators.identifiability import (
 from fusion.estimators.registry import check_unknowns
 from fusion.geometry import rotation_angle
 from fusion.sensors.base import MeasurementModel, Unknown, derived
-from fusion.sensors.trackers import (
-    PointTrackerMeasurement,
-    PoseTrackerBlock,
-    PoseTrackerMeasurement,
-    tracker_block,
-)
-
-_TRACKERS = (PointTrackerMeasurement, PoseTrackerMeasurement)
 
 #: Variance components are re-estimated until every factor changes by less than this.
 VARIANCE_TOLERANCE = 1e-4
@@ -110,14 +102,14 @@ class _Problem:
     def others(self) -> list[tuple[MeasurementModel, list[str]]]:
         """The readings that are not trackers' (a factor each), with :attr:`names`."""
         pairs = zip(self.models, self.names, strict=True)
-        return [(m, names) for m, names in pairs if not isinstance(m, _TRACKERS)]
+        return [(m, names) for m, names in pairs if m.block_graph != "joint"]
 
     @cached_property
     def tracker_groups(self) -> dict[tuple[str, tuple[str, ...]], list[MeasurementModel]]:
         """The trackers' readings by sensor and unknowns (one block factor each)."""
         groups: dict[tuple[str, tuple[str, ...]], list[MeasurementModel]] = {}
         for model, names in zip(self.models, self.names, strict=True):
-            if isinstance(model, _TRACKERS):
+            if model.block_graph == "joint":
                 groups.setdefault((model.sensor, tuple(names)), []).append(model)
         return groups
 
@@ -430,14 +422,15 @@ def _analyse(problem: _Problem, values: gtsam.Values) -> dict:
 
 
 def _tracker_blocks(models: Sequence[MeasurementModel]) -> dict[str, Any]:
-    """Each tracker's readings as one block (:func:`tracker_block`), once per readings."""
+    """The readings the joint graph evaluates in blocks (:attr:`MeasurementModel.block_graph`,
+    a tracker's), one block per sensor (its model's ``block``), once per readings."""
 
     def blocks():
         members: dict[str, list] = {}
         for model in models:
-            if isinstance(model, _TRACKERS):
+            if model.block_graph == "joint":
                 members.setdefault(model.sensor, []).append(model)
-        return {sensor: tracker_block(group) for sensor, group in members.items()}
+        return {sensor: type(group[0]).block(group) for sensor, group in members.items()}
 
     return derived(models, "joint:tracker-blocks", blocks)
 
@@ -462,7 +455,7 @@ def _residual_statistics(models, T: gtsam.Pose3, values: dict):
     other readings moved to ``values`` (:func:`at_estimate`)."""
     blocks = _tracker_blocks(models)
     batches = [_BlockAt(block, values) for block in blocks.values()]
-    moved = [m if isinstance(m, _TRACKERS) else m.at(values) for m in models]
+    moved = [m if m.block_graph == "joint" else m.at(values) for m in models]
     return residual_statistics(moved, T, batches=batches)
 
 
@@ -490,13 +483,10 @@ def _initial_base(models: Sequence[MeasurementModel]) -> gtsam.Pose3:
     try:
         return closed_form_pose(models)
     except DegenerateGrid:
-        pose = next((m for m in models if isinstance(m, PoseTrackerMeasurement)), None)
-        if pose is None:
+        alone = next((T for m in models if (T := m.base_alone()) is not None), None)
+        if alone is None:
             raise
-        T_planned_target = pose.T_planned_tracker.compose(pose.T_tracker_target)
-        return T_planned_target.compose(pose.target.nominal.inverse()).compose(
-            pose.T_actual_tip.inverse()
-        )
+        return alone
 
 
 def _factor_graph(
@@ -745,7 +735,7 @@ def _noise(problem: _Problem) -> dict[str, dict[str, float | bool]]:
     the redundancy it was estimated from and whether that sufficed (``determined``)."""
     noise: dict[str, dict[str, float | bool]] = {}
     for model in problem.models:
-        if model.sensor in noise or not isinstance(model, _TRACKERS):
+        if model.sensor in noise or model.block_graph != "joint":
             continue
         C = _covariance(problem, model, problem.T_noise)
         entry: dict[str, float | bool] = {"estimated": not model.noise_stated}
@@ -775,7 +765,7 @@ def pose_differences(
     ``T_pred^-1 T_meas`` with the base ``T`` and the unknowns at ``values``."""
     pairs = []
     for block in _tracker_blocks(models).values():
-        if not isinstance(block, PoseTrackerBlock):
+        if not block.measures_pose:
             continue
         # T_measured^-1 T_predicted: the same translation length and angle as its inverse.
         D = block.differences(T, values)

@@ -67,7 +67,7 @@ from fusion.estimators.ekf import (
 from fusion.files import load_json, parse_json, write_json_atomic
 from fusion.format import reading_from_dict, reading_to_dict
 from fusion.format.records import CalibrationSet, Reading
-from fusion.sensors import cameras_of, load_robot, model_of
+from fusion.sensors import prepare
 from fusion.sensors.base import MeasurementModel
 
 STATE_FORMAT = "fusion-online-state"
@@ -212,8 +212,7 @@ class OnlineCalibrator:
         prior: tuple[gtsam.Pose3, np.ndarray] | None = None,
     ) -> None:
         self.cs = cs
-        self._robot = load_robot(cs)
-        self._cameras = cameras_of(cs)
+        self._prepared = prepare(cs)  # the robot, cameras and priors, once for every line
         self.gate_probability = gate_probability
         self.process_sigma = None if process_sigma is None else [float(s) for s in process_sigma]
         self._filter: PoseErrorStateEKF | None = None
@@ -389,7 +388,7 @@ class OnlineCalibrator:
     # -- internals ----------------------------------------------------------------------
 
     def _model(self, reading: Reading, index: int) -> MeasurementModel:
-        model = model_of(self.cs, reading, index, robot=self._robot, cameras=self._cameras)
+        model = self._prepared.model(index, reading)
         if not model.noise_stated:
             # The filter weighs each reading by its covariance: a provisional one would make
             # its estimate and its covariance mean nothing.

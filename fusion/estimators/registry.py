@@ -23,7 +23,8 @@ from enum import StrEnum
 from typing import TYPE_CHECKING
 
 from fusion.errors import UsageError
-from fusion.format.records import SENSOR_TYPES, CalibrationSet
+from fusion.format.records import CalibrationSet
+from fusion.format.sensor_types import SENSOR_TYPES
 
 if TYPE_CHECKING:
     from fusion.estimators.base import Estimate

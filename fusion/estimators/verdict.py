@@ -40,7 +40,8 @@ import numpy as np
 from fusion.estimators.identifiability import MIN_TEST_DOF, redundancy_for
 from fusion.estimators.joint import NEGLIGIBLE_SHARE
 from fusion.estimators.registry import ESTIMATORS
-from fusion.format.records import TRACKER_TYPES, CalibrationSet
+from fusion.format.records import CalibrationSet
+from fusion.format.sensor_types import TRACKER_TYPES
 from fusion.robot import Robot
 from fusion.sensors.plausible import FROM_COMMAND_LINE, plausible_range, stated_noise
 

@@ -42,42 +42,24 @@ from __future__ import annotations
 import os
 import sys
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
-import gtsam
 import numpy as np
 from scipy.stats import chi2
 
 from fusion.errors import FusionError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
-from fusion.evaluation.synthesis import (
-    Outliers,
-    camera_noise,
-    encoder_noise,
-    laser_noise,
-    survey_noise,
-)
 from fusion.files import FilePolicy, file_policy, using_file_policy
-from fusion.format.records import (
-    CalibrationSet,
-    CameraReading,
-    EncoderReading,
-    GridPoint,
-    LaserReading,
-    PointTrackerReading,
-    PoseRecord,
-    PoseTrackerReading,
-    Reading,
-)
+from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.format.schema import floats
-from fusion.geometry import pose, rot_from_quaternion_wxyz, rotation_angle
-from fusion.robot import Robot
-from fusion.sensors import build_models, load_robot
+from fusion.geometry import rotation_angle
+from fusion.sensors import PreparedSet, build_models, prepare
 from fusion.sensors.base import MeasurementModel
+from fusion.sensors.noise import Outliers, survey_noise
 
 #: Tangent axes, in the order of every per-axis array.
 AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
@@ -94,16 +76,20 @@ Combo = tuple[EstimatorSpec, SensorSubset]
 # -- noise ----------------------------------------------------------------------------------
 
 
-def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
-    """The set's readings as its sensors would give them without noise, at ``cs.truth``.
-
-    Camera and laser readings are their models' predictions at the truth (the camera's
-    ``[u, v, z]`` becomes the exact pixel + area, readings recorded as images included);
-    encoder joints come from inverse kinematics started at the recorded joints (module
+def noise_free_set(
+    cs: CalibrationSet,
+    values: Mapping[str, Any] | None = None,
+    *,
+    prepared: PreparedSet | None = None,
+) -> CalibrationSet:
+    """The set's readings as its sensors would give them without noise, at ``cs.truth``
+    and the unknowns at ``values`` (their nominal, as the set states them, where absent):
+    each reading's model predicts it (:meth:`MeasurementModel.noise_free`; module
     docstring). Grid and sensors are kept as recorded.
 
     Raises:
-        UsageError: the set has no truth.
+        UsageError: the set has no truth, a tracker's noise is not stated, or a sensor
+            cannot simulate the truth asked (naming it).
         fusion.robot.UnreachableError: a grid touch the arm cannot reach at the truth.
     """
     if cs.truth is None:
@@ -115,84 +101,29 @@ def noise_free_set(cs: CalibrationSet) -> CalibrationSet:
             expected="a set with 'truth' (a simulated set), or no --trials",
         )
     T_true = cs.truth.pose3()
-    robot = load_robot(cs)
-    _check_simulated(cs)
-    models = build_models(cs, robot=robot)
-    readings = [
-        _noise_free(cs, reading, model, T_true, robot)
-        for reading, model in zip(cs.measurements, models, strict=True)
-    ]
-    return replace(cs, measurements=tuple(readings))
+    models = (prepared or prepare(cs)).models
+    _check_noise_stated(cs, models)
+    values = {} if values is None else dict(values)
+    readings = tuple(model.noise_free(T_true, values) for model in models)
+    return replace(cs, measurements=readings)
 
 
-def _noise_free(
-    cs: CalibrationSet, reading: Reading, model: MeasurementModel, T_true: gtsam.Pose3, robot
-) -> Reading:
-    if isinstance(reading, EncoderReading):
-        point = cs.grid_point(reading.point)
-        q = robot.ik(_touch_in_actual(T_true, point), np.asarray(reading.joints, float))
-        return replace(reading, joints=floats(q))
-    if isinstance(reading, CameraReading):
-        u, v, depth = model.predict(T_true)
-        area = model.camera.area_at_depth(depth)
-        return CameraReading(reading.sensor, reading.point, pixel=(float(u), float(v)), area=area)
-    if isinstance(reading, PoseTrackerReading):
-        # At the set's target (the campaign estimates the base; the target is as stated).
-        seen = model.predict(T_true, model.target.nominal)
-        return replace(reading, pose=PoseRecord.from_pose3(seen))
-    if isinstance(reading, PointTrackerReading):
-        seen = model.predict(T_true, model.target.nominal)
-        return replace(reading, position=floats(seen))
-    if isinstance(reading, LaserReading):
-        return replace(reading, position=floats(model.predict(T_true)))
-    raise _not_simulated(cs, reading)
-
-
-#: The reading types a campaign simulates (module docstring).
-SIMULATED = (EncoderReading, CameraReading, LaserReading, PointTrackerReading, PoseTrackerReading)
-
-
-def _not_simulated(cs: CalibrationSet, reading: Reading) -> UsageError:
-    return UsageError(
-        "a Monte Carlo campaign cannot simulate this reading",
-        file=cs.source,
-        path=f"sensors.{reading.sensor}",
-        value=type(reading).__name__,
-        expected="encoders, camera, laser, point-tracker or pose-tracker readings",
-    )
-
-
-def _check_simulated(cs: CalibrationSet) -> None:
-    """Every reading is of a simulated type, and every tracker states the sigma its
-    noise is drawn from (a campaign cannot draw a noise the set leaves to be estimated).
+def _check_noise_stated(cs: CalibrationSet, models: Sequence[MeasurementModel]) -> None:
+    """A campaign draws each reading's noise from what the set states of it; a sensor
+    whose noise is left to be estimated cannot be drawn.
 
     Raises:
         UsageError: naming the sensor.
     """
-    for reading in cs.measurements:
-        if not isinstance(reading, SIMULATED):
-            raise _not_simulated(cs, reading)
-    for name, spec in cs.sensors.items():
-        sigma = getattr(spec, "sigma_position", getattr(spec, "sigma", 0.0))
-        if spec.type not in ("point-tracker", "pose-tracker") or sigma is not None:
-            continue
-        reported = all(r.covariance is not None for r in cs.measurements if r.sensor == name)
-        if not reported:
-            raise UsageError(
-                "a Monte Carlo campaign draws a tracker's noise from its stated sigma",
-                file=cs.source,
-                path=f"sensors.{name}",
-                value=None,
-                expected="a tracker with its sigma(s), or no --trials",
-            )
-
-
-def _touch_in_actual(T_true: gtsam.Pose3, point: GridPoint) -> gtsam.Pose3 | np.ndarray:
-    """The grid touch in the actual frame: ``T_true^-1 * grid pose`` (or its position)."""
-    p_planned = np.asarray(point.position, float)
-    if point.orientation_wxyz is None:
-        return T_true.transformTo(p_planned)
-    return T_true.between(pose(p_planned, rot_from_quaternion_wxyz(point.orientation_wxyz)))
+    unstated = next((m.sensor for m in models if not m.noise_stated), None)
+    if unstated is not None:
+        raise UsageError(
+            "a Monte Carlo campaign draws a tracker's noise from its stated sigma",
+            file=cs.source,
+            path=f"sensors.{unstated}",
+            value=None,
+            expected="a tracker with its sigma(s), or no --trials",
+        )
 
 
 @dataclass(frozen=True)
@@ -208,75 +139,33 @@ def redraw_noise(
     rng: np.random.Generator,
     *,
     outliers: Outliers | None = None,
-    robot: Robot | None = None,
+    prepared: PreparedSet | None = None,
 ) -> RedrawnSet:
     """Add fresh sensor noise to a noise-free set (:func:`noise_free_set`).
 
-    The draws are the simulator's own (:func:`~fusion.evaluation.synthesis.survey_noise`,
-    :func:`~fusion.evaluation.synthesis.encoder_noise`,
-    :func:`~fusion.evaluation.synthesis.camera_noise`,
-    :func:`~fusion.evaluation.synthesis.laser_noise`), in this order: the survey error of
-    each grid point (grid order; zero where ``sigma`` is 0), then per reading in recording
-    order its noise and outlier decision.
+    In this order: the survey error of each grid point (grid order; zero where ``sigma``
+    is 0, :func:`~fusion.sensors.noise.survey_noise`), then per reading in recording order
+    its model's :meth:`~fusion.sensors.base.MeasurementModel.redraw` (its noise, then its
+    outlier decision).
 
     Args:
         clean: the noise-free set.
         rng: the generator of this trial.
         outliers: gross errors to inject, or None.
-        robot: the set's robot, if loaded (needed only with outliers).
+        prepared: ``prepare(clean)`` if already built.
     """
     gross_errors = outliers if outliers is not None else Outliers()
-    if gross_errors.fraction > 0 and robot is None:
-        robot = load_robot(clean)
+    models = (prepared or prepare(clean)).models
     grid = tuple(
         replace(p, position=floats(np.asarray(p.position) + survey_noise(p.sigma, rng)))
         for p in clean.grid
     )
-    readings: list[Reading] = []
-    gross: list[int] = []
-    for index, reading in enumerate(clean.measurements):
-        spec = clean.sensors[reading.sensor]
-        if isinstance(reading, EncoderReading):
-            q_true = np.asarray(reading.joints, float)
-            q, is_gross = encoder_noise(
-                q_true, spec.sigmas(len(q_true)), rng, outliers=gross_errors, robot=robot
-            )
-            reading = replace(reading, joints=floats(q))
-        elif isinstance(reading, CameraReading):
-            pixel, area, is_gross = camera_noise(
-                reading.pixel,
-                reading.area,
-                spec.sigma_pixel,
-                spec.sigma_area,
-                rng,
-                outliers=gross_errors,
-            )
-            reading = replace(reading, pixel=floats(pixel), area=area)
-        elif isinstance(reading, PoseTrackerReading):
-            # T_measured = T_true Exp(n), n from the reading's covariance, else the sigmas.
-            n = _tracker_noise(reading, [spec.sigma_rotation] * 3 + [spec.sigma_position] * 3, rng)
-            noisy = reading.pose.pose3().compose(gtsam.Pose3.Expmap(n))
-            reading, is_gross = replace(reading, pose=PoseRecord.from_pose3(noisy)), False
-        elif isinstance(reading, PointTrackerReading):
-            position = np.asarray(reading.position) + _tracker_noise(reading, [spec.sigma] * 3, rng)
-            reading, is_gross = replace(reading, position=floats(position)), False
-        elif isinstance(reading, LaserReading):
-            position = np.asarray(reading.position) + laser_noise(spec.sigma, rng)
-            reading, is_gross = replace(reading, position=floats(position)), False
-        else:
-            raise _not_simulated(clean, reading)
+    readings, gross = [], []
+    for index, model in enumerate(models):
+        reading, is_gross = model.redraw(rng, gross_errors)
         readings.append(reading)
         gross += [index] if is_gross else []
     return RedrawnSet(replace(clean, grid=grid, measurements=tuple(readings)), tuple(gross))
-
-
-def _tracker_noise(reading, sigmas: list, rng: np.random.Generator) -> np.ndarray:
-    """A tracker reading's error: ``chol(covariance) z`` where the reading reports a
-    covariance, else ``sigmas * z`` (``z`` standard normal)."""
-    z = rng.normal(size=len(sigmas))
-    if reading.covariance is not None:
-        return np.linalg.cholesky(np.asarray(reading.covariance, dtype=float)) @ z
-    return np.asarray(sigmas, dtype=float) * z
 
 
 def trial_rng(seed: int, trial: int) -> np.random.Generator:
@@ -340,9 +229,10 @@ def run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
 
 
 def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
-    robot = load_robot(spec.clean)
+    prepared = prepare(spec.clean)
+    robot = prepared.robot
     redrawn = redraw_noise(
-        spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, robot=robot
+        spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, prepared=prepared
     )
     cs = redrawn.calibration_set
     T_true = cs.truth.pose3()

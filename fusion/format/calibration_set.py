@@ -25,8 +25,7 @@ read.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +38,6 @@ from fusion.files import (
     file_policy,
     load_json,
     make_folder,
-    referenced_file,
     refuse_overwrite,
     same_file,
     using_file_policy,
@@ -47,25 +45,14 @@ from fusion.files import (
     write_json_atomic,
 )
 from fusion.format.records import (
-    NOISE_QUANTITIES,
-    TRACKER_TYPES,
     CalibrationSet,
     CameraReading,
     CameraSpec,
-    EncoderReading,
-    EncoderSpec,
     ExpectedNoise,
     GridPoint,
-    LaserReading,
-    LaserSpec,
-    PointTrackerReading,
-    PointTrackerSpec,
-    PoseTrackerReading,
-    PoseTrackerSpec,
     Reading,
     RobotSpec,
     SensorSpec,
-    Vector,
 )
 from fusion.format.schema import (
     SET_FORMAT,
@@ -75,10 +62,18 @@ from fusion.format.schema import (
     check_values,
     floats,
     format_error,
-    json_path,
     orientation,
     pose_record,
     pose_to_dict,
+)
+from fusion.format.sensor_types import (
+    NOISE_QUANTITIES,
+    SENSOR_FORMATS,
+    ReadContext,
+    WriteContext,
+    format_of_reading,
+    format_of_spec,
+    optional_float,
 )
 
 __all__ = [
@@ -93,12 +88,6 @@ __all__ = [
 ]
 
 _ORIENTATION_KEYS = ("orientation_wxyz", "rpy_zyx")
-_POSE_KEY = {
-    "camera": "T_actual_camera",
-    "laser": "T_planned_laser",
-    "point-tracker": "T_planned_tracker",
-    "pose-tracker": "T_planned_tracker",
-}
 #: The set versions read; version 2 brings the tool trackers.
 SET_VERSIONS = (1, 2)
 
@@ -127,28 +116,6 @@ def _check_orientation_keys(
         )
 
 
-def _check_camera_keys(reading: dict, parts: Parts, file: str | Path | None) -> None:
-    """A camera reading has ``pixel`` + ``area``, or ``image``, never both."""
-    given = [k for k in ("pixel", "area", "image") if k in reading]
-    expected = 'either "pixel" + "area" or "image"'
-    if "image" in reading and len(given) > 1:
-        raise format_error("both an image and pixel/area given", file, parts, given, expected)
-    if "image" not in reading and len(given) < 2:
-        if given:
-            missing = "area" if given == ["pixel"] else "pixel"
-            raise format_error(
-                f"{given[0]} without {missing}",
-                file,
-                (*parts, missing),
-                None,
-                expected,
-                show_value=False,
-            )
-        raise format_error(
-            "camera reading has no observation", file, parts, list(reading), expected
-        )
-
-
 def _check_reading_keys(
     reading: dict, parts: Parts, sensors: dict, file: str | Path | None
 ) -> None:
@@ -160,8 +127,9 @@ def _check_reading_keys(
         )
     kind = sensors[name]["type"]
     check_document(SET_FORMAT, reading, file, f"{kind}_reading", parts)
-    if kind == "camera":
-        _check_camera_keys(reading, parts, file)
+    check = SENSOR_FORMATS[kind].check_reading
+    if check is not None:
+        check(reading, parts, file)
 
 
 def _needs_version_2(
@@ -183,10 +151,10 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
     for i, point in enumerate(doc["grid"]):
         _check_orientation_keys(point, ("grid", i), file, required=False)
     for name, sensor in doc["sensors"].items():
-        key = _POSE_KEY.get(sensor["type"])
+        key = SENSOR_FORMATS[sensor["type"]].registration_field
         if key is not None:
             _check_orientation_keys(sensor[key], ("sensors", name, key), file, required=True)
-        if sensor["type"] in TRACKER_TYPES and doc["version"] == 1:
+        if SENSOR_FORMATS[sensor["type"]].since_version > doc["version"]:
             raise format_error(
                 "a tool tracker needs format version 2",
                 file,
@@ -222,16 +190,6 @@ def _check_set_structure(doc: dict, file: str | Path | None) -> None:
 # -- calibration set: meaning, while building the records --------------------------
 
 
-@dataclass(frozen=True)
-class _Context:
-    """What the checks of one set need to know about it."""
-
-    file: str | Path | None
-    base_dir: Path
-    joint_names: tuple[str, ...] = ()
-    grid_ids: frozenset[str] = frozenset()
-
-
 def _robot(obj: dict, file: str | Path | None) -> RobotSpec:
     """``robot`` as written; whether the URDF loads is the robot model's question
     (:func:`fusion.sensors.load_robot`, run by ``fusion validate`` and every estimator)."""
@@ -253,8 +211,8 @@ def _robot(obj: dict, file: str | Path | None) -> RobotSpec:
         obj["tip_frame"],
         joint_names,
         joint_offset_sigma=float(offsets) if isinstance(offsets, int | float) else offsets,
-        origin_sigma_position=_optional(origins, "sigma_position"),
-        origin_sigma_rotation=_optional(origins, "sigma_rotation"),
+        origin_sigma_position=optional_float(origins, "sigma_position"),
+        origin_sigma_rotation=optional_float(origins, "sigma_rotation"),
         locked_joints=tuple((k, float(v)) for k, v in obj.get("locked_joints", {}).items()),
     )
 
@@ -278,18 +236,7 @@ def _robot_to_dict(robot: RobotSpec, urdf: str) -> dict[str, Any]:
     return obj
 
 
-def _registration(obj: dict) -> dict[str, float]:
-    """A sensor's ``registration`` prior as spec fields (none when not stated)."""
-    if "registration" not in obj:
-        return {}
-    prior = obj["registration"]
-    return {
-        "registration_sigma_position": float(prior["sigma_position"]),
-        "registration_sigma_rotation": float(prior["sigma_rotation"]),
-    }
-
-
-def _grid(items: list[dict], ctx: _Context) -> tuple[GridPoint, ...]:
+def _grid(items: list[dict], ctx: ReadContext) -> tuple[GridPoint, ...]:
     first: dict[str, int] = {}
     points = []
     for i, obj in enumerate(items):
@@ -307,92 +254,6 @@ def _grid(items: list[dict], ctx: _Context) -> tuple[GridPoint, ...]:
         sigma = float(obj.get("sigma", 0.0))
         points.append(GridPoint(point_id, floats(obj["position"]), q, sigma))
     return tuple(points)
-
-
-def _encoders(obj: dict, parts: Parts, ctx: _Context) -> EncoderSpec:
-    sigma = obj["sigma"]
-    if not isinstance(sigma, list):
-        return EncoderSpec(float(sigma))
-    dof = len(ctx.joint_names)
-    if len(sigma) != dof:
-        raise format_error(
-            f"wrong number of encoder sigmas ({len(sigma)})",
-            ctx.file,
-            (*parts, "sigma"),
-            sigma,
-            f"one number, or {dof} numbers (one per robot.joint_names)",
-        )
-    return EncoderSpec(floats(sigma))
-
-
-def _camera(obj: dict, parts: Parts, ctx: _Context) -> CameraSpec:
-    intrinsics, target = obj["intrinsics"], obj["target"]
-    width, height = obj["image_size"]
-    return CameraSpec(
-        T_actual_camera=pose_record(obj["T_actual_camera"], (*parts, "T_actual_camera"), ctx.file),
-        fx=float(intrinsics["fx"]),
-        fy=float(intrinsics["fy"]),
-        cx=float(intrinsics["cx"]),
-        cy=float(intrinsics["cy"]),
-        image_size=(int(width), int(height)),
-        area_ref=float(target["area_ref"]),
-        depth_ref=float(target["depth_ref"]),
-        sigma_pixel=float(obj["sigma_pixel"]),
-        sigma_area=float(obj["sigma_area"]),
-        distortion=floats(obj.get("distortion", (0.0,) * 5)),
-        **_registration(obj),
-    )
-
-
-def _laser(obj: dict, parts: Parts, ctx: _Context) -> LaserSpec:
-    T_planned_laser = pose_record(obj["T_planned_laser"], (*parts, "T_planned_laser"), ctx.file)
-    return LaserSpec(T_planned_laser, float(obj["sigma"]), **_registration(obj))
-
-
-def _optional(obj: dict, key: str) -> float | None:
-    return float(obj[key]) if key in obj else None
-
-
-def _point_tracker(obj: dict, parts: Parts, ctx: _Context) -> PointTrackerSpec:
-    target = obj.get("target", {})
-    return PointTrackerSpec(
-        T_planned_tracker=pose_record(
-            obj["T_planned_tracker"], (*parts, "T_planned_tracker"), ctx.file
-        ),
-        sigma=_optional(obj, "sigma"),
-        target=floats(target.get("position", (0.0, 0.0, 0.0))),
-        target_sigma=_optional(target, "sigma"),
-        **_registration(obj),
-    )
-
-
-def _pose_tracker(obj: dict, parts: Parts, ctx: _Context) -> PoseTrackerSpec:
-    if ("sigma_position" in obj) != ("sigma_rotation" in obj):
-        missing = "sigma_rotation" if "sigma_position" in obj else "sigma_position"
-        raise format_error(
-            "a pose tracker states both of its sigmas or neither",
-            ctx.file,
-            (*parts, missing),
-            expected="sigma_position and sigma_rotation, or neither (estimated from the residuals)",
-            show_value=False,
-        )
-    target = obj.get("target", {})
-    T_tip_target = (
-        pose_record(target["T_tip_target"], (*parts, "target", "T_tip_target"), ctx.file)
-        if "T_tip_target" in target
-        else PoseTrackerSpec.__dataclass_fields__["T_tip_target"].default
-    )
-    return PoseTrackerSpec(
-        T_planned_tracker=pose_record(
-            obj["T_planned_tracker"], (*parts, "T_planned_tracker"), ctx.file
-        ),
-        sigma_position=_optional(obj, "sigma_position"),
-        sigma_rotation=_optional(obj, "sigma_rotation"),
-        T_tip_target=T_tip_target,
-        target_sigma_position=_optional(target, "sigma_position"),
-        target_sigma_rotation=_optional(target, "sigma_rotation"),
-        **_registration(obj),
-    )
 
 
 def _expected_noise(sensors: dict, file: str | Path | None) -> dict[str, ExpectedNoise]:
@@ -418,141 +279,14 @@ def _expected_noise(sensors: dict, file: str | Path | None) -> dict[str, Expecte
     return found
 
 
-_SENSOR_BUILDERS: dict[str, Callable[[dict, Parts, _Context], SensorSpec]] = {
-    "encoders": _encoders,
-    "camera": _camera,
-    "laser": _laser,
-    "point-tracker": _point_tracker,
-    "pose-tracker": _pose_tracker,
-}
-
-
-def _check_point(obj: dict, parts: Parts, ctx: _Context) -> None:
-    if obj["point"] not in ctx.grid_ids:
-        known = sorted(ctx.grid_ids)
-        shown = f"{known[:10]} and {len(known) - 10} more" if len(known) > 10 else str(known)
-        raise format_error(
-            "unknown grid point", ctx.file, (*parts, "point"), obj["point"], f"one of {shown}"
-        )
-
-
-def _joints(obj: dict, parts: Parts, ctx: _Context) -> Vector:
-    joints = obj["joints"]
-    if len(joints) != len(ctx.joint_names):
-        raise format_error(
-            f"wrong number of joint values ({len(joints)})",
-            ctx.file,
-            (*parts, "joints"),
-            joints,
-            f"{len(ctx.joint_names)} values [rad] in the order {list(ctx.joint_names)}",
-        )
-    return floats(joints)
-
-
-def _encoder_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> EncoderReading:
-    _check_point(obj, parts, ctx)
-    return EncoderReading(obj["sensor"], obj["point"], _joints(obj, parts, ctx))
-
-
-def _covariance(obj: dict, parts: Parts, ctx: _Context) -> tuple[Vector, ...] | None:
-    """A reading's ``covariance``: symmetric (to 1e-9 relative) and positive definite."""
-    if "covariance" not in obj:
-        return None
-    C = np.array(obj["covariance"], dtype=float)
-    where = (*parts, "covariance")
-    scale = float(np.abs(C).max())
-    if not np.allclose(C, C.T, rtol=0.0, atol=1e-9 * scale):
-        i, j = np.unravel_index(int(np.argmax(np.abs(C - C.T))), C.shape)
-        raise format_error(
-            "covariance is not symmetric",
-            ctx.file,
-            (*where, int(i), int(j)),
-            float(C[i, j]),
-            f"covariance[{j}][{i}] = {float(C[j, i])!r}",
-        )
-    eigenvalues = np.linalg.eigvalsh(0.5 * (C + C.T))
-    if not eigenvalues[0] > 0.0:
-        raise format_error(
-            "covariance is not positive definite",
-            ctx.file,
-            where,
-            [float(f"{e:.6g}") for e in eigenvalues],
-            "a covariance with positive eigenvalues",
-        )
-    return tuple(floats(row) for row in obj["covariance"])
-
-
-def _point_tracker_reading(
-    obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context
-) -> PointTrackerReading:
-    return PointTrackerReading(
-        obj["sensor"],
-        _joints(obj, parts, ctx),
-        floats(obj["position"]),
-        _covariance(obj, parts, ctx),
-    )
-
-
-def _pose_tracker_reading(
-    obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context
-) -> PoseTrackerReading:
-    return PoseTrackerReading(
-        obj["sensor"],
-        _joints(obj, parts, ctx),
-        pose_record(obj["pose"], (*parts, "pose"), ctx.file),
-        _covariance(obj, parts, ctx),
-    )
-
-
-def _camera_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> CameraReading:
-    _check_point(obj, parts, ctx)
-    if "image" in obj:
-        image = obj["image"]
-        field = json_path((*parts, "image"))
-        if not referenced_file(ctx.base_dir, image, "image", file=ctx.file, field=field).is_file():
-            raise format_error(
-                "image file not found",
-                ctx.file,
-                (*parts, "image"),
-                image,
-                f"an image file relative to the set's folder ({ctx.base_dir / image})",
-            )
-        return CameraReading(obj["sensor"], obj["point"], image=image)
-    assert isinstance(spec, CameraSpec)  # _check_reading_keys ran; not input validation
-    u, v = floats(obj["pixel"])
-    width, height = spec.image_size
-    if not (-0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5):
-        raise format_error(
-            "pixel outside the image",
-            ctx.file,
-            (*parts, "pixel"),
-            obj["pixel"],
-            f"u in [-0.5, {width - 0.5}] and v in [-0.5, {height - 0.5}] "
-            f"(image_size [{width}, {height}] of sensor {obj['sensor']!r})",
-        )
-    return CameraReading(obj["sensor"], obj["point"], pixel=(u, v), area=float(obj["area"]))
-
-
-def _laser_reading(obj: dict, parts: Parts, spec: SensorSpec, ctx: _Context) -> LaserReading:
-    return LaserReading(obj["sensor"], floats(obj["reflector"]), floats(obj["position"]))
-
-
-_READING_BUILDERS: dict[str, Callable[[dict, Parts, SensorSpec, _Context], Reading]] = {
-    "encoders": _encoder_reading,
-    "camera": _camera_reading,
-    "laser": _laser_reading,
-    "point-tracker": _point_tracker_reading,
-    "pose-tracker": _pose_tracker_reading,
-}
-
-
 def _readings(
-    items: list[dict], sensors: dict[str, SensorSpec], ctx: _Context
+    items: list[dict], sensors: dict[str, SensorSpec], ctx: ReadContext
 ) -> tuple[Reading, ...]:
     readings = []
     for i, obj in enumerate(items):
         spec = sensors[obj["sensor"]]
-        readings.append(_READING_BUILDERS[spec.type](obj, ("measurements", i), spec, ctx))
+        read = SENSOR_FORMATS[spec.type].read_reading
+        readings.append(read(obj, ("measurements", i), spec, ctx))
     return tuple(readings)
 
 
@@ -575,9 +309,9 @@ def reading_from_dict(
     if "sensor" not in obj:
         raise format_error("missing field", file, (*parts, "sensor"), None, "the sensor's name")
     _check_reading_keys(obj, parts, sensors, file)
-    ctx = _Context(file, cs.base_dir, cs.robot.joint_names, grid_ids)
+    ctx = ReadContext(file, cs.base_dir, cs.robot.joint_names, grid_ids)
     spec = cs.sensors[obj["sensor"]]
-    return _READING_BUILDERS[spec.type](obj, parts, spec, ctx)
+    return SENSOR_FORMATS[spec.type].read_reading(obj, parts, spec, ctx)
 
 
 _LOOKUPS: dict[int, tuple[CalibrationSet, dict, frozenset]] = {}
@@ -594,9 +328,14 @@ def _lookups(cs: CalibrationSet) -> tuple[dict, frozenset]:
     return found[1], found[2]
 
 
-def reading_to_dict(reading: Reading) -> dict[str, Any]:
-    """A reading as the set format's measurement object (paths as they are)."""
-    return _reading_to_dict(reading, None, None)
+def reading_to_dict(reading: Reading, context: WriteContext | None = None) -> dict[str, Any]:
+    """A reading as the set format's measurement object (paths as they are, unless
+    ``context`` says where the set goes).
+
+    Raises:
+        SetFormatError: a record of no sensor type of the format.
+    """
+    return format_of_reading(reading).write_reading(reading, context or WriteContext())
 
 
 def _check_cheirality(cs: CalibrationSet, file: str | Path | None) -> None:
@@ -625,16 +364,16 @@ def _check_cheirality(cs: CalibrationSet, file: str | Path | None) -> None:
             )
 
 
-def _build_set(doc: dict, ctx: _Context) -> CalibrationSet:
+def _build_set(doc: dict, ctx: ReadContext) -> CalibrationSet:
     robot = _robot(doc["robot"], ctx.file)
-    ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names)
+    ctx = ReadContext(ctx.file, ctx.base_dir, robot.joint_names)
     grid = _grid(doc["grid"], ctx)
     sensors = {
-        name: _SENSOR_BUILDERS[obj["type"]](obj, ("sensors", name), ctx)
+        name: SENSOR_FORMATS[obj["type"]].read_spec(obj, ("sensors", name), ctx)
         for name, obj in doc["sensors"].items()
     }
     expected_noise = _expected_noise(doc["sensors"], ctx.file)
-    ctx = _Context(ctx.file, ctx.base_dir, robot.joint_names, frozenset(p.id for p in grid))
+    ctx = ReadContext(ctx.file, ctx.base_dir, robot.joint_names, frozenset(p.id for p in grid))
     measurements = _readings(doc["measurements"], sensors, ctx)
     truth = None
     if "truth" in doc:
@@ -680,7 +419,7 @@ def calibration_set_from_dict(
     check_values(doc, file)
     check_document(SET_FORMAT, doc, file)
     _check_set_structure(doc, file)
-    return _build_set(doc, _Context(file, Path(base_dir)))
+    return _build_set(doc, ReadContext(file, Path(base_dir)))
 
 
 def read_calibration_set(path: str | Path) -> CalibrationSet:
@@ -757,12 +496,8 @@ def _grid_point_to_dict(point: GridPoint) -> dict[str, Any]:
     return obj
 
 
-def _with_optional(obj: dict[str, Any], **values: float | None) -> dict[str, Any]:
-    return obj | {key: float(value) for key, value in values.items() if value is not None}
-
-
 def _sensor_to_dict(spec: SensorSpec, expected: dict[str, Any] | None = None) -> dict[str, Any]:
-    obj = _sensor_fields_to_dict(spec)
+    obj = format_of_spec(spec).write_spec(spec)
     if getattr(spec, "registration_sigma_position", None) is not None:
         obj["registration"] = {
             "sigma_position": float(spec.registration_sigma_position),
@@ -801,83 +536,13 @@ def _expected_noise_by_sensor(cs: CalibrationSet) -> dict[str, dict[str, Any]]:
     return by_sensor
 
 
-def _sensor_fields_to_dict(spec: SensorSpec) -> dict[str, Any]:
-    if isinstance(spec, PointTrackerSpec):
-        target = _with_optional({"position": list(floats(spec.target))}, sigma=spec.target_sigma)
-        obj = {"type": spec.type, "T_planned_tracker": pose_to_dict(spec.T_planned_tracker)}
-        return _with_optional(obj, sigma=spec.sigma) | {"target": target}
-    if isinstance(spec, PoseTrackerSpec):
-        target = _with_optional(
-            {"T_tip_target": pose_to_dict(spec.T_tip_target)},
-            sigma_position=spec.target_sigma_position,
-            sigma_rotation=spec.target_sigma_rotation,
-        )
-        obj = {"type": spec.type, "T_planned_tracker": pose_to_dict(spec.T_planned_tracker)}
-        return _with_optional(
-            obj, sigma_position=spec.sigma_position, sigma_rotation=spec.sigma_rotation
-        ) | {"target": target}
-    if isinstance(spec, EncoderSpec):
-        sigma = spec.sigma
-        return {
-            "type": "encoders",
-            "sigma": list(floats(sigma)) if isinstance(sigma, tuple) else float(sigma),
-        }
-    if isinstance(spec, LaserSpec):
-        return {
-            "type": "laser",
-            "T_planned_laser": pose_to_dict(spec.T_planned_laser),
-            "sigma": float(spec.sigma),
-        }
-    return {
-        "type": "camera",
-        "T_actual_camera": pose_to_dict(spec.T_actual_camera),
-        "intrinsics": {
-            "fx": float(spec.fx),
-            "fy": float(spec.fy),
-            "cx": float(spec.cx),
-            "cy": float(spec.cy),
-        },
-        "distortion": list(floats(spec.distortion)),
-        "image_size": [int(n) for n in spec.image_size],
-        "target": {"area_ref": float(spec.area_ref), "depth_ref": float(spec.depth_ref)},
-        "sigma_pixel": float(spec.sigma_pixel),
-        "sigma_area": float(spec.sigma_area),
-    }
-
-
-def _reading_to_dict(reading: Reading, cs: CalibrationSet, base_dir: Path | None) -> dict[str, Any]:
-    if isinstance(reading, PointTrackerReading | PoseTrackerReading):
-        obj: dict[str, Any] = {"sensor": reading.sensor, "joints": list(floats(reading.joints))}
-        if isinstance(reading, PointTrackerReading):
-            obj["position"] = list(floats(reading.position))
-        else:
-            obj["pose"] = pose_to_dict(reading.pose)
-        if reading.covariance is not None:
-            obj["covariance"] = [list(floats(row)) for row in reading.covariance]
-        return obj
-    if isinstance(reading, EncoderReading):
-        return {
-            "sensor": reading.sensor,
-            "point": reading.point,
-            "joints": list(floats(reading.joints)),
-        }
-    if isinstance(reading, LaserReading):
-        return {
-            "sensor": reading.sensor,
-            "reflector": list(floats(reading.reflector)),
-            "position": list(floats(reading.position)),
-        }
-    obj: dict[str, Any] = {"sensor": reading.sensor, "point": reading.point}
-    if reading.pixel is not None:
-        obj["pixel"] = list(floats(reading.pixel))
-    if reading.area is not None:
-        obj["area"] = float(reading.area)
-    if reading.image is not None:
-        image = reading.image
-        if base_dir is not None:
-            image = relocated_path(image, cs.image_path(reading), base_dir)
-        obj["image"] = image
-    return obj
+def _write_context(cs: CalibrationSet, base_dir: str | Path | None) -> WriteContext:
+    if base_dir is None:
+        return WriteContext()
+    folder = Path(base_dir)
+    return WriteContext(
+        cs.image_path, lambda written, target: relocated_path(written, target, folder)
+    )
 
 
 def calibration_set_to_dict(
@@ -905,10 +570,7 @@ def calibration_set_to_dict(
         "sensors": {
             name: _sensor_to_dict(spec, expected.get(name)) for name, spec in cs.sensors.items()
         },
-        "measurements": [
-            _reading_to_dict(r, cs, Path(base_dir) if base_dir is not None else None)
-            for r in cs.measurements
-        ],
+        "measurements": [reading_to_dict(r, _write_context(cs, base_dir)) for r in cs.measurements],
     }
     if cs.truth is not None:
         doc["truth"] = {"T_planned_actual": pose_to_dict(cs.truth)}

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gtsam
 
@@ -24,20 +24,6 @@ from fusion.geometry import pose, quaternion_wxyz_from_rot, rot_from_quaternion_
 
 Vector = tuple[float, ...]
 
-#: The sensor types a set may hold (each has one model in :mod:`fusion.sensors`); the
-#: tool trackers need format version 2.
-SENSOR_TYPES = ("encoders", "camera", "laser", "point-tracker", "pose-tracker")
-TRACKER_TYPES = ("point-tracker", "pose-tracker")
-#: The noise quantities of each sensor type (its spec's fields of those names): those a
-#: set's ``sensors.<name>.expected_noise`` (format version 2) may give a range for, and
-#: those :data:`fusion.sensors.plausible.PLAUSIBLE_NOISE` gives each type's range of.
-NOISE_QUANTITIES = {
-    "encoders": ("sigma",),
-    "camera": ("sigma_pixel",),
-    "laser": ("sigma",),
-    "point-tracker": ("sigma",),
-    "pose-tracker": ("sigma_position", "sigma_rotation"),
-}
 #: An expected noise ``v`` (a set's ``expected_noise``, ``--expected-noise S=v``) admits
 #: ``v / EXPECTED_FACTOR .. v * EXPECTED_FACTOR``.
 EXPECTED_FACTOR = 3.0
@@ -121,6 +107,8 @@ class EncoderSpec:
 
     sigma: float | Vector
     type: str = field(default="encoders", init=False)
+    #: The format version that brought the type.
+    since_version: ClassVar[int] = 1
 
     def sigmas(self, dof: int) -> Vector:
         """The 1-sigma of each joint [rad], in ``robot.joint_names`` order."""
@@ -152,6 +140,8 @@ class CameraSpec:
     registration_sigma_position: float | None = None
     registration_sigma_rotation: float | None = None
     type: str = field(default="camera", init=False)
+    #: The format version that brought the type.
+    since_version: ClassVar[int] = 1
 
 
 @dataclass(frozen=True)
@@ -163,6 +153,8 @@ class LaserSpec:
     registration_sigma_position: float | None = None
     registration_sigma_rotation: float | None = None
     type: str = field(default="laser", init=False)
+    #: The format version that brought the type.
+    since_version: ClassVar[int] = 1
 
 
 @dataclass(frozen=True)
@@ -181,6 +173,8 @@ class PointTrackerSpec:
     registration_sigma_position: float | None = None
     registration_sigma_rotation: float | None = None
     type: str = field(default="point-tracker", init=False)
+    #: The format version that brought the type.
+    since_version: ClassVar[int] = 2
 
 
 @dataclass(frozen=True)
@@ -202,17 +196,9 @@ class PoseTrackerSpec:
     registration_sigma_position: float | None = None
     registration_sigma_rotation: float | None = None
     type: str = field(default="pose-tracker", init=False)
+    #: The format version that brought the type.
+    since_version: ClassVar[int] = 2
 
-
-#: The sensors whose pose in the world (or on the base) can be an unknown
-#: (``--unknowns sensors``), with the field that states it. ``registration_sigma_*``
-#: (format version 2) is the 1-sigma of that statement per axis [m, rad].
-REGISTRATION_FIELDS = {
-    "camera": "T_actual_camera",
-    "laser": "T_planned_laser",
-    "point-tracker": "T_planned_tracker",
-    "pose-tracker": "T_planned_tracker",
-}
 
 SensorSpec = EncoderSpec | CameraSpec | LaserSpec | PointTrackerSpec | PoseTrackerSpec
 
@@ -288,9 +274,10 @@ class CalibrationSet:
     it was read from, if any; neither takes part in equality.
 
     ``expected_noise`` (format version 2; the sensors' ``expected_noise`` objects) is
-    keyed ``"<sensor>.<quantity>"`` (a quantity of :data:`NOISE_QUANTITIES`) and holds each
-    value as written: one number ``v`` [SI: m, rad, px], or ``(low, high)``. It is kept
-    so, not expanded, so that a set writes back what its author wrote;
+    keyed ``"<sensor>.<quantity>"`` (a quantity of
+    :data:`fusion.format.sensor_types.NOISE_QUANTITIES`) and holds each value as written:
+    one number ``v`` [SI: m, rad, px], or ``(low, high)``. It is kept so, not expanded,
+    so that a set writes back what its author wrote;
     :meth:`expected_ranges` (and :func:`expected_range`) give the ranges they admit.
     """
 
@@ -332,7 +319,7 @@ class CalibrationSet:
     def version(self) -> int:
         """The format version the set needs: 2 with a tool tracker, a stated prior or an
         expected noise, else 1."""
-        trackers = any(s.type in TRACKER_TYPES for s in self.sensors.values())
+        trackers = any(s.since_version > 1 for s in self.sensors.values())
         registration = any(
             getattr(s, "registration_sigma_position", None) is not None
             for s in self.sensors.values()

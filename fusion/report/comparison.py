@@ -40,13 +40,13 @@ from fusion.evaluation.montecarlo import (
     run_campaign,
     trial_runner,
 )
-from fusion.evaluation.synthesis import Outliers
 from fusion.format.records import CalibrationSet, PoseRecord, PoseTrackerReading
 from fusion.geometry import rotation_angle, rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.report.headline import headline
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import MeasurementModel
+from fusion.sensors.noise import Outliers
 from fusion.sensors.trackers import PoseTrackerMeasurement
 
 RESULTS_FORMAT = "fusion-comparison"

@@ -87,28 +87,6 @@ def unknown_option(name: str) -> str:
     return "sensors" if prefix == "registration" else prefix
 
 
-#: Prior 1-sigma of a sensor's registration when the set states none [m, rad]: a sensor
-#: placed on site by hand and not surveyed; a surveyed one states its own.
-DEFAULT_REGISTRATION_SIGMA_POSITION = 0.05
-DEFAULT_REGISTRATION_SIGMA_ROTATION = 0.05
-
-
-def registration_unknown(
-    sensor: str,
-    T_sensor: gtsam.Pose3,
-    sigma_position: float | None = None,
-    sigma_rotation: float | None = None,
-    *,
-    frame: str = "planned",
-) -> Unknown:
-    """The unknown ``registration:<sensor>``: the sensor's pose in ``frame`` (``planned``,
-    or ``actual`` for a camera on the base) as stated, and its prior."""
-    sigma_p = sigma_position or DEFAULT_REGISTRATION_SIGMA_POSITION
-    sigma_r = sigma_rotation or DEFAULT_REGISTRATION_SIGMA_ROTATION
-    sigma = np.array([sigma_r] * 3 + [sigma_p] * 3)
-    return Unknown(f"registration:{sensor}", "pose", T_sensor, sigma, frame=frame)
-
-
 @dataclass(frozen=True)
 class PointPair:
     """One point known in both frames, for point-based estimators (paper eq. 3).
@@ -139,6 +117,54 @@ class MeasurementModel(ABC):
     #: False when the set does not state this reading's noise: its covariance is then
     #: provisional and the factor graph estimates the sensor's sigmas from the residuals.
     noise_stated: bool = True
+    #: The set's record this model was built from (:meth:`from_reading`).
+    reading: Any = None
+    #: The readings of one block are evaluated together by ``type(model).block(group)``
+    #: (:attr:`block_key`) in the graph named here: ``"base"`` (the base-only graph,
+    #: ``residuals_and_jacobians(T)``) or ``"joint"`` (the joint graph, with the unknowns'
+    #: values); empty: a factor of its own.
+    block_graph: str = ""
+    #: Its residual is the point factor's ``T p_actual - p_planned`` (:meth:`point_pair`):
+    #: the base-only graph stacks these readings into one factor.
+    point_factor: bool = False
+    #: It measures a pose (the cross-validation holds these readings out).
+    measures_pose: bool = False
+
+    @classmethod
+    @abstractmethod
+    def from_reading(cls, reading: Any, index: int, prepared: Any) -> MeasurementModel:
+        """The model of ``reading`` (``measurements[index]`` of a set), built with what
+        :class:`~fusion.sensors.prepared.PreparedSet` holds (robot, cameras, priors)."""
+
+    @abstractmethod
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> Any:
+        """The reading this sensor would give without noise, a record like :attr:`reading`,
+        with the base at ``T_planned_actual`` and the unknowns at ``values`` (their nominal
+        where absent).
+
+        Raises:
+            UsageError: a truth this sensor's simulation cannot give.
+        """
+
+    @abstractmethod
+    def redraw(self, rng: np.random.Generator, outliers: Any) -> tuple[Any, bool]:
+        """:attr:`reading` plus fresh noise drawn from the stated noise
+        (:mod:`fusion.sensors.noise`), and whether a gross error (``outliers``, a
+        :class:`~fusion.sensors.noise.Outliers`) was injected."""
+
+    @property
+    def block_key(self) -> Any:
+        """The block this reading is evaluated in (:attr:`block_graph`), None when none."""
+        return None
+
+    @classmethod
+    def block(cls, models: Sequence[MeasurementModel]) -> Any:
+        """The readings of one :attr:`block_key`, evaluated together."""
+        raise NotImplementedError(f"{cls.__name__} readings are not evaluated in blocks")
+
+    def base_alone(self) -> gtsam.Pose3 | None:
+        """The base this one reading determines by itself (a pose reading), else None."""
+        return None
 
     @property
     @abstractmethod

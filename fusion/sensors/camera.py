@@ -29,9 +29,11 @@ import gtsam
 import numpy as np
 
 from fusion.errors import CheiralityError
-from fusion.format.records import CameraSpec, PoseRecord
+from fusion.format.records import CameraReading, CameraSpec, PoseRecord
 from fusion.geometry import inverse_cholesky, pose, skew_rows
-from fusion.sensors.base import MeasurementModel, PointPair, Unknown, registration_unknown
+from fusion.sensors.base import MeasurementModel, PointPair, Unknown
+from fusion.sensors.noise import camera_noise
+from fusion.sensors.priors import registration_unknown
 
 _BACK_PROJECTION_NEWTON_STEPS = 5
 
@@ -237,6 +239,63 @@ class CameraMeasurement(MeasurementModel):
         self._measured = np.array([*self.pixel, self.depth])
         self.p_planned_grid = np.asarray(p_planned_grid, dtype=float)
         self.survey_sigma = float(survey_sigma)
+
+    block_graph = "base"
+
+    @classmethod
+    def from_reading(cls, reading: CameraReading, index: int, prepared) -> CameraMeasurement:
+        """A camera reading at its grid point; one recorded as an image is reduced to pixel
+        + area by the target detector (:func:`~fusion.sensors.images.measure_target`)."""
+        cs = prepared.cs
+        point = cs.grid_point(reading.point)
+        camera = prepared.cameras[reading.sensor]
+        pixel, area = reading.pixel, reading.area
+        if reading.image is not None:
+            from fusion.sensors.images import measure_target, read_target_image
+
+            path = cs.image_path(reading)
+            detection = measure_target(read_target_image(path), camera, source=path)
+            pixel, area = detection.pixel, detection.area
+        return cls(
+            camera,
+            pixel,
+            area,
+            point.position,
+            point.sigma,
+            sensor=reading.sensor,
+            index=index,
+            point_id=point.id,
+            registration=prepared.registration(reading.sensor),
+        )
+
+    @property
+    def block_key(self) -> Any:
+        """One block per camera (:class:`CameraBatch`)."""
+        return ("camera", id(self.camera))
+
+    @classmethod
+    def block(cls, models: Sequence[MeasurementModel]) -> CameraBatch:
+        return CameraBatch(models)
+
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> CameraReading:
+        """The exact pixel and the area at the exact depth (a reading recorded as an image
+        becomes a pixel + area reading), the camera at its registration in ``values``."""
+        u, v, depth = self.at(values).predict(T_planned_actual)
+        area = self.camera.area_at_depth(depth)
+        return CameraReading(self.sensor, self.point_id, pixel=(float(u), float(v)), area=area)
+
+    def redraw(self, rng: np.random.Generator, outliers) -> tuple[CameraReading, bool]:
+        """``N(0, sigma_pixel)`` per pixel axis and ``N(0, sigma_area)`` on the area, and a
+        gross pixel error for a share of readings (:func:`~fusion.sensors.noise.camera_noise`)."""
+        pixel, area, gross = camera_noise(
+            self.reading.pixel,
+            self.reading.area,
+            self.camera.sigma_pixel,
+            self.camera.sigma_area,
+            rng,
+            outliers=outliers,
+        )
+        return replace(self.reading, pixel=(float(pixel[0]), float(pixel[1])), area=area), gross
 
     @property
     def dim(self) -> int:

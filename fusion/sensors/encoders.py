@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import copy as _copy
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import gtsam
 import numpy as np
 
-from fusion.geometry import inverse_cholesky, skew
+from fusion.errors import UsageError
+from fusion.geometry import inverse_cholesky, pose, rot_from_quaternion_wxyz, skew
 from fusion.robot import Robot
 from fusion.sensors.base import (
     MeasurementModel,
@@ -41,6 +43,7 @@ from fusion.sensors.base import (
     kinematics_at,
     point_pair_residuals,
 )
+from fusion.sensors.noise import encoder_noise
 
 #: The least 1-sigma [m] of an encoder reading's position, in every direction (the grid's
 #: survey sigma where the set states more): 1 um, below any survey of a grid.
@@ -89,10 +92,76 @@ class EncoderMeasurement(MeasurementModel):
         self.p_planned_grid = np.asarray(p_planned_grid, dtype=float)
         self.R_planned_grid = R_planned_grid
         self.survey_sigma = float(survey_sigma)
-        self._Sigma_q = np.diag(np.square(np.asarray(joint_sigmas, dtype=float)))
+        self.joint_sigmas = np.asarray(joint_sigmas, dtype=float)
+        self._Sigma_q = np.diag(np.square(self.joint_sigmas))
         self._J_position_actual = robot.position_jacobian(self.joints)
         self._J_omega_tip = robot.jacobian_tip(self.joints)[3:]
         self._robot = robot
+
+    @classmethod
+    def from_reading(cls, reading, index: int, prepared) -> EncoderMeasurement:
+        """An encoder reading at its grid point, the robot's kinematic unknowns its own."""
+        cs, robot = prepared.cs, prepared.robot
+        point = cs.grid_point(reading.point)
+        R_grid = (
+            rot_from_quaternion_wxyz(point.orientation_wxyz) if point.orientation_wxyz else None
+        )
+        model = cls(
+            robot,
+            reading.joints,
+            cs.sensors[reading.sensor].sigmas(robot.dof),
+            point.position,
+            R_grid,
+            point.sigma,
+            sensor=reading.sensor,
+            index=index,
+            point_id=point.id,
+        )
+        model.with_kinematic_unknowns(*prepared.kinematics)
+        return model
+
+    @property
+    def point_factor(self) -> bool:
+        """A position-only touch is a point factor; one with an orientation is not."""
+        return self.R_planned_grid is None
+
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
+        """The joints that put the tip on the grid touch seen from the actual frame,
+        ``T^-1 * grid pose`` (its position without an orientation), by inverse kinematics
+        from the recorded joints (the same arm configuration), less the true encoder
+        offsets (``q_read = q_true - offset``).
+
+        Raises:
+            UsageError: true joint-origin corrections (the inverse kinematics is nominal).
+            fusion.robot.UnreachableError: the arm cannot reach the touch.
+        """
+        origins = values.get("joint-origins")
+        if origins is not None and np.any(np.asarray(origins) != 0.0):
+            raise UsageError(
+                "encoder readings cannot be simulated under joint-origin corrections",
+                path=f"sensors.{self.sensor}",
+                value="joint-origins",
+                expected="a truth with nominal joint origins for a set with encoders",
+            )
+        if self.R_planned_grid is None:
+            touch = T_planned_actual.transformTo(self.p_planned_grid)
+        else:
+            touch = T_planned_actual.between(pose(self.p_planned_grid, self.R_planned_grid))
+        q = self._robot.ik(touch, self.reading.joints)
+        q = q - np.asarray(values.get("joint-offsets", 0.0), dtype=float)
+        return replace(self.reading, joints=tuple(float(c) for c in q))
+
+    def redraw(self, rng: np.random.Generator, outliers) -> tuple[Any, bool]:
+        """``N(0, sigma_j)`` per joint, and a gross error on one joint for a share of
+        readings (:func:`~fusion.sensors.noise.encoder_noise`)."""
+        q, gross = encoder_noise(
+            np.asarray(self.reading.joints, dtype=float),
+            self.joint_sigmas,
+            rng,
+            outliers=outliers,
+            robot=self._robot,
+        )
+        return replace(self.reading, joints=tuple(float(c) for c in q)), gross
 
     def at(self, values: Mapping[str, Any]) -> EncoderMeasurement:
         kinematics = kinematics_at(self._robot, self.joints, values)

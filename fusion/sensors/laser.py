@@ -14,6 +14,7 @@ tracker stands is an unknown of its own, ``registration:<sensor>``
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import gtsam
@@ -25,8 +26,9 @@ from fusion.sensors.base import (
     PointPair,
     Unknown,
     point_pair_residuals,
-    registration_unknown,
 )
+from fusion.sensors.noise import laser_noise
+from fusion.sensors.priors import registration_unknown
 
 
 class LaserMeasurement(MeasurementModel):
@@ -61,6 +63,33 @@ class LaserMeasurement(MeasurementModel):
         self.reflector_actual = np.asarray(reflector_actual, dtype=float)
         self.position_laser = np.asarray(position_laser, dtype=float)
         self.sigma = float(sigma)
+
+    point_factor = True
+
+    @classmethod
+    def from_reading(cls, reading, index: int, prepared) -> LaserMeasurement:
+        """A reflector reading, the laser's registration its unknown."""
+        spec = prepared.cs.sensors[reading.sensor]
+        return cls(
+            spec.T_planned_laser.pose3(),
+            reading.reflector,
+            reading.position,
+            spec.sigma,
+            sensor=reading.sensor,
+            index=index,
+            registration=prepared.registration(reading.sensor),
+        )
+
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
+        """The reflector as the laser sees it, at its registration in ``values``."""
+        seen = self.at(values).predict(T_planned_actual)
+        return replace(self.reading, position=tuple(float(c) for c in seen))
+
+    def redraw(self, rng: np.random.Generator, outliers) -> tuple[Any, bool]:
+        """``N(0, sigma)`` per axis (:func:`~fusion.sensors.noise.laser_noise`); no gross
+        errors (the simulated outliers are the encoders' and the camera's)."""
+        position = np.asarray(self.reading.position) + laser_noise(self.sigma, rng)
+        return replace(self.reading, position=tuple(float(c) for c in position)), False
 
     @property
     def dim(self) -> int:

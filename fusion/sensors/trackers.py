@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import gtsam
 import numpy as np
 
+from fusion.format.records import PoseRecord
 from fusion.geometry import (
     inverse_adjoints,
     inverse_cholesky,
@@ -50,8 +52,13 @@ from fusion.sensors.base import (
     PointPair,
     Unknown,
     kinematics_at,
-    registration_unknown,
 )
+from fusion.sensors.priors import registration_unknown
+
+#: Provisional 1-sigma of a tracker whose noise the set does not state, until the graph
+#: estimates it from the residuals [m, rad].
+PROVISIONAL_SIGMA_POSITION = 1e-3
+PROVISIONAL_SIGMA_ROTATION = 1e-3
 
 
 class _ToolTracker(MeasurementModel):
@@ -84,6 +91,60 @@ class _ToolTracker(MeasurementModel):
         self.registration = registration or registration_unknown(sensor, T_planned_tracker)
         self._robot = robot
         self.unknowns = (target, self.registration)
+
+    block_graph = "joint"
+
+    @classmethod
+    def from_reading(cls, reading, index: int, prepared) -> _ToolTracker:
+        """A tracker reading: its covariance the reading's own, else the stated sigmas,
+        else provisional ones (:attr:`noise_stated` False: the graph estimates them); its
+        target, registration and the robot's kinematics its unknowns."""
+        spec = prepared.cs.sensors[reading.sensor]
+        stated = cls.stated_sigmas(spec)
+        if reading.covariance is not None:
+            covariance = np.array(reading.covariance, dtype=float)
+        else:
+            covariance = np.diag(np.square(cls.provisional_sigmas if stated is None else stated))
+        model = cls(
+            prepared.robot,
+            reading.joints,
+            spec.T_planned_tracker.pose3(),
+            cls.measured_of(reading),
+            covariance,
+            prepared.target(reading.sensor),
+            sensor=reading.sensor,
+            index=index,
+            registration=prepared.registration(reading.sensor),
+        )
+        model.noise_stated = reading.covariance is not None or stated is not None
+        model.with_kinematic_unknowns(*prepared.kinematics)
+        return model
+
+    #: The per-axis 1-sigma used while a tracker's noise is not stated.
+    provisional_sigmas: np.ndarray
+
+    @staticmethod
+    def stated_sigmas(spec) -> np.ndarray | None:
+        """The per-axis 1-sigma the spec states (None: left to be estimated)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def measured_of(reading) -> Any:
+        """What a reading measured, as the model holds it."""
+        raise NotImplementedError
+
+    @property
+    def block_key(self) -> Any:
+        """One block per tracker (:meth:`block`)."""
+        return ("tracker", self.sensor)
+
+    def _noise(self, rng: np.random.Generator) -> np.ndarray:
+        """A reading's error: ``chol(covariance) z`` where the reading reports a covariance,
+        else ``sigma * z`` per axis (``z`` standard normal) from the stated sigmas."""
+        z = rng.normal(size=self.dim)
+        if self.reading.covariance is not None:
+            return np.linalg.cholesky(self._covariance) @ z
+        return np.sqrt(np.diag(self._covariance)) * z
 
     def at(self, values: Mapping[str, Any]) -> _ToolTracker:
         if not any(u.name in values for u in self.unknowns):
@@ -154,6 +215,37 @@ class PointTrackerMeasurement(_ToolTracker):
             registration=registration,
         )
         self.position_tracker = position
+
+    provisional_sigmas = np.full(3, PROVISIONAL_SIGMA_POSITION)
+
+    @staticmethod
+    def stated_sigmas(spec) -> np.ndarray | None:
+        return None if spec.sigma is None else np.full(3, spec.sigma)
+
+    @staticmethod
+    def measured_of(reading) -> Any:
+        return reading.position
+
+    @classmethod
+    def block(cls, models: Sequence[MeasurementModel]) -> PointTrackerBlock:
+        return PointTrackerBlock(models)
+
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
+        """The reflector where the tracker sees it with the unknowns at ``values``."""
+        seen = self.predicted(T_planned_actual, values)
+        return replace(self.reading, position=tuple(float(c) for c in seen))
+
+    def redraw(self, rng: np.random.Generator, outliers) -> tuple[Any, bool]:
+        """The position plus ``chol(covariance) z`` (the reading's), else ``sigma z``."""
+        position = np.asarray(self.reading.position) + self._noise(rng)
+        return replace(self.reading, position=tuple(float(c) for c in position)), False
+
+    def predicted(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]) -> np.ndarray:
+        """Where the tracker would see the reflector with every unknown at ``values`` (its
+        nominal where absent) [m, tracker frame]."""
+        p_tip_target = np.asarray(values.get(self.target.name, self.target.nominal), float)
+        p_actual = self.tip_at(values)[0].transformFrom(p_tip_target)
+        return self.tracker_at(values).transformTo(T_planned_actual.transformFrom(p_actual))
 
     @property
     def dim(self) -> int:
@@ -236,6 +328,43 @@ class PoseTrackerMeasurement(_ToolTracker):
             registration=registration,
         )
         self.T_tracker_target = T_tracker_target
+
+    provisional_sigmas = np.array(
+        [PROVISIONAL_SIGMA_ROTATION] * 3 + [PROVISIONAL_SIGMA_POSITION] * 3
+    )
+    measures_pose = True
+
+    @staticmethod
+    def stated_sigmas(spec) -> np.ndarray | None:
+        if spec.sigma_position is None:
+            return None
+        return np.array([spec.sigma_rotation] * 3 + [spec.sigma_position] * 3)
+
+    @staticmethod
+    def measured_of(reading) -> Any:
+        return reading.pose.pose3()
+
+    @classmethod
+    def block(cls, models: Sequence[MeasurementModel]) -> PoseTrackerBlock:
+        return PoseTrackerBlock(models)
+
+    def noise_free(self, T_planned_actual: gtsam.Pose3, values: Mapping[str, Any]):
+        """The target's pose as the tracker sees it with the unknowns at ``values``."""
+        seen = self.predicted(T_planned_actual, values)
+        return replace(self.reading, pose=PoseRecord.from_pose3(seen))
+
+    def redraw(self, rng: np.random.Generator, outliers) -> tuple[Any, bool]:
+        """``T_measured Exp(n)``, ``n`` from the reading's covariance, else the sigmas."""
+        noisy = self.reading.pose.pose3().compose(gtsam.Pose3.Expmap(self._noise(rng)))
+        return replace(self.reading, pose=PoseRecord.from_pose3(noisy)), False
+
+    def base_alone(self) -> gtsam.Pose3:
+        """``T = T_planned_tracker T_measured T_tip_target^-1 FK(q)^-1``: one pose reading
+        gives the base by itself."""
+        T_planned_target = self.T_planned_tracker.compose(self.T_tracker_target)
+        return T_planned_target.compose(self.target.nominal.inverse()).compose(
+            self.T_actual_tip.inverse()
+        )
 
     @property
     def dim(self) -> int:
@@ -409,6 +538,7 @@ class PoseTrackerBlock(_TrackerBlock):
     (:func:`fusion.geometry.pose_logs`). Shapes: N readings, residual 6 each."""
 
     dim = 6
+    measures_pose = True
 
     def __init__(self, models: Sequence[PoseTrackerMeasurement]) -> None:
         super().__init__(models)
@@ -480,6 +610,7 @@ class PointTrackerBlock(_TrackerBlock):
     Jacobians as each :class:`PointTrackerMeasurement`, vectorised. Residual 3 each."""
 
     dim = 3
+    measures_pose = False
 
     def __init__(self, models: Sequence[PointTrackerMeasurement]) -> None:
         super().__init__(models)
@@ -545,9 +676,3 @@ class PointTrackerBlock(_TrackerBlock):
     ) -> np.ndarray:
         """The residuals [m] squared, every reading, flat (the statistics' unit)."""
         return np.square(self.residuals(T_planned_actual, values)).ravel()
-
-
-def tracker_block(models: Sequence[_ToolTracker]) -> _TrackerBlock:
-    """The block of one tracker's readings (all of one kind)."""
-    kind = PoseTrackerBlock if isinstance(models[0], PoseTrackerMeasurement) else PointTrackerBlock
-    return kind(models)

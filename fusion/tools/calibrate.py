@@ -21,7 +21,8 @@ from fusion.estimators.verdict import NOT_DETERMINED, assess
 from fusion.evaluation.crossval import cross_validate
 from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format import read_calibration_set
-from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
+from fusion.format.records import CalibrationResult, CalibrationSet
+from fusion.format.sensor_types import REGISTRATION_FIELDS
 from fusion.geometry import rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import unknown_option

@@ -11,10 +11,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from fusion.estimators.registry import check_unknowns, parse_estimators, parse_subsets
-from fusion.evaluation.synthesis import Outliers
 from fusion.files import check_folder
 from fusion.format import read_calibration_set
 from fusion.report import Comparison, compare_sets, write_report
+from fusion.sensors.noise import Outliers
 from fusion.sensors.plausible import check_expected_noise
 
 
