@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import gtsam
 import numpy as np
@@ -95,6 +95,25 @@ class Estimate:
         """Normalised estimation error squared against a known truth (chi-square, 6 dof)."""
         xi = self.error_to(T_true)
         return float(xi @ np.linalg.solve(self.covariance, xi))
+
+    def state_error(self, T_true: gtsam.Pose3, truth: Mapping[str, Any]) -> np.ndarray:
+        """The error of the whole state ``[base, unknowns...]`` (the order of
+        :attr:`unknowns`): truth minus estimate, a pose's over its tangent
+        (``T_true = T_est Exp(e)``); ``truth`` holds the unknowns' true values by name."""
+        parts = [self.error_to(T_true)]
+        for name, unknown in self.unknowns.items():
+            if unknown.kind == "pose":
+                parts.append(gtsam.Pose3.Logmap(unknown.value.between(truth[name])))
+            else:
+                parts.append(np.asarray(truth[name], float) - np.asarray(unknown.value, float))
+        return np.concatenate(parts)
+
+    def state_covariance(self) -> np.ndarray:
+        """The joint covariance of the whole state (:meth:`state_error`'s order): the
+        identifiability's where unknowns beyond the base were estimated, else the base's."""
+        if not self.unknowns:
+            return self.covariance
+        return np.asarray(self.diagnostics["identifiability"]["covariance"], dtype=float)
 
     def to_result(self, cs: CalibrationSet) -> CalibrationResult:
         """The calibration result record of this estimate for a set."""

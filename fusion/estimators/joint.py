@@ -319,9 +319,19 @@ def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Val
     return values
 
 
+def state_parameters(models: Sequence[MeasurementModel], unknowns: Sequence[str]) -> list[str]:
+    """The names of the state's parameters, one per tangent axis, in the order of the
+    joint graph's estimate and of :func:`information_at`: the base, then each unknown."""
+    return _unknown_names(_chosen(models, unknowns))
+
+
 def _names(problem: _Problem) -> list[str]:
+    return _unknown_names(problem.unknowns)
+
+
+def _unknown_names(unknowns: dict[str, Unknown]) -> list[str]:
     names = parameter_names([("base", "pose")])
-    for name, unknown in problem.unknowns.items():
+    for name, unknown in unknowns.items():
         if unknown.kind == "vector":
             names += [f"{name}.{axis}" for axis in unknown.axes]
         else:

@@ -18,7 +18,6 @@ from fusion.errors import UsageError
 from fusion.estimators.joint import difference_statistics, pose_differences
 from fusion.estimators.registry import EstimatorSpec, run_estimator
 from fusion.sensors.base import MeasurementModel
-from fusion.sensors.trackers import PoseTrackerMeasurement
 
 
 def fold_of(n: int, folds: int, seed: int) -> np.ndarray:
@@ -46,7 +45,7 @@ def cross_validate(
     Raises:
         UsageError: fewer than 2 folds, or fewer pose-tracker readings than folds.
     """
-    n_pose = sum(isinstance(m, PoseTrackerMeasurement) for m in models)
+    n_pose = sum(m.measures_pose for m in models)
     if folds < 2 or n_pose < folds:
         raise UsageError(
             "cannot cross-validate",

@@ -33,8 +33,8 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fusion.errors import UsageError
 from fusion.estimators.joint import information_at, joint_graph
+from fusion.evaluation.montecarlo import check_noise_stated
 from fusion.format.records import (
     CalibrationSet,
     LaserReading,
@@ -48,8 +48,9 @@ from fusion.format.records import (
     SensorSpec,
 )
 from fusion.robot import Robot
-from fusion.sensors import build_models
+from fusion.sensors import build_models, prepare
 from fusion.sensors.base import MeasurementModel, Unknown
+from fusion.sensors.noise import Outliers
 
 
 def unknowns_of(models: Sequence[MeasurementModel]) -> dict[str, Unknown]:
@@ -78,69 +79,26 @@ def remeasure(
     rng: np.random.Generator,
 ) -> CalibrationSet:
     """The design's readings as the true world shows them (module docstring), noise drawn
-    from the stated sigmas. ``truth`` holds the unknowns by name (those absent are as
-    stated). The set's ``truth`` is the base.
+    from the stated sigmas: each reading's model predicts it at the truth
+    (:meth:`~fusion.sensors.base.MeasurementModel.noise_free`) and redraws its noise
+    (:meth:`~fusion.sensors.base.MeasurementModel.redraw`), in recording order. ``truth``
+    holds the unknowns by name (those absent are as stated). The set's ``truth`` is the
+    base.
 
     Raises:
-        UsageError: a reading type the simulation does not cover (encoders and cameras
-            need the robot to touch the grid under the true kinematics), or a tracker
-            whose noise the set does not state.
+        UsageError: a sensor whose noise the set does not state, or a truth a sensor's
+            simulation cannot give (naming it).
     """
-    offsets = truth.get("joint-offsets")
-    origins = truth.get("joint-origins")
-    readings = []
-    for index, reading in enumerate(design.measurements):
-        spec = design.sensors[reading.sensor]
-        registration = truth.get(f"registration:{reading.sensor}")
-        if isinstance(reading, LaserReading):
-            T_laser = registration or spec.T_planned_laser.pose3()
-            seen = T_laser.transformTo(T_planned_actual.transformFrom(reading.reflector))
-            noisy = seen + spec.sigma * rng.normal(size=3)
-            readings.append(replace(reading, position=tuple(float(c) for c in noisy)))
-            continue
-        if not isinstance(reading, PointTrackerReading | PoseTrackerReading):
-            raise UsageError(
-                "the kinematic simulation re-measures tool trackers and lasers only",
-                path=f"measurements[{index}]",
-                value=reading.sensor,
-                expected="point-tracker, pose-tracker or laser readings",
-            )
-        q_recorded = np.asarray(reading.joints, dtype=float)
-        q_true = q_recorded + (0.0 if offsets is None else offsets)
-        corrections = None if origins is None else np.asarray(origins).reshape(-1, 6)
-        T_tip = robot.tip_with_corrections(q_true, corrections)[0]
-        T_tracker = registration or spec.T_planned_tracker.pose3()
-        target = truth.get(f"target:{reading.sensor}")
-        _check_noise(spec, reading)
-        T_planned_tip = T_planned_actual.compose(T_tip)
-        readings.append(_tracker_reading(reading, spec, T_tracker, T_planned_tip, target, rng))
+    models = prepare(design, robot=robot).models
+    check_noise_stated(design, models)
+    clean = [model.noise_free(T_planned_actual, truth) for model in models]
+    clean_set = replace(design, measurements=tuple(clean))
+    readings = [
+        model.redraw(rng, Outliers())[0] for model in prepare(clean_set, robot=robot).models
+    ]
     return replace(
         design, measurements=tuple(readings), truth=PoseRecord.from_pose3(T_planned_actual)
     )
-
-
-def _tracker_reading(reading, spec, T_tracker, T_planned_tip, target, rng):
-    if isinstance(spec, PointTrackerSpec):
-        p_tip = np.asarray(spec.target if target is None else target, dtype=float)
-        seen = T_tracker.transformTo(T_planned_tip.transformFrom(p_tip))
-        noisy = seen + spec.sigma * rng.normal(size=3)
-        return replace(reading, position=tuple(float(c) for c in noisy))
-    T_tip_target = spec.T_tip_target.pose3() if target is None else target
-    seen = T_tracker.between(T_planned_tip.compose(T_tip_target))
-    sigma = np.array([spec.sigma_rotation] * 3 + [spec.sigma_position] * 3)
-    noisy = seen.compose(gtsam.Pose3.Expmap(sigma * rng.normal(size=6)))
-    return replace(reading, pose=PoseRecord.from_pose3(noisy))
-
-
-def _check_noise(spec, reading) -> None:
-    sigma = spec.sigma if isinstance(spec, PointTrackerSpec) else spec.sigma_position
-    if sigma is None or reading.covariance is not None:
-        raise UsageError(
-            "the simulation draws tracker noise from the sensor's stated sigma",
-            path=f"sensors.{reading.sensor}",
-            value=None,
-            expected="a tracker with its sigma(s), readings without covariance",
-        )
 
 
 # -- the campaign ----------------------------------------------------------------------
@@ -193,10 +151,9 @@ def kinematic_campaign(
         truth = draw_truth(nominal, rng)
         models = build_models(remeasure(design, robot, T_planned_actual, truth, rng), robot=robot)
         estimate = joint_graph(models, unknowns=unknowns)
-        found = estimate.diagnostics["identifiability"]
-        parameters = tuple(found["parameters"])
-        error = _state_error(estimate, T_planned_actual, truth)
-        covariance = np.array(found["covariance"])
+        parameters = tuple(estimate.diagnostics["identifiability"]["parameters"])
+        error = estimate.state_error(T_planned_actual, truth)
+        covariance = estimate.state_covariance()
         errors.append(error)
         sigmas.append(np.sqrt(np.diag(covariance)))
         nees.append(float(error @ np.linalg.solve(covariance, error)))
@@ -211,16 +168,6 @@ def kinematic_campaign(
         np.sqrt(np.mean(crlb, axis=0)),
         np.array(converged),
     )
-
-
-def _state_error(estimate, T_true: gtsam.Pose3, truth: Mapping[str, Any]) -> np.ndarray:
-    parts = [gtsam.Pose3.Logmap(estimate.T_planned_actual.between(T_true))]
-    for name, unknown in estimate.unknowns.items():
-        if unknown.kind == "pose":
-            parts.append(gtsam.Pose3.Logmap(unknown.value.between(truth[name])))
-        else:
-            parts.append(np.asarray(truth[name]) - np.asarray(unknown.value))
-    return np.concatenate(parts)
 
 
 def design(

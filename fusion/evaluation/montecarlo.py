@@ -52,12 +52,13 @@ from scipy.stats import chi2
 
 from fusion.errors import FusionError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
+from fusion.estimators.joint import information_at, state_parameters
 from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
 from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.format.schema import floats
 from fusion.geometry import rotation_angle
-from fusion.sensors import PreparedSet, build_models, prepare
+from fusion.sensors import PreparedSet, prepare
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.noise import Outliers, survey_noise
 
@@ -102,13 +103,13 @@ def noise_free_set(
         )
     T_true = cs.truth.pose3()
     models = (prepared or prepare(cs)).models
-    _check_noise_stated(cs, models)
+    check_noise_stated(cs, models)
     values = {} if values is None else dict(values)
     readings = tuple(model.noise_free(T_true, values) for model in models)
     return replace(cs, measurements=readings)
 
 
-def _check_noise_stated(cs: CalibrationSet, models: Sequence[MeasurementModel]) -> None:
+def check_noise_stated(cs: CalibrationSet, models: Sequence[MeasurementModel]) -> None:
     """A campaign draws each reading's noise from what the set states of it; a sensor
     whose noise is left to be estimated cannot be drawn.
 
@@ -173,6 +174,26 @@ def trial_rng(seed: int, trial: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(trial,)))
 
 
+def stated_truth(models: Sequence[MeasurementModel]) -> dict[str, Any]:
+    """The truth of every unknown of a campaign: its value as the set states it."""
+    return {u.name: u.nominal for m in models for u in m.unknowns}
+
+
+def parameters_of(
+    prepared: PreparedSet, subset: SensorSubset, unknowns: Sequence[str]
+) -> tuple[str, ...]:
+    """The state a combo on ``subset`` estimates, one name per tangent axis: the base's
+    :data:`AXES`, then each unknown's (:func:`~fusion.estimators.joint.state_parameters`).
+
+    Raises:
+        UsageError: an unknown no reading of the subset depends on.
+    """
+    if tuple(unknowns) == ("base",):
+        return AXES
+    names = state_parameters(prepared.models_of(subset.names()), unknowns)
+    return tuple(name.removeprefix("base.") for name in names)
+
+
 # -- one trial --------------------------------------------------------------------------------
 
 
@@ -187,6 +208,9 @@ class CampaignSpec:
     combos: tuple[Combo, ...]
     seed: int
     outliers: Outliers | None = None
+    #: What every combo estimates (``--unknowns``): the base, and the unknowns beyond it,
+    #: whose truth is the value the set states.
+    unknowns: tuple[str, ...] = ("base",)
     # The caller's file policy: a worker process does not share the command's.
     policy: FilePolicy = field(default_factory=file_policy)
 
@@ -195,12 +219,15 @@ class CampaignSpec:
 class TrialResult:
     """One trial's outcome per combo (arrays indexed by combo; NaN where a combo failed).
 
-    ``errors`` (n, 6): tangent error xi [rad, m] with ``T_true = T_est * Exp(xi)``;
-    ``covariances`` (n, 6, 6) the estimators' own; ``nees`` (n,); ``position_error`` [m]
-    and ``rotation_error`` [rad] (n,); ``converged`` (n,) bool; ``failures`` a message per
-    combo that raised (None otherwise); ``iterations`` (n,); ``elapsed_s`` (n,) [s];
-    ``outliers_found`` and ``outliers_hit`` (found and among the injected) per combo;
-    ``outliers_injected`` this trial's gross errors.
+    ``errors`` (n, p): the error of the state ``[base, unknowns...]``, truth minus estimate
+    over its tangent (the base's ``xi`` with ``T_true = T_est * Exp(xi)`` first [rad, m]),
+    padded with NaN beyond a combo's own parameters (:attr:`Campaign.parameters`);
+    ``covariances`` (n, p, p) the estimators' own of that state; ``nees`` (n,) over it;
+    ``position_error`` [m] and ``rotation_error`` [rad] (n,) of the base; ``converged``
+    (n,) bool; ``failures`` a message per combo that raised (None otherwise);
+    ``iterations`` (n,); ``elapsed_s`` (n,) [s]; ``outliers_found`` and ``outliers_hit``
+    (found and among the injected) per combo; ``outliers_injected`` this trial's gross
+    errors.
     """
 
     trial: int
@@ -230,33 +257,35 @@ def run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
 
 def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     prepared = prepare(spec.clean)
-    robot = prepared.robot
     redrawn = redraw_noise(
         spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, prepared=prepared
     )
     cs = redrawn.calibration_set
     T_true = cs.truth.pose3()
+    truth = stated_truth(prepared.models)
     injected = set(redrawn.outliers)
+    noisy = prepare(cs, robot=prepared.robot)
     n = len(spec.combos)
-    errors = np.full((n, 6), np.nan)
-    covariances = np.full((n, 6, 6), np.nan)
+    p = max(len(parameters_of(prepared, subset, spec.unknowns)) for _, subset in spec.combos)
+    errors = np.full((n, p), np.nan)
+    covariances = np.full((n, p, p), np.nan)
     nees, position_error, rotation_error, elapsed = (np.full(n, np.nan) for _ in range(4))
     converged = np.zeros(n, dtype=bool)
     iterations, found, hit = (np.zeros(n, dtype=int) for _ in range(3))
     failures: list[str | None] = [None] * n
-    models_of: dict[SensorSubset, list] = {}
     for k, (estimator, subset) in enumerate(spec.combos):
         try:
-            if subset not in models_of:
-                models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
-            estimate = run_estimator(models_of[subset], estimator)
-            xi = estimate.error_to(T_true)
-            nees[k] = estimate.nees(T_true)
+            models = noisy.models_of(subset.names())
+            estimate = run_estimator(models, estimator, unknowns=spec.unknowns)
+            error = estimate.state_error(T_true, truth)
+            covariance = estimate.state_covariance()
+            nees[k] = float(error @ np.linalg.solve(covariance, error))
         except TRIAL_FAILURES as exc:
             failures[k] = f"{type(exc).__name__}: {exc}"
             continue
-        errors[k] = xi
-        covariances[k] = estimate.covariance
+        d = len(error)
+        errors[k, :d] = error
+        covariances[k, :d, :d] = covariance
         T_est = estimate.T_planned_actual
         position_error[k] = np.linalg.norm(T_true.translation() - T_est.translation())
         rotation_error[k] = rotation_angle(T_true.rotation(), T_est.rotation())
@@ -400,9 +429,10 @@ def trial_runner(
 class ComboStatistics:
     """The Monte Carlo statistics of one (estimator, sensor subset) over the successful trials.
 
-    Per-axis arrays are over ``[omega (rad), v (m)]``; ``efficiency = CRLB / MSE`` per axis
-    (1 for an efficient estimator); ``nees_interval`` is the two-sided 95 % interval of the
-    mean of ``successes`` chi-square(6) draws.
+    Per-parameter arrays are over the combo's state (:attr:`Campaign.parameters`): the base's
+    ``[omega (rad), v (m)]`` first, then each unknown's axes; ``efficiency = CRLB / MSE``
+    per parameter (1 for an efficient estimator); ``nees_interval`` is the two-sided 95 %
+    interval of the mean of ``successes`` chi-square(p) draws, p the state's size.
     """
 
     successes: int
@@ -424,8 +454,12 @@ class ComboStatistics:
 class Campaign:
     """A campaign's trials, stacked by trial index (axis 0) and combo (axis 1).
 
-    ``crlb`` (n_combos, 6, 6) is the Cramér–Rao bound of each combo's sensor subset
-    [rad^2, m^2]; the other arrays are those of :class:`TrialResult`, stacked.
+    ``parameters`` names each combo's state, one name per tangent axis (the base's
+    :data:`AXES`, then ``<unknown>.<axis>``); ``unknowns`` what was estimated
+    (``--unknowns``; their truth is the value the set states). ``crlb`` (n_combos, p, p)
+    is the Cramér–Rao bound of each combo's state (with unknowns beyond the base, the
+    Bayesian one: priors included) [rad^2, m^2, ...], NaN-padded beyond its parameters;
+    the other arrays are those of :class:`TrialResult`, stacked.
     """
 
     set_name: str
@@ -448,6 +482,8 @@ class Campaign:
     outliers_injected: np.ndarray
     outliers: Outliers | None = None
     runner: str = "serial"
+    parameters: tuple[tuple[str, ...], ...] = ()
+    unknowns: tuple[str, ...] = ("base",)
     statistics: tuple[ComboStatistics, ...] = field(default=(), compare=False)
 
     def ok(self) -> np.ndarray:
@@ -463,16 +499,30 @@ class Campaign:
         raise KeyError((estimator, subset))
 
 
-def crlb(clean: CalibrationSet, subset: SensorSubset) -> np.ndarray:
-    """Cramér–Rao bound [rad^2, m^2] over ``[omega, v]``: the inverse Fisher information
-    of the subset's noise-free models at the truth.
+def crlb(
+    clean: CalibrationSet,
+    subset: SensorSubset,
+    unknowns: Sequence[str] = ("base",),
+    *,
+    prepared: PreparedSet | None = None,
+) -> np.ndarray:
+    """Cramér–Rao bound of the state a combo on ``subset`` estimates, at the truth: over
+    ``[omega, v]`` [rad^2, m^2] the inverse Fisher information of the subset's noise-free
+    models; with unknowns beyond the base the Bayesian bound, the inverse of the
+    information with the unknowns' priors (:func:`~fusion.estimators.joint.information_at`,
+    the unknowns at the values the set states).
 
     Raises:
         DegenerateGrid: the subset cannot determine the pose.
     """
-    models = build_models(clean, sensors=subset.names())
-    information = fisher_information(models, clean.truth.pose3())
-    return covariance_from_information(information, models, what="the readings of the subset")
+    models = (prepared or prepare(clean)).models_of(subset.names())
+    T_true = clean.truth.pose3()
+    if tuple(unknowns) == ("base",):
+        information = fisher_information(models, T_true)
+        return covariance_from_information(information, models, what="the readings of the subset")
+    information = information_at(models, unknowns, T_true, stated_truth(models))
+    covariance = np.linalg.inv(information)  # the priors make it proper
+    return 0.5 * (covariance + covariance.T)
 
 
 def nees_interval(
@@ -504,14 +554,16 @@ def combo_statistics(campaign: Campaign, k: int) -> ComboStatistics:
     """The statistics of combo ``k`` over its successful trials (:class:`ComboStatistics`)."""
     ok = campaign.ok()[:, k]
     n = int(ok.sum())
-    crlb_sigma = np.sqrt(np.diag(campaign.crlb[k]))
-    nan6 = np.full(6, np.nan)
+    p = len(campaign.parameters[k]) if campaign.parameters else 6
+    bound = campaign.crlb[k][:p, :p]
+    crlb_sigma = np.sqrt(np.diag(bound))
     if n == 0:
+        nan = np.full(p, np.nan)
         return ComboStatistics(
-            0, campaign.trials, nan6, nan6, crlb_sigma, nan6, np.nan, (np.nan, np.nan), "n/a",
-            np.nan, np.nan, np.nan, np.full((6, 6), np.nan),
+            0, campaign.trials, nan, nan, crlb_sigma, nan, np.nan, (np.nan, np.nan), "n/a",
+            np.nan, np.nan, np.nan, np.full((p, p), np.nan),
         )  # fmt: skip
-    errors = campaign.errors[ok, k]
+    errors = campaign.errors[ok, k, :p]
     mse = np.mean(errors**2, axis=0)
     mean_nees = float(np.mean(campaign.nees[ok, k]))
     return ComboStatistics(
@@ -520,14 +572,14 @@ def combo_statistics(campaign: Campaign, k: int) -> ComboStatistics:
         rmse=np.sqrt(mse),
         bias=np.mean(errors, axis=0),
         crlb_sigma=crlb_sigma,
-        efficiency=np.diag(campaign.crlb[k]) / mse,
+        efficiency=np.diag(bound) / mse,
         mean_nees=mean_nees,
-        nees_interval=nees_interval(n),
-        nees_verdict=nees_verdict(mean_nees, n),
+        nees_interval=nees_interval(n, p),
+        nees_verdict=nees_verdict(mean_nees, n, p),
         mean_position_error=float(np.mean(campaign.position_error[ok, k])),
         mean_rotation_error=float(np.mean(campaign.rotation_error[ok, k])),
         median_elapsed_s=float(np.median(campaign.elapsed_s[ok, k])),
-        mean_covariance=np.mean(campaign.covariances[ok, k], axis=0),
+        mean_covariance=np.mean(campaign.covariances[ok, k, :p, :p], axis=0),
     )
 
 
@@ -541,8 +593,10 @@ def run_campaign(
     outliers: Outliers | None = None,
     progress: bool | None = None,
     clean: CalibrationSet | None = None,
+    unknowns: Sequence[str] = ("base",),
 ) -> Campaign:
-    """Run ``trials`` trials of every combo around ``cs.truth``.
+    """Run ``trials`` trials of every combo around ``cs.truth``, each estimating
+    ``unknowns`` (the base, and those beyond it at the values the set states).
 
     Args:
         cs: a set with truth.
@@ -567,8 +621,11 @@ def run_campaign(
         )
     clean = clean if clean is not None else noise_free_set(cs)
     combos = tuple(combos)
-    bounds = {subset: crlb(clean, subset) for _, subset in combos}
-    spec = CampaignSpec(clean, combos, int(seed), outliers)
+    unknowns = tuple(unknowns)
+    prepared = prepare(clean)
+    bounds = {subset: crlb(clean, subset, unknowns, prepared=prepared) for _, subset in combos}
+    parameters = tuple(parameters_of(prepared, subset, unknowns) for _, subset in combos)
+    spec = CampaignSpec(clean, combos, int(seed), outliers, unknowns)
     runner = runner if runner is not None else SerialRunner()
     from tqdm import tqdm
 
@@ -584,13 +641,19 @@ def run_campaign(
     def stack(name: str) -> np.ndarray:
         return np.stack([getattr(r, name) for r in results])
 
+    p = max(len(names) for names in parameters)
+    padded = np.full((len(combos), p, p), np.nan)
+    for k, (_, subset) in enumerate(combos):
+        d = len(bounds[subset])
+        padded[k, :d, :d] = bounds[subset]
+
     campaign = Campaign(
         set_name=cs.name,
         seed=int(seed),
         trials=trials,
         combos=combos,
         truth=cs.truth,
-        crlb=np.stack([bounds[subset] for _, subset in combos]),
+        crlb=padded,
         errors=stack("errors"),
         covariances=stack("covariances"),
         nees=stack("nees"),
@@ -605,6 +668,8 @@ def run_campaign(
         outliers_injected=np.array([r.outliers_injected for r in results]),
         outliers=outliers,
         runner=runner.kind,
+        parameters=parameters,
+        unknowns=unknowns,
     )
     statistics = tuple(combo_statistics(campaign, k) for k in range(len(combos)))
     return replace(campaign, statistics=statistics)

@@ -40,14 +40,13 @@ from fusion.evaluation.montecarlo import (
     run_campaign,
     trial_runner,
 )
-from fusion.format.records import CalibrationSet, PoseRecord, PoseTrackerReading
+from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.geometry import rotation_angle, rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.report.headline import headline
 from fusion.robot import Robot
-from fusion.sensors import build_models, load_robot
+from fusion.sensors import build_models, load_robot, prepare
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.noise import Outliers
-from fusion.sensors.trackers import PoseTrackerMeasurement
 
 RESULTS_FORMAT = "fusion-comparison"
 RESULTS_VERSION = 1
@@ -105,7 +104,8 @@ def compare_sets(
             None: every set with a truth. A set with a truth left out is noted as such.
         unknowns: what the recorded-set estimates estimate besides the base
             (:data:`~fusion.estimators.registry.UNKNOWNS`); an estimator that cannot is
-            reported unavailable, saying so. The Monte Carlo estimates the base only.
+            reported unavailable, saying so. The Monte Carlo estimates the same unknowns,
+            their truth the values the set states (a base-only estimator is unavailable).
         cross_validate: K >= 2: each estimate of a set with pose-tracker readings is
             cross-validated over K folds (seeded by ``seed``,
             :func:`~fusion.evaluation.crossval.cross_validate`); 0: none.
@@ -160,10 +160,12 @@ def compare_sets(
         return comparison
     in_process = serial or (scheduler is None and trials < SERIAL_BELOW)
     if runner is not None:
-        _campaigns(comparison, combos, trials, seed, runner, outliers, progress, chosen)
+        _campaigns(comparison, combos, trials, seed, runner, outliers, progress, chosen, unknowns)
     else:
         with trial_runner(scheduler=scheduler, serial=in_process) as opened:
-            _campaigns(comparison, combos, trials, seed, opened, outliers, progress, chosen)
+            _campaigns(
+                comparison, combos, trials, seed, opened, outliers, progress, chosen, unknowns
+            )
     return comparison
 
 
@@ -236,7 +238,7 @@ def _set_entry(
 def _cross_validation_note(cs: CalibrationSet, options: _RunOptions) -> str | None:
     if not options.folds:
         return None
-    n_pose = sum(isinstance(r, PoseTrackerReading) for r in cs.measurements)
+    n_pose = sum(cs.sensors[r.sensor].type == "pose-tracker" for r in cs.measurements)
     if n_pose < options.folds:
         return (
             f"{n_pose} pose-tracker readings, fewer than the {options.folds} folds: "
@@ -334,7 +336,7 @@ def _single_run(
             3 * np.sqrt(np.diag(rpy_zyx_covariance(T.rotation(), estimate.covariance))), verdict
         ),
         residuals={
-            name: {"n": int(r.n), "rms": float(r.rms), "unit": _unit(cs, name)}
+            name: {"n": int(r.n), "rms": float(r.rms), "unit": _unit(models, name)}
             for name, r in estimate.residuals.items()
         },
         outliers=[int(i) for i in estimate.outliers],
@@ -381,7 +383,7 @@ def _identifiability_warnings(estimate: Estimate) -> list[str]:
 def _cross_validation(
     models: Sequence[MeasurementModel], estimator: EstimatorSpec, options: _RunOptions
 ) -> dict[str, Any] | None:
-    n_pose = sum(isinstance(m, PoseTrackerMeasurement) for m in models)
+    n_pose = sum(m.measures_pose for m in models)
     if not options.folds or n_pose < options.folds:
         return None
     return cross_validate(
@@ -389,8 +391,9 @@ def _cross_validation(
     )
 
 
-def _unit(cs: CalibrationSet, sensor: str) -> str:
-    return "px" if cs.sensors[sensor].type == "camera" else "m"
+def _unit(models: Sequence[MeasurementModel], sensor: str) -> str:
+    """The unit a sensor's residual statistics are in: its model's."""
+    return next(m.unit for m in models if m.sensor == sensor)
 
 
 def _pose_entry(T: gtsam.Pose3) -> dict[str, list[float]]:
@@ -423,15 +426,17 @@ def _campaigns(
     outliers: Outliers | None,
     progress: bool | None,
     chosen: Collection[int],
+    unknowns: Sequence[str] = ("base",),
 ) -> None:
     """Run a campaign per chosen set with a truth and put its entry into the results
-    document."""
+    document; every combo estimates ``unknowns`` (the unknowns' truth: as the set states)."""
     _note_skipped(comparison, chosen)
     for i, cs in enumerate(comparison.sets):
         entry = comparison.doc["sets"][i]
         if cs.truth is None or i not in chosen:
             continue
         clean = noise_free_set(cs)
+        prepared = prepare(clean)
         rows: list[dict[str, Any] | None] = []
         runnable: list[Combo] = []
         for estimator, subset in combos:
@@ -439,14 +444,17 @@ def _campaigns(
             if missing:
                 rows.append(_mc_row(estimator, subset, "unavailable", f"no sensor {missing[0]!r}"))
                 continue
-            reason = estimator.unavailable_on(subset, cs)
+            reason = estimator.unavailable_on(subset, cs) or _estimates(estimator, unknowns)
             if reason is not None:
                 rows.append(_mc_row(estimator, subset, "unavailable", reason))
                 continue
             try:
-                crlb(clean, subset)
+                crlb(clean, subset, unknowns, prepared=prepared)
             except DegenerateGrid as exc:
                 rows.append(_mc_row(estimator, subset, "degenerate", str(exc)))
+                continue
+            except UsageError as exc:  # an unknown no reading of the subset depends on
+                rows.append(_mc_row(estimator, subset, "unavailable", exc.message))
                 continue
             rows.append(None)
             runnable.append((estimator, subset))
@@ -461,6 +469,7 @@ def _campaigns(
                 outliers=outliers,
                 progress=progress,
                 clean=clean,
+                unknowns=unknowns,
             )
             comparison.campaigns[i] = campaign
         ran = iter(range(len(runnable)))
@@ -470,6 +479,14 @@ def _campaigns(
             "runner": campaign.runner if campaign is not None else None,
             "runs": [row if row is not None else _mc_entry(campaign, next(ran)) for row in rows],
         }
+
+
+def _estimates(estimator: EstimatorSpec, unknowns: Sequence[str]) -> str | None:
+    """Why an estimator cannot take part in a campaign estimating ``unknowns``, or None."""
+    beyond = [u for u in unknowns if u != "base"]
+    if beyond and not estimator.entry.beyond_base:
+        return f"{estimator.label} estimates the base alone, not {','.join(beyond)}"
+    return None
 
 
 def _note_skipped(comparison: Comparison, chosen: Collection[int]) -> None:
@@ -511,11 +528,12 @@ def _mc_entry(campaign: Campaign, k: int) -> dict[str, Any]:
         "raised": sum(row[k] is not None for row in campaign.failures),
         "not_converged": not_converged,
         "failure_messages": messages[:MAX_FAILURE_MESSAGES],
+        "parameters": list(campaign.parameters[k]),
         "rmse": _floats(stats.rmse),
         "bias": _floats(stats.bias),
         "crlb_sigma": _floats(stats.crlb_sigma),
         "efficiency": _floats(stats.efficiency),
-        "crlb": _floats(campaign.crlb[k]),
+        "crlb": _floats(campaign.crlb[k][: len(stats.rmse), : len(stats.rmse)]),
         "mean_covariance": _floats(stats.mean_covariance),
         "mean_nees": _floats(stats.mean_nees),
         "nees_interval": _floats(stats.nees_interval),
@@ -529,7 +547,8 @@ def _mc_entry(campaign: Campaign, k: int) -> dict[str, Any]:
             "hit": int(np.sum(campaign.outliers_hit[ok, k])),
         },
         "trial_errors": [
-            _floats(e) if good else None for e, good in zip(campaign.errors[:, k], ok, strict=True)
+            _floats(e[: len(stats.rmse)]) if good else None
+            for e, good in zip(campaign.errors[:, k], ok, strict=True)
         ],
         "trial_nees": [
             _floats(v) if good else None for v, good in zip(campaign.nees[:, k], ok, strict=True)
