@@ -266,7 +266,7 @@ def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     injected = set(redrawn.outliers)
     noisy = prepare(cs, robot=prepared.robot)
     n = len(spec.combos)
-    p = max(len(parameters_of(prepared, subset, spec.unknowns)) for _, subset in spec.combos)
+    p = max((len(parameters_of(prepared, s, spec.unknowns)) for _, s in spec.combos), default=6)
     errors = np.full((n, p), np.nan)
     covariances = np.full((n, p, p), np.nan)
     nees, position_error, rotation_error, elapsed = (np.full(n, np.nan) for _ in range(4))
