@@ -385,7 +385,7 @@ def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_read
 ):
     """Huber and Cauchy weigh each reading inside the vectorised factor: the estimate,
     covariance and per-reading weights of one GTSAM Robust factor per reading."""
-    from fusion.estimators.graph import CAUCHY_K, HUBER_K, robust_loss, robust_weight
+    from fusion.estimators.graph_common import CAUCHY_K, HUBER_K, robust_loss, robust_weight
 
     cs = paper_experiment.calibration_set
     bad = next(i for i, r in enumerate(cs.measurements) if r.sensor == "encoders")

@@ -47,6 +47,15 @@ from fusion.estimators.base import (
     sensors_of,
 )
 from fusion.estimators.closed_form import closed_form_pose, stack_pairs
+from fusion.estimators.graph_common import (
+    BASE_KEY,
+    NOISE_REEVALUATION_ANGLE,
+    OUTLIER_WEIGHT,
+    robust_loss,
+    robust_noise,
+    robust_weight,
+)
+from fusion.estimators.joint import joint_graph
 from fusion.estimators.registry import ROBUST_LOSSES
 from fusion.geometry import inverse_cholesky, rotation_angle
 from fusion.sensors.base import MeasurementModel, derived
@@ -54,22 +63,12 @@ from fusion.sensors.camera import CameraBatch, CameraMeasurement
 from fusion.sensors.encoders import EncoderMeasurement
 from fusion.sensors.laser import LaserMeasurement
 
-KEY = gtsam.symbol("x", 0)
-#: Readings down-weighted below this fraction are outliers (the result format's rule).
-OUTLIER_WEIGHT = 0.1
-#: Huber and Cauchy thresholds on the whitened error (95 % efficiency under Gaussian noise).
-HUBER_K = 1.345
-CAUCHY_K = 2.3849
 #: GNC: a reading is an inlier while its whitened squared error is within this chi-square
 #: probability for its dimension.
 GNC_INLIER_PROBABILITY = 0.999
 GNC_MAX_STEPS = 100
 GNC_MU_STEP = 1.4
 GNC_WEIGHT_TOL = 1e-4
-#: Re-solve when the estimate's rotation moved this far [rad] from where the noise was
-#: evaluated (encoder covariances turn with the base; a smaller move changes them by less
-#: than 0.1 %, far below what changes the estimate).
-NOISE_REEVALUATION_ANGLE = 1e-3
 #: Rows of the compressed point block (:func:`_compressed_point_block`): 12 and a constant.
 COMPRESSED_POINT_ROWS = 13
 
@@ -101,6 +100,10 @@ def graph(
 ) -> Estimate:
     """Maximum-likelihood base error from all readings (GTSAM factor graph).
 
+    With unknowns beyond the base, or readings whose noise the set does not state, the
+    readings go to :func:`~fusion.estimators.joint.joint_graph` (which imports nothing of
+    this module: what both graphs share is :mod:`fusion.estimators.graph_common`).
+
     Args:
         models: the readings' measurement models.
         robust: ``none``, ``huber``, ``cauchy`` or ``gnc`` (truncated least squares).
@@ -117,8 +120,6 @@ def graph(
             "unknown robust loss", path="--robust", value=robust, expected=f"one of {ROBUST_LOSSES}"
         )
     if tuple(unknowns) != ("base",) or not _noise_stated(models):
-        from fusion.estimators.joint import joint_graph
-
         return joint_graph(
             models,
             unknowns=unknowns,
@@ -367,29 +368,17 @@ class _PointSensorBatch:
 
 
 def _noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
-    return _robust(gtsam.noiseModel.Gaussian.Covariance(covariance), robust)
-
-
-def _robust(noise: gtsam.noiseModel.Base, robust: str) -> gtsam.noiseModel.Base:
-    if robust == "huber":
-        return gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), noise
-        )
-    if robust == "cauchy":
-        return gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K), noise
-        )
-    return noise  # none, or GNC (which weighs Gaussian factors itself)
+    return robust_noise(gtsam.noiseModel.Gaussian.Covariance(covariance), robust)
 
 
 def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(KEY)
+        pose = values.atPose3(BASE_KEY)
         if jacobians is not None:
             jacobians[0] = model.jacobian(pose)
         return model.residual(pose)
 
-    return gtsam.CustomFactor(noise, [KEY], error)
+    return gtsam.CustomFactor(noise, [BASE_KEY], error)
 
 
 def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
@@ -507,12 +496,12 @@ def _fused_factor(fused: _Fused) -> gtsam.CustomFactor:
     """The fused blocks as one factor: one Python call per evaluation."""
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        r, J = fused(values.atPose3(KEY))
+        r, J = fused(values.atPose3(BASE_KEY))
         if jacobians is not None:
             jacobians[0] = J
         return r
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [KEY], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [BASE_KEY], error)
 
 
 def _robust_fused_factor(fused: _Fused, robust: str) -> gtsam.CustomFactor:
@@ -522,7 +511,7 @@ def _robust_fused_factor(fused: _Fused, robust: str) -> gtsam.CustomFactor:
     the LM steps are those of one robust factor per reading."""
 
     def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        r, J = fused(values.atPose3(KEY))
+        r, J = fused(values.atPose3(BASE_KEY))
         if jacobians is None:  # 0.5 |e_i|^2 = rho(u_i): the robust cost LM compares
             r = r.reshape(-1, 3)
             u = np.linalg.norm(r, axis=1)
@@ -531,7 +520,7 @@ def _robust_fused_factor(fused: _Fused, robust: str) -> gtsam.CustomFactor:
         r, jacobians[0] = _robust_rows(r, J, robust)
         return r
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [KEY], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(fused.dim), [BASE_KEY], error)
 
 
 def _robust_rows(r: np.ndarray, J: np.ndarray, robust: str) -> tuple[np.ndarray, np.ndarray]:
@@ -543,27 +532,13 @@ def _robust_rows(r: np.ndarray, J: np.ndarray, robust: str) -> tuple[np.ndarray,
     return (r * root[:, None]).ravel(), J
 
 
-def robust_loss(u: np.ndarray, robust: str) -> np.ndarray:
-    """GTSAM's ``mEstimator`` loss rho(u) of whitened error norms u, vectorised."""
-    if robust == "huber":
-        return np.where(u <= HUBER_K, 0.5 * u**2, HUBER_K * u - 0.5 * HUBER_K**2)
-    return 0.5 * CAUCHY_K**2 * np.log1p((u / CAUCHY_K) ** 2)
-
-
-def robust_weight(u: np.ndarray, robust: str) -> np.ndarray:
-    """GTSAM's ``mEstimator`` weight w(u) = rho'(u) / u, vectorised."""
-    if robust == "huber":
-        return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, HUBER_K))
-    return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
-
-
 # -- solving ------------------------------------------------------------------------------
 
 
 def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
     """LM from T; returns the pose, the iterates and whether it converged."""
     values = gtsam.Values()
-    values.insert(KEY, T)
+    values.insert(BASE_KEY, T)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tolerance)
@@ -572,13 +547,13 @@ def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
     steps, error, converged = [], optimizer.error(), False
     for _ in range(max_iterations):
         optimizer.iterate()
-        steps.append(optimizer.values().atPose3(KEY))
+        steps.append(optimizer.values().atPose3(BASE_KEY))
         new_error = optimizer.error()
         if new_error == 0 or gtsam.checkConvergence(relative_tolerance, 0.0, 0.0, error, new_error):
             converged = True
             break
         error = new_error
-    return optimizer.values().atPose3(KEY), steps, converged
+    return optimizer.values().atPose3(BASE_KEY), steps, converged
 
 
 def _gnc(models, stack, T, max_iterations, relative_tolerance):
@@ -617,7 +592,7 @@ def _reading_costs(factors: _Factors, T: gtsam.Pose3, models) -> np.ndarray:
     """Each reading's cost ``0.5 |whitened error|^2`` at T, in the models' order (a fused
     factor's readings each their own, 3 rows each)."""
     values = gtsam.Values()
-    values.insert(KEY, T)
+    values.insert(BASE_KEY, T)
     cost_of: dict[int, float] = {}
     for k in range(factors.graph.size()):
         indices = factors.indices[k]
@@ -645,7 +620,7 @@ def _robust_weights(factors: _Factors, T: gtsam.Pose3, robust: str) -> list[np.n
     """The M-estimator weight of each reading at T, per factor (a fused factor's readings
     each have their own)."""
     values = gtsam.Values()
-    values.insert(KEY, T)
+    values.insert(BASE_KEY, T)
     weights = []
     for i in range(factors.graph.size()):
         if factors.fused is not None and i == factors.fused[0]:
@@ -670,7 +645,7 @@ def _covariance(factors: _Factors, T: gtsam.Pose3, models, robust: str) -> np.nd
         information = J.T @ J
     else:
         values = gtsam.Values()
-        values.insert(KEY, T)
+        values.insert(BASE_KEY, T)
         information, _ = factors.graph.linearize(values).hessian()
     return covariance_from_information(information, models)
 

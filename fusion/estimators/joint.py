@@ -45,7 +45,12 @@ import numpy as np
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate, EstimatedUnknown, residual_statistics, sensors_of
 from fusion.estimators.closed_form import closed_form_pose
-from fusion.estimators.graph import KEY, NOISE_REEVALUATION_ANGLE, OUTLIER_WEIGHT, _robust
+from fusion.estimators.graph_common import (
+    BASE_KEY,
+    NOISE_REEVALUATION_ANGLE,
+    OUTLIER_WEIGHT,
+    robust_noise,
+)
 from fusion.estimators.identifiability import (
     adequacy,
     correlations,
@@ -172,8 +177,8 @@ def joint_graph(
             expected=f"one of {UNOBSERVABLE_POLICIES}",
         )
     values = _initial_values(problem, initial)
-    iterations, history, fixed = 0, [values.atPose3(KEY)], ()
-    problem.T_noise = values.atPose3(KEY)
+    iterations, history, fixed = 0, [values.atPose3(BASE_KEY)], ()
+    problem.T_noise = values.atPose3(BASE_KEY)
     while True:
         for _ in range(VARIANCE_STEPS):
             factor_graph = _factor_graph(problem, robust, fixed)
@@ -181,8 +186,8 @@ def joint_graph(
                 factor_graph, values, max_iterations, relative_tolerance
             )
             iterations += steps
-            history.append(values.atPose3(KEY))
-            moved = _noise_moved(problem, values.atPose3(KEY))
+            history.append(values.atPose3(BASE_KEY))
+            moved = _noise_moved(problem, values.atPose3(BASE_KEY))
             if not _rescale(problem, values) and not moved:
                 break
         analysis = _analyse(problem, values)
@@ -200,7 +205,7 @@ def joint_graph(
         fixed = problem.fixed = _to_fix(found, problem)
         if not fixed:
             break
-    T = values.atPose3(KEY)
+    T = values.atPose3(BASE_KEY)
     joint_covariance = _joint_covariance(factor_graph, values, problem)
     covariances = _marginals(joint_covariance, problem)
     names = analysis["identifiability"]["parameters"]
@@ -253,7 +258,7 @@ def information_at(
     problem = _Problem(models, chosen, {n: gtsam.symbol("u", i) for i, n in enumerate(chosen)}, {})
     problem.T_noise = T_planned_actual
     at = gtsam.Values()
-    at.insert(KEY, T_planned_actual)
+    at.insert(BASE_KEY, T_planned_actual)
     for name, unknown in chosen.items():
         value = values.get(name, unknown.nominal)
         at.insert(problem.keys[name], value if unknown.kind == "pose" else np.asarray(value))
@@ -321,7 +326,7 @@ def _block_whitener(problem: _Problem, block) -> Callable[[np.ndarray], np.ndarr
 
 def _initial_values(problem: _Problem, initial: gtsam.Pose3 | None) -> gtsam.Values:
     values = gtsam.Values()
-    values.insert(KEY, initial if initial is not None else _initial_base(problem.models))
+    values.insert(BASE_KEY, initial if initial is not None else _initial_base(problem.models))
     for name, unknown in problem.unknowns.items():
         values.insert(problem.keys[name], unknown.nominal)
     return values
@@ -343,7 +348,7 @@ def _whitened_groups(
     """Per noise group ``(sensor, block)`` (:func:`_groups`), the whitened residual rows and
     the whitened Jacobian rows over ``[base, unknowns...]`` at ``values``, under the
     current variance factors (a robust loss's weights left out)."""
-    T = values.atPose3(KEY)
+    T = values.atPose3(BASE_KEY)
     at = {name: _value(values, problem.keys[name], u) for name, u in problem.unknowns.items()}
     offsets, column = {}, 6
     for name, unknown in problem.unknowns.items():
@@ -385,7 +390,7 @@ def _robust_weights(robust: str, whitened: np.ndarray) -> np.ndarray:
     residual (N, dim): the IRLS weight of its norm."""
     if robust in ("none", "gnc"):
         return np.ones(len(whitened))
-    loss = _robust(gtsam.noiseModel.Unit.Create(1), robust).robust()
+    loss = robust_noise(gtsam.noiseModel.Unit.Create(1), robust).robust()
     return np.array([loss.weight(float(np.linalg.norm(r))) for r in whitened])
 
 
@@ -510,8 +515,10 @@ def _factor_graph(
         blocks, singles = {}, zip(problem.models, problem.names, strict=True)
     for model, names in singles:
         noise = gtsam.noiseModel.Gaussian.Covariance(_covariance(problem, model, T0))
-        keys = [KEY, *(problem.keys[n] for n in names)]
-        factor_graph.add(gtsam.CustomFactor(_robust(noise, robust), keys, _error(model, names)))
+        keys = [BASE_KEY, *(problem.keys[n] for n in names)]
+        factor_graph.add(
+            gtsam.CustomFactor(robust_noise(noise, robust), keys, _error(model, names))
+        )
     for (sensor, names), members in blocks.items():
         block = _tracker_blocks(problem.models)[sensor]
         assert len(block) == len(members)  # a tracker's readings share their unknowns
@@ -570,7 +577,7 @@ def _block_factor(problem: _Problem, block, names: list[str]):
             jacobians[i] = whiten(J).reshape(rows, J.shape[2])
         return whiten(r[:, :, None]).reshape(rows)
 
-    keys = [KEY, *(problem.keys[n] for n in names)]
+    keys = [BASE_KEY, *(problem.keys[n] for n in names)]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
 
 
@@ -611,7 +618,7 @@ def _solve(factor_graph, values, max_iterations, relative_tolerance):
 
 def _noise_moved(problem: _Problem, T: gtsam.Pose3) -> bool:
     """Move where the noise is evaluated to ``T`` when its rotation is further than
-    :data:`~fusion.estimators.graph.NOISE_REEVALUATION_ANGLE` (the graph then re-solves)."""
+    :data:`~fusion.estimators.graph_common.NOISE_REEVALUATION_ANGLE` (the graph then re-solves)."""
     if rotation_angle(problem.T_noise.rotation(), T.rotation()) <= NOISE_REEVALUATION_ANGLE:
         return False
     problem.T_noise = T
@@ -669,7 +676,7 @@ def _joint_covariance(factor_graph, values, problem: _Problem) -> np.ndarray:
 def _information(factor_graph, values: gtsam.Values, problem: _Problem) -> np.ndarray:
     """The linearised information ``J^T Sigma^-1 J`` over ``[base, unknowns...]``."""
     ordering = gtsam.Ordering()
-    for key in [KEY, *problem.keys.values()]:
+    for key in [BASE_KEY, *problem.keys.values()]:
         ordering.push_back(key)
     information, _ = factor_graph.linearize(values).hessian(ordering)
     return 0.5 * (information + information.T)
