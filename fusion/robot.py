@@ -111,6 +111,12 @@ class Robot:
 
     # -- joint order ---------------------------------------------------------------
 
+    @property
+    def pin_order(self) -> np.ndarray:
+        """For each joint of ``joint_names``, its index in Pinocchio's order: a vector ``q``
+        in ``joint_names`` order is ``q_pin[pin_order] = q`` (a copy: callers may keep it)."""
+        return self._to_pin.copy()
+
     def _pin_q(self, q: Sequence[float]) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.dof,):

@@ -43,7 +43,7 @@ import pinocchio as pin
 from fusion.errors import JointLimitError
 from fusion.files import write_csv_atomic
 from fusion.replan.cartesian import DEFAULT_DAMPING, ControlPlan, DampedInverse
-from fusion.replan.trajectories import Trajectory, TrajectorySamples, _pin_order
+from fusion.replan.trajectories import Trajectory, TrajectorySamples
 from fusion.robot import Robot, UnreachableError
 
 #: Position error [m] below which the tip counts as converged (ReplanRun.converge_time).
@@ -348,7 +348,7 @@ class _Loop:
             h,
             midpoint,
         )
-        self.order = _pin_order(robot)
+        self.order = robot.pin_order
         self.model = robot.model
         self.data = robot.model.createData()
         self.frame = robot.model.getFrameId(robot.tip_frame)

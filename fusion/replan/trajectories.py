@@ -224,7 +224,7 @@ class JointTrajectory(Trajectory):
         R = np.empty((len(t), 3, 3))
         model, data = self.robot.model, self.robot.model.createData()
         frame = model.getFrameId(self.robot.tip_frame)
-        order = _pin_order(self.robot)
+        order = self.robot.pin_order
         for i in range(len(t)):
             q_pin = np.empty(len(order))
             q_pin[order] = theta[i]
@@ -235,12 +235,6 @@ class JointTrajectory(Trajectory):
             twist = J @ theta_dot[i]  # paper eq. (19): p_dot = J_p theta_dot; omega likewise
             v[i], omega[i] = twist[:3], twist[3:]
         return TrajectorySamples(t, p, R, v, omega)
-
-
-def _pin_order(robot: Robot) -> np.ndarray:
-    """Index into Pinocchio's joint order for each of ``robot.joint_names``."""
-    pin_names = [robot.model.names[j] for j in range(1, robot.model.njoints)]
-    return np.array([pin_names.index(n) for n in robot.joint_names], dtype=int)
 
 
 class SampledTrajectory(Trajectory):
