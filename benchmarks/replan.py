@@ -14,9 +14,9 @@ import gtsam
 import numpy as np
 
 try:  # run as a script from benchmarks/, or imported by benchmarks/run.py
-    from run import median_seconds
+    from timing import Row, median_seconds
 except ImportError:  # imported as benchmarks.replan from the repository root
-    from benchmarks.run import median_seconds
+    from benchmarks.timing import Row, median_seconds
 
 from fusion.data import models_dir
 from fusion.evaluation.synthesis import PAPER_T_PLANNED_ACTUAL, ZEBRA_ZERO_HOME
@@ -25,8 +25,6 @@ from fusion.replan.control import PoseLaw, VelocitySpaceLaw, pose_control_rates
 from fusion.replan.simulation import check_reachable, simulate_replan, start_configuration
 from fusion.replan.trajectories import CircleTrajectory
 from fusion.robot import Robot
-
-Row = tuple[str, float, tuple[str, float] | None]
 
 
 def _literal_loop(robot: Robot, trajectory, T: gtsam.Pose3, steps: int, h: float = 1e-3):

@@ -13,6 +13,8 @@ import io
 import json
 from collections.abc import Iterator
 
+from timing import Row, median_seconds  # benchmarks/ is on the path: run as scripts
+
 from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME, preset, simulate
 from fusion.format import reading_to_dict
 from fusion.replan.blend import OnlineLaw, rate_step_bound, schedule_from_stream
@@ -21,14 +23,9 @@ from fusion.replan.simulation import simulate_replan
 from fusion.replan.trajectories import CircleTrajectory, TrajectorySamples
 from fusion.sensors import load_robot
 
-Row = tuple[str, float, tuple[str, float] | None]
-
 
 def online_rows() -> Iterator[Row]:
     """The online rows: stream replay, plan, 20 s run at 1 kHz, the step bound."""
-    # Imported here: run.py may import this module, and a top-level import would be circular.
-    from run import median_seconds
-
     cs = simulate(preset("paper-experiment")).calibration_set
     n = len(cs.measurements)
     lines = [

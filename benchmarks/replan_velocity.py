@@ -9,6 +9,7 @@ N = 18 paper-simulation grid with M = 50 intervals in <= 0.5 s (median).
 from __future__ import annotations
 
 import numpy as np
+from timing import median_seconds  # benchmarks/ is on the path: run as scripts
 
 from fusion.control_newton import d_matrix
 from fusion.estimators.graph import graph
@@ -26,9 +27,6 @@ from fusion.sensors import build_models, load_robot
 
 def velocity_rows():
     """Rows for the benchmark table (median wall time of one call, seconds)."""
-    # Imported here: run.py imports this module, and a top-level import would be circular.
-    from run import median_seconds
-
     cs = simulate(preset("paper-simulation")).calibration_set
     models = build_models(cs)
     encoders = encoder_models(models)

@@ -15,7 +15,6 @@ import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy 
 import json
 import statistics
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -28,22 +27,14 @@ from fusion.evaluation.synthesis import preset, simulate
 from fusion.robot import Robot
 from fusion.sensors import build_models
 
+# isort: split
 
-def median_seconds(fn: Callable[[], object], repeat: int = 7, min_time: float = 0.05) -> float:
-    """Median over ``repeat`` batches of the time of one call."""
-    fn()
-    calls, start = 0, time.perf_counter()
-    while time.perf_counter() - start < min_time / 5:
-        fn()
-        calls += 1
-    per_batch = max(calls, 1)
-    samples = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        for _ in range(per_batch):
-            fn()
-        samples.append((time.perf_counter() - start) / per_batch)
-    return statistics.median(samples)
+# The other benchmark files: this runs as a script, so benchmarks/ is on the path. None of
+# them imports this one (what they share is timing.py).
+from replan import replan_rows
+from replan_online import online_rows
+from replan_velocity import velocity_rows
+from timing import median_seconds
 
 
 def numeric_pose_jacobian(model, T, step=1e-6):
@@ -346,10 +337,6 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'operation':42s} {'median':>12s}   {'baseline':28s} {'median':>12s} {'ratio':>7s}")
     print("-" * 107)
     from itertools import chain
-
-    from replan import replan_rows  # benchmarks/ is on the path when run as a script
-    from replan_online import online_rows
-    from replan_velocity import velocity_rows
 
     sections = [
         rows(),
