@@ -1,4 +1,4 @@
-"""Pose conventions and the only place where pose representations are converted.
+"""Pose conventions, and the conversions between pose representations.
 
 The library's pose type is :class:`gtsam.Pose3`. ``T_A_B`` maps coordinates in
 frame B into frame A (``p_A = T_A_B * p_B``). The tangent of a pose is
@@ -8,6 +8,16 @@ frame B into frame A (``p_A = T_A_B * p_B``). The tangent of a pose is
 Orientations at the edges (files, the paper) are ZYX Euler angles
 ``rpy_zyx = [phi, theta, psi]`` with ``R = Rz(phi) Ry(theta) Rx(psi)`` (the paper's
 eq. (2), Phi_bb1) or unit quaternions in ``[w, x, y, z]`` order.
+
+The conversions between these (Euler angles, quaternions, matrices, Pinocchio's ``SE3``)
+are defined here, but this is not the only module that converts poses. The file formats
+convert their own: ``pose_record`` and ``pose_to_dict`` in :mod:`fusion.format.schema`
+between a file's pose object and a :class:`~fusion.format.records.PoseRecord`, whose
+``pose3`` and ``from_pose3`` go to and from ``gtsam.Pose3``, and the results' ``rpy_zyx``,
+converting with the functions here. A few modules call GTSAM's constructors themselves
+(``Rot3.Quaternion``, ``Rot3.Ypr``, ``Rot3.toQuaternion``) for a source's own fields or
+order (an imported table's ``qw qx qy qz``, a URDF's roll-pitch-yaw), under the same
+conventions.
 """
 
 from __future__ import annotations

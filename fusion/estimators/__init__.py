@@ -5,7 +5,8 @@ and return an :class:`Estimate`.
 - :func:`fusion.estimators.closed_form.closed_form` — weighted Horn/Umeyama on point pairs,
   the global initializer of the others.
 - :func:`fusion.estimators.graph.graph` — the GTSAM factor graph (maximum likelihood,
-  robust losses, covariance from ``Marginals``).
+  robust losses, covariance from the graph's information at the estimate; unknowns beyond
+  the base in :mod:`fusion.estimators.joint`).
 - :func:`fusion.estimators.ekf.ekf` — the EKF front-end (filterpy), one update per reading.
 
 The functions are not re-exported here: each shares its module's name.

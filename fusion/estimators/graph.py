@@ -3,8 +3,9 @@
 The base error ``T_planned_actual`` is the graph's only variable. Factors, all built
 from the shared sensor models:
 
-- encoders + FK (paper eq. 4): ``GPSFactorArm``'s error ``T * p_actual_tip - p_planned``,
-  exactly the encoder model's residual. Readings whose grid point has an orientation use
+- encoders + FK (paper eq. 4): the error ``T * p_actual_tip - p_planned`` (that of GTSAM's
+  ``GPSFactorArm``, evaluated here in the fused factor below), exactly the encoder model's
+  residual. Readings whose grid point has an orientation use
   a ``CustomFactor`` over the model's 6-D residual.
 - laser: the reading in the planned frame, ``T_planned_laser * position``, against the
   reflector: again that error; the model's residual is that error rotated into the

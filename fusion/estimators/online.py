@@ -17,7 +17,7 @@ format per line, optionally with ``"t"`` (time stamp [s], never decreasing). The
 calibrator counts the lines and keeps the last time stamp, so a saved state says where
 a stream resumes.
 
-State file (``format: "fusion-online-state"``, version 2): ``set`` (the set's name),
+State file (``format: "fusion-online-state"``, version 3): ``set`` (the set's name),
 ``gate_probability``, ``process_sigma``, ``readings_seen`` (readings taken into the
 filter's sequence, buffered or fused; the next reading's index), ``lines_done`` (input
 lines a stream has consumed: resume it from the next one), ``initialised``,
@@ -29,8 +29,8 @@ index: waiting for the start, used by it, accepted as updates), ``updates``
 input line consumed, the first 32 bits of the SHA-256 of the line without its line end:
 what a replay is checked against) and ``checksum`` (the SHA-256, hex, of the document's
 canonical JSON without this key: ``json.dumps(doc, sort_keys=True, separators=(",", ":"))``).
-Version 3; older states (without digests or checksum) are refused with a message: re-run
-the stream from its start. A truncated, edited or corrupted state is refused, naming it;
+Older versions (without digests or checksum) are refused with a message: re-run the
+stream from its start. A truncated, edited or corrupted state is refused, naming it;
 nothing restarts from scratch silently.
 
 **Resuming is idempotent.** A stream fed to a resumed calibrator whose first line is the
