@@ -223,7 +223,7 @@ def _set_entry(
         "name": cs.name,
         "source": str(cs.source) if cs.source is not None else None,
         "has_truth": cs.truth is not None,
-        "truth": _pose_entry(cs.truth.pose3()) if cs.truth is not None else None,
+        "truth": pose_entry(cs.truth.pose3()) if cs.truth is not None else None,
         "runs": runs,
         "montecarlo": None,
         "montecarlo_note": None,
@@ -321,8 +321,8 @@ def _single_run(
         converged=bool(estimate.converged),
         iterations=int(estimate.iterations),
         elapsed_s=float(estimate.elapsed_s),
-        pose=_pose_entry(T),
-        covariance=_floats(estimate.covariance),
+        pose=pose_entry(T),
+        covariance=json_floats(estimate.covariance),
         # The position bound on the planned axes; the rotation's on the body axes (kept
         # for older readers) and that of the ZYX angles themselves (what the headline and
         # ``fusion calibrate`` show beside phi, theta, psi; null at gimbal lock).
@@ -349,7 +349,7 @@ def _single_run(
         run["error_vs_truth"] = {
             "position_m": float(np.linalg.norm(T_true.translation() - T.translation())),
             "rotation_rad": rotation_angle(T_true.rotation(), T.rotation()),
-            "tangent": _floats(estimate.error_to(T_true)),
+            "tangent": json_floats(estimate.error_to(T_true)),
         }
     return run, estimate
 
@@ -357,7 +357,7 @@ def _single_run(
 def _widened(sigma3: np.ndarray, verdict) -> list | None:
     """3-sigma bounds times the verdict's Student-t factor; None where not determined."""
     factor = verdict.interval_factor
-    return _floats(sigma3 * factor) if np.isfinite(factor) else None
+    return json_floats(sigma3 * factor) if np.isfinite(factor) else None
 
 
 def _adequacy(found: dict[str, dict]) -> dict[str, Any]:
@@ -393,22 +393,31 @@ def _unit(cs: CalibrationSet, sensor: str) -> str:
     return "px" if cs.sensors[sensor].type == "camera" else "m"
 
 
-def _pose_entry(T: gtsam.Pose3) -> dict[str, list[float]]:
+def pose_entry(T: gtsam.Pose3) -> dict[str, list[float]]:
+    """A pose as the results document writes it (``POSE`` in :mod:`fusion.report`).
+
+    ``T`` is ``T_planned_actual`` (or any pose in the planned frame): ``position_m`` [m],
+    ``rpy_zyx_rad`` [phi, theta, psi] with ``R = Rz(phi) Ry(theta) Rx(psi)`` [rad] and
+    ``quaternion_wxyz``.
+    """
     record = PoseRecord.from_pose3(T)
     return {
         "position_m": list(record.position),
-        "rpy_zyx_rad": _floats(rpy_zyx_from_rot(T.rotation())),
+        "rpy_zyx_rad": json_floats(rpy_zyx_from_rot(T.rotation())),
         "quaternion_wxyz": list(record.orientation_wxyz),
     }
 
 
-def _floats(values) -> Any:
-    """Nested lists of floats; NaN becomes None (JSON has no NaN)."""
+def json_floats(values: Any) -> Any:
+    """A number or an array (any shape, units kept) as a float or nested lists of floats.
+
+    A value that is not finite (NaN, +-inf) becomes None: JSON has no NaN.
+    """
     array = np.asarray(values, dtype=float)
     if array.ndim == 0:
         value = float(array)
         return value if np.isfinite(value) else None
-    return [_floats(v) for v in array]
+    return [json_floats(v) for v in array]
 
 
 # -- Monte Carlo ------------------------------------------------------------------------------
@@ -511,27 +520,29 @@ def _mc_entry(campaign: Campaign, k: int) -> dict[str, Any]:
         "raised": sum(row[k] is not None for row in campaign.failures),
         "not_converged": not_converged,
         "failure_messages": messages[:MAX_FAILURE_MESSAGES],
-        "rmse": _floats(stats.rmse),
-        "bias": _floats(stats.bias),
-        "crlb_sigma": _floats(stats.crlb_sigma),
-        "efficiency": _floats(stats.efficiency),
-        "crlb": _floats(campaign.crlb[k]),
-        "mean_covariance": _floats(stats.mean_covariance),
-        "mean_nees": _floats(stats.mean_nees),
-        "nees_interval": _floats(stats.nees_interval),
+        "rmse": json_floats(stats.rmse),
+        "bias": json_floats(stats.bias),
+        "crlb_sigma": json_floats(stats.crlb_sigma),
+        "efficiency": json_floats(stats.efficiency),
+        "crlb": json_floats(campaign.crlb[k]),
+        "mean_covariance": json_floats(stats.mean_covariance),
+        "mean_nees": json_floats(stats.mean_nees),
+        "nees_interval": json_floats(stats.nees_interval),
         "nees_verdict": stats.nees_verdict,
-        "mean_position_error_m": _floats(stats.mean_position_error),
-        "mean_rotation_error_rad": _floats(stats.mean_rotation_error),
-        "median_elapsed_s": _floats(stats.median_elapsed_s),
+        "mean_position_error_m": json_floats(stats.mean_position_error),
+        "mean_rotation_error_rad": json_floats(stats.mean_rotation_error),
+        "median_elapsed_s": json_floats(stats.median_elapsed_s),
         "outliers": {
             "injected": int(np.sum(campaign.outliers_injected[ok])),
             "found": int(np.sum(campaign.outliers_found[ok, k])),
             "hit": int(np.sum(campaign.outliers_hit[ok, k])),
         },
         "trial_errors": [
-            _floats(e) if good else None for e, good in zip(campaign.errors[:, k], ok, strict=True)
+            json_floats(e) if good else None
+            for e, good in zip(campaign.errors[:, k], ok, strict=True)
         ],
         "trial_nees": [
-            _floats(v) if good else None for v, good in zip(campaign.nees[:, k], ok, strict=True)
+            json_floats(v) if good else None
+            for v, good in zip(campaign.nees[:, k], ok, strict=True)
         ],
     }

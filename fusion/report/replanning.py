@@ -18,7 +18,7 @@ import numpy as np
 
 from fusion.format.records import PoseRecord
 from fusion.geometry import rotation_angle
-from fusion.report.comparison import _floats, _pose_entry
+from fusion.report.comparison import json_floats, pose_entry
 from fusion.report.render import FigureFile
 
 #: Figure kinds of a replanned run, as ``results.json`` names them.
@@ -72,21 +72,21 @@ def replanning_entry(
         "estimator": summary["estimator"],
         "law": summary["law"],
         "trajectory": summary["trajectory"],
-        "duration_s": _floats(summary["duration_s"]),
-        "rate_hz": _floats(summary["rate_hz"]),
+        "duration_s": json_floats(summary["duration_s"]),
+        "rate_hz": json_floats(summary["rate_hz"]),
         "truth_known": bool(summary["truth_known"]),
-        "estimate": _pose_entry(used),
+        "estimate": pose_entry(used),
         "estimate_error_vs_truth": error,
-        "initial_position_error_m": _floats(run.position_error_norm[0]),
-        "final_position_error_m": _floats(summary["final_position_error_m"]),
-        "final_orientation_error_rad": _floats(summary["final_orientation_error_rad"]),
-        "max_position_error_m": _floats(summary["max_position_error_m"]),
-        "max_orientation_error_rad": _floats(summary["max_orientation_error_rad"]),
+        "initial_position_error_m": json_floats(run.position_error_norm[0]),
+        "final_position_error_m": json_floats(summary["final_position_error_m"]),
+        "final_orientation_error_rad": json_floats(summary["final_orientation_error_rad"]),
+        "max_position_error_m": json_floats(summary["max_position_error_m"]),
+        "max_orientation_error_rad": json_floats(summary["max_orientation_error_rad"]),
         "check_after_s": float(check_after_s),
         "max_position_error_after_m": run.max_position_error_after(check_after_s),
         "max_orientation_error_after_rad": run.max_orientation_error_after(check_after_s),
         "converge_time_s": summary["converge_time_s"],
-        "min_singular_value": _floats(summary["min_singular_value"]),
+        "min_singular_value": json_floats(summary["min_singular_value"]),
         "files": {name: _relative(Path(path), directory) for name, path in job.files.items()},
     }
 
