@@ -690,35 +690,6 @@ def contents(headlines, tables: Sequence[Table], figures: Sequence[FigureFile]) 
 
 # -- documents --------------------------------------------------------------------------------
 
-_CSS = """
-body { font-family: system-ui, sans-serif; margin: 1em 2em; color: #222; }
-h1 { font-size: 1.4em; margin: 0.2em 0 0.4em; }
-h2 { font-size: 1.15em; margin: 0.8em 0 0.3em; }
-table { border-collapse: collapse; margin: 0.3em 0 1em; font-size: 0.85em; }
-caption { text-align: left; font-weight: bold; padding: 0.3em 0; }
-th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; text-align: right;
-  font-variant-numeric: tabular-nums; }
-th { background: #f0f0f0; }
-td:nth-child(-n+3) { text-align: left; }
-.headline { border: 2px solid #999; border-radius: 6px; padding: 0.2em 1em 0.5em;
-  margin-bottom: 1em; }
-.headline.use { border-color: #2a7; } .headline.check { border-color: #d80; }
-.headline .verdict { text-transform: uppercase; font-size: 0.9em; }
-.headline.use .verdict { color: #172; } .headline.check .verdict { color: #a50; }
-.headline-table th { text-align: left; width: 16em; }
-.headline-table td { text-align: left; }
-.reasons { color: #a50; margin: 0.2em 0; }
-.beside { display: flex; flex-wrap: wrap; gap: 1em; align-items: flex-start; }
-.beside figure { margin: 0; max-width: 48%; }
-.table-wrap { max-width: 100%; overflow-x: auto; }
-figure img { max-width: 100%; border: 1px solid #ddd; }
-figcaption { font-size: 0.85em; color: #444; }
-nav#contents ul { columns: 2; font-size: 0.9em; margin: 0.2em 0; }
-nav#contents li.depth1 { margin-left: 1.5em; font-size: 0.9em; }
-details > summary { cursor: pointer; color: #246; margin: 0.3em 0; }
-.note { color: #555; font-size: 0.9em; margin: 0.2em 0; }
-"""
-
 
 def _run_description(doc: dict[str, Any]) -> list[str]:
     lines = [
@@ -780,7 +751,6 @@ def _render(template: str, doc: dict[str, Any], tables, figures) -> str:
             figures=figures,
             beside=_placed(figures, headlines, tables),
             verdict_rules=VERDICT_RULES,
-            css=_CSS,
         )
     )
 
