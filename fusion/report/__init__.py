@@ -140,12 +140,12 @@ except the run times depends only on the sets, the options and the seed.
 from fusion.report.comparison import Comparison, compare_sets
 from fusion.report.render import (
     build_figures,
-    build_tables,
     markdown_table,
     text_summary,
     write_report,
 )
 from fusion.report.replanning import replanning_entry, replanning_figures
+from fusion.report.tables import build_tables
 
 __all__ = [
     "Comparison",

@@ -3,7 +3,7 @@
 A comparison report can carry replanned runs (``fusion demo`` adds the paper's §6.2
 circle): :func:`replanning_entry` turns a finished :class:`~fusion.tools.replan.ReplanJob`
 into an entry of the results document's ``replanning`` list (schema in
-:mod:`fusion.report`), from which :func:`fusion.report.render.build_tables` draws the
+:mod:`fusion.report`), from which :func:`fusion.report.tables.build_tables` draws the
 ``replanning`` table; :func:`replanning_figures` gives the run's Fig. 5 and Fig. 6 as
 report figures, to pass to :func:`fusion.report.render.write_report`.
 """
