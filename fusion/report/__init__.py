@@ -138,8 +138,8 @@ except the run times depends only on the sets, the options and the seed.
 """
 
 from fusion.report.comparison import Comparison, compare_sets
+from fusion.report.figure_files import build_figures
 from fusion.report.render import (
-    build_figures,
     markdown_table,
     text_summary,
     write_report,

@@ -19,7 +19,7 @@ import numpy as np
 from fusion.format.records import PoseRecord
 from fusion.geometry import rotation_angle
 from fusion.report.comparison import json_floats, pose_entry
-from fusion.report.render import FigureFile
+from fusion.report.figure_files import FigureFile
 
 #: Figure kinds of a replanned run, as ``results.json`` names them.
 FIGURE_KINDS = {"fig5": "replanning-fig5", "fig6": "replanning-fig6"}

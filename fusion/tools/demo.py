@@ -113,7 +113,7 @@ def run_demo(
     from fusion.estimators.velocity_space import HORIZON
     from fusion.format import read_calibration_set
     from fusion.report import compare_sets, replanning_entry, replanning_figures, write_report
-    from fusion.report.render import set_slug
+    from fusion.report.figure_files import set_slug
     from fusion.tools.replan import replan_job
 
     start = time.perf_counter()
