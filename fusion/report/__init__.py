@@ -141,11 +141,11 @@ from fusion.report.comparison import Comparison, compare_sets
 from fusion.report.figure_files import build_figures
 from fusion.report.render import (
     markdown_table,
-    text_summary,
     write_report,
 )
 from fusion.report.replanning import replanning_entry, replanning_figures
 from fusion.report.tables import build_tables
+from fusion.report.text import text_summary
 
 __all__ = [
     "Comparison",
