@@ -326,8 +326,8 @@ def test_compare_without_trials_needs_no_truth_and_no_cluster(set_file, tmp_path
 
 
 def test_the_html_report_escapes_what_it_shows():
+    from fusion.report.document import render_html, render_markdown
     from fusion.report.figure_files import FigureFile
-    from fusion.report.render import render_html, render_markdown
     from fusion.report.tables import Table
 
     table = Table("t", "A <b> title", "a & b", ("x<y",), (("<script>alert(1)</script>",),))

@@ -5,7 +5,7 @@ circle): :func:`replanning_entry` turns a finished :class:`~fusion.tools.replan.
 into an entry of the results document's ``replanning`` list (schema in
 :mod:`fusion.report`), from which :func:`fusion.report.tables.build_tables` draws the
 ``replanning`` table; :func:`replanning_figures` gives the run's Fig. 5 and Fig. 6 as
-report figures, to pass to :func:`fusion.report.render.write_report`.
+report figures, to pass to :func:`fusion.report.document.write_report`.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
-"""Tables, figures and the written report of a comparison (HTML, Markdown, JSON, PNG).
+"""The written report of a comparison: HTML and Markdown from the templates, JSON, PNG.
 
 :func:`write_report` writes into one folder, each file atomically:
 
-- ``report.html``: self-contained (CSS inline, figures as base64 PNG data URIs), opens
-  offline;
+- ``report.html``: self-contained (the CSS of ``templates/report.css`` inline, figures as
+  base64 PNG data URIs), opens offline;
 - ``report.md``: the same tables, figures linked to the PNG files next to it;
 - ``results.json``: the results document (schema in :mod:`fusion.report`);
 - ``<set>-<kind>.png``: the figures; figures passed in (a replanned run's Fig. 5 and 6)
@@ -13,11 +13,14 @@ The HTML page opens with each set's headline (:mod:`fusion.report.headline`: the
 recommended estimate, agreement, adequacy, cross-validation, identifiability, outliers,
 a verdict) beside its per-reading residuals and its 3-D scene; then a table of contents,
 the run's description (collapsed) and the tables, each figure beside the table it
-explains. Tables longer than :data:`COLLAPSE_ROWS` show the fused subset's rows and hold
-the rest in ``<details>``; runs that do not apply (status ``unavailable``) are left out,
-said in one line under the tables.
+explains. Tables longer than :data:`~fusion.report.tables.COLLAPSE_ROWS` show the fused
+subset's rows and hold the rest in ``<details>``; runs that do not apply (status
+``unavailable``) are left out, said in one line under the tables.
 
-The tables, their order and units: :mod:`fusion.report.tables`.
+The pieces come from :mod:`~fusion.report.tables` (the tables, their order and units),
+:mod:`~fusion.report.figure_files` (the figures and where each stands) and
+:mod:`~fusion.report.text` (the headline's rows); the templates are
+``fusion/report/templates/report.html.j2`` and ``report.md.j2``.
 """
 
 from __future__ import annotations
