@@ -35,14 +35,6 @@ PACKAGE = Path(__file__).resolve().parents[1] / "fusion"
 #: path and they import each other by bare name (``from timing import ...``).
 BENCHMARKS = PACKAGE.parent / "benchmarks"
 
-#: Private names still imported across modules, each being removed on another branch:
-#: delete the entry when that fix is merged (a test fails while an entry is stale).
-PRIVATE_IMPORTS_BEING_REMOVED = frozenset(
-    {
-        "fusion.report.replanning imports fusion.report.comparison._floats",
-        "fusion.report.replanning imports fusion.report.comparison._pose_entry",
-    }
-)
 
 #: Layer of each top-level part of the package; equal numbers are peers.
 LAYERS = {
@@ -290,12 +282,7 @@ def test_no_import_cycle_among_modules_at_module_level():
 
 def test_no_module_imports_another_modules_private_name():
     found = [f"{what} (line {line})" for what, line in private_imports()]
-    assert [f for f in found if f.partition(" (line")[0] not in PRIVATE_IMPORTS_BEING_REMOVED] == []
-
-
-def test_the_private_imports_being_removed_are_still_there():
-    """Delete an entry of PRIVATE_IMPORTS_BEING_REMOVED once its import is gone."""
-    assert {what for what, _ in private_imports()} >= PRIVATE_IMPORTS_BEING_REMOVED
+    assert found == []
 
 
 def test_the_walk_sees_a_module_level_cycle(tmp_path, monkeypatch):
