@@ -222,3 +222,19 @@ def test_a_sensor_subset_reuses_the_prepared_models():
     assert prepared.models_of(["laser"])[0] is next(
         m for m in prepared.models if m.sensor == "laser"
     )
+
+
+def test_compare_reports_every_estimated_parameter_of_a_campaign(tmp_path):
+    path = datasets_dir() / "ur5-tracker.json"
+    argv = ["compare", str(path), "--trials", "3", "--serial", "--unknowns", "base,target"]
+    assert main([*argv, "--report", str(tmp_path)]) == 0
+    runs = json.loads((tmp_path / "results.json").read_text())["sets"][0]["montecarlo"]["runs"]
+    graph = next(r for r in runs if r["estimator"] == "graph")
+    assert graph["parameters"][6:] == ["target:tracker.x", "target:tracker.y", "target:tracker.z"]
+    assert len(graph["rmse"]) == len(graph["crlb_sigma"]) == 9
+    assert all(len(e) == 9 for e in graph["trial_errors"])
+    # Base-only estimators cannot take part, and say so.
+    newton = next(r for r in runs if r["estimator"] == "newton")
+    assert newton["status"] == "unavailable" and "base alone" in newton["message"]
+    report = (tmp_path / "report.md").read_text()
+    assert "| ur5-tracker | graph | all | target:tracker.z |" in report

@@ -243,7 +243,7 @@ def _cross_validation_tables(doc: dict[str, Any]) -> list[Table]:
 
 
 def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
-    summary, rmse, crlb, efficiency = [], [], [], []
+    summary, rmse, crlb, efficiency, beyond = [], [], [], [], []
     trials = doc["trials"]
     for entry in doc["sets"]:
         mc = entry["montecarlo"]
@@ -272,7 +272,8 @@ def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
             for rows, name in ((rmse, "rmse"), (crlb, "crlb_sigma"), (efficiency, "efficiency")):
                 values = run.get(name) if ok or name == "crlb_sigma" else None
                 scale = 1.0 if name == "efficiency" else 1e3
-                rows.append((*key, *_vector(values, 6, scale=scale)))
+                rows.append((*key, *_vector(values and values[:6], 6, scale=scale)))
+            beyond += _beyond_base_rows(key, run, ok)
     if not summary:
         return []
     ident = ("Set", "Estimator", "Sensors")
@@ -282,9 +283,9 @@ def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
             "montecarlo",
             "Monte Carlo",
             f"{trials} trials per set, noise re-drawn around the truth; failures raised or "
-            "did not converge; NEES consistent when its mean lies in the two-sided 95 % "
-            "interval of the mean of chi-square(6) draws (optimistic above, pessimistic "
-            "below).",
+            "did not converge; NEES over every estimated parameter, consistent when its "
+            "mean lies in the two-sided 95 % interval of the mean of chi-square(p) draws, p "
+            "the parameters (6 for the base; optimistic above, pessimistic below).",
             (*ident, "Status", "Trials", "Failures", "Mean NEES", "NEES 95 % low",
              "NEES 95 % high", "Verdict", "Mean position error [mm]",
              "Mean rotation error [mrad]", "Median runtime [ms]"),
@@ -311,6 +312,36 @@ def _monte_carlo_tables(doc: dict[str, Any]) -> list[Table]:
             (*ident, *AXIS_HEADERS),
             tuple(efficiency),
         ),
+        *_beyond_base_table(beyond),
+    ]  # fmt: skip
+
+
+def _beyond_base_rows(key: tuple[str, ...], run: dict[str, Any], ok: bool) -> list[tuple]:
+    """One row per estimated parameter beyond the base (``--unknowns``): its name, RMSE,
+    Cramér–Rao bound and efficiency."""
+    names = run.get("parameters") or []
+    rows = []
+    for i, name in enumerate(names[6:], start=6):
+        rmse = run["rmse"][i] if ok else None
+        efficiency = run["efficiency"][i] if ok else None
+        rows.append((*key, name, number(rmse), number(run["crlb_sigma"][i]), number(efficiency)))
+    return rows
+
+
+def _beyond_base_table(rows: list[tuple]) -> list[Table]:
+    if not rows:
+        return []
+    return [
+        Table(
+            "montecarlo-unknowns",
+            "Monte Carlo, every unknown beyond the base",
+            "Each estimated parameter beyond the base, its truth the value the set states: "
+            "RMSE and Cramér–Rao bound (Bayesian: the prior included) in SI units (m, rad), "
+            "and CRLB / MSE (1 for an efficient estimator).",
+            ("Set", "Estimator", "Sensors", "Parameter", "RMSE [SI]", "CRLB [SI]",
+             "Efficiency"),
+            tuple(rows),
+        )
     ]  # fmt: skip
 
 
