@@ -22,7 +22,7 @@ from typing import Annotated
 import typer
 
 from fusion.data import ROBOTS
-from fusion.errors import FusionError, OutputError, UsageError
+from fusion.errors import FusionError, UsageError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.files import (
@@ -30,6 +30,7 @@ from fusion.files import (
     FilePolicy,
     MiB,
     file_policy,
+    refuse_existing,
     set_file_policy,
     using_file_policy,
 )
@@ -613,10 +614,7 @@ def import_industrial_calibration(
     from fusion.format import write_calibration_set
     from fusion.tools.imports import industrial_calibration_set
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     cs = industrial_calibration_set(
         measurements,
         guesses,
@@ -700,10 +698,7 @@ def import_rosbag(
     from fusion.tools.imports import LaserImport, read_reflectors, rosbag_set
     from fusion.tools.simulate import parse_pose
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     laser_import = None
     if laser is not None:
         if reflectors is None or not laser_sigma:
@@ -778,10 +773,7 @@ def import_csv(
     from fusion.tools.imports import csv_set
     from fusion.tools.simulate import parse_pose
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     cs = csv_set(
         table,
         output,
@@ -826,10 +818,7 @@ def export(
     from fusion.format import read_calibration_result
     from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     calibration = read_calibration_result(result)
     if robot is not None:
         urdf = robot_urdf(robot)[0]

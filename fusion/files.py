@@ -10,6 +10,7 @@
   the next write of that file removes); JSON is written with ``allow_nan=False`` (NaN
   and Infinity are not JSON) and floats by ``repr`` (exact round trip);
 - :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused;
+  :func:`refuse_existing`: an output file that exists is refused unless ``--force``;
 - untrusted inputs (:class:`FilePolicy`, :func:`referenced_file`, :func:`check_size`):
   a file a set refers to must stay inside the set's folder (unless external files are
   allowed), be a regular file and stay under its kind's size limit; every file read is
@@ -44,6 +45,7 @@ __all__ = [
     "make_folder",
     "parse_json",
     "referenced_file",
+    "refuse_existing",
     "refuse_overwrite",
     "same_file",
     "using_file_policy",
@@ -276,6 +278,21 @@ def refuse_overwrite(path: Path, protected: Iterable[str | Path | None], what: s
                 value=str(other),
                 expected="an output path different from the input files",
             )
+
+
+def refuse_existing(output: Path, force: bool, *, option: str = "-o") -> None:
+    """Refuse to replace an existing ``output`` unless ``force`` (a command's ``--force``).
+
+    The commands that write one file (simulate, the imports, export) all refuse this way,
+    with one message naming the ``option`` and the path.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is false.
+    """
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path=option, value=str(output), expected="a new file, or --force"
+        )
 
 
 def make_folder(folder: Path) -> Path:

@@ -15,8 +15,9 @@ import gtsam
 import numpy as np
 
 from fusion.data import ROBOT_SCHEME, robot_urdf
-from fusion.errors import OutputError, UsageError
+from fusion.errors import UsageError
 from fusion.evaluation import synthesis as sim
+from fusion.files import refuse_existing
 from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import CalibrationSet, PoseRecord, resolve_urdf
 from fusion.geometry import pose_from_rpy_zyx
@@ -118,10 +119,7 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
         UsageError: a bad option.
     """
     config = simulation_config(options)
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     simulated = sim.simulate(config, base_dir=output.parent)
     if options.urdf is not None:  # the user's file: the set names it, or a copy, inside
         cs = simulated.calibration_set
