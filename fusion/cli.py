@@ -13,7 +13,6 @@ import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy 
 
 # isort: split
 
-import math
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -28,8 +27,8 @@ from fusion.evaluation.synthesis import PRESETS
 from fusion.files import (
     DEFAULT_LIMITS,
     FilePolicy,
-    MiB,
     file_policy,
+    parse_size_limit,
     refuse_existing,
     set_file_policy,
     using_file_policy,
@@ -90,24 +89,8 @@ def _options(
     ] = None,
 ) -> None:
     """Remote calibration and trajectory replanning of robot manipulators."""
-    limits = dict(_size_limit(item) for item in size_limit or ())
+    limits = dict(parse_size_limit(item) for item in size_limit or ())
     set_file_policy(FilePolicy(allow_external=allow_external_files).with_limits(**limits))
-
-
-def _size_limit(item: str) -> tuple[str, int]:
-    kind, _, number = item.partition("=")
-    try:
-        value = float(number)
-    except ValueError:
-        value = -1.0
-    if kind not in DEFAULT_LIMITS or not (math.isfinite(value) and value > 0):
-        raise UsageError(
-            "bad size limit",
-            path="--size-limit",
-            value=item,
-            expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
-        )
-    return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
 
 
 #: ``--expected-noise`` of calibrate and compare (fusion.sensors.plausible).

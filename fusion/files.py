@@ -24,6 +24,7 @@ import csv
 import glob
 import io
 import json
+import math
 import os
 import stat
 import uuid
@@ -33,7 +34,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
-from fusion.errors import FileRefused, FusionError, OutputError, SetFormatError
+from fusion.errors import FileRefused, FusionError, OutputError, SetFormatError, UsageError
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -44,6 +45,7 @@ __all__ = [
     "load_json",
     "make_folder",
     "parse_json",
+    "parse_size_limit",
     "referenced_file",
     "refuse_existing",
     "refuse_overwrite",
@@ -141,6 +143,28 @@ def check_size(path: Path, kind: str, *, file: str | Path | None = None, field: 
             expected=f"at most {_size_text(limit)} (raise it with --size-limit {kind}=MiB)",
         )
     return info.st_size
+
+
+def parse_size_limit(text: str) -> tuple[str, int]:
+    """``KIND=N`` of ``--size-limit`` as ``(kind, limit)``: N in MiB, or in megapixels for
+    ``pixels``; the limit as :data:`DEFAULT_LIMITS` holds it (bytes, pixels), at least 1.
+
+    Raises:
+        UsageError: an unknown kind, or N not a positive number.
+    """
+    kind, _, number = text.partition("=")
+    try:
+        value = float(number)
+    except ValueError:
+        value = -1.0
+    if kind not in DEFAULT_LIMITS or not (math.isfinite(value) and value > 0):
+        raise UsageError(
+            "bad size limit",
+            path="--size-limit",
+            value=text,
+            expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
+        )
+    return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
 
 
 def _size_text(n: int) -> str:
