@@ -13,17 +13,21 @@ import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy 
 
 # isort: split
 
+import dataclasses
+import functools
+import inspect
 import sys
+import typing
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from fusion.data import ROBOTS
 from fusion.errors import FusionError, UsageError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
-from fusion.evaluation.synthesis import PRESETS
 from fusion.files import (
     DEFAULT_LIMITS,
     FilePolicy,
@@ -35,11 +39,10 @@ from fusion.files import (
 )
 from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
+from fusion.tools.simulate import SimulateOptions
 
 #: What to do with directions the readings do not determine.
 Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
-#: The simulator's presets as a choice of the command line.
-Preset = StrEnum("Preset", {name: name for name in PRESETS})
 #: The pairing rules of a recording (fusion import rosbag, fusion stream --bag).
 StaticWindow = Annotated[
     float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
@@ -66,6 +69,60 @@ app = typer.Typer(
 )
 
 EXIT_BAD_INPUT = 2
+
+#: ``--force`` of the commands that write one file (fusion.files.refuse_existing).
+Force = Annotated[bool, typer.Option(help="Overwrite an existing output file.")]
+
+
+def _with_options(command: Callable[..., None]) -> Callable[..., None]:
+    """``command`` with its options declared by its tool: a parameter annotated with an
+    options dataclass (fusion.tools.options) stands for that class's fields, one option
+    each in field order, and receives one object of the class."""
+    signature = inspect.signature(command, eval_str=True)
+    groups = {
+        p.name: p.annotation
+        for p in signature.parameters.values()
+        if dataclasses.is_dataclass(p.annotation)
+    }
+    parameters = []
+    for p in signature.parameters.values():
+        # keyword-only: typer passes keywords, and a field without a default may follow one
+        keyword = p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+        parameters += _option_parameters(p.annotation) if p.name in groups else [keyword]
+
+    @functools.wraps(command)
+    def run(**values: Any) -> Any:
+        for name, options in groups.items():
+            fields = dataclasses.fields(options)
+            values[name] = options(**{f.name: values.pop(f.name) for f in fields})
+        return command(**values)
+
+    # typer reads the signature (and the annotations) to build the options
+    run.__signature__ = signature.replace(parameters=parameters)  # type: ignore[attr-defined]
+    run.__annotations__ = {p.name: p.annotation for p in parameters}
+    return run
+
+
+def _option_parameters(options: type) -> list[inspect.Parameter]:
+    """The fields of an options dataclass as the parameters typer turns into options."""
+    hints = typing.get_type_hints(options)
+    parameters = []
+    for f in dataclasses.fields(options):
+        meta = f.metadata
+        declared = typer.Option(
+            *meta["flags"], help=meta["help"], min=meta["min"], max=meta["max"],
+            metavar=meta["metavar"],
+        )  # fmt: skip
+        default = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
+        parameters.append(
+            inspect.Parameter(
+                f.name,
+                inspect.Parameter.KEYWORD_ONLY,
+                default=default,
+                annotation=Annotated[hints[f.name], declared],
+            )
+        )
+    return parameters
 
 
 @app.callback()
@@ -383,83 +440,15 @@ def demo(
 
 
 @app.command()
+@_with_options
 def simulate(
     output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set file to write.")],
-    preset: Annotated[
-        Preset | None, typer.Option(help="Start from a preset (the paper's, or a real robot's).")
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of the noise and misplacement.")] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    urdf: Annotated[
-        str | None, typer.Option(help="Robot URDF (next to -o, or in models/).")
-    ] = None,
-    tip_frame: Annotated[str | None, typer.Option(help="Tip frame of the URDF.")] = None,
-    rows: Annotated[int | None, typer.Option(min=1, help="Grid rows (along x).")] = None,
-    cols: Annotated[int | None, typer.Option(min=1, help="Grid columns (along y).")] = None,
-    spacing: Annotated[float | None, typer.Option(min=0.0, help="Grid spacing [m].")] = None,
-    centre: Annotated[str | None, typer.Option(help="Grid centre 'x,y,z' [m].")] = None,
-    levels: Annotated[
-        str | None,
-        typer.Option(help="Comma-separated level heights [m]; two for a two-level grid."),
-    ] = None,
-    grid_in_actual: Annotated[
-        bool, typer.Option(help="Lay the grid out in the actual frame (where the base reaches).")
-    ] = False,
-    orientations: Annotated[
-        bool | None, typer.Option(help="Give grid points a touch orientation.")
-    ] = None,
-    misplacement: Annotated[
-        str | None,
-        typer.Option(
-            help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
-        ),
-    ] = None,
-    max_angle: Annotated[
-        float | None, typer.Option(help="Random misplacement: max angle [rad].")
-    ] = None,
-    max_translation: Annotated[
-        float | None, typer.Option(help="Random misplacement: max translation per axis [m].")
-    ] = None,
-    sensors: Annotated[
-        str | None, typer.Option(help="Comma-separated sensors: encoders,camera,laser.")
-    ] = None,
-    images: Annotated[bool | None, typer.Option(help="Camera readings as rendered images.")] = None,
-    survey_sigma: Annotated[
-        float | None, typer.Option(min=0.0, help="Grid survey sigma [m].")
-    ] = None,
-    outliers: Annotated[
-        float | None, typer.Option(min=0.0, max=1.0, help="Fraction of gross outliers.")
-    ] = None,
-    noise_scale: Annotated[
-        float | None, typer.Option(min=0.0, help="Multiplies every noise draw (0: noise-free).")
-    ] = None,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    options: SimulateOptions,
+    force: Force = False,
 ) -> None:
     """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
-    from fusion.tools.simulate import SimulateOptions, simulate_set
+    from fusion.tools.simulate import simulate_set
 
-    options = SimulateOptions(
-        preset=preset.value if preset is not None else None,
-        seed=seed,
-        robot=robot,
-        urdf=urdf,
-        tip_frame=tip_frame,
-        rows=rows,
-        cols=cols,
-        spacing=spacing,
-        centre=centre,
-        levels=levels,
-        grid_in_actual=grid_in_actual,
-        orientations=orientations,
-        misplacement=misplacement,
-        max_angle=max_angle,
-        max_translation=max_translation,
-        sensors=sensors,
-        images=images,
-        survey_sigma=survey_sigma,
-        outliers=outliers,
-        noise_scale=noise_scale,
-    )
     cs = simulate_set(output, options, force=force)
     typer.echo(f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings")
 

@@ -9,6 +9,7 @@ are written next to each other.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from pathlib import Path
 
 import gtsam
@@ -22,32 +23,49 @@ from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import CalibrationSet, PoseRecord, resolve_urdf
 from fusion.geometry import pose_from_rpy_zyx
 from fusion.sensors import SENSOR_TYPES
+from fusion.tools.options import option, robot_option
+
+#: The simulator's presets, the choices of ``--preset``.
+Preset = StrEnum("Preset", {name: name for name in sim.PRESETS})
 
 
 @dataclass(frozen=True)
 class SimulateOptions:
-    """The options of ``fusion simulate``; None leaves the preset's value."""
+    """The options of ``fusion simulate`` (:mod:`fusion.tools.options`); None leaves the
+    preset's value. The vectors and lists are text, as given on the command line."""
 
-    preset: str | None = None
-    seed: int | None = None
-    robot: str | None = None
-    urdf: str | None = None
-    tip_frame: str | None = None
-    rows: int | None = None
-    cols: int | None = None
-    spacing: float | None = None
-    centre: str | None = None
-    levels: str | None = None
-    grid_in_actual: bool = False
-    orientations: bool | None = None
-    misplacement: str | None = None
-    max_angle: float | None = None
-    max_translation: float | None = None
-    sensors: str | None = None
-    images: bool | None = None
-    survey_sigma: float | None = None
-    outliers: float | None = None
-    noise_scale: float | None = None
+    preset: Preset | None = option(
+        None, help="Start from a preset (the paper's, or a real robot's)."
+    )
+    seed: int | None = option(None, help="Seed of the noise and misplacement.")
+    robot: str | None = robot_option()
+    urdf: str | None = option(None, help="Robot URDF (next to -o, or in models/).")
+    tip_frame: str | None = option(None, help="Tip frame of the URDF.")
+    rows: int | None = option(None, min=1, help="Grid rows (along x).")
+    cols: int | None = option(None, min=1, help="Grid columns (along y).")
+    spacing: float | None = option(None, min=0.0, help="Grid spacing [m].")
+    centre: str | None = option(None, help="Grid centre 'x,y,z' [m].")
+    levels: str | None = option(
+        None, help="Comma-separated level heights [m]; two for a two-level grid."
+    )
+    grid_in_actual: bool = option(
+        False, help="Lay the grid out in the actual frame (where the base reaches)."
+    )
+    orientations: bool | None = option(None, help="Give grid points a touch orientation.")
+    misplacement: str | None = option(
+        None, help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
+    )
+    max_angle: float | None = option(None, help="Random misplacement: max angle [rad].")
+    max_translation: float | None = option(
+        None, help="Random misplacement: max translation per axis [m]."
+    )
+    sensors: str | None = option(None, help="Comma-separated sensors: encoders,camera,laser.")
+    images: bool | None = option(None, help="Camera readings as rendered images.")
+    survey_sigma: float | None = option(None, min=0.0, help="Grid survey sigma [m].")
+    outliers: float | None = option(None, min=0.0, max=1.0, help="Fraction of gross outliers.")
+    noise_scale: float | None = option(
+        None, min=0.0, help="Multiplies every noise draw (0: noise-free)."
+    )
 
 
 def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
