@@ -4,6 +4,11 @@ This module is the single place where a :class:`~fusion.errors.FusionError`
 becomes one line on stderr and exit code 2. Any other exception is a bug in the
 library: one line naming a crash log (the traceback and the versions), exit code 70.
 
+Argument parsing only: each command hands what it parsed to its tool
+(:mod:`fusion.tools`) and prints the text the tool returns. Most options are declared in
+:mod:`fusion.tools.options`, as the fields of one dataclass per command, and turned into
+options here (:func:`_with_options`).
+
 The command runs NumPy's and SciPy's BLAS on one thread (:mod:`fusion.blas`).
 """
 
@@ -25,25 +30,30 @@ from typing import Annotated, Any
 
 import typer
 
-from fusion.data import ROBOTS
-from fusion.errors import FusionError, UsageError
+from fusion.errors import FusionError
 from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.files import (
     DEFAULT_LIMITS,
     FilePolicy,
     file_policy,
     parse_size_limit,
-    refuse_existing,
     set_file_policy,
     using_file_policy,
 )
 from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
-from fusion.tools.simulate import SimulateOptions
+from fusion.tools.options import (
+    CsvOptions,
+    ExportOptions,
+    IndustrialCalibrationOptions,
+    PairingOptions,
+    RosbagOptions,
+    SimulateOptions,
+)
 
 #: What to do with directions the readings do not determine.
 Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
-#: The pairing rules of a recording (fusion import rosbag, fusion stream --bag).
+#: The pairing rules of a recording (fusion stream --bag).
 StaticWindow = Annotated[
     float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
 ]
@@ -54,10 +64,6 @@ SyncTolerance = Annotated[
     float,
     typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
 ]
-ROBOT_HELP = (
-    f"A packaged robot instead of a URDF: one of {', '.join(sorted(ROBOTS))} "
-    "(the example-robot-data package: pip install 'fusion[robots]')."
-)
 
 app = typer.Typer(
     name="fusion",
@@ -70,14 +76,16 @@ app = typer.Typer(
 
 EXIT_BAD_INPUT = 2
 
-#: ``--force`` of the commands that write one file (fusion.files.refuse_existing).
+#: ``-o`` of the imports; ``--force`` of the commands that write one file
+#: (fusion.files.refuse_existing).
+Output = Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")]
 Force = Annotated[bool, typer.Option(help="Overwrite an existing output file.")]
 
 
 def _with_options(command: Callable[..., None]) -> Callable[..., None]:
-    """``command`` with its options declared by its tool: a parameter annotated with an
-    options dataclass (fusion.tools.options) stands for that class's fields, one option
-    each in field order, and receives one object of the class."""
+    """``command`` with options declared in :mod:`fusion.tools.options`: a parameter
+    annotated with an options dataclass stands for that class's fields, one option each
+    in field order, and receives one object of the class."""
     signature = inspect.signature(command, eval_str=True)
     groups = {
         p.name: p.annotation
@@ -447,10 +455,9 @@ def simulate(
     force: Force = False,
 ) -> None:
     """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
-    from fusion.tools.simulate import simulate_set
+    from fusion.tools.simulate import simulate_command
 
-    cs = simulate_set(output, options, force=force)
-    typer.echo(f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings")
+    typer.echo(simulate_command(output, options, force=force))
 
 
 @app.command()
@@ -562,6 +569,7 @@ app.add_typer(import_app, name="import")
 
 
 @import_app.command("industrial-calibration")
+@_with_options
 def import_industrial_calibration(
     measurements: Annotated[
         Path, typer.Argument(help="industrial_calibration's kinematic measurements (YAML).")
@@ -569,246 +577,69 @@ def import_industrial_calibration(
     guesses: Annotated[
         Path, typer.Option(help="Its pose initial guesses (YAML): target_mount_to_target_guess.")
     ],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    urdf: Annotated[
-        str, typer.Option(help="The robot's URDF (next to -o, or in models/).")
-    ] = "two_axis_positioner.urdf",
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tip_frame: Annotated[str, typer.Option(help="The frame the target is mounted on.")] = "tool0",
-    joints: Annotated[
-        str, typer.Option(help="Comma-separated joint names, in target_joints order.")
-    ] = "j1,j2",
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: IndustrialCalibrationOptions,
+    force: Force = False,
 ) -> None:
     """A kinematic calibration recording of ROS-Industrial industrial_calibration: each
     observation's target_joints and the target's pose in the (fixed) camera frame become
     pose-tracker readings; the camera is the planned frame."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import industrial_calibration_set
+    from fusion.tools.imports import industrial_calibration_command
 
-    refuse_existing(output, force)
-    cs = industrial_calibration_set(
-        measurements,
-        guesses,
-        urdf=f"robot:{robot}" if robot else urdf,
-        tip_frame=tip_frame,
-        joint_names=tuple(j.strip() for j in joints.split(",") if j.strip()),
-        name=output.stem,
-        base_dir=output.parent,
-    )
-    write_calibration_set(cs, output)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
+    typer.echo(industrial_calibration_command(measurements, guesses, output, options, force=force))
 
 
 @import_app.command("rosbag")
+@_with_options
 def import_rosbag(
     bags: Annotated[
         list[Path],
         typer.Argument(help="ROS 1 .bag files, or one ROS 2 bag folder (sqlite3 or MCAP)."),
     ],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
-    joint_topic: Annotated[
-        str, typer.Option(help="sensor_msgs/msg/JointState topic.")
-    ] = "/joint_states",
-    point_tracker: Annotated[
-        str | None,
-        typer.Option(help="geometry_msgs/msg/PointStamped topic of a point tracker."),
-    ] = None,
-    pose_tracker: Annotated[
-        str | None,
-        typer.Option(
-            help="geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped topic of a pose "
-            "tracker (the covariance becomes the reading's)."
-        ),
-    ] = None,
-    urdf: Annotated[
-        Path | None,
-        typer.Option(help="The robot's URDF (default: the bag's /robot_description)."),
-    ] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tracker_frame_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad, "
-            "R = Rz(phi) Ry(theta) Rx(psi)]; default: the planned frame is the tracker's."
-        ),
-    ] = None,
-    laser: Annotated[
-        str | None,
-        typer.Option(
-            help="geometry_msgs/msg/PointStamped topic of a laser tracker on base reflectors "
-            "(needs --reflectors and --laser-sigma)."
-        ),
-    ] = None,
-    reflectors: Annotated[
-        Path | None,
-        typer.Option(
-            help="YAML: reflector name -> [x, y, z] [m] on the robot's base (actual frame)."
-        ),
-    ] = None,
-    laser_sigma: Annotated[
-        float | None, typer.Option(min=0.0, help="The laser's 1-sigma per axis [m].")
-    ] = None,
-    laser_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The laser's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad] "
-            "(needed with a tracker; without one the planned frame is the laser's)."
-        ),
-    ] = None,
-    static_window: StaticWindow = PairingRules.static_window,
-    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
-    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: RosbagOptions,
+    pairing: PairingOptions,
+    force: Force = False,
 ) -> None:
     """A ROS recording: tracker readings taken while the robot stood still, paired with the
     mean joints over the window around each (by joint name, whatever the message order).
     Prints, and writes into the set's description, how many readings were paired and how
     many were dropped for each reason."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import LaserImport, read_reflectors, rosbag_set
-    from fusion.tools.simulate import parse_pose
+    from fusion.tools.imports import rosbag_command
 
-    refuse_existing(output, force)
-    laser_import = None
-    if laser is not None:
-        if reflectors is None or not laser_sigma:
-            raise UsageError(
-                "a laser needs its reflectors and its sigma",
-                path="--reflectors" if reflectors is None else "--laser-sigma",
-                show_value=False,
-                expected="--reflectors FILE and --laser-sigma M (> 0) with --laser",
-            )
-        laser_import = LaserImport(
-            laser,
-            read_reflectors(reflectors),
-            laser_sigma,
-            parse_pose(laser_pose, "--laser-pose"),
-            reflectors,
-        )
-    cs, lines = rosbag_set(
-        bags,
-        output,
-        tip_frame=tip,
-        joint_topic=joint_topic,
-        point_tracker=point_tracker,
-        pose_tracker=pose_tracker,
-        urdf=urdf,
-        robot=robot,
-        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
-        rules=PairingRules(static_window, max_joint_speed, sync_tolerance),
-        laser=laser_import,
-    )
-    write_calibration_set(cs, output)
-    for line in lines:
-        typer.echo(line)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings")
-
-
-CsvFormat = StrEnum("CsvFormat", {"tracker_joints": "tracker-joints"})
-LengthUnit = StrEnum("LengthUnit", {"m": "m", "mm": "mm"})
-AngleUnit = StrEnum("AngleUnit", {"rad": "rad", "deg": "deg"})
+    typer.echo(rosbag_command(bags, output, options, pairing, force=force))
 
 
 @import_app.command("csv")
+@_with_options
 def import_csv(
     table: Annotated[Path, typer.Argument(help="The CSV file (a header row names the columns).")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
-    length_unit: Annotated[
-        LengthUnit, typer.Option(help="Unit of x, y, z, sigmas and prismatic joints.")
-    ],
-    angle_unit: Annotated[AngleUnit, typer.Option(help="Unit of the joints and sigma_rotation.")],
-    format: Annotated[
-        CsvFormat,
-        typer.Option(
-            help="tracker-joints: columns time, one per joint (the URDF's names), x y z, "
-            "optional qw qx qy qz (a pose tracker), optional sigma or sigma_position and "
-            "sigma_rotation."
-        ),
-    ] = CsvFormat.tracker_joints,
-    urdf: Annotated[Path | None, typer.Option(help="The robot's URDF.")] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tracker_frame_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad]; "
-            "default: the planned frame is the tracker's."
-        ),
-    ] = None,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: CsvOptions,
+    force: Force = False,
 ) -> None:
     """A tracker export: one reading per row, with the joints the robot stood at; units as
     the options state them, never guessed."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import csv_set
-    from fusion.tools.simulate import parse_pose
+    from fusion.tools.imports import csv_command
 
-    refuse_existing(output, force)
-    cs = csv_set(
-        table,
-        output,
-        tip_frame=tip,
-        length_unit=str(length_unit),
-        angle_unit=str(angle_unit),
-        urdf=urdf,
-        robot=robot,
-        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
-    )
-    write_calibration_set(cs, output)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings ({format})")
-
-
-ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
+    typer.echo(csv_command(table, output, options, force=force))
 
 
 @app.command()
+@_with_options
 def export(
     result: Annotated[Path, typer.Argument(help="A calibration result (JSON, version 2).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="The file to write.")],
-    urdf: Annotated[
-        Path | None,
-        typer.Option(help="The robot's URDF to rewrite (default: the one the result names)."),
-    ] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    format: Annotated[
-        ExportFormat,
-        typer.Option(
-            help="urdf: the URDF with the base, joint corrections, targets and sensor poses "
-            "folded in; tf-yaml: the base, targets and sensors as static transforms (a result "
-            "with joint offsets or origin corrections is refused: use urdf)."
-        ),
-    ] = ExportFormat.urdf,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    options: ExportOptions,
+    force: Force = False,
 ) -> None:
     """Write a calibration back into the robot's description: the base error as a new
     root 'planned', encoder offsets and origin corrections into the joints' <origin>,
     each tracker's target as a fixed frame on the tip, each estimated sensor pose as a
     fixed frame."""
-    from fusion.data import robot_urdf
-    from fusion.format import read_calibration_result
-    from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
+    from fusion.tools.export import export_command
 
-    refuse_existing(output, force)
-    calibration = read_calibration_result(result)
-    if robot is not None:
-        urdf = robot_urdf(robot)[0]
-    if urdf is None:
-        if calibration.robot is None:
-            raise UsageError(
-                "the result names no robot (format version 1)",
-                path="--urdf",
-                show_value=False,
-                expected="--urdf IN.urdf or --robot NAME",
-            )
-        urdf = calibration.urdf_path()
-    if format.value == "urdf":
-        text = export_urdf(calibration, urdf)
-    else:
-        text = export_tf_yaml(calibration, root_link(urdf), file=result)
-    write_export(text, output)
-    typer.echo(f"wrote {output}")
+    typer.echo(export_command(result, output, options, force=force))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,11 +29,14 @@ import gtsam
 import numpy as np
 import yaml
 
+from fusion.data import robot_urdf
 from fusion.errors import ModelError, UsageError
-from fusion.files import write_text_atomic
+from fusion.files import refuse_existing, write_text_atomic
+from fusion.format import read_calibration_result
 from fusion.format.records import CalibrationResult, PoseRecord, UnknownRecord
 from fusion.format.schema import json_path
 from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
+from fusion.tools.options import ExportOptions
 
 #: The name of the new root link: the planned frame.
 PLANNED_LINK = "planned"
@@ -135,6 +138,46 @@ def _fixed_frames(
 
 def write_export(text: str, output: Path) -> None:
     write_text_atomic(text, output)
+
+
+def export_command(
+    result: Path, output: Path, options: ExportOptions, *, force: bool = False
+) -> str:
+    """``fusion export``: the calibration ``result`` written into the robot's description
+    at ``output`` (:func:`export_urdf` or :func:`export_tf_yaml`); returns the line to
+    print.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is not given.
+        UsageError: no robot to rewrite (neither given nor named by the result), or
+            joint corrections for tf-yaml.
+        ModelError: as :func:`export_urdf`.
+    """
+    refuse_existing(output, force)
+    calibration = read_calibration_result(result)
+    urdf = _urdf_to_rewrite(calibration, options)
+    if options.format.value == "urdf":
+        text = export_urdf(calibration, urdf)
+    else:
+        text = export_tf_yaml(calibration, root_link(urdf), file=result)
+    write_export(text, output)
+    return f"wrote {output}"
+
+
+def _urdf_to_rewrite(calibration: CalibrationResult, options: ExportOptions) -> Path:
+    """``--robot``'s URDF, else ``--urdf``, else the one the result names."""
+    if options.robot is not None:
+        return robot_urdf(options.robot)[0]
+    if options.urdf is not None:
+        return options.urdf
+    if calibration.robot is None:
+        raise UsageError(
+            "the result names no robot (format version 1)",
+            path="--urdf",
+            show_value=False,
+            expected="--urdf IN.urdf or --robot NAME",
+        )
+    return calibration.urdf_path()
 
 
 def root_link(urdf: Path) -> str:

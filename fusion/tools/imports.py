@@ -39,7 +39,8 @@ import yaml
 
 from fusion.data import ROBOT_SCHEME, robot_urdf
 from fusion.errors import FusionError, OutputError, SetFormatError, UsageError
-from fusion.files import check_size, write_text_atomic
+from fusion.files import check_size, refuse_existing, write_text_atomic
+from fusion.format import write_calibration_set
 from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import (
     CalibrationSet,
@@ -66,6 +67,14 @@ from fusion.recordings.rosbag import (
 )
 from fusion.recordings.tables import ANGLE_UNITS, LENGTH_UNITS, read_tracker_csv
 from fusion.robot import Robot
+from fusion.tools.options import (
+    CsvOptions,
+    IndustrialCalibrationOptions,
+    PairingOptions,
+    RosbagOptions,
+    comma_list,
+)
+from fusion.tools.simulate import parse_pose
 
 
 #: The shipped URDF of the source's example robot (the two-axis positioner).
@@ -262,6 +271,36 @@ def _description(measurements: Path, guess_doc: dict, guesses: Path, n: int) -> 
     return text + f"; camera_mount_to_camera guess p = [{p}] m, rpy_zyx = [{rpy}] rad."
 
 
+def industrial_calibration_command(
+    measurements: Path,
+    guesses: Path,
+    output: Path,
+    options: IndustrialCalibrationOptions,
+    *,
+    force: bool = False,
+) -> str:
+    """``fusion import industrial-calibration``: the set written to ``output``; returns
+    the line to print.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is not given.
+        SetFormatError, JointReadingError, ModelError: as
+            :func:`industrial_calibration_set`.
+    """
+    refuse_existing(output, force)
+    cs = industrial_calibration_set(
+        measurements,
+        guesses,
+        urdf=f"{ROBOT_SCHEME}{options.robot}" if options.robot else options.urdf,
+        tip_frame=options.tip_frame,
+        joint_names=tuple(comma_list(options.joints)),
+        name=output.stem,
+        base_dir=output.parent,
+    )
+    write_calibration_set(cs, output)
+    return f"wrote {output}: {len(cs.measurements)} pose-tracker readings"
+
+
 # -- ROS recordings -----------------------------------------------------------------------
 
 
@@ -369,6 +408,61 @@ def rosbag_set(
         base_dir=output.parent,
     )
     return cs, lines
+
+
+def rosbag_command(
+    bags: Sequence[Path],
+    output: Path,
+    options: RosbagOptions,
+    pairing: PairingOptions,
+    *,
+    force: bool = False,
+) -> str:
+    """``fusion import rosbag``: the set written to ``output``; returns the lines to
+    print (per tracker, what was paired and dropped; then what was written).
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is not given.
+        UsageError: a laser without its reflectors or sigma, a malformed pose, or as
+            :func:`rosbag_set`.
+    """
+    refuse_existing(output, force)
+    laser = _laser_option(options)
+    cs, lines = rosbag_set(
+        bags,
+        output,
+        tip_frame=options.tip,
+        joint_topic=options.joint_topic,
+        point_tracker=options.point_tracker,
+        pose_tracker=options.pose_tracker,
+        urdf=options.urdf,
+        robot=options.robot,
+        tracker_frame_pose=parse_pose(options.tracker_frame_pose, "--tracker-frame-pose"),
+        rules=pairing.rules(),
+        laser=laser,
+    )
+    write_calibration_set(cs, output)
+    return "\n".join([*lines, f"wrote {output}: {len(cs.measurements)} tracker readings"])
+
+
+def _laser_option(options: RosbagOptions) -> LaserImport | None:
+    """``--laser`` with its reflectors (read), sigma and pose; None without ``--laser``."""
+    if options.laser is None:
+        return None
+    if options.reflectors is None or not options.laser_sigma:
+        raise UsageError(
+            "a laser needs its reflectors and its sigma",
+            path="--reflectors" if options.reflectors is None else "--laser-sigma",
+            show_value=False,
+            expected="--reflectors FILE and --laser-sigma M (> 0) with --laser",
+        )
+    return LaserImport(
+        options.laser,
+        read_reflectors(options.reflectors),
+        options.laser_sigma,
+        parse_pose(options.laser_pose, "--laser-pose"),
+        options.reflectors,
+    )
 
 
 #: What a recording's joints that look like degrees are told (:meth:`Robot.limit_violation`).
@@ -542,3 +636,25 @@ def csv_set(
         measurements=readings,
         base_dir=output.parent,
     )
+
+
+def csv_command(table: Path, output: Path, options: CsvOptions, *, force: bool = False) -> str:
+    """``fusion import csv``: the set written to ``output``; returns the line to print.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is not given.
+        UsageError, SetFormatError: a malformed pose, or as :func:`csv_set`.
+    """
+    refuse_existing(output, force)
+    cs = csv_set(
+        table,
+        output,
+        tip_frame=options.tip,
+        length_unit=str(options.length_unit),
+        angle_unit=str(options.angle_unit),
+        urdf=options.urdf,
+        robot=options.robot,
+        tracker_frame_pose=parse_pose(options.tracker_frame_pose, "--tracker-frame-pose"),
+    )
+    write_calibration_set(cs, output)
+    return f"wrote {output}: {len(cs.measurements)} tracker readings ({options.format})"

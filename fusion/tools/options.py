@@ -1,25 +1,30 @@
 """The options of the ``fusion`` commands, each declared once.
 
-A command's options are the fields of a frozen dataclass in its tool module (e.g.
-:class:`fusion.tools.simulate.SimulateOptions`), each made by :func:`option`: its
-default, help text, limits and flags. :mod:`fusion.cli` turns every field into an option
-of the command and hands the tool one object; a caller from Python builds the same
-object, with the same defaults. The command line reads every command's options when it
-starts, so a tool module that holds options imports its slow dependencies (the report,
-the online filter) inside the functions that use them.
+A command's options are the fields of a frozen dataclass here, each made by
+:func:`option`: its default, help text, bounds and flags. :mod:`fusion.cli` turns every
+field into an option of the command and hands the command's tool one object
+(:func:`fusion.tools.simulate.simulate_set` takes a :class:`SimulateOptions`); a caller
+from Python builds the same object, with the same defaults. The values are as the
+command line gives them (a pose is ``"x,y,z,phi,theta,psi"``, a list is comma-separated
+text); the tools parse them.
 
-Options two commands share are declared here: ``--robot`` (:func:`robot_option`),
-``--expected-noise`` (:func:`expected_noise_option`) and a recording's pairing rules
-(:class:`PairingOptions`).
+They are kept apart from the tools because the command line reads every command's
+options when it starts: this module loads nothing slow (the report's matplotlib, the
+online filter's SciPy, YAML), so neither ``fusion --help`` nor ``fusion stream`` waits
+for a tool it does not run.
 """
 
 from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field
+from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 from fusion.data import ROBOTS
+from fusion.evaluation.synthesis import PRESETS
 from fusion.recordings.pairing import PairingRules
+from fusion.recordings.tables import ANGLE_UNITS, LENGTH_UNITS
 
 
 def option(
@@ -45,6 +50,13 @@ def option(
     return field(default=default, metadata=metadata)
 
 
+def comma_list(text: str) -> list[str]:
+    """A comma-separated option value (``"base,target"``) as its items, blanks dropped."""
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+# -- options several commands share ---------------------------------------------------------
+
 ROBOT_HELP = (
     f"A packaged robot instead of a URDF: one of {', '.join(sorted(ROBOTS))} "
     "(the example-robot-data package: pip install 'fusion[robots]')."
@@ -54,19 +66,6 @@ ROBOT_HELP = (
 def robot_option() -> Any:
     """``--robot NAME``: a packaged robot (:data:`fusion.data.ROBOTS`) instead of a URDF."""
     return option(None, help=ROBOT_HELP)
-
-
-def expected_noise_option() -> Any:
-    """``--expected-noise`` of calibrate and compare (:mod:`fusion.sensors.plausible`)."""
-    return option(
-        None,
-        metavar="SENSOR=VALUE",
-        help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
-        "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-        "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
-        "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
-        "plausible range (docs/calibration-set-format.md, Verdicts).",
-    )
 
 
 @dataclass(frozen=True)
@@ -93,3 +92,154 @@ class PairingOptions:
     def rules(self) -> PairingRules:
         """The rules the pairing applies."""
         return PairingRules(self.static_window, self.max_joint_speed, self.sync_tolerance)
+
+
+# -- fusion simulate ---------------------------------------------------------------------------
+
+#: The simulator's presets, the choices of ``--preset``.
+Preset = StrEnum("Preset", {name: name for name in PRESETS})
+
+
+@dataclass(frozen=True)
+class SimulateOptions:
+    """The options of ``fusion simulate`` (:func:`fusion.tools.simulate.simulate_set`);
+    None leaves the preset's value."""
+
+    preset: Preset | None = option(
+        None, help="Start from a preset (the paper's, or a real robot's)."
+    )
+    seed: int | None = option(None, help="Seed of the noise and misplacement.")
+    robot: str | None = robot_option()
+    urdf: str | None = option(None, help="Robot URDF (next to -o, or in models/).")
+    tip_frame: str | None = option(None, help="Tip frame of the URDF.")
+    rows: int | None = option(None, min=1, help="Grid rows (along x).")
+    cols: int | None = option(None, min=1, help="Grid columns (along y).")
+    spacing: float | None = option(None, min=0.0, help="Grid spacing [m].")
+    centre: str | None = option(None, help="Grid centre 'x,y,z' [m].")
+    levels: str | None = option(
+        None, help="Comma-separated level heights [m]; two for a two-level grid."
+    )
+    grid_in_actual: bool = option(
+        False, help="Lay the grid out in the actual frame (where the base reaches)."
+    )
+    orientations: bool | None = option(None, help="Give grid points a touch orientation.")
+    misplacement: str | None = option(
+        None, help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
+    )
+    max_angle: float | None = option(None, help="Random misplacement: max angle [rad].")
+    max_translation: float | None = option(
+        None, help="Random misplacement: max translation per axis [m]."
+    )
+    sensors: str | None = option(None, help="Comma-separated sensors: encoders,camera,laser.")
+    images: bool | None = option(None, help="Camera readings as rendered images.")
+    survey_sigma: float | None = option(None, min=0.0, help="Grid survey sigma [m].")
+    outliers: float | None = option(None, min=0.0, max=1.0, help="Fraction of gross outliers.")
+    noise_scale: float | None = option(
+        None, min=0.0, help="Multiplies every noise draw (0: noise-free)."
+    )
+
+
+# -- fusion import -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IndustrialCalibrationOptions:
+    """The options of ``fusion import industrial-calibration``
+    (:func:`fusion.tools.imports.industrial_calibration_command`)."""
+
+    urdf: str = option(
+        "two_axis_positioner.urdf", help="The robot's URDF (next to -o, or in models/)."
+    )
+    robot: str | None = robot_option()
+    tip_frame: str = option("tool0", help="The frame the target is mounted on.")
+    joints: str = option("j1,j2", help="Comma-separated joint names, in target_joints order.")
+
+
+@dataclass(frozen=True)
+class RosbagOptions:
+    """The options of ``fusion import rosbag`` (:func:`fusion.tools.imports.rosbag_command`),
+    besides the pairing rules."""
+
+    tip: str = option(help="The frame the tracker's target is mounted on.")
+    joint_topic: str = option("/joint_states", help="sensor_msgs/msg/JointState topic.")
+    point_tracker: str | None = option(
+        None, help="geometry_msgs/msg/PointStamped topic of a point tracker."
+    )
+    pose_tracker: str | None = option(
+        None,
+        help="geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped topic of a pose "
+        "tracker (the covariance becomes the reading's).",
+    )
+    urdf: Path | None = option(
+        None, help="The robot's URDF (default: the bag's /robot_description)."
+    )
+    robot: str | None = robot_option()
+    tracker_frame_pose: str | None = option(
+        None,
+        help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad, "
+        "R = Rz(phi) Ry(theta) Rx(psi)]; default: the planned frame is the tracker's.",
+    )
+    laser: str | None = option(
+        None,
+        help="geometry_msgs/msg/PointStamped topic of a laser tracker on base reflectors "
+        "(needs --reflectors and --laser-sigma).",
+    )
+    reflectors: Path | None = option(
+        None, help="YAML: reflector name -> [x, y, z] [m] on the robot's base (actual frame)."
+    )
+    laser_sigma: float | None = option(None, min=0.0, help="The laser's 1-sigma per axis [m].")
+    laser_pose: str | None = option(
+        None,
+        help="The laser's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad] "
+        "(needed with a tracker; without one the planned frame is the laser's).",
+    )
+
+
+#: The choices of ``fusion import csv``'s ``--format`` and units.
+CsvFormat = StrEnum("CsvFormat", {"tracker_joints": "tracker-joints"})
+LengthUnit = StrEnum("LengthUnit", {unit: unit for unit in LENGTH_UNITS})
+AngleUnit = StrEnum("AngleUnit", {unit: unit for unit in ANGLE_UNITS})
+
+
+@dataclass(frozen=True)
+class CsvOptions:
+    """The options of ``fusion import csv`` (:func:`fusion.tools.imports.csv_command`)."""
+
+    tip: str = option(help="The frame the tracker's target is mounted on.")
+    length_unit: LengthUnit = option(help="Unit of x, y, z, sigmas and prismatic joints.")
+    angle_unit: AngleUnit = option(help="Unit of the joints and sigma_rotation.")
+    format: CsvFormat = option(
+        CsvFormat.tracker_joints,
+        help="tracker-joints: columns time, one per joint (the URDF's names), x y z, "
+        "optional qw qx qy qz (a pose tracker), optional sigma or sigma_position and "
+        "sigma_rotation.",
+    )
+    urdf: Path | None = option(None, help="The robot's URDF.")
+    robot: str | None = robot_option()
+    tracker_frame_pose: str | None = option(
+        None,
+        help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad]; "
+        "default: the planned frame is the tracker's.",
+    )
+
+
+# -- fusion export -----------------------------------------------------------------------------
+
+#: The choices of ``fusion export --format``.
+ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """The options of ``fusion export`` (:func:`fusion.tools.export.export_command`)."""
+
+    urdf: Path | None = option(
+        None, help="The robot's URDF to rewrite (default: the one the result names)."
+    )
+    robot: str | None = robot_option()
+    format: ExportFormat = option(
+        ExportFormat.urdf,
+        help="urdf: the URDF with the base, joint corrections, targets and sensor poses "
+        "folded in; tf-yaml: the base, targets and sensors as static transforms (a result "
+        "with joint offsets or origin corrections is refused: use urdf).",
+    )

@@ -1,15 +1,14 @@
 """``fusion simulate``: a synthetic calibration set from a preset and the options changed.
 
 The tool layer between the simulator (:mod:`fusion.evaluation.synthesis`) and the command:
-the command's options, parsed from text (``"x,y,z"`` vectors, comma-separated sensors), are
-applied on top of a paper preset or the default configuration, and the set and its images
-are written next to each other.
+the command's options (:class:`~fusion.tools.options.SimulateOptions`), parsed from text
+(``"x,y,z"`` vectors, comma-separated sensors), are applied on top of a paper preset or
+the default configuration, and the set and its images are written next to each other.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from enum import StrEnum
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -23,49 +22,7 @@ from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import CalibrationSet, PoseRecord, resolve_urdf
 from fusion.geometry import pose_from_rpy_zyx
 from fusion.sensors import SENSOR_TYPES
-from fusion.tools.options import option, robot_option
-
-#: The simulator's presets, the choices of ``--preset``.
-Preset = StrEnum("Preset", {name: name for name in sim.PRESETS})
-
-
-@dataclass(frozen=True)
-class SimulateOptions:
-    """The options of ``fusion simulate`` (:mod:`fusion.tools.options`); None leaves the
-    preset's value. The vectors and lists are text, as given on the command line."""
-
-    preset: Preset | None = option(
-        None, help="Start from a preset (the paper's, or a real robot's)."
-    )
-    seed: int | None = option(None, help="Seed of the noise and misplacement.")
-    robot: str | None = robot_option()
-    urdf: str | None = option(None, help="Robot URDF (next to -o, or in models/).")
-    tip_frame: str | None = option(None, help="Tip frame of the URDF.")
-    rows: int | None = option(None, min=1, help="Grid rows (along x).")
-    cols: int | None = option(None, min=1, help="Grid columns (along y).")
-    spacing: float | None = option(None, min=0.0, help="Grid spacing [m].")
-    centre: str | None = option(None, help="Grid centre 'x,y,z' [m].")
-    levels: str | None = option(
-        None, help="Comma-separated level heights [m]; two for a two-level grid."
-    )
-    grid_in_actual: bool = option(
-        False, help="Lay the grid out in the actual frame (where the base reaches)."
-    )
-    orientations: bool | None = option(None, help="Give grid points a touch orientation.")
-    misplacement: str | None = option(
-        None, help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
-    )
-    max_angle: float | None = option(None, help="Random misplacement: max angle [rad].")
-    max_translation: float | None = option(
-        None, help="Random misplacement: max translation per axis [m]."
-    )
-    sensors: str | None = option(None, help="Comma-separated sensors: encoders,camera,laser.")
-    images: bool | None = option(None, help="Camera readings as rendered images.")
-    survey_sigma: float | None = option(None, min=0.0, help="Grid survey sigma [m].")
-    outliers: float | None = option(None, min=0.0, max=1.0, help="Fraction of gross outliers.")
-    noise_scale: float | None = option(
-        None, min=0.0, help="Multiplies every noise draw (0: noise-free)."
-    )
+from fusion.tools.options import SimulateOptions
 
 
 def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
@@ -146,6 +103,12 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
         simulated = replace(simulated, calibration_set=replace(cs, robot=robot))
     sim.write_simulated_set(simulated, output)
     return simulated.calibration_set
+
+
+def simulate_command(output: Path, options: SimulateOptions, *, force: bool = False) -> str:
+    """``fusion simulate``: :func:`simulate_set`; returns the line to print."""
+    cs = simulate_set(output, options, force=force)
+    return f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings"
 
 
 def parse_pose(text: str | None, option: str) -> gtsam.Pose3 | None:
