@@ -24,14 +24,12 @@ import inspect
 import sys
 import typing
 from collections.abc import Callable
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from fusion.errors import FusionError
-from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.files import (
     DEFAULT_LIMITS,
     FilePolicy,
@@ -40,30 +38,18 @@ from fusion.files import (
     set_file_policy,
     using_file_policy,
 )
-from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
 from fusion.tools.options import (
+    CalibrateOptions,
+    CompareOptions,
     CsvOptions,
     ExportOptions,
     IndustrialCalibrationOptions,
     PairingOptions,
     RosbagOptions,
     SimulateOptions,
+    StreamOptions,
 )
-
-#: What to do with directions the readings do not determine.
-Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
-#: The pairing rules of a recording (fusion stream --bag).
-StaticWindow = Annotated[
-    float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
-]
-MaxJointSpeed = Annotated[
-    float, typer.Option(min=0.0, help="Fastest joint speed still counted as still [rad/s].")
-]
-SyncTolerance = Annotated[
-    float,
-    typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
-]
 
 app = typer.Typer(
     name="fusion",
@@ -158,21 +144,6 @@ def _options(
     set_file_policy(FilePolicy(allow_external=allow_external_files).with_limits(**limits))
 
 
-#: ``--expected-noise`` of calibrate and compare (fusion.sensors.plausible).
-ExpectedNoise = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--expected-noise",
-        metavar="SENSOR=VALUE",
-        help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
-        "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-        "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
-        "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
-        "plausible range (docs/calibration-set-format.md, Verdicts).",
-    ),
-]
-
-
 @app.command()
 def validate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON) to check.")],
@@ -188,62 +159,10 @@ EXIT_NOT_CONVERGED = 3
 
 
 @app.command()
+@_with_options
 def calibrate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
-    estimator: Annotated[
-        EstimatorName, typer.Option(help=f"The estimator: {help_text()}.")
-    ] = EstimatorName.graph,
-    sensors: Annotated[
-        str | None,
-        typer.Option(
-            help="Comma-separated sensor names or types to use (default: all in the set)."
-        ),
-    ] = None,
-    robust: Annotated[
-        RobustLoss, typer.Option(help="Robust loss of the graph (GNC: truncated least squares).")
-    ] = RobustLoss.none,
-    unknowns: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated unknowns to estimate: base (always), target (each tool "
-            "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
-            "joint-origins (each joint's URDF origin, 6 parameters), both from the readings "
-            "at recorded joints; sensors (where each camera, laser and tracker stands); "
-            "beyond base, the graph only."
-        ),
-    ] = "base",
-    unobservable: Annotated[
-        Unobservable,
-        typer.Option(
-            help="Directions the readings do not determine: held by the priors and reported "
-            "(prior), the unknowns carrying them held at their priors (fix), or refused (error)."
-        ),
-    ] = Unobservable.prior,
-    cross_validate: Annotated[
-        int,
-        typer.Option(
-            min=0,
-            help="K-fold cross-validation (K >= 2): each fold's pose-tracker readings "
-            "predicted by the fit to the others; in the summary and the result's "
-            "fit.cross_validation. 0: none.",
-        ),
-    ] = 0,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the cross-validation folds.")] = 0,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            min=1,
-            help="Several sets: calibrate them on a local Dask cluster of this many processes "
-            "(default: one per core, at most one per set; 1: one after the other here), a "
-            "few sets a task (about 8 tasks a process, at most 25 sets), each task's results "
-            "written as it finishes.",
-        ),
-    ] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(help="Several sets: a running Dask scheduler (tcp://host:port) to use."),
-    ] = None,
-    expected_noise: ExpectedNoise = None,
+    options: CalibrateOptions,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -259,75 +178,15 @@ def calibrate(
     Exit code 3 when an estimator did not converge (its result is still written, with
     converged: false); 2 on bad input.
     """
-    from fusion.format import write_calibration_result
-    from fusion.sensors.plausible import parse_expected_noise
-    from fusion.tools.calibrate import calibrate_files, result_paths
+    from fusion.tools.calibrate import calibrate_command
 
-    chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
-    options = {
-        "estimator": estimator,
-        "sensors": chosen,
-        "robust": robust,
-        "unknowns": [u.strip() for u in unknowns.split(",") if u.strip()],
-        "unobservable": unobservable.value,
-        "expected_noise": parse_expected_noise(expected_noise or []),
-    }
-    targets = result_paths(sets, output)
-    all_converged = True
-    for done in calibrate_files(
-        sets, options, folds=cross_validate, seed=seed, workers=workers, scheduler=scheduler
-    ):
-        typer.echo(done.summary)
-        target = targets[done.index]
-        if target is not None:
-            write_calibration_result(done.result, target, input_sets=sets)
-            typer.echo(f"  wrote     {target}")
-        all_converged &= done.converged
-    if not all_converged:
+    if not calibrate_command(sets, output, options, echo=typer.echo):
         raise typer.Exit(EXIT_NOT_CONVERGED)
 
 
 @app.command()
-def stream(
-    set_path: Annotated[
-        Path, typer.Option("--set", help="The calibration set describing the site.")
-    ],
-    state: Annotated[
-        Path | None,
-        typer.Option(
-            help="Filter state file: restored at start if it exists, saved after every line "
-            "(atomically, with a checksum), locked while the stream runs. After a kill, feed "
-            "the same stream again (lines already applied are checked and skipped) or only "
-            "the lines after lines_done."
-        ),
-    ] = None,
-    gate: Annotated[
-        float, typer.Option(min=0.0, max=1.0, help="Chi-square gate probability per update.")
-    ] = 0.999,
-    output: Annotated[
-        Path | None,
-        typer.Option("-o", "--output", help="Calibration result written at end of input."),
-    ] = None,
-    bag: Annotated[
-        list[Path] | None,
-        typer.Option(
-            help="Replay a ROS recording instead of stdin (ROS 1 .bag files, or a ROS 2 bag "
-            "folder): its tracker readings paired as by 'fusion import rosbag'."
-        ),
-    ] = None,
-    joint_topic: Annotated[
-        str, typer.Option(help="With --bag: the JointState topic.")
-    ] = "/joint_states",
-    point_tracker: Annotated[
-        str | None, typer.Option(help="With --bag: a PointStamped tracker topic.")
-    ] = None,
-    pose_tracker: Annotated[
-        str | None, typer.Option(help="With --bag: a PoseStamped tracker topic.")
-    ] = None,
-    static_window: StaticWindow = PairingRules.static_window,
-    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
-    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
-) -> None:
+@_with_options
+def stream(options: StreamOptions, pairing: PairingOptions) -> None:
     """Online EKF: read measurement JSON lines from stdin (or a recording, --bag), write
     one estimate line each.
 
@@ -339,22 +198,9 @@ def stream(
     With --bag, the recording's tracker readings (taken where the robot stood still) are
     the lines, in stamp order, for the set's tracker of each topic's kind.
     """
-    from fusion.tools.stream import BagSource, stream_set
+    from fusion.tools.stream import stream_command
 
-    source = None
-    if bag:
-        rules = PairingRules(static_window, max_joint_speed, sync_tolerance)
-        source = BagSource(tuple(bag), joint_topic, point_tracker, pose_tracker, rules)
-    stream_set(
-        set_path,
-        None if source else sys.stdin,
-        sys.stdout,
-        sys.stderr,
-        state=state,
-        gate=gate,
-        output=output,
-        bag=source,
-    )
+    stream_command(options, pairing, sys.stdin, sys.stdout, sys.stderr)
 
 
 @app.command()
@@ -461,6 +307,7 @@ def simulate(
 
 
 @app.command()
+@_with_options
 def compare(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
     report: Annotated[
@@ -469,63 +316,7 @@ def compare(
             help="Folder to write report.html, report.md, results.json and the figures into."
         ),
     ],
-    estimators: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated estimators (graph:huber, graph:cauchy or graph:gnc for a "
-            f"robust graph); {help_text()}."
-        ),
-    ] = "newton,closed-form,graph,ekf",
-    sensors: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="Sensor subsets to compare: subsets separated by ';', the sensors of a "
-            "subset (names or types) by ','; 'all' is every sensor of the set. Repeatable. "
-            "E.g. --sensors 'encoders;camera;laser;all' compares each sensor alone and "
-            "fused. Default: all."
-        ),
-    ] = None,
-    trials: Annotated[
-        int,
-        typer.Option(help="Monte Carlo trials per set with a truth (noise re-drawn); 0: none."),
-    ] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo noise (>= 0).")] = 0,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            help="dask scheduler address (tcp://host:port) to run the Monte Carlo on; "
-            "default: a local cluster of one process per core."
-        ),
-    ] = None,
-    serial: Annotated[
-        bool, typer.Option(help="Run the Monte Carlo in this process (also below 8 trials).")
-    ] = False,
-    outliers: Annotated[
-        float | None,
-        typer.Option(help="Inject gross errors into this fraction of the Monte Carlo readings."),
-    ] = None,
-    unknowns: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated unknowns the recorded-set estimates estimate, as for "
-            "calibrate (base, target, joint-offsets, joint-origins, sensors); estimators "
-            "that estimate the base only are then reported unavailable. The Monte Carlo "
-            "estimates the base."
-        ),
-    ] = "base",
-    cross_validate: Annotated[
-        int,
-        typer.Option(
-            "--cross-validate",
-            help="K >= 2: cross-validate every estimate of a set with pose-tracker readings "
-            "over K folds (seeded by --seed); 0: none.",
-        ),
-    ] = 0,
-    expected_noise: ExpectedNoise = None,
-    progress: Annotated[
-        bool | None,
-        typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
-    ] = None,
+    options: CompareOptions,
 ) -> None:
     """Compare estimators and sensor subsets on calibration sets and write a report.
 
@@ -537,27 +328,9 @@ def compare(
     --cross-validate K, each estimate's held-out accuracy on pose-tracker readings. The
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
-    from fusion.report import text_summary
-    from fusion.sensors.plausible import parse_expected_noise
-    from fusion.tools.compare import compare_files
+    from fusion.tools.compare import compare_command
 
-    comparison, written = compare_files(
-        sets,
-        report,
-        estimators=estimators,
-        sensors=sensors,
-        trials=trials,
-        seed=seed,
-        scheduler=scheduler,
-        serial=serial,
-        outliers=outliers,
-        progress=progress,
-        unknowns=tuple(u.strip() for u in unknowns.split(",") if u.strip()),
-        cross_validate=cross_validate,
-        expected_noise=parse_expected_noise(expected_noise or []),
-    )
-    typer.echo(text_summary(comparison))
-    typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
+    typer.echo(compare_command(sets, report, options))
 
 
 import_app = typer.Typer(

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -20,13 +20,14 @@ from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.estimators.verdict import NOT_DETERMINED, assess
 from fusion.evaluation.crossval import cross_validate
 from fusion.files import FilePolicy, file_policy, using_file_policy
-from fusion.format import read_calibration_set
+from fusion.format import read_calibration_set, write_calibration_result
 from fusion.format.records import REGISTRATION_FIELDS, CalibrationResult, CalibrationSet
 from fusion.geometry import rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import unknown_option
 from fusion.sensors.encoders import kinematic_warnings
-from fusion.sensors.plausible import check_expected_noise
+from fusion.sensors.plausible import check_expected_noise, parse_expected_noise
+from fusion.tools.options import CalibrateOptions, comma_list
 
 
 def estimate_set(
@@ -355,6 +356,46 @@ def result_paths(sets: list[Path], output: Path | None) -> list[Path | None]:
             expected="sets with distinct file names",
         )
     return [output / f"{stem}.result.json" for stem in stems]
+
+
+def calibrate_command(
+    sets: list[Path],
+    output: Path | None,
+    options: CalibrateOptions,
+    echo: Callable[[str], object],
+) -> bool:
+    """``fusion calibrate``: each set calibrated (:func:`calibrate_files`), its summary
+    given to ``echo`` as it finishes and its result written where :func:`result_paths`
+    puts it. Returns whether every estimator converged.
+
+    Raises:
+        UsageError: a bad option, or as :func:`result_paths`.
+    """
+    estimator_options = {
+        "estimator": options.estimator,
+        "sensors": comma_list(options.sensors) if options.sensors else None,
+        "robust": options.robust,
+        "unknowns": comma_list(options.unknowns),
+        "unobservable": options.unobservable.value,
+        "expected_noise": parse_expected_noise(options.expected_noise or []),
+    }
+    targets = result_paths(sets, output)
+    all_converged = True
+    for done in calibrate_files(
+        sets,
+        estimator_options,
+        folds=options.cross_validate,
+        seed=options.seed,
+        workers=options.workers,
+        scheduler=options.scheduler,
+    ):
+        echo(done.summary)
+        target = targets[done.index]
+        if target is not None:
+            write_calibration_result(done.result, target, input_sets=sets)
+            echo(f"  wrote     {target}")
+        all_converged &= done.converged
+    return all_converged
 
 
 # -- fleets: many sets at once ----------------------------------------------------------------

@@ -14,8 +14,9 @@ from fusion.estimators.registry import check_unknowns, parse_estimators, parse_s
 from fusion.evaluation.synthesis import Outliers
 from fusion.files import check_folder
 from fusion.format import read_calibration_set
-from fusion.report import Comparison, compare_sets, write_report
-from fusion.sensors.plausible import check_expected_noise
+from fusion.report import Comparison, compare_sets, text_summary, write_report
+from fusion.sensors.plausible import check_expected_noise, parse_expected_noise
+from fusion.tools.options import CompareOptions, comma_list
 
 
 def compare_files(
@@ -62,3 +63,29 @@ def compare_files(
         expected_noise=expected_noise,
     )
     return comparison, write_report(comparison, report, protected=paths)
+
+
+def compare_command(sets: Sequence[Path], report: Path, options: CompareOptions) -> str:
+    """``fusion compare``: :func:`compare_files` with the command's options; returns the
+    text to print (the comparison's summary, and what was written where)."""
+    comparison, written = compare_files(
+        sets,
+        report,
+        estimators=options.estimators,
+        sensors=options.sensors,
+        trials=options.trials,
+        seed=options.seed,
+        scheduler=options.scheduler,
+        serial=options.serial,
+        outliers=options.outliers,
+        progress=options.progress,
+        unknowns=tuple(comma_list(options.unknowns)),
+        cross_validate=options.cross_validate,
+        expected_noise=parse_expected_noise(options.expected_noise or []),
+    )
+    return "\n".join(
+        [
+            text_summary(comparison),
+            f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}",
+        ]
+    )

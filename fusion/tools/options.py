@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from fusion.data import ROBOTS
+from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
 from fusion.evaluation.synthesis import PRESETS
 from fusion.recordings.pairing import PairingRules
 from fusion.recordings.tables import ANGLE_UNITS, LENGTH_UNITS
@@ -68,6 +69,19 @@ def robot_option() -> Any:
     return option(None, help=ROBOT_HELP)
 
 
+def expected_noise_option() -> Any:
+    """``--expected-noise`` of calibrate and compare (:mod:`fusion.sensors.plausible`)."""
+    return option(
+        None,
+        metavar="SENSOR=VALUE",
+        help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
+        "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
+        "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
+        "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
+        "plausible range (docs/calibration-set-format.md, Verdicts).",
+    )
+
+
 @dataclass(frozen=True)
 class PairingOptions:
     """The pairing rules of a recording (``fusion import rosbag``, ``fusion stream
@@ -92,6 +106,88 @@ class PairingOptions:
     def rules(self) -> PairingRules:
         """The rules the pairing applies."""
         return PairingRules(self.static_window, self.max_joint_speed, self.sync_tolerance)
+
+
+# -- fusion calibrate --------------------------------------------------------------------------
+
+#: What to do with directions the readings do not determine.
+Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
+
+
+@dataclass(frozen=True)
+class CalibrateOptions:
+    """The options of ``fusion calibrate`` (:func:`fusion.tools.calibrate.calibrate_command`)."""
+
+    estimator: EstimatorName = option(EstimatorName.graph, help=f"The estimator: {help_text()}.")
+    sensors: str | None = option(
+        None, help="Comma-separated sensor names or types to use (default: all in the set)."
+    )
+    robust: RobustLoss = option(
+        RobustLoss.none, help="Robust loss of the graph (GNC: truncated least squares)."
+    )
+    unknowns: str = option(
+        "base",
+        help="Comma-separated unknowns to estimate: base (always), target (each tool "
+        "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
+        "joint-origins (each joint's URDF origin, 6 parameters), both from the readings "
+        "at recorded joints; sensors (where each camera, laser and tracker stands); "
+        "beyond base, the graph only.",
+    )
+    unobservable: Unobservable = option(
+        Unobservable.prior,
+        help="Directions the readings do not determine: held by the priors and reported "
+        "(prior), the unknowns carrying them held at their priors (fix), or refused (error).",
+    )
+    cross_validate: int = option(
+        0,
+        min=0,
+        help="K-fold cross-validation (K >= 2): each fold's pose-tracker readings "
+        "predicted by the fit to the others; in the summary and the result's "
+        "fit.cross_validation. 0: none.",
+    )
+    seed: int = option(0, min=0, help="Seed of the cross-validation folds.")
+    workers: int | None = option(
+        None,
+        min=1,
+        help="Several sets: calibrate them on a local Dask cluster of this many processes "
+        "(default: one per core, at most one per set; 1: one after the other here), a "
+        "few sets a task (about 8 tasks a process, at most 25 sets), each task's results "
+        "written as it finishes.",
+    )
+    scheduler: str | None = option(
+        None, help="Several sets: a running Dask scheduler (tcp://host:port) to use."
+    )
+    expected_noise: list[str] | None = expected_noise_option()
+
+
+# -- fusion stream -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    """The options of ``fusion stream`` (:func:`fusion.tools.stream.stream_command`),
+    besides the pairing rules of ``--bag``."""
+
+    set_path: Path = option(flags=("--set",), help="The calibration set describing the site.")
+    state: Path | None = option(
+        None,
+        help="Filter state file: restored at start if it exists, saved after every line "
+        "(atomically, with a checksum), locked while the stream runs. After a kill, feed "
+        "the same stream again (lines already applied are checked and skipped) or only "
+        "the lines after lines_done.",
+    )
+    gate: float = option(0.999, min=0.0, max=1.0, help="Chi-square gate probability per update.")
+    output: Path | None = option(
+        None, flags=("-o", "--output"), help="Calibration result written at end of input."
+    )
+    bag: list[Path] | None = option(
+        None,
+        help="Replay a ROS recording instead of stdin (ROS 1 .bag files, or a ROS 2 bag "
+        "folder): its tracker readings paired as by 'fusion import rosbag'.",
+    )
+    joint_topic: str = option("/joint_states", help="With --bag: the JointState topic.")
+    point_tracker: str | None = option(None, help="With --bag: a PointStamped tracker topic.")
+    pose_tracker: str | None = option(None, help="With --bag: a PoseStamped tracker topic.")
 
 
 # -- fusion simulate ---------------------------------------------------------------------------
@@ -136,6 +232,56 @@ class SimulateOptions:
     outliers: float | None = option(None, min=0.0, max=1.0, help="Fraction of gross outliers.")
     noise_scale: float | None = option(
         None, min=0.0, help="Multiplies every noise draw (0: noise-free)."
+    )
+
+
+# -- fusion compare ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompareOptions:
+    """The options of ``fusion compare`` (:func:`fusion.tools.compare.compare_command`)."""
+
+    estimators: str = option(
+        "newton,closed-form,graph,ekf",
+        help="Comma-separated estimators (graph:huber, graph:cauchy or graph:gnc for a "
+        f"robust graph); {help_text()}.",
+    )
+    sensors: list[str] | None = option(
+        None,
+        help="Sensor subsets to compare: subsets separated by ';', the sensors of a "
+        "subset (names or types) by ','; 'all' is every sensor of the set. Repeatable. "
+        "E.g. --sensors 'encoders;camera;laser;all' compares each sensor alone and "
+        "fused. Default: all.",
+    )
+    trials: int = option(
+        0, help="Monte Carlo trials per set with a truth (noise re-drawn); 0: none."
+    )
+    seed: int = option(0, help="Seed of the Monte Carlo noise (>= 0).")
+    scheduler: str | None = option(
+        None,
+        help="dask scheduler address (tcp://host:port) to run the Monte Carlo on; "
+        "default: a local cluster of one process per core.",
+    )
+    serial: bool = option(False, help="Run the Monte Carlo in this process (also below 8 trials).")
+    outliers: float | None = option(
+        None, help="Inject gross errors into this fraction of the Monte Carlo readings."
+    )
+    unknowns: str = option(
+        "base",
+        help="Comma-separated unknowns the recorded-set estimates estimate, as for "
+        "calibrate (base, target, joint-offsets, joint-origins, sensors); estimators "
+        "that estimate the base only are then reported unavailable. The Monte Carlo "
+        "estimates the base.",
+    )
+    cross_validate: int = option(
+        0,
+        help="K >= 2: cross-validate every estimate of a set with pose-tracker readings "
+        "over K folds (seeded by --seed); 0: none.",
+    )
+    expected_noise: list[str] | None = expected_noise_option()
+    progress: bool | None = option(
+        None, help="Progress bar on stderr (default: when stderr is a terminal)."
     )
 
 

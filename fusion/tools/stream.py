@@ -36,6 +36,7 @@ from fusion.geometry import rpy_zyx_from_rot
 from fusion.recordings.pairing import PairingRules
 from fusion.recordings.rosbag import read_recording, sensor_name
 from fusion.sensors import load_robot
+from fusion.tools.options import PairingOptions, StreamOptions
 
 
 def stream_set(
@@ -66,6 +67,32 @@ def stream_set(
     if output is not None:
         write_calibration_result(estimate.to_result(cs), output, input_sets=[set_path])
     return estimate
+
+
+def stream_command(
+    options: StreamOptions, pairing: PairingOptions, stdin: IO[str], out: IO[str], err: IO[str]
+) -> Estimate:
+    """``fusion stream``: :func:`stream_set` on ``stdin``'s lines, or on the recording
+    ``--bag`` names (read with the ``pairing`` rules)."""
+    bag = None
+    if options.bag:
+        bag = BagSource(
+            tuple(options.bag),
+            options.joint_topic,
+            options.point_tracker,
+            options.pose_tracker,
+            pairing.rules(),
+        )
+    return stream_set(
+        options.set_path,
+        None if bag else stdin,
+        out,
+        err,
+        state=options.state,
+        gate=options.gate,
+        output=options.output,
+        bag=bag,
+    )
 
 
 @contextlib.contextmanager
