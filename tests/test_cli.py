@@ -143,6 +143,63 @@ def test_simulate_refuses_to_overwrite_without_force(tmp_path, capsys):
     assert target.read_text() == "precious"
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate"],
+        ["import", "csv", "t.csv", "--tip", "t", "--length-unit", "m", "--angle-unit", "rad"],
+        ["import", "rosbag", "r.bag", "--tip", "t"],
+        ["import", "industrial-calibration", "m.yaml", "--guesses", "g.yaml"],
+        ["export", "r.json"],
+    ],
+)
+def test_every_command_writing_one_file_refuses_an_existing_one_alike(
+    argv, tmp_path, capsys, monkeypatch
+):
+    """fusion.files.refuse_existing: one message naming -o, the path and --force."""
+    monkeypatch.chdir(tmp_path)
+    Path("out.json").write_text("precious")
+    code, out, err = run([*argv, "-o", "out.json"], capsys)
+    assert code == 2 and out == ""
+    assert err == (
+        "fusion: error: -o: output exists; got 'out.json'; expected a new file, or --force\n"
+    )
+    assert Path("out.json").read_text() == "precious"
+
+
+def test_a_command_gets_its_options_as_one_object_with_the_declared_defaults(
+    tmp_path, capsys, monkeypatch
+):
+    """The options a dataclass of fusion.tools.options declares reach the tool as that
+    object: the fields not given keep their defaults, a given one its value."""
+    import fusion.tools.imports
+    import fusion.tools.simulate
+    from fusion.tools.options import PairingOptions, RosbagOptions, SimulateOptions
+
+    got = []
+    monkeypatch.setattr(fusion.tools.simulate, "simulate_command", lambda *a, **k: got.append(a))
+    monkeypatch.setattr(fusion.tools.imports, "rosbag_command", lambda *a, **k: got.append(a))
+    out = tmp_path / "x.json"
+    assert run(["simulate", "-o", str(out)], capsys)[0] == 0
+    assert run(["simulate", "-o", str(out), "--rows", "3", "--no-images"], capsys)[0] == 0
+    argv = ["import", "rosbag", "r.bag", "-o", str(out), "--tip", "t", "--static-window", "2"]
+    assert run(argv, capsys)[0] == 0
+    assert got[0] == (out, SimulateOptions())
+    assert got[1] == (out, SimulateOptions(rows=3, images=False))
+    assert got[2] == ([Path("r.bag")], out, RosbagOptions(tip="t"), PairingOptions(2.0))
+
+
+def test_the_command_line_loads_no_tool_before_a_command_runs():
+    """Only the options (fusion.tools.options) load with the command line: the tools and
+    their slow dependencies (matplotlib, SciPy, YAML, Dask) wait for a command to run."""
+    code = (
+        "import sys, fusion.cli; print(sorted(m for m in sys.modules if m.startswith("
+        "('fusion.tools.', 'matplotlib', 'scipy', 'yaml', 'dask'))))"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == "['fusion.tools.options']"
+
+
 def test_console_script_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "calibration-set", "version": 2}))
