@@ -4,6 +4,11 @@ This module is the single place where a :class:`~fusion.errors.FusionError`
 becomes one line on stderr and exit code 2. Any other exception is a bug in the
 library: one line naming a crash log (the traceback and the versions), exit code 70.
 
+Argument parsing only: each command hands what it parsed to its tool
+(:mod:`fusion.tools`) and prints the text the tool returns. Most options are declared in
+:mod:`fusion.tools.options`, as the fields of one dataclass per command, and turned into
+options here (:func:`_with_options`).
+
 The command runs NumPy's and SciPy's BLAS on one thread (:mod:`fusion.blas`).
 """
 
@@ -13,47 +18,37 @@ import fusion.blas  # noqa: F401  (first: it sets the BLAS threads before NumPy 
 
 # isort: split
 
-import math
+import dataclasses
+import functools
+import inspect
 import sys
-from enum import StrEnum
+import typing
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from fusion.data import ROBOTS
-from fusion.errors import FusionError, OutputError, UsageError
-from fusion.estimators.registry import EstimatorName, RobustLoss, help_text
-from fusion.evaluation.synthesis import PRESETS
+from fusion.errors import FusionError
 from fusion.files import (
     DEFAULT_LIMITS,
     FilePolicy,
-    MiB,
     file_policy,
+    parse_size_limit,
     set_file_policy,
     using_file_policy,
 )
-from fusion.recordings.pairing import PairingRules
 from fusion.replan import Method
-
-#: What to do with directions the readings do not determine.
-Unobservable = StrEnum("Unobservable", {name: name for name in ("prior", "fix", "error")})
-#: The simulator's presets as a choice of the command line.
-Preset = StrEnum("Preset", {name: name for name in PRESETS})
-#: The pairing rules of a recording (fusion import rosbag, fusion stream --bag).
-StaticWindow = Annotated[
-    float, typer.Option(min=0.0, help="Window around a reading the robot must stand still [s].")
-]
-MaxJointSpeed = Annotated[
-    float, typer.Option(min=0.0, help="Fastest joint speed still counted as still [rad/s].")
-]
-SyncTolerance = Annotated[
-    float,
-    typer.Option(min=0.0, help="Largest gap between a stamp and the nearest joint state [s]."),
-]
-ROBOT_HELP = (
-    f"A packaged robot instead of a URDF: one of {', '.join(sorted(ROBOTS))} "
-    "(the example-robot-data package: pip install 'fusion[robots]')."
+from fusion.tools.options import (
+    CalibrateOptions,
+    CompareOptions,
+    CsvOptions,
+    ExportOptions,
+    IndustrialCalibrationOptions,
+    PairingOptions,
+    RosbagOptions,
+    SimulateOptions,
+    StreamOptions,
 )
 
 app = typer.Typer(
@@ -66,6 +61,62 @@ app = typer.Typer(
 )
 
 EXIT_BAD_INPUT = 2
+
+#: ``-o`` of the imports; ``--force`` of the commands that write one file
+#: (fusion.files.refuse_existing).
+Output = Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")]
+Force = Annotated[bool, typer.Option(help="Overwrite an existing output file.")]
+
+
+def _with_options(command: Callable[..., None]) -> Callable[..., None]:
+    """``command`` with options declared in :mod:`fusion.tools.options`: a parameter
+    annotated with an options dataclass stands for that class's fields, one option each
+    in field order, and receives one object of the class."""
+    signature = inspect.signature(command, eval_str=True)
+    groups = {
+        p.name: p.annotation
+        for p in signature.parameters.values()
+        if dataclasses.is_dataclass(p.annotation)
+    }
+    parameters = []
+    for p in signature.parameters.values():
+        # keyword-only: typer passes keywords, and a field without a default may follow one
+        keyword = p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+        parameters += _option_parameters(p.annotation) if p.name in groups else [keyword]
+
+    @functools.wraps(command)
+    def run(**values: Any) -> Any:
+        for name, options in groups.items():
+            fields = dataclasses.fields(options)
+            values[name] = options(**{f.name: values.pop(f.name) for f in fields})
+        return command(**values)
+
+    # typer reads the signature (and the annotations) to build the options
+    run.__signature__ = signature.replace(parameters=parameters)  # type: ignore[attr-defined]
+    run.__annotations__ = {p.name: p.annotation for p in parameters}
+    return run
+
+
+def _option_parameters(options: type) -> list[inspect.Parameter]:
+    """The fields of an options dataclass as the parameters typer turns into options."""
+    hints = typing.get_type_hints(options)
+    parameters = []
+    for f in dataclasses.fields(options):
+        meta = f.metadata
+        declared = typer.Option(
+            *meta["flags"], help=meta["help"], min=meta["min"], max=meta["max"],
+            metavar=meta["metavar"],
+        )  # fmt: skip
+        default = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
+        parameters.append(
+            inspect.Parameter(
+                f.name,
+                inspect.Parameter.KEYWORD_ONLY,
+                default=default,
+                annotation=Annotated[hints[f.name], declared],
+            )
+        )
+    return parameters
 
 
 @app.callback()
@@ -89,39 +140,8 @@ def _options(
     ] = None,
 ) -> None:
     """Remote calibration and trajectory replanning of robot manipulators."""
-    limits = dict(_size_limit(item) for item in size_limit or ())
+    limits = dict(parse_size_limit(item) for item in size_limit or ())
     set_file_policy(FilePolicy(allow_external=allow_external_files).with_limits(**limits))
-
-
-def _size_limit(item: str) -> tuple[str, int]:
-    kind, _, number = item.partition("=")
-    try:
-        value = float(number)
-    except ValueError:
-        value = -1.0
-    if kind not in DEFAULT_LIMITS or not (math.isfinite(value) and value > 0):
-        raise UsageError(
-            "bad size limit",
-            path="--size-limit",
-            value=item,
-            expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
-        )
-    return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
-
-
-#: ``--expected-noise`` of calibrate and compare (fusion.sensors.plausible).
-ExpectedNoise = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--expected-noise",
-        metavar="SENSOR=VALUE",
-        help="The noise a sensor should show, for the verdict: SENSOR=VALUE (SI: m, rad, "
-        "px; admits VALUE/3..3 VALUE), SENSOR.QUANTITY=VALUE (sigma, sigma_position, "
-        "sigma_rotation, sigma_pixel) or SENSOR=LOW:HIGH. Repeatable; overrides the "
-        "set's sensors.<name>.expected_noise. Default: that, else the sensor kind's "
-        "plausible range (docs/calibration-set-format.md, Verdicts).",
-    ),
-]
 
 
 @app.command()
@@ -139,62 +159,10 @@ EXIT_NOT_CONVERGED = 3
 
 
 @app.command()
+@_with_options
 def calibrate(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
-    estimator: Annotated[
-        EstimatorName, typer.Option(help=f"The estimator: {help_text()}.")
-    ] = EstimatorName.graph,
-    sensors: Annotated[
-        str | None,
-        typer.Option(
-            help="Comma-separated sensor names or types to use (default: all in the set)."
-        ),
-    ] = None,
-    robust: Annotated[
-        RobustLoss, typer.Option(help="Robust loss of the graph (GNC: truncated least squares).")
-    ] = RobustLoss.none,
-    unknowns: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated unknowns to estimate: base (always), target (each tool "
-            "tracker's target on the tool), joint-offsets (the encoders' zero offsets), "
-            "joint-origins (each joint's URDF origin, 6 parameters), both from the readings "
-            "at recorded joints; sensors (where each camera, laser and tracker stands); "
-            "beyond base, the graph only."
-        ),
-    ] = "base",
-    unobservable: Annotated[
-        Unobservable,
-        typer.Option(
-            help="Directions the readings do not determine: held by the priors and reported "
-            "(prior), the unknowns carrying them held at their priors (fix), or refused (error)."
-        ),
-    ] = Unobservable.prior,
-    cross_validate: Annotated[
-        int,
-        typer.Option(
-            min=0,
-            help="K-fold cross-validation (K >= 2): each fold's pose-tracker readings "
-            "predicted by the fit to the others; in the summary and the result's "
-            "fit.cross_validation. 0: none.",
-        ),
-    ] = 0,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the cross-validation folds.")] = 0,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            min=1,
-            help="Several sets: calibrate them on a local Dask cluster of this many processes "
-            "(default: one per core, at most one per set; 1: one after the other here), a "
-            "few sets a task (about 8 tasks a process, at most 25 sets), each task's results "
-            "written as it finishes.",
-        ),
-    ] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(help="Several sets: a running Dask scheduler (tcp://host:port) to use."),
-    ] = None,
-    expected_noise: ExpectedNoise = None,
+    options: CalibrateOptions,
     output: Annotated[
         Path | None,
         typer.Option(
@@ -210,75 +178,15 @@ def calibrate(
     Exit code 3 when an estimator did not converge (its result is still written, with
     converged: false); 2 on bad input.
     """
-    from fusion.format import write_calibration_result
-    from fusion.sensors.plausible import parse_expected_noise
-    from fusion.tools.calibrate import calibrate_files, result_paths
+    from fusion.tools.calibrate import calibrate_command
 
-    chosen = [s.strip() for s in sensors.split(",") if s.strip()] if sensors else None
-    options = {
-        "estimator": estimator,
-        "sensors": chosen,
-        "robust": robust,
-        "unknowns": [u.strip() for u in unknowns.split(",") if u.strip()],
-        "unobservable": unobservable.value,
-        "expected_noise": parse_expected_noise(expected_noise or []),
-    }
-    targets = result_paths(sets, output)
-    all_converged = True
-    for done in calibrate_files(
-        sets, options, folds=cross_validate, seed=seed, workers=workers, scheduler=scheduler
-    ):
-        typer.echo(done.summary)
-        target = targets[done.index]
-        if target is not None:
-            write_calibration_result(done.result, target, input_sets=sets)
-            typer.echo(f"  wrote     {target}")
-        all_converged &= done.converged
-    if not all_converged:
+    if not calibrate_command(sets, output, options, echo=typer.echo):
         raise typer.Exit(EXIT_NOT_CONVERGED)
 
 
 @app.command()
-def stream(
-    set_path: Annotated[
-        Path, typer.Option("--set", help="The calibration set describing the site.")
-    ],
-    state: Annotated[
-        Path | None,
-        typer.Option(
-            help="Filter state file: restored at start if it exists, saved after every line "
-            "(atomically, with a checksum), locked while the stream runs. After a kill, feed "
-            "the same stream again (lines already applied are checked and skipped) or only "
-            "the lines after lines_done."
-        ),
-    ] = None,
-    gate: Annotated[
-        float, typer.Option(min=0.0, max=1.0, help="Chi-square gate probability per update.")
-    ] = 0.999,
-    output: Annotated[
-        Path | None,
-        typer.Option("-o", "--output", help="Calibration result written at end of input."),
-    ] = None,
-    bag: Annotated[
-        list[Path] | None,
-        typer.Option(
-            help="Replay a ROS recording instead of stdin (ROS 1 .bag files, or a ROS 2 bag "
-            "folder): its tracker readings paired as by 'fusion import rosbag'."
-        ),
-    ] = None,
-    joint_topic: Annotated[
-        str, typer.Option(help="With --bag: the JointState topic.")
-    ] = "/joint_states",
-    point_tracker: Annotated[
-        str | None, typer.Option(help="With --bag: a PointStamped tracker topic.")
-    ] = None,
-    pose_tracker: Annotated[
-        str | None, typer.Option(help="With --bag: a PoseStamped tracker topic.")
-    ] = None,
-    static_window: StaticWindow = PairingRules.static_window,
-    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
-    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
-) -> None:
+@_with_options
+def stream(options: StreamOptions, pairing: PairingOptions) -> None:
     """Online EKF: read measurement JSON lines from stdin (or a recording, --bag), write
     one estimate line each.
 
@@ -290,22 +198,9 @@ def stream(
     With --bag, the recording's tracker readings (taken where the robot stood still) are
     the lines, in stamp order, for the set's tracker of each topic's kind.
     """
-    from fusion.tools.stream import BagSource, stream_set
+    from fusion.tools.stream import stream_command
 
-    source = None
-    if bag:
-        rules = PairingRules(static_window, max_joint_speed, sync_tolerance)
-        source = BagSource(tuple(bag), joint_topic, point_tracker, pose_tracker, rules)
-    stream_set(
-        set_path,
-        None if source else sys.stdin,
-        sys.stdout,
-        sys.stderr,
-        state=state,
-        gate=gate,
-        output=output,
-        bag=source,
-    )
+    stream_command(options, pairing, sys.stdin, sys.stdout, sys.stderr)
 
 
 @app.command()
@@ -399,88 +294,20 @@ def demo(
 
 
 @app.command()
+@_with_options
 def simulate(
     output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set file to write.")],
-    preset: Annotated[
-        Preset | None, typer.Option(help="Start from a preset (the paper's, or a real robot's).")
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of the noise and misplacement.")] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    urdf: Annotated[
-        str | None, typer.Option(help="Robot URDF (next to -o, or in models/).")
-    ] = None,
-    tip_frame: Annotated[str | None, typer.Option(help="Tip frame of the URDF.")] = None,
-    rows: Annotated[int | None, typer.Option(min=1, help="Grid rows (along x).")] = None,
-    cols: Annotated[int | None, typer.Option(min=1, help="Grid columns (along y).")] = None,
-    spacing: Annotated[float | None, typer.Option(min=0.0, help="Grid spacing [m].")] = None,
-    centre: Annotated[str | None, typer.Option(help="Grid centre 'x,y,z' [m].")] = None,
-    levels: Annotated[
-        str | None,
-        typer.Option(help="Comma-separated level heights [m]; two for a two-level grid."),
-    ] = None,
-    grid_in_actual: Annotated[
-        bool, typer.Option(help="Lay the grid out in the actual frame (where the base reaches).")
-    ] = False,
-    orientations: Annotated[
-        bool | None, typer.Option(help="Give grid points a touch orientation.")
-    ] = None,
-    misplacement: Annotated[
-        str | None,
-        typer.Option(
-            help="True T_planned_actual 'x,y,z,phi,theta,psi' [m, rad]; random if omitted."
-        ),
-    ] = None,
-    max_angle: Annotated[
-        float | None, typer.Option(help="Random misplacement: max angle [rad].")
-    ] = None,
-    max_translation: Annotated[
-        float | None, typer.Option(help="Random misplacement: max translation per axis [m].")
-    ] = None,
-    sensors: Annotated[
-        str | None, typer.Option(help="Comma-separated sensors: encoders,camera,laser.")
-    ] = None,
-    images: Annotated[bool | None, typer.Option(help="Camera readings as rendered images.")] = None,
-    survey_sigma: Annotated[
-        float | None, typer.Option(min=0.0, help="Grid survey sigma [m].")
-    ] = None,
-    outliers: Annotated[
-        float | None, typer.Option(min=0.0, max=1.0, help="Fraction of gross outliers.")
-    ] = None,
-    noise_scale: Annotated[
-        float | None, typer.Option(min=0.0, help="Multiplies every noise draw (0: noise-free).")
-    ] = None,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    options: SimulateOptions,
+    force: Force = False,
 ) -> None:
     """Write a synthetic calibration set (and its images) for any serial-chain URDF."""
-    from fusion.tools.simulate import SimulateOptions, simulate_set
+    from fusion.tools.simulate import simulate_command
 
-    options = SimulateOptions(
-        preset=preset.value if preset is not None else None,
-        seed=seed,
-        robot=robot,
-        urdf=urdf,
-        tip_frame=tip_frame,
-        rows=rows,
-        cols=cols,
-        spacing=spacing,
-        centre=centre,
-        levels=levels,
-        grid_in_actual=grid_in_actual,
-        orientations=orientations,
-        misplacement=misplacement,
-        max_angle=max_angle,
-        max_translation=max_translation,
-        sensors=sensors,
-        images=images,
-        survey_sigma=survey_sigma,
-        outliers=outliers,
-        noise_scale=noise_scale,
-    )
-    cs = simulate_set(output, options, force=force)
-    typer.echo(f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings")
+    typer.echo(simulate_command(output, options, force=force))
 
 
 @app.command()
+@_with_options
 def compare(
     sets: Annotated[list[Path], typer.Argument(help="Calibration set files (JSON).")],
     report: Annotated[
@@ -489,63 +316,7 @@ def compare(
             help="Folder to write report.html, report.md, results.json and the figures into."
         ),
     ],
-    estimators: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated estimators (graph:huber, graph:cauchy or graph:gnc for a "
-            f"robust graph); {help_text()}."
-        ),
-    ] = "newton,closed-form,graph,ekf",
-    sensors: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="Sensor subsets to compare: subsets separated by ';', the sensors of a "
-            "subset (names or types) by ','; 'all' is every sensor of the set. Repeatable. "
-            "E.g. --sensors 'encoders;camera;laser;all' compares each sensor alone and "
-            "fused. Default: all."
-        ),
-    ] = None,
-    trials: Annotated[
-        int,
-        typer.Option(help="Monte Carlo trials per set with a truth (noise re-drawn); 0: none."),
-    ] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo noise (>= 0).")] = 0,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            help="dask scheduler address (tcp://host:port) to run the Monte Carlo on; "
-            "default: a local cluster of one process per core."
-        ),
-    ] = None,
-    serial: Annotated[
-        bool, typer.Option(help="Run the Monte Carlo in this process (also below 8 trials).")
-    ] = False,
-    outliers: Annotated[
-        float | None,
-        typer.Option(help="Inject gross errors into this fraction of the Monte Carlo readings."),
-    ] = None,
-    unknowns: Annotated[
-        str,
-        typer.Option(
-            help="Comma-separated unknowns the recorded-set estimates estimate, as for "
-            "calibrate (base, target, joint-offsets, joint-origins, sensors); estimators "
-            "that estimate the base only are then reported unavailable. The Monte Carlo "
-            "estimates the base."
-        ),
-    ] = "base",
-    cross_validate: Annotated[
-        int,
-        typer.Option(
-            "--cross-validate",
-            help="K >= 2: cross-validate every estimate of a set with pose-tracker readings "
-            "over K folds (seeded by --seed); 0: none.",
-        ),
-    ] = 0,
-    expected_noise: ExpectedNoise = None,
-    progress: Annotated[
-        bool | None,
-        typer.Option(help="Progress bar on stderr (default: when stderr is a terminal)."),
-    ] = None,
+    options: CompareOptions,
 ) -> None:
     """Compare estimators and sensor subsets on calibration sets and write a report.
 
@@ -557,27 +328,9 @@ def compare(
     --cross-validate K, each estimate's held-out accuracy on pose-tracker readings. The
     numbers depend only on the inputs and --seed. Exit 2 on bad input.
     """
-    from fusion.report import text_summary
-    from fusion.sensors.plausible import parse_expected_noise
-    from fusion.tools.compare import compare_files
+    from fusion.tools.compare import compare_command
 
-    comparison, written = compare_files(
-        sets,
-        report,
-        estimators=estimators,
-        sensors=sensors,
-        trials=trials,
-        seed=seed,
-        scheduler=scheduler,
-        serial=serial,
-        outliers=outliers,
-        progress=progress,
-        unknowns=tuple(u.strip() for u in unknowns.split(",") if u.strip()),
-        cross_validate=cross_validate,
-        expected_noise=parse_expected_noise(expected_noise or []),
-    )
-    typer.echo(text_summary(comparison))
-    typer.echo(f"wrote {report / 'report.html'} and {len(written) - 1} more files in {report}")
+    typer.echo(compare_command(sets, report, options))
 
 
 import_app = typer.Typer(
@@ -589,6 +342,7 @@ app.add_typer(import_app, name="import")
 
 
 @import_app.command("industrial-calibration")
+@_with_options
 def import_industrial_calibration(
     measurements: Annotated[
         Path, typer.Argument(help="industrial_calibration's kinematic measurements (YAML).")
@@ -596,258 +350,69 @@ def import_industrial_calibration(
     guesses: Annotated[
         Path, typer.Option(help="Its pose initial guesses (YAML): target_mount_to_target_guess.")
     ],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    urdf: Annotated[
-        str, typer.Option(help="The robot's URDF (next to -o, or in models/).")
-    ] = "two_axis_positioner.urdf",
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tip_frame: Annotated[str, typer.Option(help="The frame the target is mounted on.")] = "tool0",
-    joints: Annotated[
-        str, typer.Option(help="Comma-separated joint names, in target_joints order.")
-    ] = "j1,j2",
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: IndustrialCalibrationOptions,
+    force: Force = False,
 ) -> None:
     """A kinematic calibration recording of ROS-Industrial industrial_calibration: each
     observation's target_joints and the target's pose in the (fixed) camera frame become
     pose-tracker readings; the camera is the planned frame."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import industrial_calibration_set
+    from fusion.tools.imports import industrial_calibration_command
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
-    cs = industrial_calibration_set(
-        measurements,
-        guesses,
-        urdf=f"robot:{robot}" if robot else urdf,
-        tip_frame=tip_frame,
-        joint_names=tuple(j.strip() for j in joints.split(",") if j.strip()),
-        name=output.stem,
-        base_dir=output.parent,
-    )
-    write_calibration_set(cs, output)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} pose-tracker readings")
+    typer.echo(industrial_calibration_command(measurements, guesses, output, options, force=force))
 
 
 @import_app.command("rosbag")
+@_with_options
 def import_rosbag(
     bags: Annotated[
         list[Path],
         typer.Argument(help="ROS 1 .bag files, or one ROS 2 bag folder (sqlite3 or MCAP)."),
     ],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
-    joint_topic: Annotated[
-        str, typer.Option(help="sensor_msgs/msg/JointState topic.")
-    ] = "/joint_states",
-    point_tracker: Annotated[
-        str | None,
-        typer.Option(help="geometry_msgs/msg/PointStamped topic of a point tracker."),
-    ] = None,
-    pose_tracker: Annotated[
-        str | None,
-        typer.Option(
-            help="geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped topic of a pose "
-            "tracker (the covariance becomes the reading's)."
-        ),
-    ] = None,
-    urdf: Annotated[
-        Path | None,
-        typer.Option(help="The robot's URDF (default: the bag's /robot_description)."),
-    ] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tracker_frame_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad, "
-            "R = Rz(phi) Ry(theta) Rx(psi)]; default: the planned frame is the tracker's."
-        ),
-    ] = None,
-    laser: Annotated[
-        str | None,
-        typer.Option(
-            help="geometry_msgs/msg/PointStamped topic of a laser tracker on base reflectors "
-            "(needs --reflectors and --laser-sigma)."
-        ),
-    ] = None,
-    reflectors: Annotated[
-        Path | None,
-        typer.Option(
-            help="YAML: reflector name -> [x, y, z] [m] on the robot's base (actual frame)."
-        ),
-    ] = None,
-    laser_sigma: Annotated[
-        float | None, typer.Option(min=0.0, help="The laser's 1-sigma per axis [m].")
-    ] = None,
-    laser_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The laser's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad] "
-            "(needed with a tracker; without one the planned frame is the laser's)."
-        ),
-    ] = None,
-    static_window: StaticWindow = PairingRules.static_window,
-    max_joint_speed: MaxJointSpeed = PairingRules.max_joint_speed,
-    sync_tolerance: SyncTolerance = PairingRules.sync_tolerance,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: RosbagOptions,
+    pairing: PairingOptions,
+    force: Force = False,
 ) -> None:
     """A ROS recording: tracker readings taken while the robot stood still, paired with the
     mean joints over the window around each (by joint name, whatever the message order).
     Prints, and writes into the set's description, how many readings were paired and how
     many were dropped for each reason."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import LaserImport, read_reflectors, rosbag_set
-    from fusion.tools.simulate import parse_pose
+    from fusion.tools.imports import rosbag_command
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
-    laser_import = None
-    if laser is not None:
-        if reflectors is None or not laser_sigma:
-            raise UsageError(
-                "a laser needs its reflectors and its sigma",
-                path="--reflectors" if reflectors is None else "--laser-sigma",
-                show_value=False,
-                expected="--reflectors FILE and --laser-sigma M (> 0) with --laser",
-            )
-        laser_import = LaserImport(
-            laser,
-            read_reflectors(reflectors),
-            laser_sigma,
-            parse_pose(laser_pose, "--laser-pose"),
-            reflectors,
-        )
-    cs, lines = rosbag_set(
-        bags,
-        output,
-        tip_frame=tip,
-        joint_topic=joint_topic,
-        point_tracker=point_tracker,
-        pose_tracker=pose_tracker,
-        urdf=urdf,
-        robot=robot,
-        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
-        rules=PairingRules(static_window, max_joint_speed, sync_tolerance),
-        laser=laser_import,
-    )
-    write_calibration_set(cs, output)
-    for line in lines:
-        typer.echo(line)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings")
-
-
-CsvFormat = StrEnum("CsvFormat", {"tracker_joints": "tracker-joints"})
-LengthUnit = StrEnum("LengthUnit", {"m": "m", "mm": "mm"})
-AngleUnit = StrEnum("AngleUnit", {"rad": "rad", "deg": "deg"})
+    typer.echo(rosbag_command(bags, output, options, pairing, force=force))
 
 
 @import_app.command("csv")
+@_with_options
 def import_csv(
     table: Annotated[Path, typer.Argument(help="The CSV file (a header row names the columns).")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Calibration set to write.")],
-    tip: Annotated[str, typer.Option(help="The frame the tracker's target is mounted on.")],
-    length_unit: Annotated[
-        LengthUnit, typer.Option(help="Unit of x, y, z, sigmas and prismatic joints.")
-    ],
-    angle_unit: Annotated[AngleUnit, typer.Option(help="Unit of the joints and sigma_rotation.")],
-    format: Annotated[
-        CsvFormat,
-        typer.Option(
-            help="tracker-joints: columns time, one per joint (the URDF's names), x y z, "
-            "optional qw qx qy qz (a pose tracker), optional sigma or sigma_position and "
-            "sigma_rotation."
-        ),
-    ] = CsvFormat.tracker_joints,
-    urdf: Annotated[Path | None, typer.Option(help="The robot's URDF.")] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    tracker_frame_pose: Annotated[
-        str | None,
-        typer.Option(
-            help="The tracker's pose in the planned frame, 'x,y,z,phi,theta,psi' [m, rad]; "
-            "default: the planned frame is the tracker's."
-        ),
-    ] = None,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    output: Output,
+    options: CsvOptions,
+    force: Force = False,
 ) -> None:
     """A tracker export: one reading per row, with the joints the robot stood at; units as
     the options state them, never guessed."""
-    from fusion.format import write_calibration_set
-    from fusion.tools.imports import csv_set
-    from fusion.tools.simulate import parse_pose
+    from fusion.tools.imports import csv_command
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
-    cs = csv_set(
-        table,
-        output,
-        tip_frame=tip,
-        length_unit=str(length_unit),
-        angle_unit=str(angle_unit),
-        urdf=urdf,
-        robot=robot,
-        tracker_frame_pose=parse_pose(tracker_frame_pose, "--tracker-frame-pose"),
-    )
-    write_calibration_set(cs, output)
-    typer.echo(f"wrote {output}: {len(cs.measurements)} tracker readings ({format})")
-
-
-ExportFormat = StrEnum("ExportFormat", {"urdf": "urdf", "tf_yaml": "tf-yaml"})
+    typer.echo(csv_command(table, output, options, force=force))
 
 
 @app.command()
+@_with_options
 def export(
     result: Annotated[Path, typer.Argument(help="A calibration result (JSON, version 2).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="The file to write.")],
-    urdf: Annotated[
-        Path | None,
-        typer.Option(help="The robot's URDF to rewrite (default: the one the result names)."),
-    ] = None,
-    robot: Annotated[str | None, typer.Option(help=ROBOT_HELP)] = None,
-    format: Annotated[
-        ExportFormat,
-        typer.Option(
-            help="urdf: the URDF with the base, joint corrections, targets and sensor poses "
-            "folded in; tf-yaml: the base, targets and sensors as static transforms (a result "
-            "with joint offsets or origin corrections is refused: use urdf)."
-        ),
-    ] = ExportFormat.urdf,
-    force: Annotated[bool, typer.Option(help="Overwrite an existing output file.")] = False,
+    options: ExportOptions,
+    force: Force = False,
 ) -> None:
     """Write a calibration back into the robot's description: the base error as a new
     root 'planned', encoder offsets and origin corrections into the joints' <origin>,
     each tracker's target as a fixed frame on the tip, each estimated sensor pose as a
     fixed frame."""
-    from fusion.data import robot_urdf
-    from fusion.format import read_calibration_result
-    from fusion.tools.export import export_tf_yaml, export_urdf, root_link, write_export
+    from fusion.tools.export import export_command
 
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
-    calibration = read_calibration_result(result)
-    if robot is not None:
-        urdf = robot_urdf(robot)[0]
-    if urdf is None:
-        if calibration.robot is None:
-            raise UsageError(
-                "the result names no robot (format version 1)",
-                path="--urdf",
-                show_value=False,
-                expected="--urdf IN.urdf or --robot NAME",
-            )
-        urdf = calibration.urdf_path()
-    if format.value == "urdf":
-        text = export_urdf(calibration, urdf)
-    else:
-        text = export_tf_yaml(calibration, root_link(urdf), file=result)
-    write_export(text, output)
-    typer.echo(f"wrote {output}")
+    typer.echo(export_command(result, output, options, force=force))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,6 +10,7 @@
   the next write of that file removes); JSON is written with ``allow_nan=False`` (NaN
   and Infinity are not JSON) and floats by ``repr`` (exact round trip);
 - :func:`refuse_overwrite`: an output path that is one of the user's inputs is refused;
+  :func:`refuse_existing`: an output file that exists is refused unless ``--force``;
 - untrusted inputs (:class:`FilePolicy`, :func:`referenced_file`, :func:`check_size`):
   a file a set refers to must stay inside the set's folder (unless external files are
   allowed), be a regular file and stay under its kind's size limit; every file read is
@@ -23,6 +24,7 @@ import csv
 import glob
 import io
 import json
+import math
 import os
 import stat
 import uuid
@@ -32,7 +34,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
-from fusion.errors import FileRefused, FusionError, OutputError, SetFormatError
+from fusion.errors import FileRefused, FusionError, OutputError, SetFormatError, UsageError
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -43,7 +45,9 @@ __all__ = [
     "load_json",
     "make_folder",
     "parse_json",
+    "parse_size_limit",
     "referenced_file",
+    "refuse_existing",
     "refuse_overwrite",
     "same_file",
     "using_file_policy",
@@ -139,6 +143,28 @@ def check_size(path: Path, kind: str, *, file: str | Path | None = None, field: 
             expected=f"at most {_size_text(limit)} (raise it with --size-limit {kind}=MiB)",
         )
     return info.st_size
+
+
+def parse_size_limit(text: str) -> tuple[str, int]:
+    """``KIND=N`` of ``--size-limit`` as ``(kind, limit)``: N in MiB, or in megapixels for
+    ``pixels``; the limit as :data:`DEFAULT_LIMITS` holds it (bytes, pixels), at least 1.
+
+    Raises:
+        UsageError: an unknown kind, or N not a positive number.
+    """
+    kind, _, number = text.partition("=")
+    try:
+        value = float(number)
+    except ValueError:
+        value = -1.0
+    if kind not in DEFAULT_LIMITS or not (math.isfinite(value) and value > 0):
+        raise UsageError(
+            "bad size limit",
+            path="--size-limit",
+            value=text,
+            expected=f"KIND=N with KIND one of {', '.join(DEFAULT_LIMITS)} and N > 0",
+        )
+    return kind, max(1, int(value * (1_000_000 if kind == "pixels" else MiB)))
 
 
 def _size_text(n: int) -> str:
@@ -276,6 +302,21 @@ def refuse_overwrite(path: Path, protected: Iterable[str | Path | None], what: s
                 value=str(other),
                 expected="an output path different from the input files",
             )
+
+
+def refuse_existing(output: Path, force: bool, *, option: str = "-o") -> None:
+    """Refuse to replace an existing ``output`` unless ``force`` (a command's ``--force``).
+
+    The commands that write one file (simulate, the imports, export) all refuse this way,
+    with one message naming the ``option`` and the path.
+
+    Raises:
+        OutputError: ``output`` exists and ``force`` is false.
+    """
+    if output.exists() and not force:
+        raise OutputError(
+            "output exists", path=option, value=str(output), expected="a new file, or --force"
+        )
 
 
 def make_folder(folder: Path) -> Path:

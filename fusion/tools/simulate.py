@@ -1,52 +1,28 @@
 """``fusion simulate``: a synthetic calibration set from a preset and the options changed.
 
 The tool layer between the simulator (:mod:`fusion.evaluation.synthesis`) and the command:
-the command's options, parsed from text (``"x,y,z"`` vectors, comma-separated sensors), are
-applied on top of a paper preset or the default configuration, and the set and its images
-are written next to each other.
+the command's options (:class:`~fusion.tools.options.SimulateOptions`), parsed from text
+(``"x,y,z"`` vectors, comma-separated sensors), are applied on top of a paper preset or
+the default configuration, and the set and its images are written next to each other.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
 import numpy as np
 
 from fusion.data import ROBOT_SCHEME, robot_urdf
-from fusion.errors import OutputError, UsageError
+from fusion.errors import UsageError
 from fusion.evaluation import synthesis as sim
+from fusion.files import refuse_existing
 from fusion.format.calibration_set import portable_urdf
 from fusion.format.records import CalibrationSet, PoseRecord, resolve_urdf
 from fusion.geometry import pose_from_rpy_zyx
 from fusion.sensors import SENSOR_TYPES
-
-
-@dataclass(frozen=True)
-class SimulateOptions:
-    """The options of ``fusion simulate``; None leaves the preset's value."""
-
-    preset: str | None = None
-    seed: int | None = None
-    robot: str | None = None
-    urdf: str | None = None
-    tip_frame: str | None = None
-    rows: int | None = None
-    cols: int | None = None
-    spacing: float | None = None
-    centre: str | None = None
-    levels: str | None = None
-    grid_in_actual: bool = False
-    orientations: bool | None = None
-    misplacement: str | None = None
-    max_angle: float | None = None
-    max_translation: float | None = None
-    sensors: str | None = None
-    images: bool | None = None
-    survey_sigma: float | None = None
-    outliers: float | None = None
-    noise_scale: float | None = None
+from fusion.tools.options import SimulateOptions
 
 
 def simulation_config(options: SimulateOptions) -> sim.SimulationConfig:
@@ -118,10 +94,7 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
         UsageError: a bad option.
     """
     config = simulation_config(options)
-    if output.exists() and not force:
-        raise OutputError(
-            "output exists", path="-o", value=str(output), expected="a new file, or --force"
-        )
+    refuse_existing(output, force)
     simulated = sim.simulate(config, base_dir=output.parent)
     if options.urdf is not None:  # the user's file: the set names it, or a copy, inside
         cs = simulated.calibration_set
@@ -130,6 +103,12 @@ def simulate_set(output: Path, options: SimulateOptions, *, force: bool = False)
         simulated = replace(simulated, calibration_set=replace(cs, robot=robot))
     sim.write_simulated_set(simulated, output)
     return simulated.calibration_set
+
+
+def simulate_command(output: Path, options: SimulateOptions, *, force: bool = False) -> str:
+    """``fusion simulate``: :func:`simulate_set`; returns the line to print."""
+    cs = simulate_set(output, options, force=force)
+    return f"wrote {output}: {len(cs.grid)} grid points, {len(cs.measurements)} readings"
 
 
 def parse_pose(text: str | None, option: str) -> gtsam.Pose3 | None:
