@@ -464,3 +464,22 @@ def test_gnc_in_the_fused_factor_rejects_gross_errors_and_is_least_squares_on_th
     clean = graph([m for m in models if m.index not in bad])
     error = tangent_error(estimate.T_planned_actual, clean.T_planned_actual)
     assert np.abs(error).max() < 1e-7
+
+
+def test_estimate_options_are_checked_when_made():
+    """One record for every estimate: a wrong unknown, a missing base or an unknown
+    policy is refused where the options are made, naming the option."""
+    from fusion.errors import UsageError
+    from fusion.estimators.registry import EstimateOptions
+
+    options = EstimateOptions(("base", "target", "base"), "fix")
+    assert options.unknowns == ("base", "target")
+    assert options.beyond_base == ("target",)
+    for unknowns, unobservable, path in (
+        (("base", "tip"), "prior", "--unknowns"),
+        (("target",), "prior", "--unknowns"),
+        (("base",), "ignore", "--unobservable"),
+    ):
+        with pytest.raises(UsageError) as raised:
+            EstimateOptions(unknowns, unobservable)
+        assert raised.value.path == path

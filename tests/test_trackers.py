@@ -19,7 +19,7 @@ from fusion.cli import main
 from fusion.data import models_dir
 from fusion.errors import UsageError
 from fusion.estimators.graph import graph
-from fusion.estimators.registry import EstimatorSpec, run_estimator
+from fusion.estimators.registry import EstimateOptions, EstimatorSpec, run_estimator
 from fusion.evaluation.crossval import cross_validate, fold_of
 from fusion.evaluation.synthesis import preset, simulate
 from fusion.format import read_calibration_set, write_calibration_result, write_calibration_set
@@ -212,7 +212,7 @@ def test_base_only_estimators_refuse_unknown_noise_and_name_the_graph(zebra):
     with pytest.raises(UsageError, match="--estimator graph"):
         run_estimator(models, EstimatorSpec("newton"))
     with pytest.raises(UsageError, match="--estimator graph"):
-        run_estimator(models, EstimatorSpec("ekf"), unknowns=("base", "target"))
+        run_estimator(models, EstimatorSpec("ekf"), EstimateOptions(("base", "target")))
 
 
 def test_a_target_no_reading_sees_is_refused(paper_experiment):
@@ -325,9 +325,8 @@ def test_held_out_pose_errors_are_the_tracker_noise(zebra):
     """The held-out translation of T_pred^-1 T_meas is the measurement noise plus a little
     estimation error: its mean is near the Maxwell mean 2 sqrt(2/pi) sigma = 1.60 sigma."""
     models = build_models(tracker_set(zebra, 7, n=60), robot=zebra)
-    cv = cross_validate(
-        models, EstimatorSpec("graph"), folds=5, seed=3, unknowns=("base", "target")
-    )
+    options = EstimateOptions(("base", "target"))
+    cv = cross_validate(models, EstimatorSpec("graph"), folds=5, seed=3, options=options)
     assert cv["n"] == 60 and len(cv["per_fold"]) == 5 and sum(f["n"] for f in cv["per_fold"]) == 60
     assert 1.35 * SIGMA_P <= cv["position_mean_m"] <= 1.9 * SIGMA_P
     in_sample = graph(models, unknowns=("base", "target")).diagnostics["fit"]

@@ -59,7 +59,7 @@ from fusion.estimators.identifiability import (
     leverages,
     parameter_names,
 )
-from fusion.estimators.registry import check_unknowns
+from fusion.estimators.registry import UNOBSERVABLE_POLICIES, check_unknowns
 from fusion.geometry import rotation_angle
 from fusion.sensors.base import MeasurementModel, Unknown, derived
 
@@ -71,8 +71,6 @@ MIN_REDUNDANCY = 1.0
 #: ...and leaves a parameter's bound open only where it carries more than this share of
 #: the parameter's variance (:func:`_intervals`).
 NEGLIGIBLE_SHARE = 0.01
-#: What ``--unobservable`` may say.
-UNOBSERVABLE_POLICIES = ("prior", "fix", "error")
 #: ``fix`` holds an unknown at its prior by shrinking the prior's sigma by this factor.
 FIXED_SIGMA = 1e-9
 

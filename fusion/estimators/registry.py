@@ -37,6 +37,9 @@ ROBUST_LOSSES = ("none", "huber", "cauchy", "gnc")
 #: on the tool; ``joint-offsets``, the encoders' zero offsets (the graph only,
 #: :mod:`fusion.estimators.joint`).
 UNKNOWNS = ("base", "target", "joint-offsets", "joint-origins", "sensors")
+#: What the joint graph does with directions the readings do not determine
+#: (``--unobservable``; :func:`fusion.estimators.joint.joint_graph`).
+UNOBSERVABLE_POLICIES = ("prior", "fix", "error")
 
 #: The keyword of the subset of every sensor in a set.
 ALL = "all"
@@ -314,38 +317,6 @@ def check_subsets(subsets: Sequence[SensorSubset], sets: Sequence[CalibrationSet
             )
 
 
-def run_estimator(
-    models: Sequence[MeasurementModel],
-    spec: EstimatorSpec,
-    *,
-    unknowns: Sequence[str] = ("base",),
-    unobservable: str = "prior",
-) -> Estimate:
-    """Run one estimator with its defaults (as ``fusion calibrate``) on the models.
-
-    Raises:
-        UsageError: unknowns beyond the base, or readings whose noise the set does not
-            state, for an estimator that takes both as known (the message names graph).
-    """
-    entry = spec.entry
-    check_unknowns(unknowns)
-    if not entry.beyond_base:
-        beyond = [u for u in unknowns if u != "base"]
-        unstated = sorted({m.sensor for m in models if not m.noise_stated})
-        if beyond or unstated:
-            raise UsageError(
-                f"{entry.name} estimates the base alone, with every sensor's noise known",
-                path="--unknowns" if beyond else "--estimator",
-                value=",".join(beyond) if beyond else f"{entry.name} (no sigmas: {unstated})",
-                expected="--estimator graph, which estimates them",
-            )
-    options = {"robust": spec.robust} if entry.robust else {}
-    if entry.beyond_base:
-        options["unknowns"] = tuple(unknowns)
-        options["unobservable"] = unobservable
-    return entry.run(models, **options)
-
-
 def check_unknowns(unknowns: Sequence[str], *, option: str = "--unknowns") -> tuple[str, ...]:
     """The unknowns as given, checked: known kinds, ``base`` among them.
 
@@ -361,3 +332,69 @@ def check_unknowns(unknowns: Sequence[str], *, option: str = "--unknowns") -> tu
             expected=f"a comma-separated list of {UNKNOWNS}, with base",
         )
     return tuple(dict.fromkeys(unknowns))
+
+
+@dataclass(frozen=True)
+class EstimateOptions:
+    """What an estimate estimates beyond the estimator's own settings, checked once when
+    made: every estimator, campaign, cross-validation and command takes this one record.
+
+    Attributes:
+        unknowns: ``base`` and the unknowns beyond it (:data:`UNKNOWNS`), each once, in
+            the order given.
+        unobservable: what the joint graph does with directions the readings leave open
+            (:data:`UNOBSERVABLE_POLICIES`).
+
+    Raises:
+        UsageError: an unknown kind, no base, or an unknown policy (naming the option).
+    """
+
+    unknowns: tuple[str, ...] = ("base",)
+    unobservable: str = "prior"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "unknowns", check_unknowns(tuple(self.unknowns)))
+        if self.unobservable not in UNOBSERVABLE_POLICIES:
+            raise UsageError(
+                "unknown policy",
+                path="--unobservable",
+                value=self.unobservable,
+                expected=f"one of {UNOBSERVABLE_POLICIES}",
+            )
+
+    @property
+    def beyond_base(self) -> tuple[str, ...]:
+        """The unknowns besides the base."""
+        return tuple(u for u in self.unknowns if u != "base")
+
+
+#: The options of an estimate of the base alone (the default everywhere).
+BASE_ONLY = EstimateOptions()
+
+
+def run_estimator(
+    models: Sequence[MeasurementModel],
+    spec: EstimatorSpec,
+    options: EstimateOptions = BASE_ONLY,
+) -> Estimate:
+    """Run one estimator with its defaults (as ``fusion calibrate``) on the models.
+
+    Raises:
+        UsageError: unknowns beyond the base, or readings whose noise the set does not
+            state, for an estimator that takes both as known (the message names graph).
+    """
+    entry = spec.entry
+    if not entry.beyond_base:
+        beyond = options.beyond_base
+        unstated = sorted({m.sensor for m in models if not m.noise_stated})
+        if beyond or unstated:
+            raise UsageError(
+                f"{entry.name} estimates the base alone, with every sensor's noise known",
+                path="--unknowns" if beyond else "--estimator",
+                value=",".join(beyond) if beyond else f"{entry.name} (no sigmas: {unstated})",
+                expected="--estimator graph, which estimates them",
+            )
+    keywords: dict[str, object] = {"robust": spec.robust} if entry.robust else {}
+    if entry.beyond_base:
+        keywords |= {"unknowns": options.unknowns, "unobservable": options.unobservable}
+    return entry.run(models, **keywords)

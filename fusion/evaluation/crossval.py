@@ -16,7 +16,7 @@ import numpy as np
 
 from fusion.errors import UsageError
 from fusion.estimators.joint import difference_statistics, pose_differences
-from fusion.estimators.registry import EstimatorSpec, run_estimator
+from fusion.estimators.registry import BASE_ONLY, EstimateOptions, EstimatorSpec, run_estimator
 from fusion.sensors.base import MeasurementModel
 
 
@@ -34,8 +34,7 @@ def cross_validate(
     *,
     folds: int,
     seed: int = 0,
-    unknowns: Sequence[str] = ("base",),
-    unobservable: str = "prior",
+    options: EstimateOptions = BASE_ONLY,
 ) -> dict:
     """K-fold held-out prediction errors of the pose-tracker readings (module docstring).
 
@@ -59,7 +58,7 @@ def cross_validate(
     for fold in range(folds):
         train = [m for m, f in zip(models, assignment, strict=True) if f != fold]
         held_out = [m for m, f in zip(models, assignment, strict=True) if f == fold]
-        estimate = run_estimator(train, spec, unknowns=unknowns, unobservable=unobservable)
+        estimate = run_estimator(train, spec, options)
         values = {name: u.value for name, u in estimate.unknowns.items()}
         pairs = pose_differences(held_out, estimate.T_planned_actual, values)
         per_fold.append(difference_statistics(pairs))

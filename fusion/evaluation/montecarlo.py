@@ -53,7 +53,12 @@ from scipy.stats import chi2
 from fusion.errors import FusionError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.joint import information_at, state_parameters
-from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
+from fusion.estimators.registry import (
+    EstimateOptions,
+    EstimatorSpec,
+    SensorSubset,
+    run_estimator,
+)
 from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.format.schema import floats
@@ -276,7 +281,7 @@ def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     for k, (estimator, subset) in enumerate(spec.combos):
         try:
             models = noisy.models_of(subset.names())
-            estimate = run_estimator(models, estimator, unknowns=spec.unknowns)
+            estimate = run_estimator(models, estimator, EstimateOptions(spec.unknowns))
             error = estimate.state_error(T_true, truth)
             covariance = estimate.state_covariance()
             nees[k] = float(error @ np.linalg.solve(covariance, error))
@@ -621,7 +626,7 @@ def run_campaign(
         )
     clean = clean if clean is not None else noise_free_set(cs)
     combos = tuple(combos)
-    unknowns = tuple(unknowns)
+    unknowns = EstimateOptions(tuple(unknowns)).unknowns  # checked before any trial
     prepared = prepare(clean)
     bounds = {subset: crlb(clean, subset, unknowns, prepared=prepared) for _, subset in combos}
     parameters = tuple(parameters_of(prepared, subset, unknowns) for _, subset in combos)

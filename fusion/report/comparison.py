@@ -20,6 +20,8 @@ import fusion
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import Estimate, sensor_adequacy
 from fusion.estimators.registry import (
+    BASE_ONLY,
+    EstimateOptions,
     EstimatorSpec,
     SensorSubset,
     check_subsets,
@@ -138,9 +140,11 @@ def compare_sets(
         )
     combos = tuple((e, s) for s in subsets for e in estimators)
     header = _header(estimators, subsets, trials, seed, outliers)
+    estimate_options = EstimateOptions(tuple(unknowns))  # checked once, for every run
+    unknowns = estimate_options.unknowns
     header |= {"unknowns": list(unknowns), "cross_validate": int(cross_validate)}
     comparison = Comparison(header, list(sets))
-    options = _RunOptions(tuple(unknowns), int(cross_validate), int(seed), expected_noise)
+    options = _RunOptions(estimate_options, int(cross_validate), int(seed), expected_noise)
     for i, cs in enumerate(sets):
         comparison.doc["sets"].append(_set_entry(cs, combos, comparison.estimates, i, options))
     chosen = set(range(len(sets))) if monte_carlo_sets is None else set(monte_carlo_sets)
@@ -199,7 +203,7 @@ def _header(
 class _RunOptions:
     """What every recorded-set estimate of a comparison shares."""
 
-    unknowns: tuple[str, ...] = ("base",)
+    estimate: EstimateOptions = BASE_ONLY
     folds: int = 0
     seed: int = 0
     #: ``--expected-noise`` ranges (:mod:`fusion.sensors.plausible`), for the verdicts.
@@ -294,7 +298,7 @@ def _single_run(
         if subset not in models_of:
             models_of[subset] = build_models(cs, robot=robot, sensors=subset.names())
         models = models_of[subset]
-        estimate = run_estimator(models, estimator, unknowns=options.unknowns)
+        estimate = run_estimator(models, estimator, options.estimate)
     except UsageError as exc:  # an estimator that cannot estimate these unknowns
         run["status"] = "unavailable"
         run["message"] = str(exc)
@@ -387,7 +391,11 @@ def _cross_validation(
     if not options.folds or n_pose < options.folds:
         return None
     return cross_validate(
-        models, estimator, folds=options.folds, seed=options.seed, unknowns=options.unknowns
+        models,
+        estimator,
+        folds=options.folds,
+        seed=options.seed,
+        options=options.estimate,
     )
 
 

@@ -24,7 +24,7 @@ from fusion.format import read_calibration_set, write_calibration_result
 from fusion.format.records import CalibrationResult, CalibrationSet
 from fusion.format.sensor_types import REGISTRATION_FIELDS
 from fusion.geometry import rpy_zyx_covariance, rpy_zyx_from_rot
-from fusion.sensors import build_models, load_robot
+from fusion.sensors import PreparedSet, build_models, load_robot, prepare
 from fusion.sensors.base import unknown_option
 from fusion.sensors.encoders import kinematic_warnings
 from fusion.sensors.plausible import check_expected_noise, parse_expected_noise
@@ -40,6 +40,7 @@ def estimate_set(
     unknowns: Sequence[str] = ("base",),
     unobservable: str = "prior",
     expected_noise: Mapping[str, tuple[float, float]] | None = None,
+    prepared: PreparedSet | None = None,
 ) -> Estimate:
     """Estimate ``T_planned_actual`` of a set with one estimator of the registry.
 
@@ -55,6 +56,7 @@ def estimate_set(
             determine (:func:`fusion.estimators.joint.joint_graph`).
         expected_noise: plausible noise ranges by ``SENSOR`` or ``SENSOR.QUANTITY``
             (:mod:`fusion.sensors.plausible`), beside the sensor kinds' own.
+        prepared: ``prepare(cs)`` if already built (a cross-validation shares it).
 
     The estimate's ``diagnostics["adequacy"]`` holds each sensor's chi-square test, and
     ``diagnostics["verdict"]`` whether to use it (:mod:`fusion.estimators.verdict`).
@@ -63,10 +65,10 @@ def estimate_set(
         UsageError: an unknown estimator, a robust loss for one that takes none, or
             unknowns it cannot estimate.
     """
-    models, spec, unknowns = _prepared(cs, estimator, sensors, robust, unknowns)
-    estimate = registry.run_estimator(
-        models, spec, unknowns=unknowns, unobservable=str(unobservable)
-    )
+    prepared = prepared or prepare(cs)
+    spec, options = _checked(estimator, robust, unknowns, unobservable)
+    models = prepared.models_of(sensors)
+    estimate = registry.run_estimator(models, spec, options)
     if "adequacy" not in estimate.diagnostics:
         # Base-only estimators leave the test to us (it would cost their benchmarks a pass).
         used = [m for m in models if m.sensor in estimate.sensors]
@@ -74,7 +76,7 @@ def estimate_set(
             used, estimate.T_planned_actual, exclude=estimate.outliers, weighted=spec.entry.weighted
         )
         estimate = replace(estimate, diagnostics={**estimate.diagnostics, "adequacy": adequacy})
-    verdict = assess(estimate, cs, load_robot(cs), expected_noise=expected_noise)
+    verdict = assess(estimate, cs, prepared.robot, expected_noise=expected_noise)
     return replace(estimate, diagnostics={**estimate.diagnostics, "verdict": verdict.to_dict()})
 
 
@@ -89,23 +91,22 @@ def cross_validate_set(
     unknowns: Sequence[str] = ("base",),
     unobservable: str = "prior",
     expected_noise: Mapping[str, tuple[float, float]] | None = None,
+    prepared: PreparedSet | None = None,
 ) -> dict:
     """:func:`fusion.evaluation.crossval.cross_validate` of the calibration
     :func:`estimate_set` makes with the same options (``expected_noise`` only shapes
-    the verdict)."""
-    models, spec, unknowns = _prepared(cs, estimator, sensors, robust, unknowns)
-    return cross_validate(
-        models, spec, folds=folds, seed=seed, unknowns=unknowns, unobservable=str(unobservable)
-    )
+    the verdict), on the same prepared set when given."""
+    spec, options = _checked(estimator, robust, unknowns, unobservable)
+    models = (prepared or prepare(cs)).models_of(sensors)
+    return cross_validate(models, spec, folds=folds, seed=seed, options=options)
 
 
-def _prepared(cs, estimator, sensors, robust, unknowns):
-    """The options checked, and the set's models: what every calibration starts from."""
+def _checked(estimator, robust, unknowns, unobservable):
+    """The estimator and the options, checked once: what every calibration starts from."""
     entry = registry.estimator(str(estimator))
     registry.check_robust(entry, str(robust))
-    unknowns = registry.check_unknowns(unknowns)
-    models = build_models(cs, robot=load_robot(cs), sensors=sensors)
-    return models, registry.EstimatorSpec(entry.name, str(robust)), unknowns
+    options = registry.EstimateOptions(tuple(unknowns), str(unobservable))
+    return registry.EstimatorSpec(entry.name, str(robust)), options
 
 
 def with_cross_validation(result: CalibrationResult, cross_validation: dict) -> CalibrationResult:
@@ -426,8 +427,13 @@ def calibrate_file(
     with using_file_policy(policy or file_policy()):
         cs = read_calibration_set(path)
         check_expected_noise(options.get("expected_noise") or {}, [cs.sensors])
-        estimate = estimate_set(cs, **options)
-        cv = cross_validate_set(cs, folds=folds, seed=seed, **options) if folds else None
+        prepared = prepare(cs)  # the robot and the models once, for both
+        estimate = estimate_set(cs, **options, prepared=prepared)
+        cv = (
+            cross_validate_set(cs, folds=folds, seed=seed, **options, prepared=prepared)
+            if folds
+            else None
+        )
     result = estimate.to_result(cs)
     if cv is not None:
         result = with_cross_validation(result, cv)
