@@ -429,7 +429,7 @@ def test_the_first_screen_holds_the_first_sets_headline_and_its_numbers_are_the_
     )
     position = rows["Position (planned frame, ± 3σ)"]
     shown = [float(v) for v in re.findall(r"[xyz] (-?\d+\.\d+) ±", position)]
-    expected = np.array(head["pose"]["position_m"]) * 1e3
+    expected = np.array(head["pose"]["position"]) * 1e3
     np.testing.assert_allclose(shown, expected, atol=0.0005 + 1e-12)
     sigma = [float(v) for v in re.findall(r"± (\d+\.\d+) mm", position)]
     np.testing.assert_allclose(sigma, np.array(head["sigma3_position_m"]) * 1e3, atol=0.0005)
@@ -437,7 +437,7 @@ def test_the_first_screen_holds_the_first_sets_headline_and_its_numbers_are_the_
     # of phi, theta, psi, not of the body axes), as results.json's headline states them.
     orientation = rows["Orientation (rpy_zyx, ± 3σ of φ, θ, ψ)"]
     shown = [float(v) for v in re.findall(r"[φθψ] (-?\d+\.\d+)° ±", orientation)]
-    np.testing.assert_allclose(shown, np.rad2deg(head["pose"]["rpy_zyx_rad"]), atol=5e-6 + 1e-12)
+    np.testing.assert_allclose(shown, np.rad2deg(head["pose"]["rpy_zyx"]), atol=5e-6 + 1e-12)
     sigma = [float(v) for v in re.findall(r"± (\d+\.\d+)°", orientation)]
     assert len(shown) == len(sigma) == 3, orientation
     np.testing.assert_allclose(sigma, np.rad2deg(head["sigma3_rpy_zyx_rad"]), atol=5e-6 + 1e-12)

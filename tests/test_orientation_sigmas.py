@@ -20,8 +20,8 @@ import pytest
 from scipy.stats import chi2
 
 from fusion.estimators.registry import EstimatorSpec
+from fusion.evaluation.comparison import compare_sets
 from fusion.geometry import rpy_zyx_from_rot
-from fusion.report.comparison import compare_sets
 
 TRIALS = 500
 SEED = 5

@@ -238,3 +238,31 @@ def test_compare_reports_every_estimated_parameter_of_a_campaign(tmp_path):
     assert newton["status"] == "unavailable" and "base alone" in newton["message"]
     report = (tmp_path / "report.md").read_text()
     assert "| ur5-tracker | graph | all | target:tracker.z |" in report
+
+
+def test_every_field_of_the_results_document_is_documented(tmp_path):
+    """docs/results-format.md names every key a comparison writes (a campaign over the
+    target included), and poses are spelt as in every other file."""
+    from pathlib import Path
+
+    path = datasets_dir() / "ur5-tracker.json"
+    argv = ["compare", str(path), "--trials", "2", "--serial", "--unknowns", "base,target"]
+    assert main([*argv, "--cross-validate", "0", "--report", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["version"] == 2
+    pose = next(r for r in doc["sets"][0]["runs"] if r["status"] == "ok")["pose"]
+    assert set(pose) == {"position", "orientation_wxyz", "rpy_zyx"}
+    text = (Path(__file__).parents[1] / "docs" / "results-format.md").read_text()
+
+    def keys(value):
+        if isinstance(value, dict):
+            for key, item in value.items():
+                if key not in ("residuals", "adequacy", "fit"):  # keyed by sensor / result's
+                    yield key
+                    yield from keys(item)
+        elif isinstance(value, list):
+            for item in value:
+                yield from keys(item)
+
+    missing = sorted({k for k in keys(doc) if f'"{k}"' not in text})
+    assert missing == []

@@ -488,8 +488,8 @@ def test_results_written_before_the_verdicts_still_read(tmp_path):
     leverage, finding, tested or noise_factor; noise without redundancy) reads and writes
     back unchanged; a results document's run without a verdict gets its headline from its
     adequacy and identifiability, as before."""
+    from fusion.evaluation.headline import headline
     from fusion.format import read_calibration_result, write_calibration_result
-    from fusion.report.headline import headline
 
     path = write_simulated_set(ur5_tracker(20), tmp_path / "s.json")
     assert (
@@ -512,8 +512,8 @@ def test_results_written_before_the_verdicts_still_read(tmp_path):
 
     run = {
         "status": "ok", "estimator": "graph", "sensors_requested": "all",
-        "pose": {"position_m": [0, 0, 0], "quaternion_wxyz": [1, 0, 0, 0],
-                 "rpy_zyx_rad": [0, 0, 0]},
+        "pose": {"position": [0, 0, 0], "orientation_wxyz": [1, 0, 0, 0],
+                 "rpy_zyx": [0, 0, 0]},
         "covariance": np.eye(6).tolist(), "sigma3_position_m": [3e-3] * 3,
         "sigma3_rotation_rad": [3e-3] * 3, "outliers": [], "identifiability": [],
         "adequacy": {"laser": {"chi2_ratio": 40.0, "dof": 30.0, "consistent": False}},

@@ -206,7 +206,7 @@ def _unknown(obj: dict, parts: tuple, file: str | Path | None) -> UnknownRecord:
 
 def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
     if isinstance(unknown.value, PoseRecord):
-        value: Any = _pose_with_rpy(unknown.value)
+        value: Any = pose_to_dict(unknown.value, rpy=True)
     else:
         value = list(floats(unknown.value))
     doc = {
@@ -220,11 +220,6 @@ def _unknown_to_dict(unknown: UnknownRecord) -> dict[str, Any]:
     if unknown.frame:
         doc["frame"] = unknown.frame
     return doc
-
-
-def _pose_with_rpy(pose: PoseRecord) -> dict[str, Any]:
-    rpy = rpy_zyx_from_rot(rot_from_quaternion_wxyz(pose.orientation_wxyz))
-    return {**pose_to_dict(pose), "rpy_zyx": list(floats(rpy))}
 
 
 def _folder(file: str | Path | None) -> Path:
@@ -282,7 +277,7 @@ def calibration_result_to_dict(
         "set": result.set,
         "estimator": result.estimator,
         "sensors": list(result.sensors),
-        "T_planned_actual": _pose_with_rpy(T),
+        "T_planned_actual": pose_to_dict(T, rpy=True),
         "covariance": [list(floats(row)) for row in result.covariance],
         "converged": bool(result.converged),
         "iterations": int(result.iterations),

@@ -26,6 +26,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import gtsam
 from jsonschema import Draft202012Validator, validators
 from jsonschema.exceptions import best_match
 from referencing import Registry, Resource
@@ -33,7 +34,7 @@ from referencing.jsonschema import DRAFT202012
 
 from fusion.errors import FusionError, SetFormatError
 from fusion.format.records import PoseRecord, Vector
-from fusion.geometry import quaternion_wxyz_from_rot, rot_from_rpy_zyx
+from fusion.geometry import quaternion_wxyz_from_rot, rot_from_rpy_zyx, rpy_zyx_from_rot
 
 SET_FORMAT = "calibration-set"
 RESULT_FORMAT = "calibration-result"
@@ -445,9 +446,16 @@ def pose_record(obj: dict, parts: Parts, file: str | Path | None) -> PoseRecord:
     return PoseRecord(floats(obj["position"]), q)
 
 
-def pose_to_dict(pose: PoseRecord) -> dict[str, Any]:
-    """A pose as the format writes it: position + ``orientation_wxyz``."""
-    return {
-        "position": list(floats(pose.position)),
-        "orientation_wxyz": list(floats(pose.orientation_wxyz)),
+def pose_to_dict(pose: PoseRecord | gtsam.Pose3, *, rpy: bool = False) -> dict[str, Any]:
+    """A pose as every file of the library writes it (sets, results, the comparison's
+    ``results.json``, a replan's summary): ``position`` [m] and ``orientation_wxyz``, and
+    with ``rpy`` also ``rpy_zyx`` ``[phi, theta, psi]`` [rad], ``R = Rz(phi) Ry(theta)
+    Rx(psi)`` (a reader's convenience; the quaternion is the pose)."""
+    record = pose if isinstance(pose, PoseRecord) else PoseRecord.from_pose3(pose)
+    obj: dict[str, Any] = {
+        "position": list(floats(record.position)),
+        "orientation_wxyz": list(floats(record.orientation_wxyz)),
     }
+    if rpy:
+        obj["rpy_zyx"] = list(floats(rpy_zyx_from_rot(record.pose3().rotation())))
+    return obj

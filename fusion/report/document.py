@@ -9,7 +9,7 @@
 - ``<set>-<kind>.png``: the figures; figures passed in (a replanned run's Fig. 5 and 6)
   where their ``file`` says, relative to the folder.
 
-The HTML page opens with each set's headline (:mod:`fusion.report.headline`: the
+The HTML page opens with each set's headline (:mod:`fusion.evaluation.headline`: the
 recommended estimate, agreement, adequacy, cross-validation, identifiability, outliers,
 a verdict) beside its per-reading residuals and its 3-D scene; then a table of contents,
 the run's description (collapsed) and the tables, each figure beside the table it
@@ -35,8 +35,8 @@ import jinja2
 
 from fusion.errors import OutputError
 from fusion.estimators.verdict import VERDICT_RULES
+from fusion.evaluation.comparison import Comparison
 from fusion.files import check_folder, write_bytes_atomic, write_json_atomic, write_text_atomic
-from fusion.report.comparison import Comparison
 from fusion.report.figure_files import FIGURE_SECTION, FigureFile, build_figures
 from fusion.report.tables import Table, build_tables
 from fusion.report.text import headline_view

@@ -1,7 +1,7 @@
 """The figures a report places: each set's PNG files, and where on the page each stands.
 
 :func:`build_figures` draws them (with :mod:`fusion.report.figures`) from a
-:class:`~fusion.report.comparison.Comparison`'s estimates and Monte Carlo campaigns, per set
+:class:`~fusion.evaluation.comparison.Comparison`'s estimates and Monte Carlo campaigns, per set
 and named after it (:func:`set_slug`): the recommended estimate's per-reading residuals and
 the 3-D scene in the planned frame (:func:`headline_figures`, beside the set's headline),
 convergence (paper Fig. 4) and run times; with a campaign, the error distributions and the
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fusion.evaluation.comparison import Comparison
 from fusion.format.records import CalibrationSet
-from fusion.report.comparison import Comparison
 from fusion.report.figures import (
     convergence_figure,
     ellipse_figure,

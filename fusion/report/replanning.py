@@ -16,9 +16,10 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from fusion.evaluation.comparison import json_floats
 from fusion.format.records import PoseRecord
+from fusion.format.schema import pose_to_dict
 from fusion.geometry import rotation_angle
-from fusion.report.comparison import json_floats, pose_entry
 from fusion.report.figure_files import FigureFile
 
 #: Figure kinds of a replanned run, as ``results.json`` names them.
@@ -75,7 +76,7 @@ def replanning_entry(
         "duration_s": json_floats(summary["duration_s"]),
         "rate_hz": json_floats(summary["rate_hz"]),
         "truth_known": bool(summary["truth_known"]),
-        "estimate": pose_entry(used),
+        "estimate": pose_to_dict(used, rpy=True),
         "estimate_error_vs_truth": error,
         "initial_position_error_m": json_floats(run.position_error_norm[0]),
         "final_position_error_m": json_floats(summary["final_position_error_m"]),

@@ -119,8 +119,8 @@ def build_tables(doc: dict[str, Any]) -> list[Table]:
                     run["status"],
                     number(run["iterations"], digits=6),
                     fixed(run["elapsed_s"], scale=1e3, decimals=2),
-                    *_fixed_vector(pose and pose["position_m"], 3, scale=1e3, decimals=4),
-                    *_fixed_vector(pose and pose["rpy_zyx_rad"], 3, scale=180 / np.pi, decimals=5),
+                    *_fixed_vector(pose and pose["position"], 3, scale=1e3, decimals=4),
+                    *_fixed_vector(pose and pose["rpy_zyx"], 3, scale=180 / np.pi, decimals=5),
                     str(len(run["outliers"])) if pose else MISSING,
                 )
             )

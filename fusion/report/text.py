@@ -1,6 +1,6 @@
 """The report's words: a set's headline as the page shows it, and the terminal's summary.
 
-:func:`headline_view` turns a set's headline (:mod:`fusion.report.headline`) into the rows
+:func:`headline_view` turns a set's headline (:mod:`fusion.evaluation.headline`) into the rows
 the page and the Markdown show: the recommended estimate in the planned frame (position
 [mm], the ZYX angles [deg], each beside its own 3 sigma), agreement, model adequacy,
 cross-validation, identifiability, outliers and the verdict (:data:`VERDICT_TEXT`).
@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from fusion.report.comparison import Comparison
+from fusion.evaluation.comparison import Comparison
 from fusion.report.tables import MISSING, fixed
 
 
 @dataclass(frozen=True)
 class Headline:
-    """A set's headline as the page shows it (:mod:`fusion.report.headline`)."""
+    """A set's headline as the page shows it (:mod:`fusion.evaluation.headline`)."""
 
     id: str
     name: str
@@ -37,7 +37,7 @@ def headline_view(entry: dict[str, Any], index: int) -> Headline | None:
     head = entry.get("headline")  # absent from documents written before it
     if head is None:
         return None
-    position, rpy = head["pose"]["position_m"], head["pose"]["rpy_zyx_rad"]
+    position, rpy = head["pose"]["position"], head["pose"]["rpy_zyx"]
     # The angles' own 3 sigma (absent from documents written before it; null at gimbal lock)
     # Both null when the verdict is "not determined": no interval holds.
     s_p = head["sigma3_position_m"] or [None] * 3

@@ -45,7 +45,7 @@ from fusion.evaluation.synthesis import ZEBRA_ZERO_HOME
 from fusion.files import parse_json, write_bytes_atomic, write_json_atomic
 from fusion.format import read_calibration_result, read_calibration_set
 from fusion.format.records import CalibrationResult, CalibrationSet
-from fusion.geometry import quaternion_wxyz_from_rot, rpy_zyx_from_rot
+from fusion.format.schema import pose_to_dict
 from fusion.replan import Method
 from fusion.replan.blend import ONLINE_METHODS, OnlineLaw, rate_step_bound, schedule_from_stream
 from fusion.replan.cartesian import CartesianLaw
@@ -321,14 +321,6 @@ def _online_summary(src: _Source, trajectory, law, run, stream: Path, blend_time
     }
 
 
-def _pose_dict(T: gtsam.Pose3) -> dict:
-    return {
-        "position": [float(c) for c in T.translation()],
-        "orientation_wxyz": [float(c) for c in quaternion_wxyz_from_rot(T.rotation())],
-        "rpy_zyx": [float(c) for c in rpy_zyx_from_rot(T.rotation())],
-    }
-
-
 def _summary(run, src: _Source, method: str, trajectory: str) -> dict:
     return {
         "source": src.origin,
@@ -340,8 +332,8 @@ def _summary(run, src: _Source, method: str, trajectory: str) -> dict:
             "tip_frame": src.robot.tip_frame,
             "joint_names": list(src.robot.joint_names),
         },
-        "T_planned_actual_used": _pose_dict(src.T_estimate),
-        "T_planned_actual_simulated": _pose_dict(src.T_true),
+        "T_planned_actual_used": pose_to_dict(src.T_estimate, rpy=True),
+        "T_planned_actual_simulated": pose_to_dict(src.T_true, rpy=True),
         "truth_known": src.truth_known,
         **run.summary(),
     }

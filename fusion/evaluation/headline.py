@@ -108,8 +108,8 @@ def _why(best: dict, ok: list[dict]) -> str:
 
 def _pose3(run: dict) -> gtsam.Pose3:
     pose = run["pose"]
-    w, x, y, z = pose["quaternion_wxyz"]
-    return gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), np.asarray(pose["position_m"]))
+    w, x, y, z = pose["orientation_wxyz"]
+    return gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), np.asarray(pose["position"]))
 
 
 def _largest_disagreement(best: dict, others: list[dict]) -> dict | None:

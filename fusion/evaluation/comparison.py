@@ -13,7 +13,6 @@ from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-import gtsam
 import numpy as np
 
 import fusion
@@ -29,6 +28,7 @@ from fusion.estimators.registry import (
 )
 from fusion.estimators.verdict import assess
 from fusion.evaluation.crossval import cross_validate
+from fusion.evaluation.headline import headline
 from fusion.evaluation.montecarlo import (
     AXES,
     NEES_PROBABILITY,
@@ -42,16 +42,16 @@ from fusion.evaluation.montecarlo import (
     run_campaign,
     trial_runner,
 )
-from fusion.format.records import CalibrationSet, PoseRecord
-from fusion.geometry import rotation_angle, rpy_zyx_covariance, rpy_zyx_from_rot
-from fusion.report.headline import headline
+from fusion.format.records import CalibrationSet
+from fusion.format.schema import pose_to_dict
+from fusion.geometry import rotation_angle, rpy_zyx_covariance
 from fusion.robot import Robot
 from fusion.sensors import build_models, load_robot, prepare
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.noise import Outliers
 
 RESULTS_FORMAT = "fusion-comparison"
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2
 #: How many distinct failure messages a Monte Carlo entry keeps.
 MAX_FAILURE_MESSAGES = 3
 
@@ -229,7 +229,7 @@ def _set_entry(
         "name": cs.name,
         "source": str(cs.source) if cs.source is not None else None,
         "has_truth": cs.truth is not None,
-        "truth": pose_entry(cs.truth.pose3()) if cs.truth is not None else None,
+        "truth": pose_to_dict(cs.truth, rpy=True) if cs.truth is not None else None,
         "runs": runs,
         "montecarlo": None,
         "montecarlo_note": None,
@@ -327,7 +327,7 @@ def _single_run(
         converged=bool(estimate.converged),
         iterations=int(estimate.iterations),
         elapsed_s=float(estimate.elapsed_s),
-        pose=pose_entry(T),
+        pose=pose_to_dict(T, rpy=True),
         covariance=json_floats(estimate.covariance),
         # The position bound on the planned axes; the rotation's on the body axes (kept
         # for older readers) and that of the ZYX angles themselves (what the headline and
@@ -402,21 +402,6 @@ def _cross_validation(
 def _unit(models: Sequence[MeasurementModel], sensor: str) -> str:
     """The unit a sensor's residual statistics are in: its model's."""
     return next(m.unit for m in models if m.sensor == sensor)
-
-
-def pose_entry(T: gtsam.Pose3) -> dict[str, list[float]]:
-    """A pose as the results document writes it (``POSE`` in :mod:`fusion.report`).
-
-    ``T`` is ``T_planned_actual`` (or any pose in the planned frame): ``position_m`` [m],
-    ``rpy_zyx_rad`` [phi, theta, psi] with ``R = Rz(phi) Ry(theta) Rx(psi)`` [rad] and
-    ``quaternion_wxyz``.
-    """
-    record = PoseRecord.from_pose3(T)
-    return {
-        "position_m": list(record.position),
-        "rpy_zyx_rad": json_floats(rpy_zyx_from_rot(T.rotation())),
-        "quaternion_wxyz": list(record.orientation_wxyz),
-    }
 
 
 def json_floats(values: Any) -> Any:
