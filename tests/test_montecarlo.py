@@ -153,8 +153,8 @@ def test_injected_outliers_are_gross_and_reported(clean):
 def test_campaign_counts_failures_and_leaves_them_out(recorded, monkeypatch):
     real = montecarlo.run_estimator
 
-    def flaky(models, spec, **options):
-        estimate: Estimate = real(models, spec, **options)
+    def flaky(models, spec, options):
+        estimate: Estimate = real(models, spec, options)
         # Trials are told apart by their noise: the first laser reading's x position.
         x = next(m for m in models if m.sensor == "laser").position_laser[0]
         bucket = int(abs(x) * 1e9) % 3

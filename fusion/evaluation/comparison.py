@@ -27,6 +27,7 @@ from fusion.estimators.registry import (
     run_estimator,
 )
 from fusion.estimators.verdict import assess
+from fusion.evaluation.campaign_entries import CampaignRun, note_skipped, set_campaign
 from fusion.evaluation.crossval import cross_validate
 from fusion.evaluation.headline import headline
 from fusion.evaluation.montecarlo import (
@@ -37,23 +38,18 @@ from fusion.evaluation.montecarlo import (
     Campaign,
     Combo,
     TrialRunner,
-    crlb,
-    noise_free_set,
-    run_campaign,
     trial_runner,
 )
 from fusion.format.records import CalibrationSet
-from fusion.format.schema import pose_to_dict
+from fusion.format.schema import json_floats, pose_to_dict
 from fusion.geometry import rotation_angle, rpy_zyx_covariance
 from fusion.robot import Robot
-from fusion.sensors import build_models, load_robot, prepare
+from fusion.sensors import build_models, load_robot
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.noise import Outliers
 
 RESULTS_FORMAT = "fusion-comparison"
 RESULTS_VERSION = 2
-#: How many distinct failure messages a Monte Carlo entry keeps.
-MAX_FAILURE_MESSAGES = 3
 
 
 @dataclass(eq=False)
@@ -160,7 +156,7 @@ def compare_sets(
     )
     if not wants_campaign:
         if trials > 0:
-            _note_skipped(comparison, chosen)
+            note_skipped(comparison.sets, comparison.doc["sets"], chosen)
         return comparison
     in_process = serial or (scheduler is None and trials < SERIAL_BELOW)
     if runner is not None:
@@ -404,18 +400,6 @@ def _unit(models: Sequence[MeasurementModel], sensor: str) -> str:
     return next(m.unit for m in models if m.sensor == sensor)
 
 
-def json_floats(values: Any) -> Any:
-    """A number or an array (any shape, units kept) as a float or nested lists of floats.
-
-    A value that is not finite (NaN, +-inf) becomes None: JSON has no NaN.
-    """
-    array = np.asarray(values, dtype=float)
-    if array.ndim == 0:
-        value = float(array)
-        return value if np.isfinite(value) else None
-    return [json_floats(v) for v in array]
-
-
 # -- Monte Carlo ------------------------------------------------------------------------------
 
 
@@ -431,129 +415,13 @@ def _campaigns(
     unknowns: Sequence[str] = ("base",),
 ) -> None:
     """Run a campaign per chosen set with a truth and put its entry into the results
-    document; every combo estimates ``unknowns`` (the unknowns' truth: as the set states)."""
-    _note_skipped(comparison, chosen)
+    document (:func:`~fusion.evaluation.campaign_entries.set_campaign`)."""
+    note_skipped(comparison.sets, comparison.doc["sets"], chosen)
     for i, cs in enumerate(comparison.sets):
-        entry = comparison.doc["sets"][i]
         if cs.truth is None or i not in chosen:
             continue
-        clean = noise_free_set(cs)
-        prepared = prepare(clean)
-        rows: list[dict[str, Any] | None] = []
-        runnable: list[Combo] = []
-        for estimator, subset in combos:
-            missing = subset.missing(cs)
-            if missing:
-                rows.append(_mc_row(estimator, subset, "unavailable", f"no sensor {missing[0]!r}"))
-                continue
-            reason = estimator.unavailable_on(subset, cs) or _estimates(estimator, unknowns)
-            if reason is not None:
-                rows.append(_mc_row(estimator, subset, "unavailable", reason))
-                continue
-            try:
-                crlb(clean, subset, unknowns, prepared=prepared)
-            except DegenerateGrid as exc:
-                rows.append(_mc_row(estimator, subset, "degenerate", str(exc)))
-                continue
-            except UsageError as exc:  # an unknown no reading of the subset depends on
-                rows.append(_mc_row(estimator, subset, "unavailable", exc.message))
-                continue
-            rows.append(None)
-            runnable.append((estimator, subset))
-        campaign = None
-        if runnable:
-            campaign = run_campaign(
-                cs,
-                runnable,
-                trials,
-                seed,
-                runner=runner,
-                outliers=outliers,
-                progress=progress,
-                clean=clean,
-                unknowns=unknowns,
-            )
+        run = CampaignRun(trials, seed, runner, outliers, progress, tuple(unknowns))
+        entry, campaign = set_campaign(cs, combos, run)
+        comparison.doc["sets"][i]["montecarlo"] = entry
+        if campaign is not None:
             comparison.campaigns[i] = campaign
-        ran = iter(range(len(runnable)))
-        entry["montecarlo"] = {
-            "trials": int(trials),
-            "seed": int(seed),
-            "runner": campaign.runner if campaign is not None else None,
-            "runs": [row if row is not None else _mc_entry(campaign, next(ran)) for row in rows],
-        }
-
-
-def _estimates(estimator: EstimatorSpec, unknowns: Sequence[str]) -> str | None:
-    """Why an estimator cannot take part in a campaign estimating ``unknowns``, or None."""
-    beyond = [u for u in unknowns if u != "base"]
-    if beyond and not estimator.entry.beyond_base:
-        return f"{estimator.label} estimates the base alone, not {','.join(beyond)}"
-    return None
-
-
-def _note_skipped(comparison: Comparison, chosen: Collection[int]) -> None:
-    """Say in each set without a campaign why it has none."""
-    for i, cs in enumerate(comparison.sets):
-        entry = comparison.doc["sets"][i]
-        if cs.truth is None:
-            entry["montecarlo_note"] = "no truth in the set: no Monte Carlo"
-        elif i not in chosen:
-            entry["montecarlo_note"] = "no Monte Carlo requested for this set"
-
-
-def _mc_row(
-    estimator: EstimatorSpec, subset: SensorSubset, status: str, message: str
-) -> dict[str, Any]:
-    return {
-        "estimator": estimator.label,
-        "sensors_requested": subset.label,
-        "status": status,
-        "message": message,
-    }
-
-
-def _mc_entry(campaign: Campaign, k: int) -> dict[str, Any]:
-    estimator, subset = campaign.combos[k]
-    stats = campaign.statistics[k]
-    messages = [m for m in dict.fromkeys(row[k] for row in campaign.failures) if m is not None]
-    not_converged = int(np.sum(~campaign.converged[:, k])) - sum(
-        row[k] is not None for row in campaign.failures
-    )
-    ok = campaign.ok()[:, k]
-    return {
-        "estimator": estimator.label,
-        "sensors_requested": subset.label,
-        "status": "ok" if stats.successes else "failed",
-        "message": messages[0] if messages and not stats.successes else None,
-        "successes": stats.successes,
-        "failures": stats.failures,
-        "raised": sum(row[k] is not None for row in campaign.failures),
-        "not_converged": not_converged,
-        "failure_messages": messages[:MAX_FAILURE_MESSAGES],
-        "parameters": list(campaign.parameters[k]),
-        "rmse": json_floats(stats.rmse),
-        "bias": json_floats(stats.bias),
-        "crlb_sigma": json_floats(stats.crlb_sigma),
-        "efficiency": json_floats(stats.efficiency),
-        "crlb": json_floats(campaign.crlb[k][: len(stats.rmse), : len(stats.rmse)]),
-        "mean_covariance": json_floats(stats.mean_covariance),
-        "mean_nees": json_floats(stats.mean_nees),
-        "nees_interval": json_floats(stats.nees_interval),
-        "nees_verdict": stats.nees_verdict,
-        "mean_position_error_m": json_floats(stats.mean_position_error),
-        "mean_rotation_error_rad": json_floats(stats.mean_rotation_error),
-        "median_elapsed_s": json_floats(stats.median_elapsed_s),
-        "outliers": {
-            "injected": int(np.sum(campaign.outliers_injected[ok])),
-            "found": int(np.sum(campaign.outliers_found[ok, k])),
-            "hit": int(np.sum(campaign.outliers_hit[ok, k])),
-        },
-        "trial_errors": [
-            json_floats(e[: len(stats.rmse)]) if good else None
-            for e, good in zip(campaign.errors[:, k], ok, strict=True)
-        ],
-        "trial_nees": [
-            json_floats(v) if good else None
-            for v, good in zip(campaign.nees[:, k], ok, strict=True)
-        ],
-    }

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import gtsam
+import numpy as np
 from jsonschema import Draft202012Validator, validators
 from jsonschema.exceptions import best_match
 from referencing import Registry, Resource
@@ -459,3 +460,13 @@ def pose_to_dict(pose: PoseRecord | gtsam.Pose3, *, rpy: bool = False) -> dict[s
     if rpy:
         obj["rpy_zyx"] = list(floats(rpy_zyx_from_rot(record.pose3().rotation())))
     return obj
+
+
+def json_floats(values: Any) -> Any:
+    """A number or an array (any shape, units kept) as a float or nested lists of floats,
+    NaN and infinities as None (JSON has neither)."""
+    array = np.asarray(values, dtype=float)
+    if array.ndim == 0:
+        value = float(array)
+        return value if math.isfinite(value) else None
+    return [json_floats(v) for v in array]
