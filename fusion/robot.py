@@ -9,6 +9,9 @@ units: metres and radians.
 Jacobians map joint rates to the tip's twist ordered ``[v, omega]`` (the
 paper's eq. (19), (24), (39) and Pinocchio's order), not the ``[omega, v]`` of a
 pose tangent.
+
+The FK with corrected joint origins that a kinematic calibration needs, one configuration
+or many at once, is :class:`fusion.chain.CorrectedChain` (:attr:`Robot.corrected_chain`).
 """
 
 from __future__ import annotations
@@ -22,21 +25,12 @@ import gtsam
 import numpy as np
 import pinocchio as pin
 
+from fusion.chain import CorrectedChain, pin_vector
 from fusion.errors import FusionError, JointReadingError, ModelError
 from fusion.files import check_size
-from fusion.geometry import (
-    cross_columns,
-    cross_rows,
-    inverse_adjoints,
-    pose_from_pin,
-    pose_to_pin,
-    skew_rows,
-    stack_times,
-)
+from fusion.geometry import pose_from_pin, pose_to_pin
 from fusion.native import captured_stderr
 
-#: How many configurations :meth:`Robot.tip_with_corrections` remembers (oldest dropped).
-CORRECTIONS_CACHE_SIZE = 4096
 #: How far a recorded joint value may pass its URDF limit: encoder noise and a controller's
 #: overshoot at a stop, never a reading in another unit [rad] (0.57 deg)...
 LIMIT_TOLERANCE_REVOLUTE = 0.01
@@ -118,12 +112,7 @@ class Robot:
         return self._to_pin.copy()
 
     def _pin_q(self, q: Sequence[float]) -> np.ndarray:
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.dof,):
-            raise ValueError(f"joint vector must have shape ({self.dof},), got {q.shape}")
-        q_pin = np.empty(self.dof)
-        q_pin[self._to_pin] = q
-        return q_pin
+        return pin_vector(q, self._to_pin)
 
     def _from_pin(self, values_pin: np.ndarray) -> np.ndarray:
         return np.asarray(values_pin, dtype=float)[self._to_pin].copy()
@@ -155,6 +144,12 @@ class Robot:
         """3 x n position Jacobian J_p of the tip in the actual frame (paper eq. 19)."""
         return self.jacobian_actual(q)[:3]
 
+    @functools.cached_property
+    def corrected_chain(self) -> CorrectedChain:
+        """This robot's chain with corrected joint origins (:mod:`fusion.chain`), in
+        ``joint_names`` order: the FK and Jacobians of a kinematic calibration."""
+        return CorrectedChain(self.model, self.tip_frame, self._to_pin)
+
     def tip_with_corrections(
         self, q: Sequence[float], origin_corrections: np.ndarray | None = None
     ) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray]:
@@ -165,25 +160,10 @@ class Robot:
         ``origin_j Exp(delta_j)``, ``delta_j = [omega, v]`` (GTSAM's tangent). Returns the tip
         pose in the actual frame, the tip-frame Jacobian in ``q`` (6, n) and in the
         corrections (6, 6n), both over the tip's tangent ``[omega, v]`` (right
-        perturbation): ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``.
+        perturbation): ``T_tip(q + dq, delta + d) = T_tip Exp(J_q dq + J_o d)``
+        (:meth:`~fusion.chain.CorrectedChain.tip`).
         """
-        q = np.asarray(q, dtype=float)
-        corrections = (
-            np.zeros((self.dof, 6))
-            if origin_corrections is None
-            else np.asarray(origin_corrections, dtype=float)
-        )
-        # A calibration asks again and again for the same configurations (an error then its
-        # linearisation at the same values; several trackers at one stand): remember them.
-        key = (q.tobytes(), corrections.tobytes())
-        found = self._corrections_cache.get(key)
-        if found is None:
-            found = self._tip_with_corrections(q, corrections)
-            if len(self._corrections_cache) >= CORRECTIONS_CACHE_SIZE:
-                self._corrections_cache.pop(next(iter(self._corrections_cache)))
-            self._corrections_cache[key] = found
-        T_tip, J_q, J_o = found
-        return T_tip, J_q.copy(), J_o.copy()
+        return self.corrected_chain.tip(q, origin_corrections)
 
     def tips_with_corrections(
         self,
@@ -192,23 +172,12 @@ class Robot:
         *,
         jacobians: bool = True,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """:meth:`tip_with_corrections` for many configurations at once, in numpy.
-
-        ``Q`` (N, dof) in ``joint_names`` order. Returns the tip rotations (N, 3, 3) and
-        positions (N, 3) in the actual frame, and the tip-frame Jacobians in ``q``
-        (N, 6, dof) and in the corrections (N, 6, 6 dof), over ``[omega, v]`` (None, None
-        when ``jacobians`` is False: an error evaluation needs only the tips). The arrays
-        are read-only: the chain is remembered for the last ``(Q, corrections)``, since an
-        optimiser asks for the tips at a point and then linearises there.
-
-        The chain is walked joint by joint, vectorised over the configurations:
-        ``T = prod_j placement_j Exp(delta_j) motion_j(q_j)``, then the tip frame.
-        """
-        chain = self._chain(Q, origin_corrections)
-        if not jacobians:
-            return chain.R_tip, chain.p_tip, None, None
-        J_q, J_o = self.tip_jacobians(Q, origin_corrections)
-        return chain.R_tip, chain.p_tip, J_q, J_o
+        """:meth:`tip_with_corrections` for many configurations ``Q`` (N, dof) at once, in
+        numpy: the tip rotations (N, 3, 3) and positions (N, 3) [m] in the actual frame,
+        and the tip-frame Jacobians in ``q`` (N, 6, dof) and in the corrections (N, 6,
+        6 dof) over ``[omega, v]`` (None, None without ``jacobians``); read-only, remembered
+        for the last call (:meth:`~fusion.chain.CorrectedChain.tips`)."""
+        return self.corrected_chain.tips(Q, origin_corrections, jacobians=jacobians)
 
     def tip_jacobians(
         self,
@@ -219,170 +188,9 @@ class Robot:
         origins: bool = True,
     ) -> tuple[np.ndarray | None, np.ndarray | None]:
         """:meth:`tips_with_corrections`' Jacobians in ``q`` (when ``joints``) and in the
-        corrections (when ``origins``), None for the one not asked: a calibration that
-        estimates the origins alone needs no Jacobian in ``q``. Read-only, remembered with
-        the chain.
-
-        Each joint moves the tip by its own twist in the actual frame (a left perturbation,
-        :meth:`_joint_twists`, :meth:`_origin_twists`: no product with the tip's frame per
-        joint, and the first joint's is the same for every configuration); the tip frame's
-        Jacobians are those twists seen from the tip, ``Ad(T_tip^-1) J``, one product."""
-        chain = self._chain(Q, origin_corrections)
-        last = self._last_chain[0]  # one read: replaced whole, never changed
-        known = last[2] if last is not None and last[1] is chain else {}
-        found = dict(known)
-        missing = {"joints": joints, "origins": origins}
-        if any(asked and kind not in found for kind, asked in missing.items()):
-            Ad = _tip_adjoint(chain)
-            if joints and "joints" not in found:
-                found["joints"] = _read_only(Ad @ self._joint_twists(chain))
-            if origins and "origins" not in found:
-                found["origins"] = _read_only(Ad @ self._origin_twists(chain))
-        if len(found) > len(known) and last is not None and last[1] is chain:
-            self._last_chain[0] = (last[0], chain, found)
-        return (found["joints"] if joints else None, found["origins"] if origins else None)
-
-    def _chain(self, Q: np.ndarray, origin_corrections: np.ndarray | None) -> _Chain:
-        """The chain's frames at ``Q`` (N, dof) with the corrections (dof, 6), remembered
-        for the last pair asked (an error evaluation, then the linearisation there)."""
-        Q = np.asarray(Q, dtype=float).reshape(-1, self.dof)
-        corrections = (
-            np.zeros((self.dof, 6))
-            if origin_corrections is None
-            else np.asarray(origin_corrections, float)
-        )
-        key = (Q.tobytes(), corrections.tobytes())
-        last = self._last_chain[0]  # one read: replaced whole, never changed
-        if last is not None and last[0] == key:
-            return last[1]
-        # Before the first motion the frame is the same for every configuration: (3, 3), (3,).
-        R, p = np.eye(3), np.zeros(3)
-        origins, motions = [], []
-        for k, (placement, axis, revolute) in enumerate(self._chain_geometry):
-            api = self._from_pin_index[k]
-            D = placement @ gtsam.Pose3.Expmap(corrections[api]).matrix()
-            R, p = _times(R, D[:3, :3]), p + _rotated(R, D[:3, 3])
-            origins.append((R, p))
-            q = Q[:, api]
-            if revolute:  # R Rot(axis, q) = R + sin q (R K) + (1 - cos q) (R K^2), Rodrigues
-                K = skew_rows(axis[None])[0]
-                R = (
-                    R
-                    + np.sin(q)[:, None, None] * _times(R, K)
-                    + (1.0 - np.cos(q))[:, None, None] * _times(R, K @ K)
-                )
-            else:
-                p = p + _rotated(R, axis) * q[:, None]
-            motions.append((R, p))
-        F = self._tip_placement
-        R_tip = np.broadcast_to(_times(R, F[:3, :3]), (len(Q), 3, 3)).copy()
-        p_tip = np.broadcast_to(p + _rotated(R, F[:3, 3]), (len(Q), 3)).copy()
-        chain = _Chain(corrections.copy(), origins, motions, R_tip, p_tip)
-        self._last_chain[0] = (key, chain, {})
-        return chain
-
-    def _joint_twists(self, chain: _Chain) -> np.ndarray:
-        """The actual-frame Jacobian in ``q`` (N, 6, dof): joint k turns the tip by its twist
-        ``[a; p x a]`` (``a`` its axis, ``p`` its origin, in the actual frame: the twist of
-        a rotation about a line through p), a prismatic joint moves it by ``[0; a]``."""
-        n = len(chain.R_tip)
-        J_q = np.empty((n, 6, self.dof))
-        for k, (_, axis, revolute) in enumerate(self._chain_geometry):
-            api = self._from_pin_index[k]
-            R_k, p_k = chain.motions[k]  # either may still be one frame's (before any turn)
-            a = np.broadcast_to(_rotated(R_k, axis), (n, 3))
-            J_q[:, :3, api] = a if revolute else 0.0
-            J_q[:, 3:, api] = cross_rows(np.broadcast_to(p_k, (n, 3)), a) if revolute else a
-        return J_q
-
-    def _origin_twists(self, chain: _Chain) -> np.ndarray:
-        """The actual-frame Jacobian in the corrections (N, 6, 6 dof): a right perturbation
-        of joint k's origin, ``origin Exp(delta + d) = origin Exp(delta) Exp(Jr(delta) d)``
-        (as :meth:`_tip_with_corrections`), moves the tip by ``Ad(T_origin) Jr(delta) d``,
-        whose rows are ``R_o Jr_top`` and ``p_o x (R_o Jr_top) + R_o Jr_bottom``. The first
-        origin is the same for every configuration: its columns are too."""
-        J_o = np.empty((len(chain.R_tip), 6, 6 * self.dof))
-        for k in range(len(self._chain_geometry)):
-            api = self._from_pin_index[k]
-            R_o, p_o = chain.origins[k]
-            Jr = gtsam.Pose3.ExpmapDerivative(chain.corrections[api])
-            top = _times(R_o, Jr[:3])
-            J_o[:, :3, 6 * api : 6 * api + 6] = top
-            J_o[:, 3:, 6 * api : 6 * api + 6] = cross_columns(p_o, top) + _times(R_o, Jr[3:])
-        return J_o
-
-    @functools.cached_property
-    def _chain_geometry(self) -> list[tuple[np.ndarray, np.ndarray, bool]]:
-        """Per joint in the chain (Pinocchio's order): its URDF origin (4x4, in its parent
-        joint's frame), its axis and whether it turns (else it slides), read off
-        Pinocchio's motion subspace at the neutral configuration."""
-        data = self.model.createData()
-        pin.forwardKinematics(self.model, data, pin.neutral(self.model))
-        geometry = []
-        for j in range(1, self.model.njoints):
-            S = np.asarray(data.joints[j].S).reshape(6)  # Pinocchio's [v, omega]
-            revolute = np.linalg.norm(S[3:]) > 0.5
-            axis = S[3:] if revolute else S[:3]
-            geometry.append((self.model.jointPlacements[j].homogeneous, axis, revolute))
-        return geometry
-
-    @functools.cached_property
-    def _tip_placement(self) -> np.ndarray:
-        frame = self.model.frames[self._tip_id]
-        if frame.parentJoint != self.model.njoints - 1:
-            raise ModelError("the tip frame is not on the chain's last joint", value=self.tip_frame)
-        return frame.placement.homogeneous
-
-    @functools.cached_property
-    def _from_pin_index(self) -> list[int]:
-        """For each joint in Pinocchio's order, its index in ``joint_names``."""
-        inverse = np.empty(self.dof, dtype=int)
-        inverse[self._to_pin] = np.arange(self.dof)
-        return [int(i) for i in inverse]
-
-    @functools.cached_property
-    def _corrections_cache(self) -> dict:
-        return {}
-
-    @functools.cached_property
-    def _last_chain(self) -> list:
-        """``[(key, _Chain, its Jacobians by kind) or None]``: the last chain walked."""
-        return [None]
-
-    def _tip_with_corrections(
-        self, q: np.ndarray, corrections: np.ndarray
-    ) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray]:
-        model, data = self._corrected
-        for i, j in enumerate(self._joint_ids):
-            delta = corrections[i]
-            model.jointPlacements[j] = self.model.jointPlacements[j] * pin.exp6(
-                np.concatenate([delta[3:], delta[:3]])  # Pinocchio's motions are [v, omega]
-            )
-        q_pin = self._pin_q(q)
-        pin.framesForwardKinematics(model, data, q_pin)
-        M_tip = data.oMf[self._tip_id]
-        J = pin.computeFrameJacobian(model, data, q_pin, self._tip_id, pin.ReferenceFrame.LOCAL)
-        J_q = np.vstack([J[3:], J[:3]])[:, self._to_pin]
-        J_o = np.zeros((6, 6 * self.dof))
-        T_tip = pose_from_pin(M_tip)
-        for i, j in enumerate(self._joint_ids):
-            M_origin = data.oMi[model.parents[j]] * model.jointPlacements[j]
-            # origin Exp(d + dd) = origin Exp(d) Exp(Jr(d) dd), and a right perturbation of
-            # the origin moves the tip by tip Exp(Ad(T_origin_tip^-1) .)
-            T_origin_tip = pose_from_pin(M_origin.actInv(M_tip))
-            Jr = gtsam.Pose3.ExpmapDerivative(corrections[i])
-            J_o[:, 6 * i : 6 * i + 6] = T_origin_tip.inverse().AdjointMap() @ Jr
-        return T_tip, J_q, J_o
-
-    @functools.cached_property
-    def _corrected(self) -> tuple[pin.Model, pin.Data]:
-        model = self.model.copy()
-        return model, model.createData()
-
-    @functools.cached_property
-    def _joint_ids(self) -> list[int]:
-        """Pinocchio's joint id of each joint, in ``joint_names`` order."""
-        return [self.model.getJointId(name) for name in self.joint_names]
+        corrections (when ``origins``), None for the one not asked; read-only
+        (:meth:`~fusion.chain.CorrectedChain.jacobians`)."""
+        return self.corrected_chain.jacobians(Q, origin_corrections, joints=joints, origins=origins)
 
     def within_limits(self, q: Sequence[float], tol: float = 0.0) -> bool:
         """True when every joint is within its URDF limits (+- tol) [rad]."""
@@ -578,46 +386,6 @@ class LimitViolation:
             path=path,
             turns=UNLIMITED_TURNS,
         )
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    array.setflags(write=False)
-    return array
-
-
-def _tip_adjoint(chain: _Chain) -> np.ndarray:
-    """``Ad(T_tip^-1)`` (N, 6, 6) of a chain's tips."""
-    H = np.zeros((len(chain.R_tip), 4, 4))
-    H[:, :3, :3], H[:, :3, 3], H[:, 3, 3] = chain.R_tip, chain.p_tip, 1.0
-    return inverse_adjoints(H)
-
-
-def _times(R: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``R @ M`` for one frame's rotation (3, 3) or a stack of them (N, 3, 3)."""
-    return R @ M if R.ndim == 2 else stack_times(R, M)
-
-
-def _rotated(R: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``R @ v`` for one rotation (3, 3) or a stack (N, 3, 3), as (3,) or (N, 3)."""
-    return R @ v if R.ndim == 2 else (R.reshape(-1, 3) @ v).reshape(len(R), 3)
-
-
-@dataclasses.dataclass(frozen=True)
-class _Chain:
-    """The frames of a chain walked at many configurations (:meth:`Robot._chain`): each
-    joint's corrected origin and the frame after its motion, (R (N, 3, 3), p (N, 3)) in
-    the actual frame (one (3, 3), (3,) while no joint has moved yet), and the tip (N, ...,
-    read-only)."""
-
-    corrections: np.ndarray
-    origins: list[tuple[np.ndarray, np.ndarray]]
-    motions: list[tuple[np.ndarray, np.ndarray]]
-    R_tip: np.ndarray
-    p_tip: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.R_tip.setflags(write=False)
-        self.p_tip.setflags(write=False)
 
 
 def _damped_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:

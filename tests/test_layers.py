@@ -1,6 +1,6 @@
 """The package's layers: imports point one way (architecture issue; README "Concepts").
 
-    foundation (errors, geometry, robot, files, data, control_newton) -> format
+    foundation (errors, geometry, robot, chain, files, data, control_newton) -> format
     -> sensors | recordings -> estimators -> replan | evaluation -> report -> tools -> cli
 
 A module may import its own layer and the layers below it, never one above; the
@@ -41,6 +41,7 @@ LAYERS = {
     "errors": 0,
     "geometry": 0,
     "robot": 0,
+    "chain": 0,
     "files": 0,
     "native": 0,
     "crash": 0,
