@@ -52,8 +52,10 @@ from fusion.estimators.graph_common import (
     BASE_KEY,
     NOISE_REEVALUATION_ANGLE,
     OUTLIER_WEIGHT,
+    base_factor,
+    gaussian_noise,
+    levenberg_marquardt_params,
     robust_loss,
-    robust_noise,
     robust_weight,
 )
 from fusion.estimators.joint import joint_graph
@@ -225,7 +227,7 @@ def _factors(
         model = models[i]
         weight = 1.0 if weights is None else weights[i]
         if weight > 0:
-            factor = _custom_factor(model, _noise(model.covariance(T) / weight, robust))
+            factor = base_factor(model, gaussian_noise(model.covariance(T) / weight, robust))
             factors.add(factor, (model.index,))
     return factors
 
@@ -357,20 +359,6 @@ class _PointSensorBatch:
 
     def squared_unit_residuals(self, T_planned_actual: gtsam.Pose3) -> np.ndarray:
         return np.square(self.stack.residuals(T_planned_actual)[self.rows]).ravel()
-
-
-def _noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
-    return robust_noise(gtsam.noiseModel.Gaussian.Covariance(covariance), robust)
-
-
-def _custom_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(BASE_KEY)
-        if jacobians is not None:
-            jacobians[0] = model.jacobian(pose)
-        return model.residual(pose)
-
-    return gtsam.CustomFactor(noise, [BASE_KEY], error)
 
 
 def _point_block(stack: _PointStack, T_noise: gtsam.Pose3):
@@ -531,10 +519,7 @@ def _levenberg_marquardt(factor_graph, T, max_iterations, relative_tolerance):
     """LM from T; returns the pose, the iterates and whether it converged."""
     values = gtsam.Values()
     values.insert(BASE_KEY, T)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(relative_tolerance)
-    params.setAbsoluteErrorTol(0.0)
+    params = levenberg_marquardt_params(max_iterations, relative_tolerance)
     optimizer = gtsam.LevenbergMarquardtOptimizer(factor_graph, values, params)
     steps, error, converged = [], optimizer.error(), False
     for _ in range(max_iterations):

@@ -1,4 +1,5 @@
-"""What the two factor graphs share: the base variable, two rules, the robust losses.
+"""What the factor graphs share: the base variable, two rules, the robust losses, the
+factor of one reading on the base and how LM stops.
 
 The base-only graph (:mod:`fusion.estimators.graph`) and the graph with more unknowns
 (:mod:`fusion.estimators.joint`) must agree on these, so that a set solved by either gives
@@ -11,6 +12,8 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+
+from fusion.sensors.base import MeasurementModel
 
 #: The base error ``T_planned_actual``'s variable (a Pose3) in both graphs.
 BASE_KEY = gtsam.symbol("x", 0)
@@ -53,3 +56,35 @@ def robust_weight(u: np.ndarray, robust: str) -> np.ndarray:
     if robust == "huber":
         return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, HUBER_K))
     return 1.0 / (1.0 + (u / CAUCHY_K) ** 2)
+
+
+def levenberg_marquardt_params(
+    max_iterations: int, relative_tolerance: float
+) -> gtsam.LevenbergMarquardtParams:
+    """GTSAM's LM stopping after ``max_iterations`` or when the error decreases by less than
+    ``relative_tolerance`` of itself; never on an absolute error (a cost's scale is the
+    readings' count and noise, not a fixed number)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_tolerance)
+    params.setAbsoluteErrorTol(0.0)
+    return params
+
+
+def gaussian_noise(covariance: np.ndarray, robust: str) -> gtsam.noiseModel.Base:
+    """A reading's noise: Gaussian with ``covariance`` (its residual's), under ``robust``
+    (:func:`robust_noise`)."""
+    return robust_noise(gtsam.noiseModel.Gaussian.Covariance(covariance), robust)
+
+
+def base_factor(model: MeasurementModel, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """One reading's factor on the base :data:`BASE_KEY`: its model's residual, and its
+    Jacobian over the base's tangent ``[omega, v]`` (right perturbation)."""
+
+    def error(_, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(BASE_KEY)
+        if jacobians is not None:
+            jacobians[0] = model.jacobian(pose)
+        return model.residual(pose)
+
+    return gtsam.CustomFactor(noise, [BASE_KEY], error)

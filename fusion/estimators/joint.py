@@ -49,6 +49,7 @@ from fusion.estimators.graph_common import (
     BASE_KEY,
     NOISE_REEVALUATION_ANGLE,
     OUTLIER_WEIGHT,
+    levenberg_marquardt_params,
     robust_noise,
 )
 from fusion.estimators.identifiability import (
@@ -606,10 +607,7 @@ def _error(model: MeasurementModel, names: list[str]):
 
 
 def _solve(factor_graph, values, max_iterations, relative_tolerance):
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(relative_tolerance)
-    params.setAbsoluteErrorTol(0.0)
+    params = levenberg_marquardt_params(max_iterations, relative_tolerance)
     optimizer = gtsam.LevenbergMarquardtOptimizer(factor_graph, values, params)
     result = optimizer.optimize()
     converged = optimizer.iterations() < max_iterations
