@@ -9,12 +9,15 @@ import gtsam
 import numpy as np
 import pytest
 
-from fusion.errors import DegenerateGrid
+from fusion.data import datasets_dir
+from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.base import fisher_information
 from fusion.estimators.closed_form import closed_form
 from fusion.estimators.ekf import ekf
 from fusion.estimators.graph import graph
+from fusion.estimators.graph_common import BASE_KEY
 from fusion.estimators.newton import newton
+from fusion.estimators.reference_graph import reference_graph
 from fusion.evaluation.synthesis import (
     ZEBRA_ZERO_HOME,
     GridLayout,
@@ -26,6 +29,7 @@ from fusion.evaluation.synthesis import (
     relocate,
     simulate,
 )
+from fusion.format import read_calibration_set
 from fusion.format.records import PoseRecord
 from fusion.geometry import pose_from_rpy_zyx
 from fusion.sensors import build_models
@@ -265,29 +269,6 @@ def test_adequacy_passes_the_stated_noise_and_fails_a_sigma_stated_ten_times_too
     assert "ADEQUACY  laser" in summary(estimate, optimistic)
 
 
-def _per_reading_graph(models, noise_of):
-    """One GTSAM factor per reading (noise ``noise_of(covariance)`` at the closed-form
-    pose), solved by GTSAM's own LM from there: the reference for the fused factor."""
-    T0 = closed_form(models).T_planned_actual
-    key = gtsam.symbol("x", 0)
-    reference = gtsam.NonlinearFactorGraph()
-    for model in models:
-
-        def error(_, values, jacobians, model=model):
-            pose = values.atPose3(key)
-            if jacobians is not None:
-                jacobians[0] = model.jacobian(pose)
-            return model.residual(pose)
-
-        reference.add(gtsam.CustomFactor(noise_of(model.covariance(T0)), [key], error))
-    start = gtsam.Values()
-    start.insert(key, T0)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-14)
-    params.setAbsoluteErrorTol(0.0)
-    return reference, gtsam.LevenbergMarquardtOptimizer(reference, start, params).optimize()
-
-
 _BLOCK_POSES = {  # where the graph's blocks are checked: near the truth, and far from it
     "near identity step": np.array([1e-7, -2e-7, 1e-7, 1e-7, 0.0, -1e-7]),
     "large angle": np.array([0.3, -2.6, 0.9, 0.05, -0.02, 0.01]),
@@ -348,17 +329,19 @@ def test_compressed_point_rows_have_the_cost_and_normal_equations_of_all_rows(
 
 
 def test_fused_graph_equals_per_reading_gtsam_factors(paper_experiment):
-    """The vectorised factor (points and cameras in one) against one GTSAM factor per
-    reading, noise at the same (closed-form) pose, GTSAM's own LM and Marginals: the same
-    estimate and covariance; a plain list of the models (nothing remembered) too."""
+    """The vectorised factor (points and cameras in one) against the reference, one GTSAM
+    factor per reading solved by GTSAM's own LM, whose covariance is GTSAM's Marginals: the
+    same estimate and covariance; a plain list of the models (nothing remembered) too."""
     models = build_models(paper_experiment.calibration_set)
-    reference, solved = _per_reading_graph(models, gtsam.noiseModel.Gaussian.Covariance)
-    key = gtsam.symbol("x", 0)
-    T_reference = solved.atPose3(key)
-    covariance_reference = gtsam.Marginals(reference, solved).marginalCovariance(key)
+    reference = reference_graph(models)
+    covariance_reference = gtsam.Marginals(reference.graph, reference.values).marginalCovariance(
+        BASE_KEY
+    )
+    np.testing.assert_allclose(reference.covariance, covariance_reference, rtol=1e-9)
     for readings in (models, list(models)):
         estimate = graph(readings)
-        assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-9
+        error = tangent_error(estimate.T_planned_actual, reference.T_planned_actual)
+        assert np.abs(error).max() < 1e-9
         np.testing.assert_allclose(estimate.covariance, covariance_reference, rtol=1e-6)
 
 
@@ -371,12 +354,9 @@ def test_few_point_readings_with_the_cameras_equal_per_reading_gtsam_factors(
     models = build_models(paper_experiment.calibration_set)
     lasers = [m for m in models if m.sensor == "laser"][:n_points]
     readings = [m for m in models if m.sensor == "camera"] + lasers
-    _, solved = _per_reading_graph(readings, gtsam.noiseModel.Gaussian.Covariance)
+    reference = reference_graph(readings)
     estimate = graph(readings)
-    assert (
-        np.abs(tangent_error(estimate.T_planned_actual, solved.atPose3(gtsam.symbol("x", 0)))).max()
-        < 1e-9
-    )
+    assert np.abs(tangent_error(estimate.T_planned_actual, reference.T_planned_actual)).max() < 1e-9
 
 
 @pytest.mark.parametrize("robust", ["huber", "cauchy"])
@@ -402,24 +382,61 @@ def test_robust_weights_inside_the_fused_factor_equal_one_robust_factor_per_read
     u = np.array([0.0, 0.3, 1.0, 1.345, 2.0, 7.5, 40.0])
     np.testing.assert_allclose(robust_loss(u, robust), [kernel.loss(x) for x in u], rtol=1e-12)
     np.testing.assert_allclose(robust_weight(u, robust), [kernel.weight(x) for x in u], rtol=1e-12)
-    reference, solved = _per_reading_graph(
-        models,
-        lambda covariance: gtsam.noiseModel.Robust.Create(
-            kernel, gtsam.noiseModel.Gaussian.Covariance(covariance)
-        ),
-    )
-    T_reference = solved.atPose3(gtsam.symbol("x", 0))
+    reference = reference_graph(models, robust=robust)
     estimate = graph(models, robust=robust)
-    assert np.abs(tangent_error(estimate.T_planned_actual, T_reference)).max() < 1e-8
-    information, _ = reference.linearize(solved).hessian()
-    np.testing.assert_allclose(estimate.covariance, np.linalg.inv(information), rtol=1e-5)
-    weights = estimate.diagnostics["weights"]
+    error = tangent_error(estimate.T_planned_actual, reference.T_planned_actual)
+    assert np.abs(error).max() < 1e-8
+    np.testing.assert_allclose(estimate.covariance, reference.covariance, rtol=1e-5)
+    weights, reference_weights = estimate.diagnostics["weights"], reference.weights
     for i, model in enumerate(models):
-        factor = reference.at(i)
-        whitened = factor.noiseModel().noise().whiten(factor.unwhitenedError(solved))
+        factor = reference.graph.at(i)
+        whitened = factor.noiseModel().noise().whiten(factor.unwhitenedError(reference.values))
         expected = kernel.weight(float(np.linalg.norm(whitened)))
+        assert reference_weights[model.index] == pytest.approx(expected, rel=1e-12)
         assert weights[model.index] == pytest.approx(expected, rel=2e-5, abs=1e-9)
     assert weights[bad] < 0.1 and bad in estimate.outliers
+
+
+SHIPPED_SETS = sorted(path.stem for path in datasets_dir().glob("*.json"))
+
+
+@pytest.mark.parametrize("name", SHIPPED_SETS)
+def test_the_fast_graph_is_the_reference_on_every_shipped_set(name):
+    """Every set in datasets/, as recorded and without its noise (each reading predicted at
+    the set's truth): the fast graph's estimate and covariance are those of the reference,
+    one GTSAM factor per reading; without noise both are the truth."""
+    from fusion.evaluation.montecarlo import noise_free_set
+
+    cs = read_calibration_set(datasets_dir() / f"{name}.json")
+    T_true = cs.truth.pose3()
+    for kind, readings in (("recorded", cs), ("noise-free", noise_free_set(cs))):
+        models = build_models(readings)
+        reference = reference_graph(models)
+        estimate = graph(models)
+        error = tangent_error(estimate.T_planned_actual, reference.T_planned_actual)
+        assert np.abs(error).max() < 1e-9, kind
+        np.testing.assert_allclose(estimate.covariance, reference.covariance, rtol=1e-9)
+        if kind == "noise-free":
+            for T in (estimate.T_planned_actual, reference.T_planned_actual):
+                assert np.abs(tangent_error(T, T_true)).max() < 1e-9
+
+
+def test_the_reference_graph_refuses_what_only_the_fast_graph_does():
+    """GNC, and noise left to be estimated, are the fast graph's alone: named errors."""
+    import json
+
+    from fusion.format import calibration_set_from_dict
+
+    doc = json.loads((datasets_dir() / "ur5-tracker.json").read_text())
+    models = build_models(calibration_set_from_dict(doc, base_dir=datasets_dir()))
+    with pytest.raises(UsageError, match="losses") as raised:
+        reference_graph(models, robust="gnc")
+    assert raised.value.path == "robust"
+    del doc["sensors"]["tracker"]["sigma"]
+    models = build_models(calibration_set_from_dict(doc, base_dir=datasets_dir()))
+    with pytest.raises(UsageError, match="noise") as raised:
+        reference_graph(models)
+    assert raised.value.path == "sensors.tracker"
 
 
 def test_residual_statistics_cover_every_reading_when_some_have_an_orientation():
@@ -427,7 +444,6 @@ def test_residual_statistics_cover_every_reading_when_some_have_an_orientation()
     its readings (the point block holds only the others), as computed model by model."""
     import json
 
-    from fusion.data import datasets_dir
     from fusion.estimators.base import residual_statistics
     from fusion.format import calibration_set_from_dict
 

@@ -7,6 +7,8 @@ and return an :class:`Estimate`.
 - :func:`fusion.estimators.graph.graph` — the GTSAM factor graph (maximum likelihood,
   robust losses, covariance from the graph's information at the estimate; unknowns beyond
   the base in :mod:`fusion.estimators.joint`).
+- :func:`fusion.estimators.reference_graph.reference_graph` — the same estimator written
+  one GTSAM factor per reading: slow, obviously right, the graph's reference in the tests.
 - :func:`fusion.estimators.ekf.ekf` — the EKF front-end (filterpy), one update per reading.
 
 The functions are not re-exported here: each shares its module's name.

@@ -27,6 +27,9 @@ options: Huber, Cauchy, and GNC with a truncated-least-squares loss for gross ou
 Readings whose final weight is below 10 % are reported as outliers. The covariance is
 the inverse of the graph's information at the estimate (its linearisation: for one
 variable, GTSAM's marginal).
+
+What all this must compute is written plainly, one factor per reading, in
+:mod:`fusion.estimators.reference_graph`: the tests hold this graph to it.
 """
 
 from __future__ import annotations

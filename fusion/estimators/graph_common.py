@@ -1,11 +1,12 @@
 """What the factor graphs share: the base variable, two rules, the robust losses, the
 factor of one reading on the base and how LM stops.
 
-The base-only graph (:mod:`fusion.estimators.graph`) and the graph with more unknowns
-(:mod:`fusion.estimators.joint`) must agree on these, so that a set solved by either gives
+The base-only graph (:mod:`fusion.estimators.graph`), its reference
+(:mod:`fusion.estimators.reference_graph`) and the graph with more unknowns
+(:mod:`fusion.estimators.joint`) must agree on these, so that a set solved by any gives
 the same estimate, the same outliers and the same covariance: they are defined once here,
-and neither graph imports the other's internals (``graph`` calls ``joint`` for unknowns
-beyond the base; ``joint`` imports nothing of ``graph``).
+and no graph imports another's internals (``graph`` calls ``joint`` for unknowns beyond
+the base; ``joint`` and ``reference_graph`` import nothing of ``graph``).
 """
 
 from __future__ import annotations
