@@ -16,7 +16,8 @@ import pytest
 
 from fusion.cli import main
 from fusion.estimators.ekf import ekf
-from fusion.estimators.online import OnlineCalibrator, state_checksum
+from fusion.estimators.online import OnlineCalibrator
+from fusion.estimators.stream_state import state_checksum
 from fusion.format import read_calibration_result, read_calibration_set, reading_to_dict
 from fusion.sensors import build_models
 from tests.poses import pose_difference

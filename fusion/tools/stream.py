@@ -27,7 +27,8 @@ import numpy as np
 
 from fusion.errors import OutputError, UsageError
 from fusion.estimators.base import Estimate
-from fusion.estimators.online import LineResult, OnlineCalibrator
+from fusion.estimators.online import OnlineCalibrator
+from fusion.estimators.stream_protocol import LineResult
 from fusion.files import make_folder
 from fusion.format import read_calibration_set, write_calibration_result
 from fusion.format.calibration_set import reading_to_dict
