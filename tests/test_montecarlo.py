@@ -14,16 +14,14 @@ from fusion.estimators.base import Estimate
 from fusion.estimators.registry import EstimatorSpec, SensorSubset
 from fusion.evaluation import montecarlo
 from fusion.evaluation.montecarlo import (
-    DaskRunner,
-    SerialRunner,
     combo_statistics,
     nees_interval,
     noise_free_set,
     redraw_noise,
     run_campaign,
     trial_rng,
-    trial_runner,
 )
+from fusion.evaluation.runners import DaskRunner, SerialRunner, trial_runner
 from fusion.evaluation.synthesis import preset, simulate
 from fusion.format.records import CameraReading, EncoderReading, LaserReading
 from fusion.sensors import build_models

@@ -13,7 +13,7 @@ from scipy.stats import chi2
 
 from fusion.cli import main
 from fusion.estimators.registry import EstimatorSpec, SensorSubset
-from fusion.evaluation import montecarlo
+from fusion.evaluation import runners
 from fusion.evaluation.montecarlo import nees_interval, nees_verdict, run_campaign
 from fusion.evaluation.synthesis import LaserSetup, preset, simulate, write_simulated_set
 from fusion.format import write_calibration_set
@@ -302,7 +302,7 @@ def test_a_report_folder_that_is_a_file_exits_2(set_file, tmp_path, capsys):
 
 
 def test_an_unreachable_scheduler_exits_2(set_file, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(montecarlo, "SCHEDULER_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(runners, "SCHEDULER_TIMEOUT_S", 0.5)
     code = main(
         [
             "compare", str(set_file), "--report", str(tmp_path / "r"), "--estimators", "graph",

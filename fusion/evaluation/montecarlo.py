@@ -27,7 +27,8 @@ Gross errors recorded in the set do not carry over (the campaign draws clean noi
 Trial ``i`` of seed ``S`` draws from ``numpy.random.SeedSequence(S, spawn_key=(i,))``,
 which is ``SeedSequence(S).spawn(n)[i]``: every number of a campaign depends on the seed
 and the trial indices only, never on the number of workers or the order in which trials
-finish. Only run times vary.
+finish (where they run is a runner's choice, :mod:`fusion.evaluation.runners`). Only run
+times vary.
 
 Per estimator and sensor subset a campaign gives the RMSE per tangent axis
 ``[omega (rad), v (m)]`` (``T_true = T_est * Exp(xi)``, body frame), the Cramér–Rao
@@ -39,13 +40,10 @@ of the statistics).
 
 from __future__ import annotations
 
-import os
 import sys
-import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import ExitStack, contextmanager
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
@@ -54,6 +52,7 @@ from fusion.errors import FusionError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.joint import information_at, state_parameters
 from fusion.estimators.registry import EstimatorSpec, SensorSubset, run_estimator
+from fusion.evaluation.runners import SerialRunner, TrialRunner
 from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.format.schema import floats
@@ -64,10 +63,6 @@ from fusion.sensors.noise import Outliers, survey_noise
 
 #: Tangent axes, in the order of every per-axis array.
 AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
-#: Below this many trials a campaign runs in-process unless a scheduler is given.
-SERIAL_BELOW = 8
-#: How long to try to reach a given scheduler [s].
-SCHEDULER_TIMEOUT_S = 10.0
 #: The two-sided probability of the NEES consistency interval.
 NEES_PROBABILITY = 0.95
 
@@ -311,117 +306,6 @@ def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
     )
 
 
-# -- runners ----------------------------------------------------------------------------------
-
-
-class TrialRunner(Protocol):
-    """Runs trials of a campaign and returns their results in any order."""
-
-    #: ``serial`` or ``dask``, for the report.
-    kind: str
-
-    def run(
-        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
-    ) -> list[TrialResult]:
-        """Run the trials; call ``done()`` after each."""
-        ...
-
-
-class SerialRunner:
-    """Runs the trials one after the other in this process."""
-
-    kind = "serial"
-
-    def run(
-        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
-    ) -> list[TrialResult]:
-        results = []
-        for trial in trials:
-            results.append(run_trial(trial, spec))
-            done()
-        return results
-
-
-class DaskRunner:
-    """Runs one task per trial on a dask.distributed cluster (the spec is broadcast once)."""
-
-    kind = "dask"
-
-    def __init__(self, client) -> None:
-        self.client = client
-
-    def run(
-        self, spec: CampaignSpec, trials: Sequence[int], done: Callable[[], None]
-    ) -> list[TrialResult]:
-        from dask.distributed import as_completed
-
-        spec_future = self.client.scatter(spec, broadcast=True, hash=False)
-        token = uuid.uuid4().hex[:12]
-        futures = self.client.map(
-            run_trial,
-            list(trials),
-            spec=spec_future,
-            key=[f"fusion-trial-{token}-{t}" for t in trials],
-        )
-        results = []
-        try:
-            for _, result in as_completed(futures, with_results=True):
-                results.append(result)
-                done()
-        finally:
-            self.client.cancel([*futures, spec_future])
-        return results
-
-
-def default_workers() -> int:
-    """Workers of the default local cluster: one process per core."""
-    return os.cpu_count() or 2
-
-
-@contextmanager
-def trial_runner(
-    *, scheduler: str | None = None, serial: bool = False, n_workers: int | None = None
-) -> Iterator[TrialRunner]:
-    """A runner: in-process with ``serial``, else a dask client, closed on exit.
-
-    Without ``scheduler`` a :class:`~dask.distributed.LocalCluster` of ``n_workers``
-    processes (default: the number of cores), one thread each, on the loopback, is
-    started and shut down on exit; with ``scheduler`` (``tcp://host:port``) the client
-    connects to that running cluster and leaves it running.
-
-    Raises:
-        UsageError: the scheduler cannot be reached.
-    """
-    if serial:
-        yield SerialRunner()
-        return
-    from dask.distributed import Client, LocalCluster
-
-    with ExitStack() as stack:
-        if scheduler is None:
-            cluster = stack.enter_context(
-                LocalCluster(
-                    n_workers=n_workers or default_workers(),
-                    threads_per_worker=1,
-                    processes=True,
-                    host="127.0.0.1",
-                    dashboard_address=None,
-                )
-            )
-            client = stack.enter_context(Client(cluster))
-        else:
-            try:
-                client = stack.enter_context(Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s"))
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise UsageError(
-                    f"cannot connect to the dask scheduler ({type(exc).__name__})",
-                    path="--scheduler",
-                    value=scheduler,
-                    expected="the address of a running scheduler, e.g. tcp://host:8786",
-                ) from exc
-        yield DaskRunner(client)
-
-
 # -- campaigns --------------------------------------------------------------------------------
 
 
@@ -603,7 +487,8 @@ def run_campaign(
         combos: (estimator, sensor subset) pairs; every subset must determine the pose.
         trials: number of trials (>= 1).
         seed: the campaign's seed (>= 0).
-        runner: where to run (:func:`trial_runner`); in-process when None.
+        runner: where to run (:func:`~fusion.evaluation.runners.trial_runner`);
+            in-process when None.
         outliers: gross errors to inject in every trial, or None.
         progress: a progress bar on stderr; None shows one when stderr is a terminal.
         clean: ``noise_free_set(cs)`` if already computed.
@@ -633,7 +518,7 @@ def run_campaign(
     with tqdm(
         total=trials, desc=f"{cs.name} Monte Carlo", unit="trial", disable=not show, file=sys.stderr
     ) as bar:
-        results = runner.run(spec, range(trials), lambda: bar.update(1))
+        results = runner.run(run_trial, spec, range(trials), lambda: bar.update(1))
     results = sorted(results, key=lambda r: r.trial)
     if [r.trial for r in results] != list(range(trials)):
         raise RuntimeError("the runner lost or repeated trials")

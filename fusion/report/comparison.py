@@ -30,16 +30,14 @@ from fusion.evaluation.crossval import cross_validate
 from fusion.evaluation.montecarlo import (
     AXES,
     NEES_PROBABILITY,
-    SERIAL_BELOW,
     TRIAL_FAILURES,
     Campaign,
     Combo,
-    TrialRunner,
     crlb,
     noise_free_set,
     run_campaign,
-    trial_runner,
 )
+from fusion.evaluation.runners import SERIAL_BELOW, TrialRunner, trial_runner
 from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.geometry import rotation_angle, rpy_zyx_covariance, rpy_zyx_from_rot
 from fusion.report.headline import headline

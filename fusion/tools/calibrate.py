@@ -421,15 +421,14 @@ def calibrate_files(
         for i, path in enumerate(paths):
             yield calibrate_file(i, path, options, folds, seed)
         return
-    # Dask, tqdm and the Monte Carlo module (scipy.stats) cost a cold start ~0.5 s
+    # Dask and tqdm cost a cold start: imported only for a fleet
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from fusion.evaluation.montecarlo import trial_runner
+    from fusion.evaluation.runners import dask_client
 
     show = sys.stderr.isatty() if progress is None else progress
-    with trial_runner(scheduler=scheduler, n_workers=n_workers) as runner:
-        client = runner.client
+    with dask_client(scheduler=scheduler, n_workers=n_workers) as client:
         if scheduler is not None:  # the running cluster's size (none known: a set a task)
             n_workers = sum(client.nthreads().values()) or len(paths)
         # absolute: a remote scheduler's workers start elsewhere
