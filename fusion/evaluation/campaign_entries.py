@@ -17,14 +17,8 @@ import numpy as np
 
 from fusion.errors import DegenerateGrid, UsageError
 from fusion.estimators.registry import EstimatorSpec, SensorSubset
-from fusion.evaluation.montecarlo import (
-    Campaign,
-    Combo,
-    TrialRunner,
-    crlb,
-    noise_free_set,
-    run_campaign,
-)
+from fusion.evaluation.montecarlo import Campaign, Combo, crlb, noise_free_set, run_campaign
+from fusion.evaluation.runners import TrialRunner
 from fusion.format.records import CalibrationSet
 from fusion.format.schema import json_floats
 from fusion.sensors import prepare

@@ -33,13 +33,11 @@ from fusion.evaluation.headline import headline
 from fusion.evaluation.montecarlo import (
     AXES,
     NEES_PROBABILITY,
-    SERIAL_BELOW,
     TRIAL_FAILURES,
     Campaign,
     Combo,
-    TrialRunner,
-    trial_runner,
 )
+from fusion.evaluation.runners import SERIAL_BELOW, TrialRunner, trial_runner
 from fusion.format.records import CalibrationSet
 from fusion.format.schema import json_floats, pose_to_dict
 from fusion.geometry import rotation_angle, rpy_zyx_covariance
