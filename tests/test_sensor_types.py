@@ -48,16 +48,13 @@ def test_every_sensor_type_has_a_reader_a_writer_a_schema_and_a_model():
     for name, entry in SENSOR_FORMATS.items():
         assert entry.type == name
         assert entry.spec.__dataclass_fields__["type"].default == name
-        for hook in (entry.read_spec, entry.write_spec, entry.read_reading, entry.write_reading):
-            assert callable(hook)
         assert f"{name}_sensor" in schema and f"{name}_reading" in schema
         model = MODELS[name]
         assert not inspect.isabstract(model), model.__abstractmethods__
-        for hook in ("from_reading", "noise_free", "redraw"):
-            assert getattr(model, hook) is not getattr(MeasurementModel, hook), (name, hook)
+        assert model.from_reading.__func__ is not MeasurementModel.from_reading.__func__, name
         # A model evaluated in blocks can build them; the others stand alone.
         if model.block_graph:
-            assert model.block is not MeasurementModel.block
+            assert model.block.__func__ is not MeasurementModel.block.__func__, name
     assert len({e.spec for e in SENSOR_FORMATS.values()}) == len(SENSOR_FORMATS)
     assert len({e.reading for e in SENSOR_FORMATS.values()}) == len(SENSOR_FORMATS)
 
@@ -266,3 +263,55 @@ def test_every_field_of_the_results_document_is_documented(tmp_path):
 
     missing = sorted({k for k in keys(doc) if f'"{k}"' not in text})
     assert missing == []
+
+
+def test_a_campaign_subset_without_the_unknown_is_reported_unavailable(tmp_path):
+    """A subset none of whose readings depends on an asked unknown (encoders and the laser
+    registration) is one unavailable row, not the end of the comparison."""
+    path = datasets_dir() / "paper-simulation.json"
+    argv = ["compare", str(path), "--trials", "2", "--serial", "--estimators", "graph"]
+    argv += ["--unknowns", "base,sensors", "--sensors", "encoders;all"]
+    assert main([*argv, "--report", str(tmp_path)]) == 0
+    runs = json.loads((tmp_path / "results.json").read_text())["sets"][0]["montecarlo"]["runs"]
+    by_subset = {r["sensors_requested"]: r for r in runs}
+    assert by_subset["encoders"]["status"] == "unavailable"
+    assert "no reading depends on this unknown" in by_subset["encoders"]["message"]
+    assert by_subset["all"]["status"] == "ok"
+
+
+def test_a_campaign_draws_the_unknowns_truth_from_their_priors():
+    """Each trial's truth of an estimated unknown is a draw from its prior (a truth at the
+    prior mean would make a prior-held parameter's error zero); base-only campaigns draw
+    nothing, so their numbers are those of the set's truth alone."""
+    from fusion.evaluation.montecarlo import trial_rng, trial_truth
+
+    cs = read_calibration_set(datasets_dir() / "ur5-tracker.json")
+    clean = noise_free_set(cs)
+    prepared = prepare(clean)
+    same, _ = trial_truth(clean, prepared, ("base",), trial_rng(0, 0))
+    assert same is clean
+    targets = []
+    for trial in range(200):
+        moved, truth = trial_truth(clean, prepared, ("base", "target"), trial_rng(0, trial))
+        targets.append(truth["target:tracker"])
+    unknown = prepared.target("tracker")
+    z = (np.array(targets) - unknown.nominal) / unknown.prior_sigma
+    assert abs(z.mean()) < 4 / np.sqrt(z.size) and abs(z.std() - 1) < 0.1
+    # The drawn truth is what the noise-free readings show.
+    for model in prepare(moved).models:
+        assert np.abs(model.residual_and_jacobians(clean.truth.pose3(), truth)[0]).max() < 1e-9
+
+
+@pytest.mark.slow
+def test_a_campaign_over_encoder_offsets_is_consistent():
+    """The kinematic preset with its loose default offset prior (0.1 rad): truths drawn
+    from it, those whose readings would pass a stop drawn again; NEES over base and the
+    six offsets inside its interval at 40 trials, every trial converged."""
+    cs = read_calibration_set(datasets_dir() / "paper-experiment-kinematic.json")
+    combos = [(EstimatorSpec.parse("graph"), SensorSubset())]
+    unknowns = ("base", "joint-offsets")
+    campaign = run_campaign(cs, combos, 40, seed=0, unknowns=unknowns, progress=False)
+    stats = campaign.statistics[0]
+    assert stats.successes == 40
+    low, high = nees_interval(40, 12)
+    assert low <= stats.mean_nees <= high, stats.mean_nees

@@ -31,7 +31,8 @@ MAX_FAILURE_MESSAGES = 3
 @dataclass(frozen=True)
 class CampaignRun:
     """How every campaign of a comparison runs: trials, seed, where, gross errors, a
-    progress bar, and the unknowns estimated (their truth: as the set states)."""
+    progress bar, and the unknowns estimated (each trial's truth of them drawn from
+    their priors)."""
 
     trials: int
     seed: int
@@ -64,7 +65,7 @@ def set_campaign(
             rows.append(_mc_row(estimator, subset, "degenerate", str(exc)))
             continue
         except UsageError as exc:  # an unknown no reading of the subset depends on
-            rows.append(_mc_row(estimator, subset, "unavailable", exc.message))
+            rows.append(_mc_row(estimator, subset, "unavailable", str(exc)))
             continue
         rows.append(None)
         runnable.append((estimator, subset))

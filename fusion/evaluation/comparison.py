@@ -101,7 +101,7 @@ def compare_sets(
         unknowns: what the recorded-set estimates estimate besides the base
             (:data:`~fusion.estimators.registry.UNKNOWNS`); an estimator that cannot is
             reported unavailable, saying so. The Monte Carlo estimates the same unknowns,
-            their truth the values the set states (a base-only estimator is unavailable).
+            each trial drawing their truth from their priors (a base-only estimator is unavailable).
         cross_validate: K >= 2: each estimate of a set with pose-tracker readings is
             cross-validated over K folds (seeded by ``seed``,
             :func:`~fusion.evaluation.crossval.cross_validate`); 0: none.

@@ -49,26 +49,8 @@ from fusion.format.records import (
 )
 from fusion.robot import Robot
 from fusion.sensors import build_models, prepare
-from fusion.sensors.base import MeasurementModel, Unknown
 from fusion.sensors.noise import Outliers
-
-
-def unknowns_of(models: Sequence[MeasurementModel]) -> dict[str, Unknown]:
-    """Every unknown the readings depend on, by name, as the set states it."""
-    return {u.name: u for m in models for u in m.unknowns}
-
-
-def draw_truth(unknowns: Mapping[str, Unknown], rng: np.random.Generator) -> dict[str, Any]:
-    """A value of each unknown drawn from its prior: ``nominal Exp(sigma n)`` for a pose,
-    ``nominal + sigma n`` for a point or vector (``n`` standard normal)."""
-    truth: dict[str, Any] = {}
-    for name, unknown in unknowns.items():
-        step = unknown.prior_sigma * rng.normal(size=unknown.dim)
-        if unknown.kind == "pose":
-            truth[name] = unknown.nominal.compose(gtsam.Pose3.Expmap(step))
-        else:
-            truth[name] = np.asarray(unknown.nominal, dtype=float) + step
-    return truth
+from fusion.sensors.priors import draw_truth, unknowns_of
 
 
 def remeasure(

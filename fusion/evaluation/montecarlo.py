@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from fusion.errors import FusionError, UsageError
+from fusion.errors import FusionError, JointReadingError, UsageError
 from fusion.estimators.base import covariance_from_information, fisher_information
 from fusion.estimators.joint import information_at, state_parameters
 from fusion.estimators.registry import (
@@ -62,9 +62,10 @@ from fusion.files import FilePolicy, file_policy, using_file_policy
 from fusion.format.records import CalibrationSet, PoseRecord
 from fusion.format.schema import floats
 from fusion.geometry import rotation_angle
-from fusion.sensors import PreparedSet, prepare
+from fusion.sensors import PreparedSet, check_joints, prepare
 from fusion.sensors.base import MeasurementModel
 from fusion.sensors.noise import Outliers, survey_noise
+from fusion.sensors.priors import draw_truth, unknowns_of
 
 #: Tangent axes, in the order of every per-axis array.
 AXES = ("omega_x", "omega_y", "omega_z", "v_x", "v_y", "v_z")
@@ -175,8 +176,57 @@ def trial_rng(seed: int, trial: int) -> np.random.Generator:
 
 
 def stated_truth(models: Sequence[MeasurementModel]) -> dict[str, Any]:
-    """The truth of every unknown of a campaign: its value as the set states it."""
+    """Every unknown's value as the set states it (its prior mean)."""
     return {u.name: u.nominal for m in models for u in m.unknowns}
+
+
+def trial_truth(
+    clean: CalibrationSet,
+    prepared: PreparedSet,
+    unknowns: Sequence[str],
+    rng: np.random.Generator,
+) -> tuple[CalibrationSet, dict[str, Any]]:
+    """A trial's truth and its noise-free set. The base is the set's truth; each unknown
+    a campaign estimates is drawn from its prior (``rng``'s first draws;
+    :func:`~fusion.sensors.priors.draw_truth`), as the estimator's priors say the world
+    varies, so the posterior covariance is the yardstick even where the readings leave a
+    direction to a prior (a truth at the prior mean would make those errors zero). A
+    draw whose readings the set format would refuse (an encoder offset carrying a reading
+    past the URDF's limits) is drawn again, up to :data:`TRUTH_DRAWS` times: the world is
+    one a set can record (the prior truncated there). The others stay as stated.
+    Base-only campaigns draw nothing: ``clean`` itself.
+
+    Raises:
+        UsageError: a sensor that cannot simulate the drawn truth (naming it), or no
+            draw within the limits.
+    """
+    stated = stated_truth(prepared.models)
+    estimated = {
+        name: u for name, u in unknowns_of(prepared.models).items() if u.option in unknowns
+    }
+    if not estimated:
+        return clean, stated
+    T_true = clean.truth.pose3()
+    for _ in range(TRUTH_DRAWS):
+        truth = stated | draw_truth(estimated, rng)
+        readings = tuple(model.noise_free(T_true, truth) for model in prepared.models)
+        drawn = replace(clean, measurements=readings)
+        try:
+            check_joints(drawn, prepared.robot)
+        except JointReadingError:
+            continue
+        return drawn, truth
+    raise UsageError(
+        "no truth drawn from the priors keeps the encoder readings within the joint limits",
+        file=clean.source,
+        path="--unknowns",
+        value=",".join(estimated),
+        expected="tighter priors (robot.joint_offsets.sigma), or a campaign without them",
+    )
+
+
+#: How many truths :func:`trial_truth` draws before it gives up.
+TRUTH_DRAWS = 20
 
 
 def parameters_of(
@@ -209,7 +259,7 @@ class CampaignSpec:
     seed: int
     outliers: Outliers | None = None
     #: What every combo estimates (``--unknowns``): the base, and the unknowns beyond it,
-    #: whose truth is the value the set states.
+    #: whose truth each trial draws from their priors (:func:`trial_truth`).
     unknowns: tuple[str, ...] = ("base",)
     # The caller's file policy: a worker process does not share the command's.
     policy: FilePolicy = field(default_factory=file_policy)
@@ -256,13 +306,14 @@ def run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
 
 
 def _run_trial(trial: int, spec: CampaignSpec) -> TrialResult:
+    rng = trial_rng(spec.seed, trial)
     prepared = prepare(spec.clean)
-    redrawn = redraw_noise(
-        spec.clean, trial_rng(spec.seed, trial), outliers=spec.outliers, prepared=prepared
-    )
+    clean, truth = trial_truth(spec.clean, prepared, spec.unknowns, rng)
+    if clean is not spec.clean:
+        prepared = prepare(clean, robot=prepared.robot)
+    redrawn = redraw_noise(clean, rng, outliers=spec.outliers, prepared=prepared)
     cs = redrawn.calibration_set
     T_true = cs.truth.pose3()
-    truth = stated_truth(prepared.models)
     injected = set(redrawn.outliers)
     noisy = prepare(cs, robot=prepared.robot)
     n = len(spec.combos)
@@ -345,7 +396,7 @@ class Campaign:
 
     ``parameters`` names each combo's state, one name per tangent axis (the base's
     :data:`AXES`, then ``<unknown>.<axis>``); ``unknowns`` what was estimated
-    (``--unknowns``; their truth is the value the set states). ``crlb`` (n_combos, p, p)
+    (``--unknowns``; each trial draws their truth from their priors). ``crlb`` (n_combos, p, p)
     is the Cramér–Rao bound of each combo's state (with unknowns beyond the base, the
     Bayesian one: priors included) [rad^2, m^2, ...], NaN-padded beyond its parameters;
     the other arrays are those of :class:`TrialResult`, stacked.
@@ -410,8 +461,9 @@ def crlb(
         information = fisher_information(models, T_true)
         return covariance_from_information(information, models, what="the readings of the subset")
     information = information_at(models, unknowns, T_true, stated_truth(models))
-    covariance = np.linalg.inv(information)  # the priors make it proper
-    return 0.5 * (covariance + covariance.T)
+    return covariance_from_information(
+        information, models, what="the readings of the subset with the unknowns' priors"
+    )
 
 
 def nees_interval(
@@ -513,6 +565,7 @@ def run_campaign(
     combos = tuple(combos)
     unknowns = EstimateOptions(tuple(unknowns)).unknowns  # checked before any trial
     prepared = prepare(clean)
+    trial_truth(clean, prepared, unknowns, trial_rng(seed, 0))  # a truth it cannot simulate
     bounds = {subset: crlb(clean, subset, unknowns, prepared=prepared) for _, subset in combos}
     parameters = tuple(parameters_of(prepared, subset, unknowns) for _, subset in combos)
     spec = CampaignSpec(clean, combos, int(seed), outliers, unknowns)

@@ -335,9 +335,9 @@ def _beyond_base_table(rows: list[tuple]) -> list[Table]:
         Table(
             "montecarlo-unknowns",
             "Monte Carlo, every unknown beyond the base",
-            "Each estimated parameter beyond the base, its truth the value the set states: "
-            "RMSE and Cramér–Rao bound (Bayesian: the prior included) in SI units (m, rad), "
-            "and CRLB / MSE (1 for an efficient estimator).",
+            "Each estimated parameter beyond the base, its truth drawn from its prior per trial: "
+            "RMSE and Cramér–Rao bound (Bayesian: the prior included, at the prior mean) in SI "
+            "units (m, rad), and CRLB / MSE (1 for an efficient estimator).",
             ("Set", "Estimator", "Sensors", "Parameter", "RMSE [SI]", "CRLB [SI]",
              "Efficiency"),
             tuple(rows),

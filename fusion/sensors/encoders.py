@@ -129,7 +129,8 @@ class EncoderMeasurement(MeasurementModel):
         """The joints that put the tip on the grid touch seen from the actual frame,
         ``T^-1 * grid pose`` (its position without an orientation), by inverse kinematics
         from the recorded joints (the same arm configuration), less the true encoder
-        offsets (``q_read = q_true - offset``).
+        offsets (``q_read = q_true - offset``; a reading past the URDF's limits is the
+        caller's to refuse: :func:`~fusion.sensors.prepared.check_joints`).
 
         Raises:
             UsageError: true joint-origin corrections (the inverse kinematics is nominal).

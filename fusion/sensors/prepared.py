@@ -99,6 +99,7 @@ class PreparedSet:
         self._registrations: dict[str, Unknown] = {}
         self._targets: dict[str, Unknown] = {}
         self._subsets: dict[frozenset[str], Readings] = {}
+        self._built: dict[int, MeasurementModel] = {}
 
     def registration(self, sensor: str) -> Unknown:
         """The unknown ``registration:<sensor>`` and its prior (built once per sensor)."""
@@ -126,17 +127,24 @@ class PreparedSet:
     @cached_property
     def models(self) -> Readings:
         """Every reading's model, in recording order."""
-        return Readings(self.model(i) for i in range(len(self.cs.measurements)))
+        return Readings(self._recorded(i) for i in range(len(self.cs.measurements)))
 
     def models_of(self, sensors: Iterable[str] | None = None) -> Readings:
-        """The models of the readings of ``sensors`` (names or types; all when None), the
-        same model objects as :attr:`models`, remembered per subset."""
+        """The models of the readings of ``sensors`` (names or types; all when None), each
+        built once whatever subsets ask for it (a subset builds only its own readings: a
+        laser subset detects no camera image), the subset remembered."""
         keep = frozenset(_sensor_filter(self.cs, sensors))
         if keep == frozenset(self.cs.sensors):
             return self.models
         if keep not in self._subsets:
-            self._subsets[keep] = Readings(m for m in self.models if m.sensor in keep)
+            indices = [i for i, r in enumerate(self.cs.measurements) if r.sensor in keep]
+            self._subsets[keep] = Readings(self._recorded(i) for i in indices)
         return self._subsets[keep]
+
+    def _recorded(self, index: int) -> MeasurementModel:
+        if index not in self._built:
+            self._built[index] = self.model(index)
+        return self._built[index]
 
 
 def prepare(cs: CalibrationSet, *, robot: Robot | None = None) -> PreparedSet:

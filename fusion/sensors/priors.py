@@ -5,10 +5,13 @@ set states, with a prior 1-sigma per tangent axis: the set's own where it states
 (format version 2: ``robot.joint_offsets``, ``robot.joint_origins``, a sensor's
 ``registration``, a tracker's ``target`` sigmas), else the defaults here. The factor graph
 puts each as a prior factor; the Monte Carlo draws a truth from them
-(:func:`fusion.evaluation.kinematic.draw_truth`).
+(:func:`draw_truth`).
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -21,7 +24,7 @@ from fusion.format.records import (
 )
 from fusion.format.sensor_types import REGISTRATION_FIELDS
 from fusion.robot import Robot
-from fusion.sensors.base import Unknown
+from fusion.sensors.base import MeasurementModel, Unknown
 
 #: Prior 1-sigma of a sensor's registration when the set states none [m, rad]: a sensor
 #: placed on site by hand and not surveyed; a surveyed one states its own.
@@ -109,7 +112,7 @@ def joint_offsets_of(robot: Robot, spec: RobotSpec | None = None) -> Unknown:
 
 def registration_of(name: str, spec: SensorSpec) -> Unknown:
     """The unknown ``registration:<name>``: the sensor's pose as the set states it
-    (:data:`~fusion.format.records.REGISTRATION_FIELDS`) and its prior."""
+    (:data:`~fusion.format.sensor_types.REGISTRATION_FIELDS`) and its prior."""
     return registration_unknown(
         name,
         getattr(spec, REGISTRATION_FIELDS[spec.type]).pose3(),
@@ -117,3 +120,21 @@ def registration_of(name: str, spec: SensorSpec) -> Unknown:
         spec.registration_sigma_rotation,
         frame="actual" if spec.type == "camera" else "planned",
     )
+
+
+def unknowns_of(models: Sequence[MeasurementModel]) -> dict[str, Unknown]:
+    """Every unknown the readings depend on, by name, as the set states it."""
+    return {u.name: u for m in models for u in m.unknowns}
+
+
+def draw_truth(unknowns: Mapping[str, Unknown], rng: np.random.Generator) -> dict[str, Any]:
+    """A value of each unknown drawn from its prior: ``nominal Exp(sigma n)`` for a pose,
+    ``nominal + sigma n`` for a point or vector (``n`` standard normal)."""
+    truth: dict[str, Any] = {}
+    for name, unknown in unknowns.items():
+        step = unknown.prior_sigma * rng.normal(size=unknown.dim)
+        if unknown.kind == "pose":
+            truth[name] = unknown.nominal.compose(gtsam.Pose3.Expmap(step))
+        else:
+            truth[name] = np.asarray(unknown.nominal, dtype=float) + step
+    return truth

@@ -65,8 +65,8 @@ def estimate_set(
         UsageError: an unknown estimator, a robust loss for one that takes none, or
             unknowns it cannot estimate.
     """
+    spec, options = _checked(estimator, robust, unknowns, unobservable)  # before the robot
     prepared = prepared or prepare(cs)
-    spec, options = _checked(estimator, robust, unknowns, unobservable)
     models = prepared.models_of(sensors)
     estimate = registry.run_estimator(models, spec, options)
     if "adequacy" not in estimate.diagnostics:

@@ -272,8 +272,8 @@ class CompareOptions:
         help="Comma-separated unknowns every estimate estimates, as for calibrate (base, "
         "target, joint-offsets, joint-origins, sensors); estimators that estimate the "
         "base only are then reported unavailable. The Monte Carlo estimates the same "
-        "unknowns, their truth as the set states them, and reports RMSE, Cramér-Rao "
-        "bound and efficiency of each parameter and the NEES of them all.",
+        "unknowns, each trial drawing their truth from their priors, and reports RMSE, "
+        "Cramér-Rao bound and efficiency of each parameter and the NEES of them all.",
     )
     cross_validate: int = option(
         0,
