@@ -415,10 +415,10 @@ def _campaigns(
     """Run a campaign per chosen set with a truth and put its entry into the results
     document (:func:`~fusion.evaluation.campaign_entries.set_campaign`)."""
     note_skipped(comparison.sets, comparison.doc["sets"], chosen)
+    run = CampaignRun(trials, seed, runner, outliers, progress, tuple(unknowns))
     for i, cs in enumerate(comparison.sets):
         if cs.truth is None or i not in chosen:
             continue
-        run = CampaignRun(trials, seed, runner, outliers, progress, tuple(unknowns))
         entry, campaign = set_campaign(cs, combos, run)
         comparison.doc["sets"][i]["montecarlo"] = entry
         if campaign is not None:

@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 
 from fusion.estimators.joint import information_at, joint_graph
-from fusion.evaluation.montecarlo import check_noise_stated
+from fusion.evaluation.montecarlo import noise_free_set
 from fusion.format.records import (
     CalibrationSet,
     LaserReading,
@@ -71,16 +71,10 @@ def remeasure(
         UsageError: a sensor whose noise the set does not state, or a truth a sensor's
             simulation cannot give (naming it).
     """
-    models = prepare(design, robot=robot).models
-    check_noise_stated(design, models)
-    clean = [model.noise_free(T_planned_actual, truth) for model in models]
-    clean_set = replace(design, measurements=tuple(clean))
-    readings = [
-        model.redraw(rng, Outliers())[0] for model in prepare(clean_set, robot=robot).models
-    ]
-    return replace(
-        design, measurements=tuple(readings), truth=PoseRecord.from_pose3(T_planned_actual)
-    )
+    at_truth = replace(design, truth=PoseRecord.from_pose3(T_planned_actual))
+    clean = noise_free_set(at_truth, truth, prepared=prepare(at_truth, robot=robot))
+    readings = [model.redraw(rng, Outliers())[0] for model in prepare(clean, robot=robot).models]
+    return replace(clean, measurements=tuple(readings))
 
 
 # -- the campaign ----------------------------------------------------------------------

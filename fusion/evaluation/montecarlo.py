@@ -206,11 +206,9 @@ def trial_truth(
     }
     if not estimated:
         return clean, stated
-    T_true = clean.truth.pose3()
     for _ in range(TRUTH_DRAWS):
         truth = stated | draw_truth(estimated, rng)
-        readings = tuple(model.noise_free(T_true, truth) for model in prepared.models)
-        drawn = replace(clean, measurements=readings)
+        drawn = noise_free_set(clean, truth, prepared=prepared)
         try:
             check_joints(drawn, prepared.robot)
         except JointReadingError:

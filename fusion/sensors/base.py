@@ -159,8 +159,13 @@ class MeasurementModel(ABC):
 
     @classmethod
     def block(cls, models: Sequence[MeasurementModel]) -> Any:
-        """The readings of one :attr:`block_key`, evaluated together."""
-        raise NotImplementedError(f"{cls.__name__} readings are not evaluated in blocks")
+        """The readings of one :attr:`block_key`, evaluated together (a model with a
+        :attr:`block_graph` gives them; the others are factors of their own).
+
+        Raises:
+            TypeError: this model's readings are not evaluated in blocks.
+        """
+        raise TypeError(f"{cls.__name__} readings are not evaluated in blocks")
 
     def base_alone(self) -> gtsam.Pose3 | None:
         """The base this one reading determines by itself (a pose reading), else None."""

@@ -29,6 +29,7 @@ point ``y`` becomes ``y + [y]x omega - v`` (Jacobian ``[[y]x, -I]``).
 from __future__ import annotations
 
 import functools
+from abc import abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
@@ -124,14 +125,14 @@ class _ToolTracker(MeasurementModel):
     provisional_sigmas: np.ndarray
 
     @staticmethod
+    @abstractmethod
     def stated_sigmas(spec) -> np.ndarray | None:
         """The per-axis 1-sigma the spec states (None: left to be estimated)."""
-        raise NotImplementedError
 
     @staticmethod
+    @abstractmethod
     def measured_of(reading) -> Any:
         """What a reading measured, as the model holds it."""
-        raise NotImplementedError
 
     @property
     def block_key(self) -> Any:
